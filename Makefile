@@ -1,0 +1,52 @@
+# roverd: `make run` starts the daemon against the built-in simulator; `make test` runs everything.
+# Both set up what they need on a fresh Debian/Ubuntu machine (apt packages only when run as root).
+
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+APT_STAMP := .venv/.apt-installed
+# Debian packages the tests need: avr toolchain and simavr for the firmware, chromium for the page.
+APT_PACKAGES := gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libsimavrparts1 libelf-dev pkg-config \
+                chromium make gcc
+
+.PHONY: run test lint typecheck pytest bench venv apt firmware clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+apt:
+	@if [ "$$(id -u)" = "0" ] && command -v apt-get >/dev/null; then \
+	  missing=""; for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	  if [ -n "$$missing" ]; then echo "apt: installing$$missing"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; fi; \
+	else echo "apt: not root, skipping Debian packages ($(APT_PACKAGES))"; fi
+
+run: venv
+	$(BIN)/roverd run
+
+lint: venv
+	$(BIN)/ruff check roverd tests bench
+
+typecheck: venv
+	$(BIN)/mypy
+
+pytest: venv
+	$(BIN)/python -m pytest -q -p no:cacheprovider
+
+test: apt venv lint typecheck pytest
+
+bench: venv
+	$(BIN)/python -m bench
+
+firmware:
+	$(MAKE) -C firmware
+
+clean:
+	rm -rf $(VENV) build *.egg-info
+	-$(MAKE) -C firmware clean

@@ -1,0 +1,5 @@
+"""`python -m roverd` is the `roverd` command."""
+
+from roverd.cli import main
+
+raise SystemExit(main())

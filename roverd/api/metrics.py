@@ -1,0 +1,71 @@
+"""Prometheus metrics: bus counters, loop lag and link counters, collected on each scrape."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+from prometheus_client import CollectorRegistry, generate_latest
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+from prometheus_client.registry import Collector
+
+from roverd.runtime import Runtime
+
+
+class RoverdCollector(Collector):
+    """Reads the live counters at scrape time, so nothing on the hot path updates metric objects."""
+
+    def __init__(self, runtime: Runtime) -> None:
+        self.runtime = runtime
+
+    def collect(self) -> Iterator[CounterMetricFamily | GaugeMetricFamily]:
+        rt = self.runtime
+        published = CounterMetricFamily("roverd_bus_published", "Messages published per topic", labels=["topic"])
+        delivered = CounterMetricFamily(
+            "roverd_bus_delivered", "Messages delivered per subscriber", labels=["topic", "subscriber"]
+        )
+        dropped = CounterMetricFamily(
+            "roverd_bus_dropped", "Messages dropped per subscriber", labels=["topic", "subscriber", "policy"]
+        )
+        errors = CounterMetricFamily(
+            "roverd_bus_listener_errors", "Exceptions raised by listeners", labels=["topic", "subscriber"]
+        )
+        for topic in rt.bus.topics():
+            published.add_metric([topic.name], topic.published)
+            for s in topic.subscriber_stats():
+                delivered.add_metric([topic.name, s.name], s.delivered)
+                dropped.add_metric([topic.name, s.name, s.policy], s.dropped)
+                errors.add_metric([topic.name, s.name], s.errors)
+        yield from (published, delivered, dropped, errors)
+
+        lag = GaugeMetricFamily("roverd_loop_lag_seconds", "Event loop lag measured by a periodic probe")
+        lag.add_metric([], rt.loop_lag_s)
+        yield lag
+        up = GaugeMetricFamily("roverd_uptime_seconds", "Seconds since start")
+        up.add_metric([], rt.uptime_s())
+        yield up
+        restarts = CounterMetricFamily("roverd_node_restarts", "Node restarts after a crash", labels=["node"])
+        for node, n in rt.node_restarts.items():
+            restarts.add_metric([node], n)
+        yield restarts
+
+        connected = GaugeMetricFamily("roverd_link_connected", "1 when the link is up", labels=["link"])
+        numbers = GaugeMetricFamily("roverd_link_value", "Numeric link statistics", labels=["link", "name"])
+        for link, info in rt.links.items():
+            connected.add_metric([link], 1.0 if info.get("connected") else 0.0)
+            for key, value in info.items():
+                if isinstance(value, int | float) and not isinstance(value, bool):
+                    numbers.add_metric([link, key], float(value))
+        yield connected
+        yield numbers
+
+
+def make_registry(runtime: Runtime) -> CollectorRegistry:
+    """A registry of this daemon's metrics alone (no process-global state, so tests can build many apps)."""
+    registry = CollectorRegistry(auto_describe=False)
+    registry.register(RoverdCollector(runtime))
+    return registry
+
+
+def render(registry: CollectorRegistry) -> bytes:
+    """The Prometheus text exposition of the registry."""
+    return generate_latest(registry)

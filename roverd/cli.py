@@ -1,0 +1,125 @@
+"""The `roverd` command line (contract in DESIGN.md): run, sim, config, replay, calibrate, doctor."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+from roverd import __version__, logs
+from roverd import config as config_mod
+
+EXIT_CONFIG = 2
+log = logging.getLogger("roverd")
+
+
+def _overrides_from_run_args(args: argparse.Namespace) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    if args.host is not None:
+        out["api.host"] = args.host
+    if args.port is not None:
+        out["api.port"] = args.port
+    if args.serial is not None:
+        out["arduino.port"] = args.serial
+    if args.phone:
+        out["phone.urls"] = list(args.phone)
+    if args.log_level is not None:
+        out["log.level"] = args.log_level
+    return out
+
+
+def _load_or_exit(path: str | None, overrides: dict[str, Any] | None = None) -> config_mod.Config:
+    try:
+        return config_mod.load(path, overrides=overrides)
+    except config_mod.ConfigError as err:
+        for line in err.lines:
+            print(f"config error: {line}", file=sys.stderr)
+        raise SystemExit(EXIT_CONFIG) from None
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """roverd run: the daemon (simulator unless --serial or a config file says otherwise)."""
+    from roverd.app import Daemon, RunOptions
+
+    cfg = _load_or_exit(args.config, _overrides_from_run_args(args))
+    logs.setup(cfg.log.level)
+    if args.sim and args.serial:
+        print("roverd run: --sim and --serial exclude each other", file=sys.stderr)
+        return EXIT_CONFIG
+    # DESIGN.md: with no config file and no --serial, `roverd run` drives the built-in simulator.
+    sim = args.sim or (args.config is None and args.serial is None)
+    options = RunOptions(
+        sim=sim,
+        serial=None if sim else (args.serial or cfg.arduino.port),
+        phone_urls=tuple(cfg.phone.urls),
+        record=args.record,
+        hil=args.hil,
+    )
+    daemon = Daemon(cfg, options)
+    return asyncio.run(daemon.run())
+
+
+def cmd_config_check(args: argparse.Namespace) -> int:
+    """roverd config check FILE: validate, print ok or one line per error (exit 2)."""
+    _load_or_exit(args.file)
+    print(f"{args.file}: ok")
+    return 0
+
+
+def cmd_config_show(args: argparse.Namespace) -> int:
+    """roverd config show [FILE]: the effective configuration as TOML."""
+    cfg = _load_or_exit(args.file)
+    sys.stdout.write(config_mod.to_toml(cfg))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every subcommand."""
+    p = argparse.ArgumentParser(
+        prog="roverd",
+        description="roverd: the rover daemon (Arduino link, phone sensors, odometry, fusion, browser joystick).",
+    )
+    p.add_argument("--version", action="version", version=f"roverd {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    run = sub.add_parser("run", help="run the daemon", description="Run the daemon. With no --config and no "
+                         "--serial it drives the built-in simulator.")
+    run.add_argument("--config", metavar="FILE", help="TOML config (default: built-in defaults)")
+    src = run.add_mutually_exclusive_group()
+    src.add_argument("--sim", action="store_true", help="drive the built-in simulator")
+    src.add_argument("--serial", metavar="DEVICE", help="the Arduino's serial device (e.g. /dev/arduino)")
+    run.add_argument("--hil", action="store_true", help="with --sim: run the real firmware in simavr")
+    run.add_argument("--phone", metavar="URL", action="append", default=[],
+                     help="phone stream: ws://HOST:PORT, sensagram+udp://:PORT, nmea+udp://:PORT, "
+                          "nmea+tcp://HOST:PORT (repeatable)")
+    run.add_argument("--host", help="HTTP bind address (default 127.0.0.1)")
+    run.add_argument("--port", type=int, help="HTTP port (default 8080; 0 picks a free one)")
+    run.add_argument("--record", metavar="FILE.mcap", help="record every topic to an MCAP file")
+    run.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
+    run.set_defaults(func=cmd_run)
+
+    cfg = sub.add_parser("config", help="check or show a configuration")
+    cfg_sub = cfg.add_subparsers(dest="config_command", required=True, metavar="ACTION")
+    check = cfg_sub.add_parser("check", help="validate a config file (exit 2 on errors)")
+    check.add_argument("file", metavar="FILE")
+    check.set_defaults(func=cmd_config_check)
+    show = cfg_sub.add_parser("show", help="print the effective config as TOML")
+    show.add_argument("file", metavar="FILE", nargs="?")
+    show.set_defaults(func=cmd_config_show)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `roverd` console script."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,282 @@
+"""The configuration: one frozen pydantic model tree, loaded from TOML, units in every field name.
+
+etc/roverd.toml is the annotated default and must list every key here (tests/test_config.py checks that).
+Unknown keys are errors: a typo must never fall back silently to a default. Secrets may come from the
+environment (ROVERD_TOKEN) so that they stay out of the file.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import tomli_w
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+Positive = Annotated[float, Field(gt=0)]
+NonNegative = Annotated[float, Field(ge=0)]
+
+
+class Section(BaseModel):
+    """Base of every config section: immutable, unknown keys rejected."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True)
+
+
+class ArduinoConfig(Section):
+    port: str = "/dev/arduino"
+    baud: Literal[9600, 19200, 28800, 38400, 57600, 115200] = 115200
+    motor_rate_hz: Annotated[float, Field(ge=5, le=100)] = 20.0
+    handshake_timeout_s: Annotated[float, Field(gt=0, le=30)] = 2.0
+    stale_timeout_s: Annotated[float, Field(gt=0, le=5)] = 0.3
+    reconnect_min_s: Annotated[float, Field(gt=0, le=10)] = 0.2
+    reconnect_max_s: Annotated[float, Field(gt=0, le=60)] = 2.0
+    encoder_rate_hz: Annotated[int, Field(ge=1, le=100)] = 50
+    motor_timeout_ms: Annotated[int, Field(ge=50, le=2000)] = 250
+    sweep_min_deg: Annotated[int, Field(ge=0, le=180)] = 0
+    sweep_max_deg: Annotated[int, Field(ge=0, le=180)] = 180
+    sweep_step_deg: Annotated[int, Field(ge=1, le=45)] = 1
+    sweep_step_delay_ms: Annotated[int, Field(ge=30, le=1000)] = 100
+    stop_ack_timeout_s: Annotated[float, Field(gt=0, le=5)] = 0.5
+
+    @model_validator(mode="after")
+    def _sweep_order(self) -> ArduinoConfig:
+        if self.sweep_min_deg > self.sweep_max_deg:
+            raise ValueError(
+                f"sweep_min_deg ({self.sweep_min_deg}) must be <= sweep_max_deg ({self.sweep_max_deg})"
+            )
+        if self.reconnect_min_s > self.reconnect_max_s:
+            raise ValueError("reconnect_min_s must be <= reconnect_max_s")
+        return self
+
+
+class PhoneConfig(Section):
+    urls: list[str] = Field(default_factory=list)
+    magnetic_declination_deg: Annotated[float, Field(ge=-180, le=180)] = 0.0
+    mount_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    orientation_var_rad2: Positive = 0.0025
+    angular_velocity_var_rad2ps2: Positive = 4e-4
+    linear_accel_var_m2ps4: Positive = 0.04
+    gps_uere_m: Positive = 5.0
+    reconnect_min_s: Positive = 0.5
+    reconnect_max_s: Positive = 5.0
+    max_message_bytes: Annotated[int, Field(ge=1024, le=1 << 20)] = 65536
+
+
+class GeometryConfig(Section):
+    wheel_diameter_m: Annotated[float, Field(gt=0, le=1)] = 0.1207
+    track_m: Annotated[float, Field(gt=0, le=2)] = 0.255
+    skid_multiplier: Annotated[float, Field(ge=1, le=3)] = 1.5
+    counts_per_rev: Annotated[int, Field(gt=0)] = 200
+    left_ticks_per_m: Positive | None = None
+    right_ticks_per_m: Positive | None = None
+    max_wheel_speed_mps: Positive = 1.26
+
+    def ticks_per_m(self, side: Literal["left", "right"]) -> float:
+        """Calibrated ticks per metre of one wheel, or the nominal value from diameter and counts per rev."""
+        calibrated = self.left_ticks_per_m if side == "left" else self.right_ticks_per_m
+        if calibrated is not None:
+            return calibrated
+        return self.counts_per_rev / (math.pi * self.wheel_diameter_m)
+
+
+class PidConfig(Section):
+    kff: NonNegative = 0.79
+    kp: NonNegative = 0.6
+    ki: NonNegative = 4.0
+    kd: NonNegative = 0.0
+    derivative_tau_s: Positive = 0.05
+    deadband: Annotated[float, Field(ge=0, lt=0.5)] = 0.03
+    output_limit: Annotated[float, Field(gt=0, le=1)] = 1.0
+
+
+class DriveConfig(Section):
+    rate_hz: Annotated[float, Field(ge=5, le=200)] = 50.0
+    deadman_timeout_s: Annotated[float, Field(gt=0, le=5)] = 0.5
+    auto_timeout_s: Annotated[float, Field(gt=0, le=5)] = 1.0
+    max_linear_mps: Annotated[float, Field(gt=0, le=2)] = 1.0
+    max_angular_rps: Annotated[float, Field(gt=0, le=10)] = 3.0
+    max_linear_accel_mps2: Positive = 2.0
+    max_angular_accel_rps2: Positive = 6.0
+    max_linear_jerk_mps3: Positive | None = None
+    max_angular_jerk_rps3: Positive | None = None
+    stop_decel_mps2: Positive = 3.0
+    pid: PidConfig = PidConfig()
+
+
+class SonarConfig(Section):
+    temperature_c: Annotated[float, Field(ge=-40, le=60)] = 20.0
+    min_range_m: Annotated[float, Field(gt=0, le=1)] = 0.02
+    max_range_m: Annotated[float, Field(gt=0, le=10)] = 3.0
+    servo_offset_deg: Annotated[float, Field(ge=-45, le=45)] = 0.0
+    servo_direction: Literal[1, -1] = 1
+    mount_x_m: float = 0.1
+    mount_y_m: float = 0.0
+    cone_half_angle_deg: Annotated[float, Field(gt=0, le=90)] = 20.0
+    stop_margin_m: NonNegative = 0.25
+    reaction_time_s: NonNegative = 0.2
+    max_decel_mps2: Positive = 1.5
+    narrow_sweep_when_driving: bool = True
+
+
+class ApiConfig(Section):
+    host: str = "127.0.0.1"
+    port: Annotated[int, Field(ge=0, le=65535)] = 8080
+    token: str | None = None
+    allowed_origins: list[str] = Field(default_factory=list)
+    state_rate_hz: Annotated[float, Field(gt=0, le=30)] = 20.0
+    max_body_bytes: Annotated[int, Field(ge=64, le=1 << 20)] = 4096
+    cmd_rate_limit_hz: Annotated[float, Field(gt=0, le=1000)] = 60.0
+    ws_heartbeat_s: Annotated[float, Field(gt=0, le=10)] = 0.5
+    ws_lag_close_s: Annotated[float, Field(gt=0, le=60)] = 5.0
+
+
+class SimConfig(Section):
+    seed: int = 1
+    speed_factor: Annotated[float, Field(gt=0, le=1000)] = 1.0
+    world: str = "parking_lot"
+    datum_lat_deg: Annotated[float, Field(ge=-90, le=90)] = 42.2936
+    datum_lon_deg: Annotated[float, Field(ge=-180, le=180)] = -71.2630
+    datum_alt_m: float = 50.0
+    magnetic_declination_deg: Annotated[float, Field(ge=-180, le=180)] = -14.5
+    true_skid_multiplier: Annotated[float, Field(ge=1, le=3)] = 1.6
+    air_temperature_c: Annotated[float, Field(ge=-40, le=60)] = 20.0
+    battery_run_time_s: Positive = 3600.0
+    noise: bool = True
+
+
+class ShutdownConfig(Section):
+    refuse_timeout_s: Positive = 0.2
+    stop_motors_timeout_s: Positive = 0.6
+    close_websockets_timeout_s: Positive = 0.5
+    cancel_timeout_s: Positive = 0.5
+    close_ports_timeout_s: Positive = 0.3
+
+
+class LogConfig(Section):
+    level: Literal["debug", "info", "warning", "error"] = "info"
+
+
+class Config(Section):
+    """The whole configuration of one daemon."""
+
+    arduino: ArduinoConfig = ArduinoConfig()
+    phone: PhoneConfig = PhoneConfig()
+    geometry: GeometryConfig = GeometryConfig()
+    drive: DriveConfig = DriveConfig()
+    sonar: SonarConfig = SonarConfig()
+    api: ApiConfig = ApiConfig()
+    sim: SimConfig = SimConfig()
+    shutdown: ShutdownConfig = ShutdownConfig()
+    log: LogConfig = LogConfig()
+
+
+class ConfigError(Exception):
+    """The configuration is invalid; `lines` holds one human-readable line per problem."""
+
+    def __init__(self, lines: list[str]) -> None:
+        super().__init__("\n".join(lines))
+        self.lines = lines
+
+
+def _lookup(data: Any, loc: tuple[int | str, ...]) -> Any:
+    node = data
+    for part in loc:
+        try:
+            node = node[part]
+        except (KeyError, IndexError, TypeError):
+            return None
+    return node
+
+
+def _allowed_keys(loc: tuple[int | str, ...]) -> list[str]:
+    model: type[BaseModel] = Config
+    for part in loc[:-1]:
+        field = model.model_fields.get(str(part))
+        ann = field.annotation if field else None
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            model = ann
+        else:
+            return []
+    return sorted(model.model_fields)
+
+
+def format_errors(err: ValidationError, data: dict[str, Any]) -> list[str]:
+    """One line per error: dotted key, the bad value and what is allowed."""
+    lines = []
+    for e in err.errors():
+        loc = tuple(e["loc"])
+        key = ".".join(str(p) for p in loc) or "(top level)"
+        value = e.get("input", _lookup(data, loc))
+        if e["type"] == "extra_forbidden":
+            allowed = ", ".join(_allowed_keys(loc))
+            lines.append(f"{key} = {value!r}: unknown key (allowed here: {allowed})")
+        else:
+            shown = "(section)" if isinstance(value, dict) else repr(value)
+            lines.append(f"{key} = {shown}: {e['msg']}")
+    return lines
+
+
+def parse(data: dict[str, Any]) -> Config:
+    """Validate a config mapping; raises ConfigError listing every problem."""
+    try:
+        return Config.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(format_errors(err, data)) from None
+
+
+def _apply_overrides(data: dict[str, Any], overrides: dict[str, Any]) -> None:
+    for dotted, value in overrides.items():
+        node = data
+        *parents, leaf = dotted.split(".")
+        for part in parents:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                child = node[part] = {}
+            node = child
+        node[leaf] = value
+
+
+def load(
+    path: str | Path | None,
+    env: dict[str, str] | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> Config:
+    """Load a TOML file (None: the defaults), apply dotted-key overrides (command line) and ROVERD_TOKEN."""
+    env = dict(os.environ) if env is None else env
+    data: dict[str, Any] = {}
+    if path is not None:
+        try:
+            text = Path(path).read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError([f"{path}: cannot read: {exc.strerror}"]) from None
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError([f"{path}: not valid TOML: {exc}"]) from None
+    if overrides:
+        _apply_overrides(data, overrides)
+    config = parse(data)
+    token = env.get("ROVERD_TOKEN")
+    if token:
+        config = config.model_copy(update={"api": config.api.model_copy(update={"token": token})})
+    return config
+
+
+def _drop_none(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _drop_none(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list | tuple):
+        return [_drop_none(v) for v in value]
+    return value
+
+
+def to_toml(config: Config, hide_secrets: bool = True) -> str:
+    """The effective configuration as TOML (keys left unset, like an absent token, are omitted)."""
+    data = config.model_dump(mode="json")
+    if hide_secrets and data["api"].get("token"):
+        data["api"]["token"] = "********"
+    return tomli_w.dumps(_drop_none(data))

@@ -1,0 +1,219 @@
+"""Messages carried on the bus: frozen dataclasses, SI units, units in names where ambiguous.
+
+Every message has `t`, the laptop's monotonic clock in seconds at which the data was true (links stamp it
+once, on receipt or from a synchronised device clock). Device clocks travel alongside (`device_ms`,
+`device_t_s`). Covariances are row-major tuples so that messages stay hashable and immutable.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+Vec3 = tuple[float, float, float]
+Mat3 = tuple[float, float, float, float, float, float, float, float, float]
+Mat2 = tuple[tuple[float, float], tuple[float, float]]
+
+CmdSource = Literal["estop", "safety", "api", "ws", "sim", "auto"]
+
+
+# --- arduino/* -------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class EncoderTicks:
+    """`arduino/encoders`: cumulative wheel encoder counts (int32 as sent by the firmware)."""
+
+    t: float
+    device_ms: int
+    left_ticks: int
+    right_ticks: int
+    ack_seq: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class SonarEcho:
+    """`arduino/sonar`: one ping of the sweep; echo_us is the round trip, 0 when nothing echoed."""
+
+    t: float
+    device_ms: int
+    angle_deg: int
+    echo_us: int
+    left_ticks: int = 0
+    right_ticks: int = 0
+
+
+ArduinoEvent = Literal["hello", "status", "disconnected", "reset", "config"]
+
+
+@dataclass(frozen=True, slots=True)
+class ArduinoStatus:
+    """`arduino/status`: link and firmware state; `event` says why it was published."""
+
+    t: float
+    event: ArduinoEvent
+    connected: bool
+    protocol_version: int = 0
+    firmware_version: str = ""
+    build_id: int = 0
+    reset_cause: int = 0
+    rx_crc_errors: int = 0
+    rx_overflows: int = 0
+    watchdog_stops: int = 0
+    loop_overruns: int = 0
+    watchdog_tripped: bool = False
+
+
+# --- phone/* ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class ImuSample:
+    """`phone/imu`: base_link IMU sample; orientation is ENU (x east, y north), quaternion x, y, z, w.
+
+    Any part may be missing (None) when the phone did not send it in this sample.
+    """
+
+    t: float
+    orientation_xyzw: tuple[float, float, float, float] | None = None
+    orientation_cov: Mat3 | None = None
+    angular_velocity_rps: Vec3 | None = None
+    angular_velocity_cov: Mat3 | None = None
+    linear_accel_mps2: Vec3 | None = None  # specific force, gravity included
+    linear_accel_cov: Mat3 | None = None
+    device_t_s: float = math.nan
+
+
+@dataclass(frozen=True, slots=True)
+class GpsFix:
+    """`phone/gps`: one accepted position fix; alt_m is ellipsoidal; cov_enu_m2 is the 3x3 ENU covariance."""
+
+    t: float
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    accuracy_m: float
+    cov_enu_m2: Mat3
+    source: str = "phone"
+    utc_s: float = math.nan
+    speed_mps: float = math.nan
+    bearing_deg: float = math.nan
+
+
+# --- cmd/* and drive/* -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class CmdVel:
+    """`cmd/vel`: a velocity request in base_link; held by the drive node only for the source's timeout."""
+
+    t: float
+    linear_mps: float
+    angular_rps: float
+    source: CmdSource = "api"
+
+
+@dataclass(frozen=True, slots=True)
+class WheelTargets:
+    """`drive/wheel_targets`: wheel surface speeds the PID is asked to reach."""
+
+    t: float
+    left_mps: float
+    right_mps: float
+
+
+@dataclass(frozen=True, slots=True)
+class MotorCmd:
+    """`drive/motor_cmd`: normalised motor command -1..1 per side (0 = stop), as sent to the Arduino."""
+
+    t: float
+    left: float
+    right: float
+
+
+# --- odom, sonar, fusion, safety ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class WheelOdom:
+    """`odom/wheel`: twist from the encoders with its covariance, and the dead-reckoned pose (odom frame)."""
+
+    t: float
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    vx_mps: float
+    vyaw_rps: float
+    var_vx: float
+    var_vyaw: float
+    left_mps: float = 0.0
+    right_mps: float = 0.0
+    pose_cov: Mat3 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # x, y, yaw
+
+
+@dataclass(frozen=True, slots=True)
+class SonarRange:
+    """`sonar/range`: one ping as a range along a bearing in base_link; inf = nothing in range (REP-117)."""
+
+    t: float
+    angle_deg: int
+    bearing_rad: float
+    range_m: float
+    odom_xy_m: tuple[float, float] | None = None  # the echo's point in the odom frame, when finite
+
+
+@dataclass(frozen=True, slots=True)
+class SonarScan:
+    """`sonar/scan`: the last full sweep: (bearing_rad, range_m, t) per ping."""
+
+    t: float
+    points: tuple[tuple[float, float, float], ...]
+
+
+@dataclass(frozen=True, slots=True)
+class FusedState:
+    """`fusion/local` (odom frame) and `fusion/global` (map frame): a fused estimate."""
+
+    t: float
+    frame: Literal["odom", "map"]
+    config: str
+    x_m: float
+    y_m: float
+    z_m: float
+    yaw_rad: float
+    vx_mps: float
+    vy_mps: float
+    vyaw_rps: float
+    cov_xy: Mat2
+    var_yaw: float
+    roll_rad: float = 0.0
+    pitch_rad: float = 0.0
+    lat_deg: float | None = None
+    lon_deg: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyState:
+    """`safety/state`: why the rover is (not) allowed to move."""
+
+    t: float
+    estop: bool
+    deadman_expired: bool
+    obstacle_hold: bool
+
+
+@dataclass(frozen=True, slots=True)
+class SimTruth:
+    """`sim/truth`: the simulator's ground truth (never used by estimation, only for display and scoring)."""
+
+    t: float
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    vx_mps: float = 0.0
+    vyaw_rps: float = 0.0
+    lat_deg: float | None = None
+    lon_deg: float | None = None
+    battery_v: float = math.nan
+    extra: tuple[tuple[str, float], ...] = field(default_factory=tuple)

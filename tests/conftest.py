@@ -1,0 +1,94 @@
+"""Test infrastructure shared by every test.
+
+- Every asyncio loop runs in debug mode with slow_callback_duration = 50 ms, and any callback that held the
+  loop longer fails the test: a blocking call inside a coroutine would make the PID loop jitter on the rover.
+  Tests that block on purpose (the watchdog test) mark themselves `allow_blocking`.
+- An async test that leaves tasks running fails: every coroutine must have an owner that ends it.
+- `require_tool()` skips when a Debian tool is missing, except under CI=true where it fails.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import shutil
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+SHARED = ROOT.parent / "shared"
+BLOCK_LIMIT_S = 0.05
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "allow_blocking: the test blocks the event loop on purpose")
+
+
+def _debug_loop() -> asyncio.AbstractEventLoop:
+    loop = asyncio.new_event_loop()
+    loop.set_debug(True)
+    loop.slow_callback_duration = BLOCK_LIMIT_S
+    return loop
+
+
+def pytest_asyncio_loop_factories(config: pytest.Config, item: pytest.Item) -> dict[str, object]:
+    return {"debug": _debug_loop}
+
+
+class _SlowCallbacks(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.hits: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        msg = record.getMessage()
+        if msg.startswith("Executing") and " took " in msg:
+            self.hits.append(msg)
+
+
+@pytest.fixture(autouse=True)
+def _fail_on_blocked_loop(request: pytest.FixtureRequest) -> Iterator[None]:
+    handler = _SlowCallbacks()
+    logger = logging.getLogger("asyncio")
+    logger.addHandler(handler)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+    if handler.hits and request.node.get_closest_marker("allow_blocking") is None:
+        pytest.fail(f"event loop blocked for more than {BLOCK_LIMIT_S * 1000:.0f} ms:\n" + "\n".join(handler.hits))
+
+
+@pytest.fixture(autouse=True)
+def _fail_on_leaked_threads() -> Iterator[None]:
+    before = {t.ident for t in threading.enumerate()}
+    yield
+    leaked = [t for t in threading.enumerate() if t.ident not in before and t.is_alive() and not t.daemon]
+    if leaked:
+        pytest.fail(f"test leaked threads: {[t.name for t in leaked]}")
+
+
+@pytest.fixture(autouse=True)
+async def _fail_on_leaked_tasks() -> object:
+    yield
+    me = asyncio.current_task()
+    leaked = [t for t in asyncio.all_tasks() if t is not me and not t.done()]
+    if leaked:
+        for t in leaked:
+            t.cancel()
+        await asyncio.gather(*leaked, return_exceptions=True)
+        pytest.fail(f"test leaked tasks: {[t.get_name() + ' ' + repr(t.get_coro()) for t in leaked]}")
+
+
+def require_tool(*names: str) -> None:
+    """Skip when a tool is missing; under CI=true a missing tool is a failure, never a skip."""
+    missing = [n for n in names if shutil.which(n) is None]
+    if missing:
+        message = f"missing tools: {', '.join(missing)} (installed by `make test` when run as root)"
+        if os.environ.get("CI") == "true":
+            pytest.fail(message)
+        pytest.skip(message)
