@@ -67,7 +67,12 @@ def _fail_on_blocked_loop(request: pytest.FixtureRequest) -> Iterator[None]:
 def _fail_on_leaked_threads() -> Iterator[None]:
     before = {t.ident for t in threading.enumerate()}
     yield
-    leaked = [t for t in threading.enumerate() if t.ident not in before and t.is_alive() and not t.daemon]
+    # asyncio_N are the loop's default executor threads, joined when pytest-asyncio closes the loop.
+    leaked = [
+        t
+        for t in threading.enumerate()
+        if t.ident not in before and t.is_alive() and not t.daemon and not t.name.startswith("asyncio_")
+    ]
     if leaked:
         pytest.fail(f"test leaked threads: {[t.name for t in leaked]}")
 

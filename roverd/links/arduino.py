@@ -1,0 +1,320 @@
+"""The Arduino serial link: open, handshake, publish telemetry, send motor commands, reconnect.
+
+One `ArduinoLink` owns the serial port. A session is: open the device (following the /dev/arduino symlink each
+time, so a re-plugged board is found again), send a 0x00 (ends any partial frame the firmware holds) and
+HELLO_REQUEST until HELLO arrives, check the protocol version, send CONFIG, then run a reader and a writer
+until the port fails or falls silent. Then the disconnect is published and the link retries with backoff.
+
+Safety: the writer sends MOTOR at a steady rate so that the firmware watchdog never trips while we are
+healthy, but it only forwards a `drive/motor_cmd` younger than `MOTOR_CMD_STALE_S`; if the drive node stalls
+or dies, zeros go out. At shutdown `stop_motors()` sends zero and waits (bounded) for the firmware to
+acknowledge that exact frame's sequence number.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import logging
+import time
+from typing import Any
+
+from serial_asyncio_fast import open_serial_connection
+
+from roverd.bus import Bus
+from roverd.config import ArduinoConfig
+from roverd.messages import ArduinoStatus, EncoderTicks, MotorCmd, SonarEcho
+from roverd.protocol import wire
+from roverd.topics import ARDUINO_ENCODERS, ARDUINO_SONAR, ARDUINO_STATUS, MOTOR_CMD
+
+log = logging.getLogger(__name__)
+
+MOTOR_CMD_STALE_S = 0.2  # a drive command older than this is not forwarded: the drive node is not running
+HEARTBEAT_PERIOD_S = 1.0
+# device_ms going backwards by more than this (without a HELLO) also means the board was reset.
+RESET_BACKSTEP_MS = 1000
+
+
+class LinkDown(Exception):
+    """The session ended: port error, silence, or a protocol mismatch."""
+
+
+class ArduinoLink:
+    """Owns the Arduino serial port and bridges it to the bus."""
+
+    def __init__(self, bus: Bus, config: ArduinoConfig, stats: dict[str, Any] | None = None,
+                 port: str | None = None) -> None:
+        self.bus = bus
+        self.config = config
+        self.port = port or config.port
+        self.stats: dict[str, Any] = stats if stats is not None else {}
+        self.stats.update(connected=False, port=self.port, frames=0, crc_errors=0, decode_errors=0,
+                          reconnects=0, resets=0, lost_frames=0, firmware="", rtt_ms=None,
+                          watchdog_stops=0, rx_crc_errors=0)
+        self._encoders = bus.get(ARDUINO_ENCODERS)
+        self._sonar = bus.get(ARDUINO_SONAR)
+        self._status = bus.get(ARDUINO_STATUS)
+        self._motor_sub = bus.get(MOTOR_CMD).subscribe("arduino_link", policy="latest", maxlen=1)
+        self._latest_cmd: MotorCmd | None = None
+        self._writer: asyncio.StreamWriter | None = None
+        self._seq = 0
+        self._stopping = False
+        self._zero_seqs: set[int] = set()
+        self._acked = asyncio.Event()
+        self._hello: wire.Hello | None = None
+        self._last_device_ms: int | None = None
+        self._heartbeat_sent: dict[int, float] = {}
+        self.connected = asyncio.Event()
+
+    # -- public --
+
+    async def run(self) -> None:
+        """Connect and serve forever, reconnecting with backoff (reconnect_min_s doubling to reconnect_max_s)."""
+        delay = self.config.reconnect_min_s
+        while True:
+            started = time.monotonic()
+            try:
+                await self._session()
+            except (OSError, LinkDown, asyncio.IncompleteReadError, ConnectionError) as exc:
+                if self.stats["connected"]:
+                    log.warning("event=arduino_disconnected port=%s reason=%r", self.port, exc)
+                else:
+                    log.debug("event=arduino_connect_failed port=%s reason=%r", self.port, exc)
+            finally:
+                await self._close()
+                if self.stats["connected"]:
+                    self.stats["connected"] = False
+                    self.connected.clear()
+                    self._status.publish(ArduinoStatus(t=time.monotonic(), event="disconnected", connected=False))
+            if time.monotonic() - started > 5.0:
+                delay = self.config.reconnect_min_s  # the session was healthy for a while: retry quickly
+            self.stats["reconnects"] += 1
+            await asyncio.sleep(delay)
+            delay = min(delay * 2, self.config.reconnect_max_s)
+
+    async def stop_motors(self) -> None:
+        """Command zero and wait until the firmware acknowledges it (bounded by stop_ack_timeout_s)."""
+        self._stopping = True
+        if self._writer is None or not self.stats["connected"]:
+            log.info("event=arduino_stop result=not_connected (the firmware watchdog stops the motors)")
+            return
+        self._acked.clear()
+        self._send_motor(0.0, 0.0)
+        try:
+            async with asyncio.timeout(self.config.stop_ack_timeout_s):
+                await self._acked.wait()
+            log.info("event=arduino_stop result=acknowledged")
+        except TimeoutError:
+            log.warning("event=arduino_stop result=no_ack timeout_s=%.2f", self.config.stop_ack_timeout_s)
+
+    async def close(self) -> None:
+        """Close the port (safe to call twice)."""
+        self._motor_sub.close()
+        await self._close()
+
+    # -- session --
+
+    async def _session(self) -> None:
+        reader, writer = await open_serial_connection(url=self.port, baudrate=self.config.baud)
+        self._writer = writer
+        decoder = wire.FrameDecoder(accept=wire.DEVICE_TO_HOST)
+        self._hello = None
+        self._last_device_ms = None
+        await self._handshake(reader, decoder)
+        self._send(wire.Config(
+            sweep_min_deg=self.config.sweep_min_deg, sweep_max_deg=self.config.sweep_max_deg,
+            step_deg=self.config.sweep_step_deg, step_delay_ms=self.config.sweep_step_delay_ms,
+            encoder_rate_hz=self.config.encoder_rate_hz, motor_timeout_ms=self.config.motor_timeout_ms,
+        ))
+        # Reader and writer end the session together: whichever fails first takes the other down.
+        tasks = [
+            asyncio.create_task(self._run_reader(reader, decoder), name="arduino_reader"),
+            asyncio.create_task(self._run_writer(), name="arduino_writer"),
+        ]
+        try:
+            done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+        for task in done:
+            task.result()  # re-raise the reason the session ended
+        raise LinkDown("session ended")
+
+    async def _handshake(self, reader: asyncio.StreamReader, decoder: wire.FrameDecoder) -> None:
+        deadline = time.monotonic() + self.config.handshake_timeout_s
+        while self._hello is None:
+            # The leading 0x00 ends whatever partial frame the firmware's receiver may hold.
+            self._write(b"\x00" + wire.encode(wire.HelloRequest(), self._next_seq()))
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise LinkDown(f"no HELLO within {self.config.handshake_timeout_s} s")
+            try:
+                async with asyncio.timeout(min(0.5, remaining)):
+                    while self._hello is None:
+                        data = await reader.read(256)
+                        if not data:
+                            raise LinkDown("port closed during handshake")
+                        self._handle(decoder.feed(data), time.monotonic(), decoder, in_handshake=True)
+            except TimeoutError:
+                continue
+
+    async def _run_reader(self, reader: asyncio.StreamReader, decoder: wire.FrameDecoder) -> None:
+        while True:
+            try:
+                async with asyncio.timeout(self.config.stale_timeout_s):
+                    data = await reader.read(512)
+            except TimeoutError:
+                raise LinkDown(f"silent for {self.config.stale_timeout_s} s") from None
+            if not data:
+                raise LinkDown("port closed")
+            self._handle(decoder.feed(data), time.monotonic(), decoder, in_handshake=False)
+
+    def _handle(self, frames: list[wire.DecodedFrame], now: float, decoder: wire.FrameDecoder,
+                in_handshake: bool) -> None:
+        """Turn decoded frames into bus messages; `now` is read once per received chunk."""
+        counters = decoder.counters()
+        self.stats["crc_errors"] = counters["err_crc"]
+        self.stats["decode_errors"] = sum(v for k, v in counters.items() if k.startswith("err_"))
+        self.stats["lost_frames"] = counters["lost_frames"]
+        for decoded in frames:
+            frame = decoded.frame
+            self.stats["frames"] += 1
+            if isinstance(frame, wire.Encoders):
+                self._check_backstep(frame.device_ms, now)
+                self._encoders.publish(EncoderTicks(t=now, device_ms=frame.device_ms, left_ticks=frame.left_ticks,
+                                                    right_ticks=frame.right_ticks, ack_seq=frame.ack_seq))
+                if frame.ack_seq in self._zero_seqs:
+                    self._acked.set()
+            elif isinstance(frame, wire.Sonar):
+                self._check_backstep(frame.device_ms, now)
+                self._sonar.publish(SonarEcho(t=now, device_ms=frame.device_ms, angle_deg=frame.angle_deg,
+                                              echo_us=frame.echo_us, left_ticks=frame.left_ticks,
+                                              right_ticks=frame.right_ticks))
+            elif isinstance(frame, wire.Hello):
+                self._on_hello(frame, now, in_handshake)
+            elif isinstance(frame, wire.Status):
+                self._check_backstep(frame.device_ms, now)
+                self._on_status(frame, now)
+            elif isinstance(frame, wire.ConfigAck):
+                log.info("event=arduino_config_ack %s",
+                         " ".join(f"{f.name}={getattr(frame, f.name)}" for f in dataclasses.fields(frame)))
+            elif isinstance(frame, wire.HeartbeatAck):
+                sent = self._heartbeat_sent.pop(frame.echoed_seq, None)
+                if sent is not None:
+                    self.stats["rtt_ms"] = round((now - sent) * 1000, 2)
+
+    def _on_hello(self, hello: wire.Hello, now: float, in_handshake: bool) -> None:
+        if hello.protocol_version != wire.PROTOCOL_VERSION:
+            raise LinkDown(f"firmware speaks protocol {hello.protocol_version}, roverd {wire.PROTOCOL_VERSION}")
+        version = f"{hello.fw_major}.{hello.fw_minor}.{hello.fw_patch}"
+        first = self._hello is None
+        self._hello = hello
+        self._last_device_ms = None
+        self.stats.update(firmware=version, build_id=hello.build_id, reset_cause=hello.reset_cause)
+        if first and in_handshake:
+            self.stats["connected"] = True
+            self.connected.set()
+            log.info("event=arduino_connected port=%s firmware=%s reset_cause=%#x", self.port, version,
+                     hello.reset_cause)
+            event: str = "hello"
+        else:
+            # An unsolicited HELLO mid-session: the board reset (brown-out, watchdog, DTR). Counts restart at 0.
+            self.stats["resets"] += 1
+            log.warning("event=arduino_reset reset_cause=%#x", hello.reset_cause)
+            event = "reset"
+        self._status.publish(ArduinoStatus(
+            t=now, event=event, connected=True, protocol_version=hello.protocol_version,  # type: ignore[arg-type]
+            firmware_version=version, build_id=hello.build_id, reset_cause=hello.reset_cause,
+        ))
+
+    def _check_backstep(self, device_ms: int, now: float) -> None:
+        last = self._last_device_ms
+        self._last_device_ms = device_ms
+        if last is not None and device_ms + RESET_BACKSTEP_MS < last:
+            self.stats["resets"] += 1
+            log.warning("event=arduino_reset reason=clock_backwards from_ms=%d to_ms=%d", last, device_ms)
+            self._status.publish(ArduinoStatus(t=now, event="reset", connected=True))
+
+    def _on_status(self, status: wire.Status, now: float) -> None:
+        tripped = bool(status.flags & wire.STATUS_FLAG_WATCHDOG)
+        self.stats.update(rx_crc_errors=status.rx_crc_errors, watchdog_stops=status.watchdog_stops,
+                          rx_overflows=status.rx_overflows, loop_overruns=status.loop_overruns,
+                          watchdog_tripped=tripped)
+        hello = self._hello
+        self._status.publish(ArduinoStatus(
+            t=now, event="status", connected=True,
+            protocol_version=hello.protocol_version if hello else 0,
+            firmware_version=self.stats["firmware"], build_id=hello.build_id if hello else 0,
+            reset_cause=hello.reset_cause if hello else 0, rx_crc_errors=status.rx_crc_errors,
+            rx_overflows=status.rx_overflows, watchdog_stops=status.watchdog_stops,
+            loop_overruns=status.loop_overruns, watchdog_tripped=tripped,
+        ))
+
+    async def _run_writer(self) -> None:
+        """MOTOR at motor_rate_hz from the freshest drive command (zero if none is fresh), HEARTBEAT at 1 Hz."""
+        period = 1.0 / self.config.motor_rate_hz
+        loop = asyncio.get_running_loop()
+        next_tick = loop.time()
+        next_heartbeat = next_tick
+        while True:
+            for fresh in self._motor_sub.drain():
+                self._latest_cmd = fresh
+            now = time.monotonic()
+            cmd = self._latest_cmd
+            if self._stopping or cmd is None or now - cmd.t > MOTOR_CMD_STALE_S:
+                self._send_motor(0.0, 0.0)
+            else:
+                self._send_motor(cmd.left, cmd.right)
+            if loop.time() >= next_heartbeat:
+                seq = self._send(wire.Heartbeat())
+                self._heartbeat_sent = {s: t for s, t in self._heartbeat_sent.items() if now - t < 5.0}
+                self._heartbeat_sent[seq] = now
+                next_heartbeat += HEARTBEAT_PERIOD_S
+            next_tick += period
+            delay = next_tick - loop.time()
+            if delay < -period:  # we fell far behind (loop stalled): do not burst to catch up
+                next_tick = loop.time()
+                delay = 0.0
+            await asyncio.sleep(max(delay, 0.0))
+
+    def send_now(self, left: float, right: float) -> None:
+        """Send one MOTOR frame immediately (low-latency path for a fresh drive command)."""
+        if self._writer is not None and not self._stopping:
+            self._send_motor(left, right)
+
+    # -- writing --
+
+    def _send_motor(self, left: float, right: float) -> None:
+        frame = wire.Motor.from_normalised(left, right)
+        seq = self._send(frame)
+        if frame.left_permille == 0 and frame.right_permille == 0:
+            if self._stopping:
+                self._zero_seqs.add(seq)
+        self.stats["last_motor"] = (frame.left_permille, frame.right_permille)
+
+    def _next_seq(self) -> int:
+        seq = self._seq
+        self._seq = (self._seq + 1) & 0xFF
+        return seq
+
+    def _send(self, frame: wire.Frame) -> int:
+        seq = self._next_seq()
+        self._write(wire.encode(frame, seq))
+        return seq
+
+    def _write(self, data: bytes) -> None:
+        writer = self._writer
+        if writer is None or writer.is_closing():
+            raise LinkDown("port closed")
+        writer.write(data)
+
+    async def _close(self) -> None:
+        writer, self._writer = self._writer, None
+        if writer is None:
+            return
+        writer.close()
+        with contextlib.suppress(Exception):
+            async with asyncio.timeout(0.5):
+                await writer.wait_closed()

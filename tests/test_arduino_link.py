@@ -1,0 +1,144 @@
+"""The Arduino link over a real pseudo-terminal: handshake, telemetry, motor forwarding, unplug, reset, stop."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from pathlib import Path
+
+import pytest
+
+from roverd.bus import Bus
+from roverd.config import ArduinoConfig
+from roverd.links.arduino import ArduinoLink
+from roverd.messages import ArduinoStatus, MotorCmd
+from roverd.protocol import wire
+from roverd.topics import ARDUINO_ENCODERS, ARDUINO_STATUS, MOTOR_CMD
+from tests.helpers.pty_device import PtyDevice
+
+
+@pytest.fixture
+async def rig(tmp_path: Path):  # type: ignore[no-untyped-def]
+    bus = Bus()
+    device = PtyDevice(tmp_path / "arduino")
+    device.plug()
+    link = ArduinoLink(bus, ArduinoConfig(port=str(tmp_path / "arduino")))
+    task = asyncio.create_task(link.run(), name="arduino_link")
+    yield bus, device, link
+    task.cancel()
+    await asyncio.gather(task, return_exceptions=True)
+    await link.close()
+    await device.unplug()
+
+
+async def wait_status(sub, event: str, timeout_s: float = 3.0) -> tuple[ArduinoStatus, float]:  # type: ignore[no-untyped-def]
+    async with asyncio.timeout(timeout_s):
+        async for msg in sub:
+            if msg.event == event:
+                return msg, time.monotonic()
+    raise AssertionError("unreachable")
+
+
+async def test_handshake_then_encoders_published(rig) -> None:  # type: ignore[no-untyped-def]
+    bus, device, link = rig
+    status = bus.get(ARDUINO_STATUS).subscribe("t", policy="all")
+    enc = bus.get(ARDUINO_ENCODERS).subscribe("t", policy="all")
+    hello, _ = await wait_status(status, "hello")
+    assert hello.connected and hello.firmware_version == "0.1.0" and hello.reset_cause == 0x01
+    device.left, device.right = 1234, -56
+    async with asyncio.timeout(2):
+        async for msg in enc:
+            if msg.left_ticks == 1234:
+                break
+    assert msg.right_ticks == -56
+    assert link.stats["connected"] and link.stats["frames"] > 0
+    # The link configured the firmware from the config.
+    configs = [d.frame for d in device.received if isinstance(d.frame, wire.Config)]
+    assert configs and configs[0].encoder_rate_hz == 50 and configs[0].motor_timeout_ms == 250
+
+
+async def test_fresh_motor_commands_are_forwarded_stale_ones_become_zero(rig) -> None:  # type: ignore[no-untyped-def]
+    bus, device, link = rig
+    await asyncio.wait_for(link.connected.wait(), 3)
+    motor = bus.get(MOTOR_CMD)
+    for _ in range(10):
+        motor.publish(MotorCmd(t=time.monotonic(), left=0.5, right=-0.25))
+        await asyncio.sleep(0.02)
+    assert any(m.left_permille == 500 and m.right_permille == -250 for m in device.motors())
+    # The drive node stops publishing: within the staleness limit plus a period, zeros go out.
+    await asyncio.sleep(0.4)
+    assert device.motors()[-1] == wire.Motor(0, 0)
+
+
+async def test_unplug_reported_within_half_a_second_and_replug_reconnects(rig) -> None:  # type: ignore[no-untyped-def]
+    bus, device, link = rig
+    status = bus.get(ARDUINO_STATUS).subscribe("t", policy="all")
+    await wait_status(status, "hello")
+    pulled = time.monotonic()
+    await device.unplug()
+    _, seen = await wait_status(status, "disconnected", 2.0)
+    assert seen - pulled < 0.5, f"disconnect reported after {seen - pulled:.3f} s"
+    assert not link.stats["connected"]
+    device.plug()  # a new pty behind the same symlink
+    await wait_status(status, "hello", 5.0)
+    assert link.stats["connected"]
+
+
+async def test_silent_device_is_a_disconnect(rig) -> None:  # type: ignore[no-untyped-def]
+    bus, device, link = rig
+    status = bus.get(ARDUINO_STATUS).subscribe("t", policy="all")
+    await wait_status(status, "hello")
+    device.streaming = False
+    stalled = time.monotonic()
+    _, seen = await wait_status(status, "disconnected", 2.0)
+    assert seen - stalled < 0.5
+
+
+async def test_firmware_reset_mid_run_is_published(rig) -> None:  # type: ignore[no-untyped-def]
+    bus, device, link = rig
+    status = bus.get(ARDUINO_STATUS).subscribe("t", policy="all")
+    await wait_status(status, "hello")
+    device.left = 5000
+    await asyncio.sleep(0.1)
+    device.reset()
+    reset, _ = await wait_status(status, "reset")
+    assert reset.reset_cause == 0x02 and link.stats["resets"] == 1
+
+
+async def test_stop_motors_waits_for_the_acknowledgement(rig) -> None:  # type: ignore[no-untyped-def]
+    bus, device, link = rig
+    await asyncio.wait_for(link.connected.wait(), 3)
+    bus.get(MOTOR_CMD).publish(MotorCmd(t=time.monotonic(), left=0.8, right=0.8))
+    await asyncio.sleep(0.1)
+    started = time.monotonic()
+    await link.stop_motors()
+    took = time.monotonic() - started
+    assert took < 0.3  # acknowledged by the next ENCODERS frame, not the timeout
+    zero_seqs = [d.seq for d in device.received if d.frame == wire.Motor(0, 0)]
+    assert zero_seqs
+    # After the stop, a fresh non-zero command is not forwarded any more.
+    bus.get(MOTOR_CMD).publish(MotorCmd(t=time.monotonic(), left=0.8, right=0.8))
+    await asyncio.sleep(0.15)
+    assert device.motors()[-1] == wire.Motor(0, 0)
+
+
+async def test_wrong_protocol_version_is_refused(tmp_path: Path) -> None:
+    bus = Bus()
+    device = PtyDevice(tmp_path / "arduino")
+    device.plug()
+    original = device._send
+
+    def send_v2_hello(frame: wire.Frame) -> None:
+        if isinstance(frame, wire.Hello):
+            frame = wire.Hello(2, 9, 9, 9, 1, 0)
+        original(frame)
+
+    device._send = send_v2_hello  # type: ignore[method-assign]
+    link = ArduinoLink(bus, ArduinoConfig(port=str(tmp_path / "arduino")))
+    task = asyncio.create_task(link.run())
+    await asyncio.sleep(0.8)
+    assert not link.stats["connected"]
+    task.cancel()
+    await asyncio.gather(task, return_exceptions=True)
+    await link.close()
+    await device.unplug()
