@@ -95,6 +95,15 @@ class Subscription(Generic[T]):
         self.stats.delivered += 1
         return self._queue.popleft()
 
+    async def wait(self) -> None:
+        """Return once a message is queued (or the subscription is closed), without taking it."""
+        while not self._queue and not self._closed:
+            self._waiter = asyncio.get_running_loop().create_future()
+            try:
+                await self._waiter
+            finally:
+                self._waiter = None
+
     def get_nowait(self) -> T | None:
         """The oldest queued message, or None when the queue is empty."""
         if not self._queue:

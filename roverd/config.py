@@ -85,12 +85,23 @@ class GeometryConfig(Section):
 
 class PidConfig(Section):
     kff: NonNegative = 0.79
-    kp: NonNegative = 0.6
-    ki: NonNegative = 4.0
+    kp: NonNegative = 1.0
+    ki: NonNegative = 10.0
     kd: NonNegative = 0.0
-    derivative_tau_s: Positive = 0.05
+    derivative_tau_s: Positive = 0.02
+    reference_tau_s: NonNegative = 0.1
+    measurement_lag_s: NonNegative = 0.02
     deadband: Annotated[float, Field(ge=0, lt=0.5)] = 0.03
     output_limit: Annotated[float, Field(gt=0, le=1)] = 1.0
+
+
+class OdometryConfig(Section):
+    velocity_window_s: Annotated[float, Field(gt=0, le=2)] = 0.1
+    var_vx_floor: Positive = 1e-4
+    var_vx_per_mps: NonNegative = 4e-3
+    var_vyaw_floor: Positive = 1e-3
+    var_vyaw_per_rps: NonNegative = 2e-2
+    var_wheel_per_m: NonNegative = 1e-3
 
 
 class DriveConfig(Section):
@@ -166,6 +177,7 @@ class Config(Section):
     arduino: ArduinoConfig = ArduinoConfig()
     phone: PhoneConfig = PhoneConfig()
     geometry: GeometryConfig = GeometryConfig()
+    odometry: OdometryConfig = OdometryConfig()
     drive: DriveConfig = DriveConfig()
     sonar: SonarConfig = SonarConfig()
     api: ApiConfig = ApiConfig()

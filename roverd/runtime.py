@@ -7,10 +7,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from roverd.bus import Bus
 from roverd.config import Config
+
+if TYPE_CHECKING:
+    from roverd.nodes.safety import Safety
 
 
 @dataclass
@@ -25,6 +28,12 @@ class Runtime:
     accepting_commands: bool = True
     loop_lag_s: float = 0.0
     node_restarts: dict[str, int] = field(default_factory=dict)
+    safety: Safety | None = None
+    last_teleop_t: float = -1e9  # monotonic time of the last accepted teleop command
+
+    def teleop_active(self) -> bool:
+        """True while the last teleop command is younger than the deadman timeout."""
+        return time.monotonic() - self.last_teleop_t < self.config.drive.deadman_timeout_s
 
     def uptime_s(self) -> float:
         """Seconds since the daemon started."""

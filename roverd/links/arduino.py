@@ -55,8 +55,10 @@ class ArduinoLink:
         self._encoders = bus.get(ARDUINO_ENCODERS)
         self._sonar = bus.get(ARDUINO_SONAR)
         self._status = bus.get(ARDUINO_STATUS)
-        self._motor_sub = bus.get(MOTOR_CMD).subscribe("arduino_link", policy="latest", maxlen=1)
+        self._unlisten_motor = bus.get(MOTOR_CMD).listen("arduino_link", self._on_motor_cmd)
         self._latest_cmd: MotorCmd | None = None
+        self._last_motor_sent = -1e9
+        self._ready = False  # handshake done: MOTOR frames may go out
         self._writer: asyncio.StreamWriter | None = None
         self._seq = 0
         self._stopping = False
@@ -110,7 +112,7 @@ class ArduinoLink:
 
     async def close(self) -> None:
         """Close the port (safe to call twice)."""
-        self._motor_sub.close()
+        self._unlisten_motor()
         await self._close()
 
     # -- session --
@@ -127,6 +129,7 @@ class ArduinoLink:
             step_deg=self.config.sweep_step_deg, step_delay_ms=self.config.sweep_step_delay_ms,
             encoder_rate_hz=self.config.encoder_rate_hz, motor_timeout_ms=self.config.motor_timeout_ms,
         ))
+        self._ready = True
         # Reader and writer end the session together: whichever fails first takes the other down.
         tasks = [
             asyncio.create_task(self._run_reader(reader, decoder), name="arduino_reader"),
@@ -252,21 +255,29 @@ class ArduinoLink:
             loop_overruns=status.loop_overruns, watchdog_tripped=tripped,
         ))
 
+    def _on_motor_cmd(self, cmd: MotorCmd) -> None:
+        """A fresh drive command goes out at once: teleop latency is one serial write, not a writer period."""
+        self._latest_cmd = cmd
+        if self._ready and not self._stopping and self._writer is not None and not self._writer.is_closing():
+            self._send_motor(cmd.left, cmd.right)
+
     async def _run_writer(self) -> None:
-        """MOTOR at motor_rate_hz from the freshest drive command (zero if none is fresh), HEARTBEAT at 1 Hz."""
+        """Keep MOTOR frames flowing at motor_rate_hz when the drive node is silent, and HEARTBEAT at 1 Hz.
+
+        A drive command older than MOTOR_CMD_STALE_S is not repeated: zeros go out instead.
+        """
         period = 1.0 / self.config.motor_rate_hz
         loop = asyncio.get_running_loop()
         next_tick = loop.time()
         next_heartbeat = next_tick
         while True:
-            for fresh in self._motor_sub.drain():
-                self._latest_cmd = fresh
             now = time.monotonic()
-            cmd = self._latest_cmd
-            if self._stopping or cmd is None or now - cmd.t > MOTOR_CMD_STALE_S:
-                self._send_motor(0.0, 0.0)
-            else:
-                self._send_motor(cmd.left, cmd.right)
+            if now - self._last_motor_sent >= 0.9 * period:
+                cmd = self._latest_cmd
+                if self._stopping or cmd is None or now - cmd.t > MOTOR_CMD_STALE_S:
+                    self._send_motor(0.0, 0.0)
+                else:
+                    self._send_motor(cmd.left, cmd.right)
             if loop.time() >= next_heartbeat:
                 seq = self._send(wire.Heartbeat())
                 self._heartbeat_sent = {s: t for s, t in self._heartbeat_sent.items() if now - t < 5.0}
@@ -279,16 +290,12 @@ class ArduinoLink:
                 delay = 0.0
             await asyncio.sleep(max(delay, 0.0))
 
-    def send_now(self, left: float, right: float) -> None:
-        """Send one MOTOR frame immediately (low-latency path for a fresh drive command)."""
-        if self._writer is not None and not self._stopping:
-            self._send_motor(left, right)
-
     # -- writing --
 
     def _send_motor(self, left: float, right: float) -> None:
         frame = wire.Motor.from_normalised(left, right)
         seq = self._send(frame)
+        self._last_motor_sent = time.monotonic()
         if frame.left_permille == 0 and frame.right_permille == 0:
             if self._stopping:
                 self._zero_seqs.add(seq)
@@ -311,6 +318,7 @@ class ArduinoLink:
         writer.write(data)
 
     async def _close(self) -> None:
+        self._ready = False
         writer, self._writer = self._writer, None
         if writer is None:
             return

@@ -1,0 +1,110 @@
+"""The state document (DESIGN.md contract) built from the latest message of each topic.
+
+Topics keep their last message (`Topic.last`), so building the document reads no queues and holds no state of
+its own beyond the short path of recent scan points. It is built at most once per push period and shared by
+every WebSocket client.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+from roverd.bus import Bus
+from roverd.messages import FusedState, WheelOdom
+from roverd.runtime import Runtime
+from roverd.topics import (
+    FUSION_GLOBAL,
+    FUSION_LOCAL,
+    MOTOR_CMD,
+    ODOM_WHEEL,
+    PHONE_GPS,
+    SIM_TRUTH,
+    SONAR_RANGE,
+    SONAR_SCAN,
+    WHEEL_TARGETS,
+)
+
+ARDUINO_DEFAULTS = {"connected": False, "frames": 0, "crc_errors": 0}
+PHONE_DEFAULTS = {"connected": False, "imu_samples": 0, "gps_fixes": 0, "rejected": 0}
+
+
+def _num(x: float | None, digits: int = 4) -> float | None:
+    """A JSON-safe rounded number: NaN and inf become None (JSON has neither)."""
+    if x is None or not math.isfinite(x):
+        return None
+    return round(x, digits)
+
+
+def _cov(m: tuple[tuple[float, float], tuple[float, float]]) -> list[list[float | None]]:
+    return [[_num(m[0][0], 6), _num(m[0][1], 6)], [_num(m[1][0], 6), _num(m[1][1], 6)]]
+
+
+def _odom_block(fused: FusedState | None, wheel: WheelOdom | None) -> dict[str, Any]:
+    if fused is not None:
+        return {"x": _num(fused.x_m), "y": _num(fused.y_m), "yaw": _num(fused.yaw_rad), "vx": _num(fused.vx_mps),
+                "vyaw": _num(fused.vyaw_rps), "cov_xy": _cov(fused.cov_xy), "var_yaw": _num(fused.var_yaw, 6)}
+    if wheel is not None:
+        p = wheel.pose_cov
+        return {"x": _num(wheel.x_m), "y": _num(wheel.y_m), "yaw": _num(wheel.yaw_rad), "vx": _num(wheel.vx_mps),
+                "vyaw": _num(wheel.vyaw_rps), "cov_xy": _cov(((p[0], p[1]), (p[3], p[4]))),
+                "var_yaw": _num(p[8], 6)}
+    return {"x": 0.0, "y": 0.0, "yaw": 0.0, "vx": 0.0, "vyaw": 0.0, "cov_xy": [[0.0, 0.0], [0.0, 0.0]],
+            "var_yaw": 0.0}
+
+
+def build_state(bus: Bus, runtime: Runtime) -> dict[str, Any]:
+    """The state document as a JSON-ready dict."""
+    local = bus.get(FUSION_LOCAL).last
+    glob = bus.get(FUSION_GLOBAL).last
+    wheel = bus.get(ODOM_WHEEL).last
+    targets = bus.get(WHEEL_TARGETS).last
+    motor = bus.get(MOTOR_CMD).last
+    sonar = bus.get(SONAR_RANGE).last
+    scan = bus.get(SONAR_SCAN).last
+    gps = bus.get(PHONE_GPS).last
+    truth = bus.get(SIM_TRUTH).last
+    safety = runtime.safety
+
+    estop = bool(safety and safety.estop)
+    teleop = runtime.teleop_active()
+    doc: dict[str, Any] = {
+        "t": round(time.monotonic(), 4),
+        "mode": "estop" if estop else ("teleop" if teleop else "idle"),
+        "odom": _odom_block(local, wheel),
+        "map": None,
+        "wheels": {
+            side: {
+                "target_mps": _num(getattr(targets, f"{side}_mps", 0.0)),
+                "measured_mps": _num(getattr(wheel, f"{side}_mps", 0.0)),
+                "command": _num(getattr(motor, side, 0.0)),
+            }
+            for side in ("left", "right")
+        },
+        "sonar": {
+            "angle_deg": sonar.angle_deg if sonar else None,
+            "range_m": _num(sonar.range_m) if sonar else None,
+            "scan": [[_num(b), _num(r)] for b, r, _t in scan.points if math.isfinite(r)] if scan else [],
+        },
+        "links": {
+            "arduino": {**ARDUINO_DEFAULTS, **runtime.links.get("arduino", {})},
+            "phone": {**PHONE_DEFAULTS, **runtime.links.get("phone", {})},
+        },
+        "gps": None,
+        "safety": {
+            "estop": estop,
+            "deadman_expired": bool(safety.deadman_expired) if safety else True,
+            "obstacle_hold": bool(safety.obstacle_hold) if safety else False,
+        },
+    }
+    if glob is not None:
+        doc["map"] = {"x": _num(glob.x_m), "y": _num(glob.y_m), "yaw": _num(glob.yaw_rad),
+                      "lat": _num(glob.lat_deg, 8), "lon": _num(glob.lon_deg, 8),
+                      "cov_xy": _cov(glob.cov_xy), "var_yaw": _num(glob.var_yaw, 6)}
+    if gps is not None:
+        doc["gps"] = {"lat": _num(gps.lat_deg, 8), "lon": _num(gps.lon_deg, 8), "alt": _num(gps.alt_m, 3),
+                      "accuracy_m": _num(gps.accuracy_m, 2), "t": round(gps.t, 4)}
+    if truth is not None:
+        doc["sim"] = {"truth": {"x": _num(truth.x_m), "y": _num(truth.y_m), "yaw": _num(truth.yaw_rad)}}
+    return doc

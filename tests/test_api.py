@@ -1,0 +1,234 @@
+"""The HTTP/WebSocket API on the app factory: auth, validation, limits, WebSocket behaviour."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+
+import aiohttp
+import pytest
+from aiohttp.test_utils import TestClient, TestServer
+
+from roverd.api.server import create_app
+from roverd.bus import Bus, Subscription
+from roverd.config import Config, parse
+from roverd.messages import CmdVel, FusedState, WheelOdom
+from roverd.nodes.safety import Safety
+from roverd.runtime import Runtime
+from roverd.topics import CMD_VEL, FUSION_LOCAL, ODOM_WHEEL
+
+TOKEN = "test-token-123"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+@dataclass
+class Rig:
+    client: TestClient
+    bus: Bus
+    runtime: Runtime
+    cmds: Subscription[CmdVel]
+
+
+async def make_rig(config: Config | None = None) -> AsyncIterator[Rig]:
+    cfg = config or parse({"api": {"token": TOKEN}})
+    bus = Bus()
+    rt = Runtime(config=cfg, bus=bus, token=TOKEN)
+    rt.safety = Safety(bus)
+    cmds = bus.get(CMD_VEL).subscribe("test", policy="all", maxlen=10_000)
+    async with TestClient(TestServer(create_app(bus, cfg, rt))) as client:
+        yield Rig(client, bus, rt, cmds)
+
+
+@pytest.fixture
+async def rig() -> AsyncIterator[Rig]:
+    async for r in make_rig():
+        yield r
+
+
+async def test_everything_that_moves_needs_the_token(rig: Rig) -> None:
+    c = rig.client
+    for method, path, body in [("POST", "/api/cmd_vel", {"linear": 0.5, "angular": 0}),
+                               ("POST", "/api/estop", {"engaged": False}), ("GET", "/api/state", None)]:
+        for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": TOKEN}):
+            resp = await c.request(method, path, json=body, headers=headers)
+            assert resp.status == 401, (path, headers)
+            err = await resp.json()
+            assert err["error"] == "unauthorized" and "detail" in err
+    # ?token= is accepted only for the WebSocket, not for commands.
+    resp = await c.post(f"/api/cmd_vel?token={TOKEN}", json={"linear": 0.5, "angular": 0})
+    assert resp.status == 401
+    with pytest.raises(aiohttp.WSServerHandshakeError) as exc:
+        await c.ws_connect("/api/ws?token=nope")
+    assert exc.value.status == 401
+    assert rig.cmds.drain() == []
+
+
+async def test_cmd_vel_is_published_for_the_drive_node(rig: Rig) -> None:
+    resp = await rig.client.post("/api/cmd_vel", json={"linear": 0.4, "angular": -0.2}, headers=AUTH)
+    assert resp.status == 200
+    assert (await resp.json())["hold_s"] == 0.5
+    [cmd] = rig.cmds.drain()
+    assert (cmd.linear_mps, cmd.angular_rps, cmd.source) == (0.4, -0.2, "api")
+    state = await (await rig.client.get("/api/state", headers=AUTH)).json()
+    assert state["mode"] == "teleop"
+
+
+@pytest.mark.parametrize(
+    "body",
+    [
+        {"linear": "fast", "angular": 0},
+        {"linear": 0.1},
+        {"linear": 0.1, "angular": 0, "extra": 1},
+        {"linear": 1e9, "angular": 0},
+        {"linear": 0.1, "angular": float("nan")},
+        [0.1, 0.2],
+        None,
+    ],
+)
+async def test_invalid_bodies_answer_422_and_move_nothing(rig: Rig, body: object) -> None:
+    data = json.dumps(body, allow_nan=True)
+    resp = await rig.client.post("/api/cmd_vel", data=data, headers={**AUTH, "Content-Type": "application/json"})
+    assert resp.status == 422
+    err = await resp.json()
+    assert err["error"] in ("invalid_body", "invalid_json") and err["detail"]
+    assert rig.cmds.drain() == []
+
+
+async def test_malformed_json_and_oversized_bodies(rig: Rig) -> None:
+    resp = await rig.client.post("/api/cmd_vel", data=b"{linear: 1", headers=AUTH)
+    assert resp.status == 422 and (await resp.json())["error"] == "invalid_json"
+    resp = await rig.client.post("/api/cmd_vel", data=b" " * 10_000 + b"{}", headers=AUTH)
+    assert resp.status == 413
+    assert (await resp.json())["error"] == "body_too_large"
+    assert rig.cmds.drain() == []
+
+
+async def test_estop_latches_and_blocks_motion_until_released(rig: Rig) -> None:
+    c = rig.client
+    assert (await c.post("/api/estop", json={"engaged": True}, headers=AUTH)).status == 200
+    state = await (await c.get("/api/state", headers=AUTH)).json()
+    assert state["mode"] == "estop" and state["safety"]["estop"] is True
+    resp = await c.post("/api/cmd_vel", json={"linear": 0.3, "angular": 0}, headers=AUTH)
+    assert resp.status == 409
+    assert (await c.post("/api/estop", json={"engaged": "yes"}, headers=AUTH)).status == 422
+    assert rig.runtime.safety is not None and rig.runtime.safety.estop  # still latched
+    assert (await c.post("/api/estop", json={"engaged": False}, headers=AUTH)).status == 200
+    assert not rig.runtime.safety.estop
+    assert (await c.post("/api/cmd_vel", json={"linear": 0.3, "angular": 0}, headers=AUTH)).status == 200
+
+
+async def test_rate_limit_answers_429() -> None:
+    async for rig in make_rig(parse({"api": {"token": TOKEN, "cmd_rate_limit_hz": 5}})):
+        codes = [(await rig.client.post("/api/cmd_vel", json={"linear": 0.1, "angular": 0}, headers=AUTH)).status
+                 for _ in range(12)]
+        assert codes.count(200) <= 6 and 429 in codes
+        assert len(rig.cmds.drain()) == codes.count(200)
+
+
+async def test_commands_refused_while_shutting_down(rig: Rig) -> None:
+    rig.runtime.accepting_commands = False
+    resp = await rig.client.post("/api/cmd_vel", json={"linear": 0.1, "angular": 0}, headers=AUTH)
+    assert resp.status == 503
+    assert rig.cmds.drain() == []
+
+
+async def test_websocket_foreign_origin_refused_own_origin_accepted(rig: Rig) -> None:
+    c = rig.client
+    with pytest.raises(aiohttp.WSServerHandshakeError) as exc:
+        await c.ws_connect(f"/api/ws?token={TOKEN}", headers={"Origin": "http://evil.example"})
+    assert exc.value.status == 403
+    own = f"http://{c.host}:{c.port}"
+    ws = await c.ws_connect(f"/api/ws?token={TOKEN}", headers={"Origin": own})
+    msg = await ws.receive_json(timeout=2)
+    assert msg["type"] == "state"
+    await ws.close()
+
+
+async def test_websocket_streams_state_at_the_configured_rate(rig: Rig) -> None:
+    rig.bus.get(FUSION_LOCAL).publish(FusedState(
+        t=time.monotonic(), frame="odom", config="wheel+imu", x_m=1.5, y_m=-2.0, z_m=0, yaw_rad=0.3, vx_mps=0.2,
+        vy_mps=0, vyaw_rps=0.1, cov_xy=((0.01, 0.0), (0.0, 0.02)), var_yaw=0.001))
+    ws = await rig.client.ws_connect(f"/api/ws?token={TOKEN}")
+    started = time.monotonic()
+    states = []
+    while time.monotonic() - started < 1.0:
+        states.append(await ws.receive_json(timeout=2))
+    await ws.close()
+    assert 15 <= len(states) <= 24, len(states)  # 20 Hz by default
+    doc = states[-1]
+    assert doc["odom"]["x"] == 1.5 and doc["odom"]["cov_xy"] == [[0.01, 0.0], [0.0, 0.02]]
+    for key in ("t", "mode", "odom", "map", "wheels", "sonar", "links", "gps", "safety"):
+        assert key in doc
+    assert doc["links"]["arduino"]["connected"] is False and doc["links"]["phone"]["imu_samples"] == 0
+
+
+async def test_websocket_teleop_estop_and_bad_messages(rig: Rig) -> None:
+    ws = await rig.client.ws_connect(f"/api/ws?token={TOKEN}")
+    await ws.send_json({"type": "cmd_vel", "linear": 0.3, "angular": 0.5})
+    await ws.send_str("not json")
+    await ws.send_json({"type": "cmd_vel", "linear": "x", "angular": 0})
+    await ws.send_json({"type": "selfdestruct"})
+    errors = []
+    while len(errors) < 3:
+        msg = await ws.receive_json(timeout=2)
+        if msg["type"] == "error":
+            errors.append(msg)
+    assert all(e["error"] == "invalid_message" for e in errors)
+    await ws.send_json({"type": "estop", "engaged": True})
+    await asyncio.sleep(0.05)
+    assert rig.runtime.safety is not None and rig.runtime.safety.estop
+    cmds = rig.cmds.drain()
+    assert [(c.linear_mps, c.angular_rps, c.source) for c in cmds] == [(0.3, 0.5, "ws")]
+    await ws.close()
+
+
+async def test_teleop_client_that_disconnects_publishes_a_stop(rig: Rig) -> None:
+    ws = await rig.client.ws_connect(f"/api/ws?token={TOKEN}")
+    await ws.send_json({"type": "cmd_vel", "linear": 0.5, "angular": 0})
+    await asyncio.sleep(0.05)
+    await ws.close()
+    await asyncio.sleep(0.1)
+    cmds = rig.cmds.drain()
+    assert cmds[0].linear_mps == 0.5 and cmds[-1].linear_mps == 0.0 and cmds[-1].source == "ws"
+
+
+async def test_slow_client_does_not_slow_a_fast_one(rig: Rig) -> None:
+    # The slow client never reads; the fast one must still get ~20 Hz.
+    slow = await rig.client.ws_connect(f"/api/ws?token={TOKEN}")
+    fast = await rig.client.ws_connect(f"/api/ws?token={TOKEN}")
+    got = 0
+    started = time.monotonic()
+    while time.monotonic() - started < 1.0:
+        await fast.receive_json(timeout=2)
+        got += 1
+    assert got >= 15
+    await slow.close()
+    await fast.close()
+
+
+async def test_openapi_document_describes_every_endpoint(rig: Rig) -> None:
+    doc = await (await rig.client.get("/api/openapi.json")).json()
+    assert doc["openapi"].startswith("3.")
+    for path in ("/api/health", "/api/state", "/api/cmd_vel", "/api/estop", "/api/ws", "/metrics"):
+        assert path in doc["paths"]
+    schema = doc["components"]["schemas"]["CmdVelBody"]
+    assert set(schema["required"]) == {"linear", "angular"}
+
+
+async def test_unknown_paths_answer_json_404(rig: Rig) -> None:
+    resp = await rig.client.get("/api/nope")
+    assert resp.status == 404 and (await resp.json())["error"] == "not_found"
+    resp = await rig.client.get("/../../etc/passwd.js")
+    assert resp.status == 404
+
+
+async def test_state_falls_back_to_wheel_odometry(rig: Rig) -> None:
+    rig.bus.get(ODOM_WHEEL).publish(WheelOdom(t=time.monotonic(), x_m=2.0, y_m=0.5, yaw_rad=0.1, vx_mps=0.3,
+                                              vyaw_rps=0.0, var_vx=1e-3, var_vyaw=1e-3, left_mps=0.29,
+                                              right_mps=0.31, pose_cov=(0.1, 0, 0, 0, 0.2, 0, 0, 0, 0.05)))
+    doc = await (await rig.client.get("/api/state", headers=AUTH)).json()
+    assert doc["odom"]["x"] == 2.0 and doc["odom"]["cov_xy"] == [[0.1, 0.0], [0.0, 0.2]]
+    assert doc["wheels"]["left"]["measured_mps"] == 0.29
