@@ -59,6 +59,7 @@ class ArduinoLink:
         self._latest_cmd: MotorCmd | None = None
         self._last_motor_sent = -1e9
         self._ready = False  # handshake done: MOTOR frames may go out
+        self._sweep = (config.sweep_min_deg, config.sweep_max_deg, config.sweep_step_deg)
         self._writer: asyncio.StreamWriter | None = None
         self._seq = 0
         self._stopping = False
@@ -110,6 +111,19 @@ class ArduinoLink:
         except TimeoutError:
             log.warning("event=arduino_stop result=no_ack timeout_s=%.2f", self.config.stop_ack_timeout_s)
 
+    def set_sweep(self, min_deg: int, max_deg: int, step_deg: int) -> None:
+        """Change the sonar sweep (e.g. narrow it to the forward cone while driving); kept across reconnects."""
+        self._sweep = (min_deg, max_deg, step_deg)
+        if self._ready:
+            with contextlib.suppress(LinkDown):
+                self._send(self._config_frame())
+
+    def _config_frame(self) -> wire.Config:
+        lo, hi, step = self._sweep
+        c = self.config
+        return wire.Config(sweep_min_deg=lo, sweep_max_deg=hi, step_deg=step, step_delay_ms=c.sweep_step_delay_ms,
+                           encoder_rate_hz=c.encoder_rate_hz, motor_timeout_ms=c.motor_timeout_ms)
+
     async def close(self) -> None:
         """Close the port (safe to call twice)."""
         self._unlisten_motor()
@@ -124,11 +138,7 @@ class ArduinoLink:
         self._hello = None
         self._last_device_ms = None
         await self._handshake(reader, decoder)
-        self._send(wire.Config(
-            sweep_min_deg=self.config.sweep_min_deg, sweep_max_deg=self.config.sweep_max_deg,
-            step_deg=self.config.sweep_step_deg, step_delay_ms=self.config.sweep_step_delay_ms,
-            encoder_rate_hz=self.config.encoder_rate_hz, motor_timeout_ms=self.config.motor_timeout_ms,
-        ))
+        self._send(self._config_frame())
         self._ready = True
         # Reader and writer end the session together: whichever fails first takes the other down.
         tasks = [
