@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import datetime as dt
 import math
+import re
 from collections import Counter
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -35,6 +36,12 @@ _USED = frozenset({"GGA", "RMC", "GNS", "GST"})
 _GGA_FIX = frozenset({1, 2, 3, 4, 5})
 # GNS/RMC mode letters: Autonomous, Differential, Precise, RTK, Float RTK; E estimated; N, M, S are not fixes.
 _MODE_FIX = frozenset("ADPRF")
+# pynmeagps turns a malformed time or coordinate into an empty field, which would read as "no fix"; these
+# patterns tell a garbled sentence from a receiver without a fix. Index of (time, lat, NS, lon, EW) fields.
+_TIME = re.compile(r"\d{6}(\.\d*)?")
+_LAT = re.compile(r"\d{4}(\.\d*)?")
+_LON = re.compile(r"\d{5}(\.\d*)?")
+_POS_FIELDS = {"GGA": (1, 2, 3, 4, 5), "GNS": (1, 2, 3, 4, 5), "RMC": (1, 3, 4, 5, 6), "GST": (1, 0, 0, 0, 0)}
 
 
 class NmeaReject(StrEnum):
@@ -46,6 +53,8 @@ class NmeaReject(StrEnum):
     NOT_ASCII = "not_ascii"
     OVERLONG = "overlong"
     BAD_ADDRESS = "bad_address"
+    BAD_FIELD = "bad_field"  # checksum right, but a time or coordinate field is malformed
+    OUT_OF_RANGE = "out_of_range"
     PARSE_ERROR = "parse_error"
 
 
@@ -98,6 +107,20 @@ def _f(v: object) -> float | None:
         return None
     f = float(v)
     return f if math.isfinite(f) else None
+
+
+def _fields_ok(kind: str, fields: list[str]) -> bool:
+    it, ilat, ins, ilon, iew = _POS_FIELDS[kind]
+    if len(fields) <= max(it, ilat, ins, ilon, iew):
+        return False
+    if fields[it] and not _TIME.fullmatch(fields[it]):
+        return False
+    if ilat == 0:
+        return True
+    lat, ns, lon, ew = fields[ilat], fields[ins], fields[ilon], fields[iew]
+    if lat and not (_LAT.fullmatch(lat) and ns in ("N", "S")):
+        return False
+    return not lon or bool(_LON.fullmatch(lon) and ew in ("E", "W"))
 
 
 def _tod(v: object) -> float | None:
@@ -220,12 +243,16 @@ class NmeaStream:
             return None
         kind = address if address.startswith("P") else address[-3:]
         if kind not in _USED or len(address) != 5:
-            c.ignored[kind] += 1
+            # bounded: a stream of checksummed nonsense must not grow the counter without limit
+            c.ignored[kind if kind in c.ignored or len(c.ignored) < 64 else "other"] += 1
+            return None
+        if not _fields_ok(kind, text[1:star].split(",")):
+            c.rejected[NmeaReject.BAD_FIELD] += 1
             return None
         try:
             # The checksum is already verified above; pynmeagps only has to split and convert fields.
             msg = NMEAReader.parse(line, validate=VALNONE)
-        except Exception:  # noqa: BLE001 - pynmeagps raises assorted types on malformed fields
+        except Exception:  # pynmeagps raises assorted exception types on malformed fields
             c.rejected[NmeaReject.PARSE_ERROR] += 1
             return None
         if msg is None:
@@ -253,8 +280,11 @@ class NmeaStream:
         else:  # GNS: one mode letter per constellation
             mode = str(getattr(msg, "posMode", ""))
             ok = any(m in _MODE_FIX or (self.config.accept_estimated and m == "E") for m in mode)
-        if not ok or lat is None or lon is None or tod is None or not valid_position(lat, lon):
+        if not ok or lat is None or lon is None or tod is None:
             self.counters.no_fix += 1
+            return None
+        if not valid_position(lat, lon):
+            self._bad_position(lat, lon)
             return None
         self._alt_source_seen = True
         self._rmc_epochs_alone = 0
@@ -263,6 +293,13 @@ class NmeaStream:
         h = alt + sep if alt is not None else math.nan
         hdop = _f(getattr(msg, "HDOP", None))
         return self._emit(lat, lon, h, hdop, tod, now)
+
+    def _bad_position(self, lat: float, lon: float) -> None:
+        # (0, 0) with a "valid" flag is what some receivers print before their first fix.
+        if lat == 0.0 and lon == 0.0:
+            self.counters.no_fix += 1
+        else:
+            self.counters.rejected[NmeaReject.OUT_OF_RANGE] += 1
 
     def _on_gst(self, msg: object, tod: float | None) -> None:
         s_lat, s_lon = _f(getattr(msg, "stdLat", None)), _f(getattr(msg, "stdLong", None))
@@ -292,13 +329,11 @@ class NmeaStream:
             self.counters.no_fix += 1
             return None
         if not valid_position(lat, lon):
-            self.counters.no_fix += 1
+            self._bad_position(lat, lon)
             return None
         spd = _f(getattr(msg, "spd", None))
         cog = _f(getattr(msg, "cog", None))
-        self._rmc = _Rmc(
-            tod, spd * KNOTS_TO_MPS if spd is not None else math.nan, cog if cog is not None else math.nan
-        )
+        self._rmc = _Rmc(tod, spd * KNOTS_TO_MPS if spd is not None else math.nan, cog if cog is not None else math.nan)
         if self._alt_source_seen:
             return None
         # Only a receiver that sends RMC and no GGA/GNS gets RMC fixes (without altitude); waiting for a
@@ -308,9 +343,7 @@ class NmeaStream:
             return None
         return self._emit(lat, lon, math.nan, None, tod, now)
 
-    def _emit(
-        self, lat: float, lon: float, h: float, hdop: float | None, tod: float, now: float
-    ) -> GpsFix | None:
+    def _emit(self, lat: float, lon: float, h: float, hdop: float | None, tod: float, now: float) -> GpsFix | None:
         c = self.counters
         if self._last_tod is not None and abs(_tod_diff(tod, self._last_tod)) < 1e-3:
             c.merged += 1

@@ -25,6 +25,9 @@ from typing import Literal
 
 import numpy as np
 
+from roverd.core.phone import GpsConfig, gps_fix_from_location
+from roverd.messages import GpsFix
+
 MAX_MESSAGE_BYTES = 64 * 1024
 
 SensorKind = Literal["accelerometer", "gyroscope", "rotation_vector", "magnetic_field"]
@@ -125,6 +128,37 @@ class LocationReading:
 Reading = SensorReading | LocationReading
 
 
+def fix_from_location(loc: LocationReading, t: float, cfg: GpsConfig, source: str = "phone") -> GpsFix | None:
+    """`GpsFix` stamped t (laptop monotonic s) from a location; None if unusable or a last-known answer
+    (an old fix replayed on request is not a new measurement)."""
+    if loc.last_known:
+        return None
+    return gps_fix_from_location(
+        t,
+        loc.latitude_deg,
+        loc.longitude_deg,
+        loc.altitude_m,
+        loc.accuracy_m,
+        cfg,
+        vertical_accuracy_m=loc.vertical_accuracy_m,
+        speed_mps=loc.speed_mps,
+        bearing_deg=loc.bearing_deg,
+        utc_ms=loc.time_ms,
+        source=source,
+    )
+
+
+def connect_path(kinds: Sequence[SensorKind]) -> str:
+    """WebSocket path for the sensors: /sensor/connect?type=T for one, /sensors/connect?types=[...] for
+    several (SensorServer refuses a one-element list there); the GPS socket is "/gps"."""
+    types = [TYPE_OF_KIND[k] for k in dict.fromkeys(kinds)]
+    if not types:
+        raise ValueError("no sensor kinds")
+    if len(types) == 1:
+        return f"/sensor/connect?type={types[0]}"
+    return "/sensors/connect?types=" + json.dumps(types, separators=(",", ":"))
+
+
 class _Bad(Exception):
     def __init__(self, reason: RejectReason, detail: str) -> None:
         super().__init__(detail)
@@ -180,7 +214,8 @@ def _parse(data: bytes | str) -> dict[str, object]:
             raise _Bad(RejectReason.NOT_UTF8, str(exc)) from None
     else:
         text = data
-        if len(text.encode("utf-8", "surrogatepass")) > MAX_MESSAGE_BYTES:
+        # A character is at most 4 UTF-8 bytes: only long texts need the exact count.
+        if len(text) * 4 > MAX_MESSAGE_BYTES and len(text.encode("utf-8", "surrogatepass")) > MAX_MESSAGE_BYTES:
             raise _Bad(RejectReason.TOO_LARGE, f"over {MAX_MESSAGE_BYTES} bytes")
     try:
         obj = json.loads(text, parse_constant=_reject_constant)

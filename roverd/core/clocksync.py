@@ -1,0 +1,215 @@
+"""Device clock -> laptop monotonic clock, from arrival times alone (pure: `now` is an argument).
+
+Every message carries the device time d at which it was measured and is stamped with the laptop time a at which
+it arrived: a = d + offset + delay, with delay >= delay_min. The lower envelope of r = a - d over a sliding
+window is offset + delay_min; messages above it were merely delayed in the network. The envelope is kept as
+the minimum of r per device-time bucket; a straight support line under those minima (the edge of their lower
+convex hull that spans the window's middle, as in Moon et al., "Estimation and removal of clock skew from
+network delay measurements", 1999) tracks the slow drift between the two crystals. A stamp is d + line(d),
+never later than the arrival.
+
+The unknowable part is delay_min itself (one-way delays cannot be told apart from an offset); on USB or a
+LAN it is about a millisecond, and `min_delay_s` removes a known floor.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True, slots=True)
+class ClockSyncConfig:
+    """Estimator parameters; times in seconds of device time unless named otherwise."""
+
+    window_s: float = 30.0  # how long an envelope point is remembered
+    bucket_s: float = 0.5  # envelope resolution: one minimum per bucket
+    min_skew_span_s: float = 5.0  # envelope must span this much before drift is estimated
+    max_skew_ppm: float = 200.0  # crystals drift tens of ppm; a larger fitted skew is noise
+    jump_threshold_s: float = 0.5  # a residual this large means the clock jumped (reboot, suspend)
+    jump_persist_s: float = 2.0  # ... if it lasts this long in both clocks (not a burst after a stall)
+    min_delay_s: float = 0.0  # known transport latency floor subtracted from every stamp
+    jitter_history: int = 2000  # residuals kept for the percentile statistics
+
+
+@dataclass(frozen=True, slots=True)
+class ClockStats:
+    """Estimator state for /metrics: offset = laptop - device (s) at the newest device time, jitter > 0."""
+
+    samples: int
+    resets: int
+    locked: bool
+    offset_s: float
+    skew_ppm: float
+    jitter_p50_s: float
+    jitter_p99_s: float
+    jitter_max_s: float
+
+
+class ClockSync:
+    """Robust offset and drift estimator mapping one device clock onto the laptop's monotonic clock."""
+
+    def __init__(self, config: ClockSyncConfig | None = None) -> None:
+        """Start unlocked; the first sample locks the estimate."""
+        self._cfg = config or ClockSyncConfig()
+        self._resets = 0
+        self._samples = 0
+        self._residuals: deque[float] = deque(maxlen=self._cfg.jitter_history)
+        self._clear()
+
+    def _clear(self) -> None:
+        self._buckets: dict[int, tuple[float, float]] = {}  # bucket -> (device time rel. to ref, min r)
+        self._ref: float | None = None  # device time origin, for numerical headroom in the fit
+        self._newest_key = -(2**62)
+        self._a = 0.0  # line: r = a + s * (d - ref)
+        self._s = 0.0
+        self._dirty = False
+        self._late_since: tuple[float, float] | None = None  # (now, d) when residuals went large
+
+    def reset(self) -> None:
+        """Forget the estimate (call when the device may have rebooted, e.g. after a reconnect)."""
+        self._clear()
+        self._resets += 1
+
+    @property
+    def locked(self) -> bool:
+        """True once at least one sample has been seen since the last reset."""
+        return self._ref is not None
+
+    def to_local(self, device_t_s: float) -> float:
+        """Laptop monotonic time (s) for a device time (s), from the current estimate; NaN before locking."""
+        if self._ref is None:
+            return math.nan
+        if self._dirty:
+            self._fit()
+        return device_t_s + self._a + self._s * (device_t_s - self._ref) - self._cfg.min_delay_s
+
+    def stamp(self, device_t_s: float, now: float) -> float:
+        """Laptop time (s) for a device time without learning from its arrival (for streams with extra
+        latency of their own, e.g. GPS fixes delivered long after the fix, that share the IMU's estimate);
+        `now` before locking."""
+        if self._ref is None or not math.isfinite(device_t_s):
+            return now
+        return min(self.to_local(device_t_s), now)
+
+    def update(self, device_t_s: float, now: float) -> float:
+        """Record a message measured at device time d (s) that arrived at laptop time `now` (s); return the
+        laptop monotonic time (s) at which it was measured."""
+        if not (math.isfinite(device_t_s) and math.isfinite(now)):
+            return now
+        self._samples += 1
+        r = now - device_t_s
+        if self._ref is not None:
+            e = r - self._line(device_t_s)
+            if self._is_jump(e, device_t_s, now):
+                self.reset()
+            else:
+                self._residuals.append(e)
+        if self._ref is None:
+            self._ref = device_t_s
+        self._add(device_t_s, r)
+        return min(self.to_local(device_t_s), now)
+
+    def stats(self) -> ClockStats:
+        """Offset, drift and arrival-jitter percentiles (delay above the envelope) for /metrics."""
+        if self._residuals:
+            arr = np.fromiter(self._residuals, dtype=float)
+            p50, p99 = (float(v) for v in np.percentile(arr, [50.0, 99.0]))
+            pmax = float(arr.max())
+        else:
+            p50 = p99 = pmax = math.nan
+        offset = math.nan
+        if self._ref is not None:
+            if self._dirty:
+                self._fit()
+            newest = max(self._buckets.values(), key=lambda b: b[0])[0] + self._ref
+            offset = self._line(newest)
+        return ClockStats(
+            samples=self._samples,
+            resets=self._resets,
+            locked=self.locked,
+            offset_s=offset,
+            skew_ppm=self._s * 1e6,
+            jitter_p50_s=p50,
+            jitter_p99_s=p99,
+            jitter_max_s=pmax,
+        )
+
+    # --- internals -------------------------------------------------------------------------------------
+
+    def _line(self, d: float) -> float:
+        if self._dirty:
+            self._fit()
+        assert self._ref is not None
+        return self._a + self._s * (d - self._ref)
+
+    def _is_jump(self, e: float, d: float, now: float) -> bool:
+        cfg = self._cfg
+        if e < -cfg.jump_threshold_s:
+            # Arriving long before it could have been sent: the clocks moved, not the network.
+            return True
+        if e > cfg.jump_threshold_s:
+            if self._late_since is None:
+                self._late_since = (now, d)
+                return False
+            n0, d0 = self._late_since
+            # A stalled link delivers a burst late: device time advances, laptop time barely does. A device
+            # clock that jumped back stays late while both clocks run on.
+            return now - n0 >= cfg.jump_persist_s and d - d0 >= cfg.jump_persist_s / 2.0
+        self._late_since = None
+        return False
+
+    def _add(self, d: float, r: float) -> None:
+        cfg = self._cfg
+        assert self._ref is not None
+        x = d - self._ref
+        key = math.floor(x / cfg.bucket_s)
+        span = math.ceil(cfg.window_s / cfg.bucket_s)
+        if key < self._newest_key - span:
+            return  # older than the window (a straggler): it would only bend the envelope
+        old = self._buckets.get(key)
+        if old is None or r < old[1]:
+            self._buckets[key] = (x, r)
+            self._dirty = True
+        if key > self._newest_key:
+            self._newest_key = key
+            oldest = key - span
+            stale = [k for k in self._buckets if k < oldest]
+            for k in stale:
+                del self._buckets[k]
+            if stale:
+                self._dirty = True
+
+    def _fit(self) -> None:
+        self._dirty = False
+        pts = sorted(self._buckets.values())
+        s = 0.0
+        if len(pts) >= 2 and pts[-1][0] - pts[0][0] >= self._cfg.min_skew_span_s:
+            hull = _lower_hull(pts)
+            mid = 0.5 * (pts[0][0] + pts[-1][0])
+            for (x0, y0), (x1, y1) in zip(hull, hull[1:], strict=False):
+                if x0 <= mid <= x1:
+                    s = (y1 - y0) / (x1 - x0)
+                    break
+            lim = self._cfg.max_skew_ppm * 1e-6
+            s = min(lim, max(-lim, s))
+        # The support line with slope s: no envelope point lies below it.
+        self._s = s
+        self._a = min(y - s * x for x, y in pts)
+
+
+def _lower_hull(pts: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Lower convex hull of points sorted by x (Andrew's monotone chain)."""
+    hull: list[tuple[float, float]] = []
+    for p in pts:
+        while len(hull) >= 2:
+            (ox, oy), (ax, ay) = hull[-2], hull[-1]
+            if (ax - ox) * (p[1] - oy) - (ay - oy) * (p[0] - ox) <= 0.0:
+                hull.pop()
+            else:
+                break
+        hull.append(p)
+    return hull

@@ -1,0 +1,395 @@
+"""Phone readings -> base_link `ImuSample`s and ENU `GpsFix`es (pure: times are arguments, no I/O).
+
+Frames. Android's sensor frame ("phone frame"): x to the right of the screen, y toward the top edge, z out of
+the screen. Android's rotation vector rotates phone-frame vectors into a world frame with x east, y magnetic
+north, z up, i.e. ENU referenced to *magnetic* north. roverd's world is ENU referenced to true north, so the
+magnetic frame is turned about z by the declination D (east positive): magnetic north lies at azimuth D, so
+R_enu_mag = Rz(-D).
+
+Mounting. `PhoneMount.rpy_rad` is the phone frame's orientation in base_link (fixed-axis roll, pitch, yaw:
+R_base_phone = Rz(yaw) Ry(pitch) Rx(roll)), so v_base = R_base_phone v_phone. Default: phone flat, screen up,
+top edge toward the front: phone y = base x, phone x = -base y, phone z = base z, which is a yaw of -90 deg.
+
+Orientation: R_enu_base = Rz(-D) R_mag_phone R_base_phone^T.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from roverd.messages import GpsFix, ImuSample, Mat3, Vec3
+
+# For a circular 2-D Gaussian, P(r <= R) = 1 - exp(-R^2 / (2 sigma^2)); at P = 0.68, R = 1.5096 sigma.
+R68_PER_SIGMA_2D = math.sqrt(-2.0 * math.log(1.0 - 0.68))
+# Two-sided 68 % of a 1-D Gaussian lies within 0.9945 sigma (scipy.stats.norm.ppf(0.84)).
+R68_PER_SIGMA_1D = 0.994457883209753
+
+ALL_IMU_PARTS: frozenset[str] = frozenset({"orientation", "angular_velocity", "linear_accel"})
+
+
+def _diag(a: float, b: float, c: float) -> Mat3:
+    return (a, 0.0, 0.0, 0.0, b, 0.0, 0.0, 0.0, c)
+
+
+def _mat3(m: np.ndarray) -> Mat3:
+    f = [float(v) for v in m.reshape(9)]
+    return (f[0], f[1], f[2], f[3], f[4], f[5], f[6], f[7], f[8])
+
+
+@dataclass(frozen=True, slots=True)
+class PhoneMount:
+    """Phone frame orientation in base_link, fixed-axis roll/pitch/yaw in rad (default: flat, top forward)."""
+
+    rpy_rad: tuple[float, float, float] = (0.0, 0.0, -math.pi / 2.0)
+
+
+@dataclass(frozen=True, slots=True)
+class ImuConfig:
+    """Conversion parameters for `phone/imu`; variances are per axis, in base_link (orientation: ENU axes)."""
+
+    mount: PhoneMount = field(default_factory=PhoneMount)
+    declination_rad: float = 0.0  # magnetic declination at the site, east positive
+    orientation_var_rad2: tuple[float, float, float] = (3.0e-4, 3.0e-4, 3.0e-2)  # roll, pitch, yaw
+    angular_velocity_var_rps2: float = 1.0e-4
+    linear_accel_var_mps2: float = 1.0e-2
+    # The rotation vector's 5th value is the phone's own 68 % heading accuracy; when it is worse than the
+    # configured yaw sigma it widens the yaw variance (the phone knows when its magnetometer is confused).
+    use_heading_accuracy: bool = True
+    # Yaw variance when Android flags the rotation vector unreliable (status 0: magnetometer uncalibrated).
+    unreliable_yaw_var_rad2: float = 1.0
+    # Readings whose device times are this close belong to one IMU sample (phones sample accel and gyro
+    # from one FIFO, a few hundred microseconds apart).
+    group_window_s: float = 0.002
+    # An incomplete sample is held this long (device time) for its other parts, which may come later on
+    # another socket, then emitted as it is.
+    hold_s: float = 0.04
+    expected_parts: frozenset[str] = ALL_IMU_PARTS
+
+
+@dataclass(frozen=True, slots=True)
+class GpsConfig:
+    """Covariance model for fixes: UERE for HDOP-only sources, fallbacks when a source gives no accuracy."""
+
+    # DRMS horizontal error = HDOP * UERE; each of east and north then has sigma = HDOP * UERE / sqrt(2).
+    uere_m: float = 4.0
+    # Vertical sigma = factor * horizontal per-axis sigma when the source gives no vertical accuracy.
+    vertical_sigma_factor: float = 2.0
+    fallback_sigma_m: float = 10.0  # per-axis horizontal sigma when nothing better is known
+    min_sigma_m: float = 0.01  # floor: an RTK "1 mm" fix must not make the filter overconfident
+    max_accuracy_m: float = math.inf  # fixes with a worse 68 % radius are dropped
+
+
+def mount_rotation(mount: PhoneMount) -> Rotation:
+    """R_base_phone: rotates phone-frame vectors into base_link."""
+    return Rotation.from_euler("xyz", mount.rpy_rad)
+
+
+def declination_rotation(declination_rad: float) -> Rotation:
+    """R_enu_mag: rotates Android's magnetic-north world frame into true-north ENU (declination east +)."""
+    return Rotation.from_euler("z", -declination_rad)
+
+
+def rotation_vector_to_quat(values: Sequence[float]) -> tuple[float, float, float, float]:
+    """Android rotation vector [x, y, z(, w(, heading acc))] -> unit quaternion (x, y, z, w), R_mag_phone."""
+    x, y, z = float(values[0]), float(values[1]), float(values[2])
+    if len(values) >= 4:
+        w = float(values[3])
+    else:
+        # API < 18 sends only the vector part; like SensorManager.getQuaternionFromVector, w >= 0.
+        w = math.sqrt(max(0.0, 1.0 - (x * x + y * y + z * z)))
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if not math.isfinite(n) or n < 1e-6:
+        raise ValueError("rotation vector has no direction")
+    return (x / n, y / n, z / n, w / n)
+
+
+def _quat(r: Rotation) -> tuple[float, float, float, float]:
+    x, y, z, w = (float(c) for c in r.as_quat())
+    return (x, y, z, w)
+
+
+def _qmul(
+    a: tuple[float, float, float, float], b: tuple[float, float, float, float]
+) -> tuple[float, float, float, float]:
+    """Hamilton product a * b of (x, y, z, w) quaternions: rotation b first, then a."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    )
+
+
+def _rotate_cov(r: np.ndarray, var_xyz: tuple[float, float, float]) -> Mat3:
+    # C_base = R C_phone R^T; diagonal in the phone frame need not stay diagonal in base_link.
+    c = r @ np.diag(var_xyz) @ r.T
+    return _mat3(c)
+
+
+class ImuConverter:
+    """Turns phone-frame readings into base_link `ImuSample`s, grouping readings taken at the same moment."""
+
+    def __init__(self, config: ImuConfig) -> None:
+        """Precompute rotations from `config`."""
+        self._cfg = config
+        self._r_bp = mount_rotation(config.mount)
+        self._r_bp_m = self._r_bp.as_matrix()
+        self._r_pb = self._r_bp.inv()
+        self._r_em = declination_rotation(config.declination_rad)
+        self._q_em = _quat(self._r_em)
+        self._q_pb = _quat(self._r_pb)
+        v = config.angular_velocity_var_rps2
+        self._gyro_cov = _rotate_cov(self._r_bp_m, (v, v, v))
+        a = config.linear_accel_var_mps2
+        self._accel_cov = _rotate_cov(self._r_bp_m, (a, a, a))
+        self._open: list[_Group] = []  # incomplete samples, oldest first
+        self._newest_key = -math.inf
+
+    # --- pure conversions --------------------------------------------------------------------------------
+
+    def vector_to_base(self, xyz: Sequence[float]) -> Vec3:
+        """Phone-frame vector (any unit) -> the same vector in base_link."""
+        m = self._r_bp_m
+        x, y, z = float(xyz[0]), float(xyz[1]), float(xyz[2])
+        return (
+            float(m[0, 0] * x + m[0, 1] * y + m[0, 2] * z),
+            float(m[1, 0] * x + m[1, 1] * y + m[1, 2] * z),
+            float(m[2, 0] * x + m[2, 1] * y + m[2, 2] * z),
+        )
+
+    def orientation_enu(self, rv_values: Sequence[float]) -> tuple[float, float, float, float]:
+        """Android rotation vector -> base_link orientation in true-north ENU, quaternion (x, y, z, w)."""
+        # q_enu_base = q_enu_mag * q_mag_phone * q_phone_base; plain arithmetic, as this runs per message.
+        q = _qmul(_qmul(self._q_em, rotation_vector_to_quat(rv_values)), self._q_pb)
+        n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+        sign = -1.0 if q[3] < 0.0 else 1.0  # one canonical sign keeps recorded logs diffable
+        f = sign / n
+        return (q[0] * f, q[1] * f, q[2] * f, q[3] * f)
+
+    def orientation_cov(self, heading_accuracy_rad: float | None, status: int | None = None) -> Mat3:
+        """Orientation covariance (rad^2, ENU axes), widened by the phone's heading accuracy when worse and
+        when Android's accuracy status (SENSOR_STATUS_*) says unreliable (0) or no contact (-1)."""
+        vr, vp, vy = self._cfg.orientation_var_rad2
+        if status is not None and status <= 0:
+            vy = max(vy, self._cfg.unreliable_yaw_var_rad2)
+        if (
+            self._cfg.use_heading_accuracy
+            and heading_accuracy_rad is not None
+            and math.isfinite(heading_accuracy_rad)
+            and heading_accuracy_rad > 0.0
+        ):
+            vy = max(vy, (heading_accuracy_rad / R68_PER_SIGMA_1D) ** 2)
+        return _diag(vr, vp, vy)
+
+    # --- grouping ----------------------------------------------------------------------------------------
+
+    def on_accelerometer(self, t: float, device_t_s: float, xyz: Sequence[float]) -> list[ImuSample]:
+        """Accelerometer (m/s^2, gravity included) at laptop time t -> samples completed by it."""
+        g = self._group(t, device_t_s, "linear_accel")
+        g.accel = self.vector_to_base(xyz)
+        return self._emit_ready()
+
+    def on_gyroscope(self, t: float, device_t_s: float, xyz: Sequence[float]) -> list[ImuSample]:
+        """Gyroscope (rad/s) at laptop time t -> samples completed by it."""
+        g = self._group(t, device_t_s, "angular_velocity")
+        g.gyro = self.vector_to_base(xyz)
+        return self._emit_ready()
+
+    def on_rotation_vector(
+        self,
+        t: float,
+        device_t_s: float,
+        values: Sequence[float],
+        heading_accuracy_rad: float | None = None,
+        status: int | None = None,
+    ) -> list[ImuSample]:
+        """Rotation vector at laptop time t -> samples completed by it; a degenerate vector is dropped."""
+        try:
+            q = self.orientation_enu(values)
+        except ValueError:
+            return []
+        g = self._group(t, device_t_s, "orientation")
+        g.q = q
+        g.q_cov = self.orientation_cov(heading_accuracy_rad, status)
+        return self._emit_ready()
+
+    def flush(self) -> list[ImuSample]:
+        """Emit every held sample, complete or not (call on disconnect or when readings stopped)."""
+        out = [self._sample(g) for g in self._open]
+        self._open = []
+        return out
+
+    def _group(self, t: float, device_t_s: float, part: str) -> _Group:
+        key = device_t_s if math.isfinite(device_t_s) else t
+        for g in self._open:
+            if part not in g.parts and abs(g.key - key) <= self._cfg.group_window_s:
+                g.parts.add(part)
+                return g
+        g = _Group(key=key, t=t, device_t_s=device_t_s, parts={part})
+        self._open.append(g)
+        self._open.sort(key=lambda x: x.key)
+        self._newest_key = max(self._newest_key, key)
+        return g
+
+    def _emit_ready(self) -> list[ImuSample]:
+        expected = self._cfg.expected_parts
+        horizon = self._newest_key - self._cfg.hold_s
+        ready = [g for g in self._open if expected <= g.parts or g.key < horizon]
+        if len(self._open) - len(ready) > _MAX_OPEN_GROUPS:
+            ready = self._open[: len(self._open) - _MAX_OPEN_GROUPS]
+        if not ready:
+            return []
+        self._open = [g for g in self._open if g not in ready]
+        return [self._sample(g) for g in ready]
+
+    def _sample(self, g: _Group) -> ImuSample:
+        return ImuSample(
+            t=g.t,
+            orientation_xyzw=g.q,
+            orientation_cov=g.q_cov,
+            angular_velocity_rps=g.gyro,
+            angular_velocity_cov=self._gyro_cov if g.gyro is not None else None,
+            linear_accel_mps2=g.accel,
+            linear_accel_cov=self._accel_cov if g.accel is not None else None,
+            device_t_s=g.device_t_s,
+        )
+
+
+_MAX_OPEN_GROUPS = 16
+
+
+@dataclass(slots=True, eq=False)
+class _Group:
+    """Readings of one moment collected so far."""
+
+    key: float  # device time (s), or laptop time when the device gave none
+    t: float
+    device_t_s: float
+    parts: set[str]
+    q: tuple[float, float, float, float] | None = None
+    q_cov: Mat3 | None = None
+    gyro: Vec3 | None = None
+    accel: Vec3 | None = None
+
+
+# --- GPS ---------------------------------------------------------------------------------------------------
+
+
+def _floor_var(sigma_m: float, cfg: GpsConfig) -> float:
+    s = max(sigma_m, cfg.min_sigma_m)
+    return s * s
+
+
+def cov_from_accuracy(accuracy_m: float, vertical_accuracy_m: float | None, cfg: GpsConfig) -> Mat3:
+    """ENU covariance (m^2) from Android's 68 % horizontal radius and optional 68 % vertical accuracy."""
+    if not (math.isfinite(accuracy_m) and accuracy_m > 0.0):
+        sigma_h = cfg.fallback_sigma_m
+    else:
+        sigma_h = accuracy_m / R68_PER_SIGMA_2D
+    if vertical_accuracy_m is not None and math.isfinite(vertical_accuracy_m) and vertical_accuracy_m > 0.0:
+        sigma_v = vertical_accuracy_m / R68_PER_SIGMA_1D
+    else:
+        sigma_v = cfg.vertical_sigma_factor * sigma_h
+    vh = _floor_var(sigma_h, cfg)
+    return _diag(vh, vh, _floor_var(sigma_v, cfg))
+
+
+def cov_from_hdop(hdop: float, cfg: GpsConfig) -> Mat3:
+    """ENU covariance (m^2) from HDOP x UERE: DRMS = HDOP * UERE split equally over east and north."""
+    sigma_h = hdop * cfg.uere_m / math.sqrt(2.0)
+    vh = _floor_var(sigma_h, cfg)
+    return _diag(vh, vh, _floor_var(cfg.vertical_sigma_factor * sigma_h, cfg))
+
+
+def cov_from_gst(
+    std_lat_m: float,
+    std_lon_m: float,
+    std_alt_m: float | None,
+    std_major_m: float | None = None,
+    std_minor_m: float | None = None,
+    orient_deg: float | None = None,
+    cfg: GpsConfig | None = None,
+) -> Mat3:
+    """ENU covariance (m^2) from NMEA GST: the error ellipse when given (orientation from true north), else
+    the latitude/longitude sigmas."""
+    cfg = cfg or GpsConfig()
+    if (
+        std_major_m is not None
+        and std_minor_m is not None
+        and orient_deg is not None
+        and std_major_m > 0.0
+        and std_minor_m > 0.0
+    ):
+        # Semi-major axis at azimuth theta (clockwise from north): unit vector u = (sin theta, cos theta) in
+        # (east, north); C = s_maj^2 u u^T + s_min^2 v v^T with v perpendicular to u.
+        th = math.radians(orient_deg)
+        u = np.array([math.sin(th), math.cos(th)])
+        v = np.array([math.cos(th), -math.sin(th)])
+        c2 = _floor_var(std_major_m, cfg) * np.outer(u, u) + _floor_var(std_minor_m, cfg) * np.outer(v, v)
+        cee, cen, cnn = float(c2[0, 0]), float(c2[0, 1]), float(c2[1, 1])
+        sigma_h = math.sqrt((cee + cnn) / 2.0)
+    else:
+        cee, cen, cnn = _floor_var(std_lon_m, cfg), 0.0, _floor_var(std_lat_m, cfg)
+        sigma_h = math.sqrt((cee + cnn) / 2.0)
+    if std_alt_m is not None and std_alt_m > 0.0:
+        cuu = _floor_var(std_alt_m, cfg)
+    else:
+        cuu = _floor_var(cfg.vertical_sigma_factor * sigma_h, cfg)
+    return (cee, cen, 0.0, cen, cnn, 0.0, 0.0, 0.0, cuu)
+
+
+def accuracy_from_cov(cov: Mat3) -> float:
+    """68 % horizontal radius (m) equivalent to an ENU covariance, comparable with Android's `accuracy`."""
+    return R68_PER_SIGMA_2D * math.sqrt(max(0.0, (cov[0] + cov[4]) / 2.0))
+
+
+def valid_position(lat_deg: float, lon_deg: float) -> bool:
+    """True for a finite position on the globe that is not the (0, 0) 'no fix' sentinel."""
+    if not (math.isfinite(lat_deg) and math.isfinite(lon_deg)):
+        return False
+    if abs(lat_deg) > 90.0 or abs(lon_deg) > 180.0:
+        return False
+    return not (lat_deg == 0.0 and lon_deg == 0.0)
+
+
+def gps_fix_from_location(
+    t: float,
+    lat_deg: float,
+    lon_deg: float,
+    alt_m: float,
+    accuracy_m: float | None,
+    cfg: GpsConfig,
+    *,
+    vertical_accuracy_m: float | None = None,
+    speed_mps: float | None = None,
+    bearing_deg: float | None = None,
+    utc_ms: int | None = None,
+    source: str = "phone",
+) -> GpsFix | None:
+    """Android Location fields (ellipsoidal alt, 68 % radius accuracy, m) -> `GpsFix`, None if unusable."""
+    if not valid_position(lat_deg, lon_deg):
+        return None
+    acc = accuracy_m if accuracy_m is not None else math.nan
+    cov = cov_from_accuracy(acc, vertical_accuracy_m, cfg)
+    reported = accuracy_from_cov(cov)
+    if reported > cfg.max_accuracy_m:
+        return None
+    return GpsFix(
+        t=t,
+        lat_deg=lat_deg,
+        lon_deg=lon_deg,
+        alt_m=alt_m if math.isfinite(alt_m) else math.nan,
+        accuracy_m=reported,
+        cov_enu_m2=cov,
+        source=source,
+        utc_s=utc_ms / 1000.0 if utc_ms is not None else math.nan,
+        speed_mps=speed_mps if speed_mps is not None else math.nan,
+        bearing_deg=bearing_deg if bearing_deg is not None else math.nan,
+    )

@@ -1,0 +1,316 @@
+"""Phone conversion: mounting, declination, IMU grouping and GPS covariances, with numbers."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from roverd.core.clocksync import ClockSync
+from roverd.core.phone import (
+    R68_PER_SIGMA_1D,
+    R68_PER_SIGMA_2D,
+    GpsConfig,
+    ImuConfig,
+    ImuConverter,
+    PhoneMount,
+    accuracy_from_cov,
+    cov_from_accuracy,
+    cov_from_gst,
+    cov_from_hdop,
+    gps_fix_from_location,
+    mount_rotation,
+    rotation_vector_to_quat,
+)
+from roverd.protocol.sensorserver import LocationReading, SensorReading, decode
+
+FIXTURES = Path(__file__).parent / "fixtures" / "phone"
+
+
+def yaw_of(q: tuple[float, float, float, float]) -> float:
+    return float(Rotation.from_quat(q).as_euler("ZYX")[0])
+
+
+def android_rv(heading_true_deg: float, declination_deg: float) -> list[float]:
+    """Rotation vector of a flat phone whose top edge points at true azimuth heading (clockwise from N)."""
+    mag_azimuth = heading_true_deg - declination_deg
+    # Android's world frame is (east, magnetic north, up); a flat phone with its y axis at magnetic
+    # azimuth A is turned by -A about z.
+    return [float(v) for v in Rotation.from_euler("z", -mag_azimuth, degrees=True).as_quat()]
+
+
+# --- mounting --------------------------------------------------------------------------------------------
+
+
+def test_default_mount_maps_phone_axes_to_base_link() -> None:
+    conv = ImuConverter(ImuConfig())
+    assert conv.vector_to_base([0.0, 1.0, 0.0]) == pytest.approx((1.0, 0.0, 0.0), abs=1e-12)  # top -> front
+    assert conv.vector_to_base([1.0, 0.0, 0.0]) == pytest.approx((0.0, -1.0, 0.0), abs=1e-12)  # right -> -y
+    assert conv.vector_to_base([0.0, 0.0, 1.0]) == pytest.approx((0.0, 0.0, 1.0), abs=1e-12)  # screen -> up
+
+
+def test_upright_holder_facing_backward_mount() -> None:
+    # Portrait in a holder, screen toward the rear, top edge up: phone y = up, phone z = -x, phone x = -y.
+    mount = PhoneMount(rpy_rad=(math.pi / 2, 0.0, -math.pi / 2))
+    expected = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # columns: phone x, y, z
+    assert np.allclose(mount_rotation(mount).as_matrix(), expected, atol=1e-12)
+    conv = ImuConverter(ImuConfig(mount=mount))
+    # At rest the accelerometer reads +g along the phone's y (top edge up): base_link z.
+    assert conv.vector_to_base([0.0, 9.81, 0.0]) == pytest.approx((0.0, 0.0, 9.81), abs=1e-9)
+
+
+def test_accel_and_gyro_in_base_link() -> None:
+    conv = ImuConverter(ImuConfig())
+    # Flat at rest with the rover accelerating forward at 1 m/s^2: phone y reads +1, z reads +g.
+    (s,) = conv.on_accelerometer(10.0, 1.0, [0.0, 1.0, 9.81]) + conv.flush()
+    assert s.linear_accel_mps2 == pytest.approx((1.0, 0.0, 9.81), abs=1e-9)
+    # Turning left (counter-clockwise from above) at 0.5 rad/s: positive about phone z and base z.
+    (g,) = conv.on_gyroscope(10.0, 1.0, [0.0, 0.0, 0.5]) + conv.flush()
+    assert g.angular_velocity_rps == pytest.approx((0.0, 0.0, 0.5), abs=1e-12)
+    # Pitching nose-down: rotation about base +y; phone x = -base y, so the phone sees -x.
+    (p,) = conv.on_gyroscope(10.1, 1.1, [-0.2, 0.0, 0.0]) + conv.flush()
+    assert p.angular_velocity_rps == pytest.approx((0.0, 0.2, 0.0), abs=1e-12)
+
+
+# --- orientation and declination ---------------------------------------------------------------------------
+
+
+def test_flat_facing_east_with_declination_10_gives_yaw_0() -> None:
+    conv = ImuConverter(ImuConfig(declination_rad=math.radians(10.0)))
+    q = conv.orientation_enu(android_rv(90.0, 10.0))  # compass would read 80 deg
+    assert yaw_of(q) == pytest.approx(0.0, abs=1e-6)
+    assert q[3] == pytest.approx(1.0, abs=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("heading_true_deg", "declination_deg", "yaw_enu_deg"),
+    [
+        (0.0, 0.0, 90.0),  # facing north: ENU yaw +90
+        (90.0, 0.0, 0.0),
+        (180.0, 3.5, -90.0),
+        (270.0, -12.0, 180.0),
+        (45.0, 10.0, 45.0),
+    ],
+)
+def test_heading_table(heading_true_deg: float, declination_deg: float, yaw_enu_deg: float) -> None:
+    conv = ImuConverter(ImuConfig(declination_rad=math.radians(declination_deg)))
+    yaw = math.degrees(yaw_of(conv.orientation_enu(android_rv(heading_true_deg, declination_deg))))
+    assert math.remainder(yaw - yaw_enu_deg, 360.0) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_ignoring_declination_errs_by_the_declination() -> None:
+    conv = ImuConverter(ImuConfig(declination_rad=0.0))
+    yaw = math.degrees(yaw_of(conv.orientation_enu(android_rv(90.0, 10.0))))
+    assert yaw == pytest.approx(10.0, abs=1e-6)  # facing east but reported 10 deg north of east
+
+
+angles = st.floats(min_value=-math.pi, max_value=math.pi, allow_nan=False)
+
+
+@settings(max_examples=60, deadline=None)
+@given(roll=angles, pitch=st.floats(-1.4, 1.4), yaw=angles, decl=st.floats(-0.5, 0.5), mount_yaw=angles)
+def test_orientation_recovers_any_pose(roll: float, pitch: float, yaw: float, decl: float, mount_yaw: float) -> None:
+    # Build what the phone would report for a known base_link pose, then convert it back.
+    r_enu_base = Rotation.from_euler("ZYX", [yaw, pitch, roll])
+    mount = PhoneMount(rpy_rad=(0.1, -0.2, mount_yaw))
+    r_base_phone = Rotation.from_euler("xyz", mount.rpy_rad)
+    r_mag_enu = Rotation.from_euler("z", decl)  # magnetic frame is the ENU frame turned by +D
+    r_mag_phone = r_mag_enu * r_enu_base * r_base_phone
+    conv = ImuConverter(ImuConfig(mount=mount, declination_rad=decl))
+    q = conv.orientation_enu(list(r_mag_phone.as_quat()))
+    assert (Rotation.from_quat(q) * r_enu_base.inv()).magnitude() < 1e-6
+
+
+def test_rotation_vector_with_three_values_gets_w() -> None:
+    q = Rotation.from_euler("z", 30.0, degrees=True).as_quat()
+    x, y, z, w = rotation_vector_to_quat(list(q[:3]))
+    assert (x, y, z, w) == pytest.approx(tuple(q), abs=1e-9)
+    with pytest.raises(ValueError, match="direction"):
+        rotation_vector_to_quat([0.0, 0.0, 0.0, 0.0])
+
+
+def test_heading_accuracy_widens_yaw_variance() -> None:
+    conv = ImuConverter(ImuConfig(orientation_var_rad2=(1e-4, 1e-4, 0.03)))
+    cov = conv.orientation_cov(math.radians(15.0))
+    assert cov[8] == pytest.approx((math.radians(15.0) / R68_PER_SIGMA_1D) ** 2, rel=1e-9)  # 0.0693
+    assert conv.orientation_cov(math.radians(2.0))[8] == 0.03  # better than configured: configured holds
+    assert conv.orientation_cov(None)[8] == 0.03
+
+
+# --- grouping -------------------------------------------------------------------------------------------
+
+
+def test_readings_of_one_moment_make_one_sample() -> None:
+    conv = ImuConverter(ImuConfig())
+    out = conv.on_accelerometer(5.0, 1.0, [0.0, 0.0, 9.8])
+    out += conv.on_gyroscope(5.0002, 1.0002, [0.0, 0.0, 0.1])
+    assert out == []
+    out += conv.on_rotation_vector(5.0004, 1.0004, android_rv(90.0, 0.0))
+    assert len(out) == 1
+    s = out[0]
+    assert s.t == 5.0 and s.device_t_s == 1.0
+    assert s.orientation_xyzw is not None and s.angular_velocity_rps is not None
+    assert s.linear_accel_mps2 == pytest.approx((0.0, 0.0, 9.8))
+    assert s.angular_velocity_cov == pytest.approx((1e-4, 0, 0, 0, 1e-4, 0, 0, 0, 1e-4), abs=1e-15)
+
+
+def test_separate_moments_and_repeats_split_samples() -> None:
+    conv = ImuConverter(ImuConfig())
+    out = conv.on_accelerometer(5.000, 1.000, [0.0, 0.0, 9.8])
+    out += conv.on_accelerometer(5.0005, 1.0005, [0.0, 0.0, 9.7])  # same part again: new sample
+    out += conv.on_gyroscope(5.010, 1.010, [0.0, 0.0, 0.1])  # 10 ms later: new sample
+    out += conv.flush()
+    assert [s.t for s in out] == [5.000, 5.0005, 5.010]
+    assert out[0].angular_velocity_rps is None and out[2].linear_accel_mps2 is None
+    assert conv.flush() == []
+
+
+def test_expected_parts_without_orientation_emits_on_accel_and_gyro() -> None:
+    conv = ImuConverter(ImuConfig(expected_parts=frozenset({"linear_accel", "angular_velocity"})))
+    assert conv.on_gyroscope(1.0, 0.0, [0.0, 0.0, 0.0]) == []
+    assert len(conv.on_accelerometer(1.0001, 0.0001, [0.0, 0.0, 9.8])) == 1
+
+
+def test_degenerate_rotation_vector_gives_no_sample() -> None:
+    conv = ImuConverter(ImuConfig())
+    assert conv.on_rotation_vector(1.0, 1.0, [0.0, 0.0, 0.0, 0.0]) == []
+    assert conv.flush() == []
+
+
+def test_fixture_flat_east_through_clock_and_converter() -> None:
+    doc = json.loads((FIXTURES / "sensorserver_multi_flat_east.json").read_text())
+    decl = math.radians(doc["site"]["declination_deg"])
+    conv = ImuConverter(ImuConfig(declination_rad=decl))
+    clock = ClockSync()
+    samples = []
+    mags = 0
+    for m in doc["messages"]:
+        r = decode(m["text"])
+        assert isinstance(r, SensorReading)
+        t = clock.update(r.device_t_s, m["t"])
+        if r.kind == "accelerometer":
+            samples += conv.on_accelerometer(t, r.device_t_s, r.xyz)
+        elif r.kind == "gyroscope":
+            samples += conv.on_gyroscope(t, r.device_t_s, r.xyz)
+        elif r.kind == "rotation_vector":
+            samples += conv.on_rotation_vector(t, r.device_t_s, r.values, r.heading_accuracy_rad)
+        else:
+            mags += 1
+    samples += conv.flush()
+    full = [s for s in samples if s.orientation_xyzw and s.angular_velocity_rps and s.linear_accel_mps2]
+    assert mags == 25
+    assert len(full) == 50  # one complete sample per 20 ms
+    yaws = [math.degrees(yaw_of(s.orientation_xyzw)) for s in full if s.orientation_xyzw]
+    assert max(abs(y) for y in yaws) < 0.5  # facing true east, tilt noise only
+    ax = np.mean([s.linear_accel_mps2 for s in full if s.linear_accel_mps2], axis=0)
+    # phone (0.043, -0.021, 9.806) m/s^2 -> base_link (y_p, -x_p, z_p)
+    assert ax == pytest.approx([-0.021, -0.043, 9.806], abs=0.015)
+    # 15 deg heading accuracy from the phone -> yaw sigma 15.08 deg
+    assert full[0].orientation_cov is not None
+    assert math.degrees(math.sqrt(full[0].orientation_cov[8])) == pytest.approx(15.08, abs=0.01)
+    # stamps are when the readings were taken: 20 ms apart, not bunched like the arrivals
+    dts = np.diff([s.t for s in full])
+    assert np.median(dts) == pytest.approx(0.020, abs=0.0007)
+
+
+def test_fixture_v2_rotation_vector_four_values() -> None:
+    doc = json.loads((FIXTURES / "sensorserver_v2_rotation_vector.json").read_text())
+    conv = ImuConverter(ImuConfig())
+    for m in doc["messages"]:
+        r = decode(m["text"], "android.sensor.rotation_vector")
+        assert isinstance(r, SensorReading) and len(r.values) == 4 and r.heading_accuracy_rad is None
+        # phone top at magnetic azimuth 330 (Rz(+30 deg)); declination 0; ENU yaw = 90 + 30 = 120 deg
+        assert math.degrees(yaw_of(conv.orientation_enu(r.values))) == pytest.approx(120.0, abs=0.3)
+
+
+# --- GPS ------------------------------------------------------------------------------------------------
+
+
+def test_accuracy_is_a_68_percent_radius() -> None:
+    cov = cov_from_accuracy(3.79, None, GpsConfig())
+    sigma = math.sqrt(cov[0])
+    assert sigma == pytest.approx(3.79 / 1.5096, rel=1e-4)  # 2.5106 m per axis
+    assert 1.0 - math.exp(-(3.79**2) / (2.0 * sigma**2)) == pytest.approx(0.68, abs=1e-9)
+    assert cov[4] == cov[0] and cov[1] == 0.0
+    assert math.sqrt(cov[8]) == pytest.approx(2.0 * sigma, rel=1e-9)  # vertical factor 2 by default
+    assert accuracy_from_cov(cov) == pytest.approx(3.79, rel=1e-9)
+    cov_v = cov_from_accuracy(3.79, 5.2, GpsConfig())
+    assert math.sqrt(cov_v[8]) == pytest.approx(5.2 / R68_PER_SIGMA_1D, rel=1e-9)  # 5.229 m
+
+
+def test_hdop_uere_and_gst_covariances() -> None:
+    cfg = GpsConfig(uere_m=4.0, vertical_sigma_factor=2.0)
+    cov = cov_from_hdop(0.91, cfg)
+    assert cov[0] == pytest.approx((0.91 * 4.0) ** 2 / 2.0)  # 6.6248 m^2: DRMS 3.64 m over two axes
+    assert cov[8] == pytest.approx(4.0 * cov[0])
+    # Error ellipse: semi-major 0.6 m toward north (0 deg), minor 0.2 m: east variance 0.04, north 0.36.
+    g = cov_from_gst(0.6, 0.2, 0.8, 0.6, 0.2, 0.0, cfg)
+    assert g[0] == pytest.approx(0.04) and g[4] == pytest.approx(0.36) and g[8] == pytest.approx(0.64)
+    g45 = cov_from_gst(0.6, 0.2, None, 0.6, 0.2, 45.0, cfg)
+    assert g45[0] == pytest.approx(0.2) and g45[4] == pytest.approx(0.2) and g45[1] == pytest.approx(0.16)
+    # No ellipse: the latitude sigma is north, the longitude sigma east.
+    d = cov_from_gst(0.5, 0.3, 1.0, None, None, None, cfg)
+    assert (d[0], d[4], d[8]) == pytest.approx((0.09, 0.25, 1.0))
+
+
+def test_gps_fix_from_fixture_location() -> None:
+    doc = json.loads((FIXTURES / "sensorserver_gps.json").read_text())
+    r = decode(doc["messages"][0]["text"], "android.gps")
+    assert isinstance(r, LocationReading)
+    fix = gps_fix_from_location(
+        100.0,
+        r.latitude_deg,
+        r.longitude_deg,
+        r.altitude_m,
+        r.accuracy_m,
+        GpsConfig(),
+        vertical_accuracy_m=r.vertical_accuracy_m,
+        speed_mps=r.speed_mps,
+        bearing_deg=r.bearing_deg,
+        utc_ms=r.time_ms,
+    )
+    assert fix is not None
+    assert (fix.lat_deg, fix.lon_deg) == (48.1372619, 11.5754849)
+    assert fix.alt_m == pytest.approx(563.4000244)
+    assert fix.accuracy_m == pytest.approx(3.79, rel=1e-6)
+    assert fix.utc_s == 1765715000.0 and fix.speed_mps == pytest.approx(0.97, rel=1e-6)
+
+
+@pytest.mark.parametrize(("lat", "lon"), [(0.0, 0.0), (math.nan, 10.0), (91.0, 0.0), (10.0, math.inf), (0.0, 181.0)])
+def test_unusable_positions_give_no_fix(lat: float, lon: float) -> None:
+    assert gps_fix_from_location(1.0, lat, lon, 0.0, 5.0, GpsConfig()) is None
+
+
+def test_accuracy_gate() -> None:
+    cfg = GpsConfig(max_accuracy_m=20.0)
+    assert gps_fix_from_location(1.0, 48.0, 11.0, 500.0, 35.0, cfg) is None
+    fix = gps_fix_from_location(1.0, 48.0, 11.0, 500.0, 0.0, cfg)  # 0 = "no accuracy" on Android
+    assert fix is not None and fix.accuracy_m == pytest.approx(10.0 * R68_PER_SIGMA_2D)
+
+
+def test_late_part_on_another_socket_still_joins_its_moment() -> None:
+    conv = ImuConverter(ImuConfig())
+    out = conv.on_accelerometer(5.000, 1.000, [0.0, 0.0, 9.8])
+    out += conv.on_gyroscope(5.000, 1.000, [0.0, 0.0, 0.1])
+    out += conv.on_accelerometer(5.020, 1.020, [0.0, 0.0, 9.8])  # next moment overtakes ...
+    out += conv.on_rotation_vector(5.001, 1.0003, android_rv(90.0, 0.0))  # ... the late rotation vector
+    assert len(out) == 1 and out[0].device_t_s == 1.000 and out[0].orientation_xyzw is not None
+    # An incomplete moment is released once readings 40 ms newer arrive.
+    out = conv.on_gyroscope(5.061, 1.061, [0.0, 0.0, 0.1])
+    assert [s.device_t_s for s in out] == [1.020]
+    assert out[0].angular_velocity_rps is None and out[0].orientation_xyzw is None
+
+
+def test_unreliable_rotation_vector_status_widens_yaw() -> None:
+    conv = ImuConverter(ImuConfig(unreliable_yaw_var_rad2=1.0))
+    (s,) = conv.on_rotation_vector(1.0, 1.0, android_rv(90.0, 0.0), None, status=0) + conv.flush()
+    assert s.orientation_cov is not None and s.orientation_cov[8] == 1.0
+    assert s.orientation_cov[0] == 3.0e-4  # roll and pitch come from gravity, still good
+    (h,) = conv.on_rotation_vector(2.0, 2.0, android_rv(90.0, 0.0), None, status=3) + conv.flush()
+    assert h.orientation_cov is not None and h.orientation_cov[8] == 0.03
