@@ -56,7 +56,7 @@ class ArduinoConfig(Section):
 class PhoneConfig(Section):
     urls: list[str] = Field(default_factory=list)
     magnetic_declination_deg: Annotated[float, Field(ge=-180, le=180)] = 0.0
-    mount_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    mount_rpy_deg: tuple[float, float, float] = (0.0, 0.0, -90.0)
     orientation_var_rad2: Positive = 0.0025
     angular_velocity_var_rad2ps2: Positive = 4e-4
     linear_accel_var_m2ps4: Positive = 0.04

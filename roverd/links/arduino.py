@@ -26,6 +26,7 @@ from roverd.bus import Bus
 from roverd.config import ArduinoConfig
 from roverd.messages import ArduinoStatus, EncoderTicks, MotorCmd, SonarEcho
 from roverd.protocol import wire
+from roverd.tasks import until_first_exits
 from roverd.topics import ARDUINO_ENCODERS, ARDUINO_SONAR, ARDUINO_STATUS, MOTOR_CMD
 
 log = logging.getLogger(__name__)
@@ -141,18 +142,8 @@ class ArduinoLink:
         self._send(self._config_frame())
         self._ready = True
         # Reader and writer end the session together: whichever fails first takes the other down.
-        tasks = [
-            asyncio.create_task(self._run_reader(reader, decoder), name="arduino_reader"),
-            asyncio.create_task(self._run_writer(), name="arduino_writer"),
-        ]
-        try:
-            done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            for task in tasks:
-                task.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
-        for task in done:
-            task.result()  # re-raise the reason the session ended
+        await until_first_exits(self._run_reader(reader, decoder), self._run_writer(),
+                                names=("arduino_reader", "arduino_writer"))
         raise LinkDown("session ended")
 
     async def _handshake(self, reader: asyncio.StreamReader, decoder: wire.FrameDecoder) -> None:
