@@ -1,0 +1,149 @@
+"""Microseconds per fused measurement (predict + correct): Ekf, Ekf in two_d_mode, Ekf2d and filterpy's EKF.
+
+All filters run side by side in each round on the same 6-value measurements (yaw, vx, vy, vyaw, ax, ay at
+50 Hz). filterpy's ExtendedKalmanFilter gets the same state size (15), the same measurement size and, to do
+the same work, the same transfer function and Jacobian each step; "filterpy_fixed_f" is its cheapest use with
+a constant F; "filterpy_numpy_inv" swaps its scipy.linalg.inv for numpy's (scipy 1.17's dominates under load).
+Numbers are medians over interleaved blocks.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from roverd.core.ekf import STATE_SIZE, Ekf, EkfParams, StateMember, motion_model
+from roverd.core.ekf2d import Ekf2d
+from roverd.core.measurement import Measurement
+
+S = StateMember
+MEASURED = (S.YAW, S.VX, S.VY, S.VYAW, S.AX, S.AY)
+
+
+def _measurements(n: int) -> list[Measurement]:
+    rng = np.random.default_rng(0)
+    mask = tuple(i in MEASURED for i in range(STATE_SIZE))
+    r = np.zeros((STATE_SIZE, STATE_SIZE))
+    for i in MEASURED:
+        r[i, i] = 1e-3
+    out = []
+    for k in range(n):
+        t = 0.02 * (k + 1)
+        z = np.zeros(STATE_SIZE)
+        z[S.YAW] = math.remainder(0.2 * t, 2 * math.pi) + rng.normal(0, 0.01)
+        z[S.VX] = 1.0 + rng.normal(0, 0.02)
+        z[S.VYAW] = 0.2 + rng.normal(0, 0.01)
+        z[S.AX] = rng.normal(0, 0.05)
+        out.append(Measurement(t, z, r, mask))
+    return out
+
+
+Block = list[Measurement]
+
+
+def _roverd_stepper(ekf: Ekf | Ekf2d, first: Measurement) -> Callable[[Block], float]:
+    ekf.process(first)
+
+    def step(block: Block) -> float:
+        start = time.perf_counter()
+        for m in block:
+            ekf.process(m)
+        return time.perf_counter() - start
+
+    return step
+
+
+class _NumpyLinalg:
+    """Stands in for scipy.linalg inside filterpy (scipy 1.17's inv swings from 5 to 300 us with load here)."""
+
+    inv = staticmethod(np.linalg.inv)
+
+
+def _filterpy_stepper(first: Measurement, with_model: bool, numpy_inv: bool) -> Callable[[Block], float]:
+    import filterpy.kalman.EKF as fp_ekf
+    from filterpy.kalman import ExtendedKalmanFilter
+
+    idx = np.array(MEASURED)
+    h = np.zeros((len(idx), STATE_SIZE))
+    h[np.arange(len(idx)), idx] = 1.0
+    dt = 0.02
+    kf = ExtendedKalmanFilter(dim_x=STATE_SIZE, dim_z=len(idx))
+    kf.x = np.zeros((STATE_SIZE, 1))
+    kf.P = np.eye(STATE_SIZE) * 1e-3
+    kf.F = motion_model(np.zeros(STATE_SIZE), dt)[1]
+    kf.Q = EkfParams().process_noise_matrix() * dt
+    r = first.covariance[np.ix_(idx, idx)]
+
+    def h_jacobian(_x: np.ndarray) -> np.ndarray:
+        return h
+
+    def hx(x: np.ndarray) -> np.ndarray:
+        out: np.ndarray = h @ x
+        return out
+
+    def step(block: Block) -> float:
+        saved = fp_ekf.linalg
+        if numpy_inv:
+            fp_ekf.linalg = _NumpyLinalg
+        try:
+            start = time.perf_counter()
+            for m in block:
+                if with_model:
+                    # the same transfer-function Jacobian as roverd's filter, so both do the same work
+                    kf.F = motion_model(kf.x[:, 0], dt)[1]
+                kf.predict()
+                kf.update(m.vector[idx].reshape(-1, 1), h_jacobian, hx, R=r)
+            return time.perf_counter() - start
+        finally:
+            fp_ekf.linalg = saved
+
+    return step
+
+
+def run(quick: bool = False) -> dict[str, float | int | str]:
+    """Median microseconds per fused measurement for each filter, and their ratios to filterpy."""
+    # Blocks of 50 measurements, every filter in turn on each block: load bursts on a shared machine hit all
+    # of them alike, and the median over blocks drops the bursts.
+    n, block = (301, 50) if quick else (3001, 50)
+    ms = _measurements(n)
+    first, rest = ms[0], ms[1:]
+    planar = EkfParams(two_d_mode=True)
+    steppers = {
+        "ekf15": _roverd_stepper(Ekf(EkfParams()), first),
+        "ekf15_two_d": _roverd_stepper(Ekf(planar), first),
+        "ekf2d": _roverd_stepper(Ekf2d(planar), first),
+        "filterpy": _filterpy_stepper(first, with_model=True, numpy_inv=False),
+        "filterpy_fixed_f": _filterpy_stepper(first, with_model=False, numpy_inv=False),
+        "filterpy_numpy_inv": _filterpy_stepper(first, with_model=True, numpy_inv=True),
+    }
+    runs: dict[str, list[float]] = {k: [] for k in steppers}
+    for b in range(0, len(rest), block):
+        chunk = rest[b:b + block]
+        for name, step in steppers.items():
+            runs[name].append(step(chunk) / len(chunk) * 1e6)
+    med = {k: statistics.median(v) for k, v in runs.items()}
+    return {
+        "ekf15_us_per_measurement": round(med["ekf15"], 2),
+        "ekf15_two_d_us_per_measurement": round(med["ekf15_two_d"], 2),
+        "ekf2d_us_per_measurement": round(med["ekf2d"], 2),
+        "filterpy_ekf_us_per_measurement": round(med["filterpy"], 2),
+        "filterpy_ekf_fixed_f_us_per_measurement": round(med["filterpy_fixed_f"], 2),
+        "filterpy_ekf_numpy_inv_us_per_measurement": round(med["filterpy_numpy_inv"], 2),
+        "ratio_ekf15_to_filterpy": round(med["ekf15"] / med["filterpy"], 3),
+        "ratio_ekf15_to_filterpy_numpy_inv": round(med["ekf15"] / med["filterpy_numpy_inv"], 3),
+        "ratio_ekf2d_to_filterpy": round(med["ekf2d"] / med["filterpy"], 3),
+        "ratio_ekf2d_to_filterpy_numpy_inv": round(med["ekf2d"] / med["filterpy_numpy_inv"], 3),
+        "ratio_ekf2d_to_ekf15_two_d": round(med["ekf2d"] / med["ekf15_two_d"], 3),
+        "measurement_dim": len(MEASURED),
+        "measurements": len(rest),
+        "block": block,
+    }
+
+
+if __name__ == "__main__":
+    for key, value in run().items():
+        print(f"{key}: {value}")

@@ -1,0 +1,415 @@
+"""15-state EKF with robot_localization's omnidirectional 3D motion model; time is always an argument.
+
+State: pose (x, y, z, roll, pitch, yaw) in the world frame (odom or map, ENU), velocities and linear
+accelerations in the body frame (base_link, REP-103). Semantics follow robot_localization's ekf.cpp and
+filter_base.cpp: analytic transfer-function Jacobian, process noise scaled by dt, optional dynamic process
+noise, a 15-entry update vector per measurement, NaN/inf exclusion, variance floor, Joseph-form update,
+innovation angle wrapping, Mahalanobis gating and `two_d_mode`. Differences are listed in docs/fusion.md.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import Enum, IntEnum
+from functools import lru_cache
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import lapack
+from scipy.stats import chi2
+
+if TYPE_CHECKING:
+    from roverd.core.measurement import Measurement
+
+FloatArray = NDArray[np.float64]
+
+
+class StateMember(IntEnum):
+    """Index of each state variable (robot_localization's StateMemberX ... StateMemberAz)."""
+
+    X = 0
+    Y = 1
+    Z = 2
+    ROLL = 3
+    PITCH = 4
+    YAW = 5
+    VX = 6
+    VY = 7
+    VZ = 8
+    VROLL = 9
+    VPITCH = 10
+    VYAW = 11
+    AX = 12
+    AY = 13
+    AZ = 14
+
+
+STATE_SIZE = 15
+ANGLE_INDICES = (StateMember.ROLL, StateMember.PITCH, StateMember.YAW)
+# Variables robot_localization pins to zero in two_d_mode (its forceTwoD), and the variance it gives them.
+TWO_D_FORCED = (
+    StateMember.Z,
+    StateMember.ROLL,
+    StateMember.PITCH,
+    StateMember.VZ,
+    StateMember.VROLL,
+    StateMember.VPITCH,
+    StateMember.AZ,
+)
+TWO_D_FORCED_VARIANCE = 1e-6
+_FORCED_MASK = np.zeros(STATE_SIZE, dtype=bool)
+_FORCED_MASK[list(TWO_D_FORCED)] = True
+_EYE = np.eye(STATE_SIZE)
+_TWO_PI = 2.0 * math.pi
+_IS_ANGLE = np.zeros(STATE_SIZE, dtype=bool)
+_IS_ANGLE[3:6] = True
+
+# robot_localization's default process_noise_covariance diagonal (filter_base.cpp reset()), per second.
+RL_DEFAULT_PROCESS_NOISE: tuple[float, ...] = (
+    0.05, 0.05, 0.06, 0.03, 0.03, 0.06, 0.025, 0.025, 0.04, 0.01, 0.01, 0.02, 0.01, 0.01, 0.015,
+)
+RL_DEFAULT_INITIAL_COVARIANCE: tuple[float, ...] = (1e-9,) * STATE_SIZE
+
+
+class Gate(Enum):
+    """How a measurement's mahalanobis_threshold is read."""
+
+    # threshold is a probability p in (0, 1]: reject when d^2 >= chi2.ppf(p, dim); p = 1 (or inf) never rejects
+    CHI2 = "chi2"
+    # robot_localization parity (its issue #630): reject when d^2 >= threshold^2 whatever the dimension
+    SIGMA = "sigma"
+
+
+@lru_cache(maxsize=1024)
+def chi2_threshold(probability: float, dim: int) -> float:
+    """Squared-Mahalanobis gate for a probability in (0, 1] and a measurement dimension (inf = no gate)."""
+    if dim <= 0 or probability >= 1.0:
+        return math.inf
+    if not probability > 0.0:
+        raise ValueError(f"gate probability must be in (0, 1], got {probability}")
+    return float(chi2.ppf(probability, dim))
+
+
+def gate_threshold_sq(gate: Gate, threshold: float, dim: int) -> float:
+    """Squared-Mahalanobis distance at or above which a measurement of `dim` values is rejected."""
+    if gate is Gate.SIGMA:
+        return threshold * threshold
+    return chi2_threshold(threshold, dim)
+
+
+_EYES = [np.eye(n) for n in range(STATE_SIZE + 1)]
+
+
+def inv_spd(s: FloatArray) -> FloatArray:
+    """Inverse of a symmetric positive-definite matrix (Cholesky; LU if it is not positive definite)."""
+    # LAPACK's dposv directly: numpy's inv costs ~4x more for these small matrices, per call overhead.
+    _, inv, info = lapack.dposv(s, _EYES[s.shape[0]])
+    if info != 0:
+        return np.asarray(np.linalg.inv(s), dtype=np.float64)
+    out: FloatArray = inv
+    return out
+
+
+def measured_covariance(r: FloatArray, idx: NDArray[np.intp], variance_floor: float) -> FloatArray:
+    """R restricted to idx: non-finite entries 0, variances made positive (|v|) and raised to the floor."""
+    r_s = r.take(idx, 0).take(idx, 1)
+    if not np.isfinite(r_s).all():
+        r_s = np.where(np.isfinite(r_s), r_s, 0.0)
+    # negative variances: take the absolute value; tiny ones: the floor (ekf.cpp)
+    r_s.flat[:: idx.size + 1] = np.maximum(np.abs(r_s.diagonal()), variance_floor)
+    return r_s
+
+
+def wrap_angle(angle_rad: float) -> float:
+    """Angle wrapped to [-pi, pi) in radians."""
+    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _square(values: Sequence[float], name: str) -> FloatArray:
+    """A 15-entry diagonal or 225-entry row-major sequence as a symmetric 15x15 matrix."""
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.size == STATE_SIZE:
+        mat = np.diag(arr)
+    elif arr.size == STATE_SIZE * STATE_SIZE:
+        mat = arr.reshape(STATE_SIZE, STATE_SIZE).copy()
+    else:
+        raise ValueError(f"{name} needs 15 (diagonal) or 225 (15x15 row-major) values, got {arr.size}")
+    if not np.all(np.isfinite(mat)):
+        raise ValueError(f"{name} has non-finite values")
+    if not np.allclose(mat, mat.T, rtol=0.0, atol=1e-12):
+        raise ValueError(f"{name} is not symmetric")
+    if np.min(np.linalg.eigvalsh(mat)) < -1e-12:
+        raise ValueError(f"{name} is not positive semi-definite")
+    return mat
+
+
+@dataclass(frozen=True)
+class EkfParams:
+    """Filter parameters; covariances are a 15-value diagonal or 225 values row-major (SI units, rad)."""
+
+    process_noise_covariance: tuple[float, ...] = RL_DEFAULT_PROCESS_NOISE  # per second of prediction
+    initial_estimate_covariance: tuple[float, ...] = RL_DEFAULT_INITIAL_COVARIANCE
+    initial_state: tuple[float, ...] | None = None
+    dynamic_process_noise_covariance: bool = False
+    two_d_mode: bool = False
+    variance_floor: float = 1e-9  # measurement variances below this are raised to it (robot_localization: 1e-9)
+
+    def __post_init__(self) -> None:
+        _square(self.process_noise_covariance, "process_noise_covariance")
+        _square(self.initial_estimate_covariance, "initial_estimate_covariance")
+        if self.initial_state is not None and len(self.initial_state) != STATE_SIZE:
+            raise ValueError(f"initial_state needs 15 values, got {len(self.initial_state)}")
+        if not self.variance_floor > 0.0:
+            raise ValueError("variance_floor must be > 0")
+
+    def process_noise_matrix(self) -> FloatArray:
+        """Process noise covariance Q as a 15x15 matrix (per second)."""
+        return _square(self.process_noise_covariance, "process_noise_covariance")
+
+    def initial_covariance_matrix(self) -> FloatArray:
+        """Initial estimate error covariance P0 as a 15x15 matrix."""
+        return _square(self.initial_estimate_covariance, "initial_estimate_covariance")
+
+    def initial_state_vector(self) -> FloatArray:
+        """Initial state as a 15-vector (zeros when not configured)."""
+        if self.initial_state is None:
+            return np.zeros(STATE_SIZE)
+        return np.asarray(self.initial_state, dtype=np.float64).copy()
+
+
+@dataclass(frozen=True, eq=False)
+class EkfSnapshot:
+    """Everything needed to rewind a filter: state, covariance, last time (s), initialized flag."""
+
+    state: FloatArray
+    covariance: FloatArray
+    t: float | None
+    initialized: bool
+
+
+def _flat(pairs: Sequence[tuple[int, int]]) -> NDArray[np.intp]:
+    return np.array([r * STATE_SIZE + c for r, c in pairs], dtype=np.intp)
+
+
+# Entries of F beyond the identity, and the entries J adds to F, in the order motion_model fills them.
+_F_AT = _flat(
+    [(r, c) for r in range(3) for c in (6, 7, 8)] + [(r, c) for r in range(3) for c in (12, 13, 14)]
+    + [(3, 9), (3, 10), (3, 11), (4, 10), (4, 11), (5, 10), (5, 11), (6, 12), (7, 13), (8, 14)]
+)
+_J_AT = _flat([(0, 3), (1, 3), (2, 3), (0, 4), (1, 4), (2, 4), (0, 5), (1, 5), (3, 3), (3, 4), (4, 3), (5, 3), (5, 4)])
+
+
+def motion_model(x: FloatArray, dt: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """One omnidirectional-model step of dt seconds: (transfer function F, its Jacobian J, F @ x unwrapped)."""
+    _, _, _, roll, pitch, yaw, vx, vy, vz, _, vpitch, vyaw, ax, ay, az = x.tolist()
+    sp, cp = math.sin(pitch), math.cos(pitch)
+    cpi = 1.0 / cp
+    tp = sp * cpi
+    sr, cr = math.sin(roll), math.cos(roll)
+    sy, cy = math.sin(yaw), math.cos(yaw)
+    h = 0.5 * dt * dt
+
+    # Body-frame velocity to world-frame position: rows of R(roll, pitch, yaw) = Rz Ry Rx.
+    r00, r01, r02 = cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr
+    r10, r11, r12 = sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr
+    r20, r21, r22 = -sp, cp * sr, cp * cr
+    f = _EYE.copy()
+    f.put(_F_AT, (
+        # position += R v dt + R a dt^2 / 2
+        r00 * dt, r01 * dt, r02 * dt, r10 * dt, r11 * dt, r12 * dt, r20 * dt, r21 * dt, r22 * dt,
+        r00 * h, r01 * h, r02 * h, r10 * h, r11 * h, r12 * h, r20 * h, r21 * h, r22 * h,
+        # Euler angles += E(roll, pitch) w dt (body rates to Euler-angle rates); v += a dt
+        dt, sr * tp * dt, cr * tp * dt, cr * dt, -sr * dt, sr * cpi * dt, cr * cpi * dt,
+        dt, dt, dt,
+    ))
+
+    # J = d(F(x) x)/dx: F plus the derivatives of the angle-dependent terms (analytic, as ekf.cpp).
+    dx0, dx1, dx2 = -cy * sp, cy * cp * sr, cy * cp * cr  # d(row 0 of R)/dpitch
+    dy0, dy1, dy2 = -sy * sp, sy * cp * sr, sy * cp * cr
+    dz0, dz1, dz2 = -cp, -sp * sr, -sp * cr
+    j = f.copy()
+    j.put(_J_AT, (
+        # d/droll of the position rows: d(col 1)/droll = col 2, d(col 2)/droll = -col 1
+        (r02 * vy - r01 * vz) * dt + (r02 * ay - r01 * az) * h,
+        (r12 * vy - r11 * vz) * dt + (r12 * ay - r11 * az) * h,
+        (r22 * vy - r21 * vz) * dt + (r22 * ay - r21 * az) * h,
+        # d/dpitch of the position rows
+        (dx0 * vx + dx1 * vy + dx2 * vz) * dt + (dx0 * ax + dx1 * ay + dx2 * az) * h,
+        (dy0 * vx + dy1 * vy + dy2 * vz) * dt + (dy0 * ax + dy1 * ay + dy2 * az) * h,
+        (dz0 * vx + dz1 * vy + dz2 * vz) * dt + (dz0 * ax + dz1 * ay + dz2 * az) * h,
+        # d/dyaw of x and y: d(row 0)/dyaw = -row 1, d(row 1)/dyaw = row 0
+        -(r10 * vx + r11 * vy + r12 * vz) * dt - (r10 * ax + r11 * ay + r12 * az) * h,
+        (r00 * vx + r01 * vy + r02 * vz) * dt + (r00 * ax + r01 * ay + r02 * az) * h,
+        # Euler-rate rows
+        1.0 + (cr * tp * vpitch - sr * tp * vyaw) * dt,
+        (cpi * cpi * sr * vpitch + cpi * cpi * cr * vyaw) * dt,
+        (-sr * vpitch - cr * vyaw) * dt,
+        (cr * cpi * vpitch - sr * cpi * vyaw) * dt,
+        # some ekf.cpp versions have "- cr*tp*cpi*vyaw" here; the derivative of cr*vyaw/cos(pitch) is +.
+        (sr * tp * cpi * vpitch + cr * tp * cpi * vyaw) * dt,
+    ))
+    return f, j, f @ x
+
+
+class Ekf:
+    """The 15-state filter: predict(t) to an absolute time, correct(measurement) -> accepted."""
+
+    def __init__(self, params: EkfParams) -> None:
+        self._params = params
+        self._q = params.process_noise_matrix()
+        self._x = params.initial_state_vector()
+        self._p = params.initial_covariance_matrix()
+        self._t: float | None = None
+        self._initialized = False
+        self._eye = np.eye(STATE_SIZE)
+
+    @property
+    def params(self) -> EkfParams:
+        """The parameters the filter was built with."""
+        return self._params
+
+    @property
+    def state(self) -> FloatArray:
+        """Copy of the 15-vector state (m, rad, m/s, rad/s, m/s^2)."""
+        return self._x.copy()
+
+    @property
+    def covariance(self) -> FloatArray:
+        """Copy of the 15x15 estimate error covariance."""
+        return self._p.copy()
+
+    @property
+    def last_time(self) -> float | None:
+        """Time (s) the state refers to, or None before the first predict/process."""
+        return self._t
+
+    @property
+    def initialized(self) -> bool:
+        """True once process() has seen a measurement or set_state() was called."""
+        return self._initialized
+
+    def set_state(self, state: FloatArray, covariance: FloatArray, t: float) -> None:
+        """Overwrite state (15), covariance (15x15) and time t (s); marks the filter initialized."""
+        self._x = np.array(state, dtype=np.float64).reshape(STATE_SIZE)
+        self._p = np.array(covariance, dtype=np.float64).reshape(STATE_SIZE, STATE_SIZE)
+        self._t = float(t)
+        self._initialized = True
+
+    def snapshot(self) -> EkfSnapshot:
+        """State, covariance and time, for rewinding (fusion_history)."""
+        return EkfSnapshot(self._x.copy(), self._p.copy(), self._t, self._initialized)
+
+    def restore(self, snap: EkfSnapshot) -> None:
+        """Return to a snapshot taken from this filter."""
+        self._x = snap.state.copy()
+        self._p = snap.covariance.copy()
+        self._t = snap.t
+        self._initialized = snap.initialized
+
+    def predict(self, t: float) -> None:
+        """Propagate state and covariance to absolute time t (s); no-op if t is not after the last time."""
+        if self._t is None:
+            self._t = t
+            return
+        dt = t - self._t
+        if dt <= 0.0:
+            return
+        self._predict_dt(dt)
+        self._t = t
+
+    def _process_noise(self) -> FloatArray:
+        if not self._params.dynamic_process_noise_covariance:
+            return self._q
+        # filter_base.cpp computeDynamicProcessNoiseCovariance: scale the pose block by |twist|^2.
+        q = self._q.copy()
+        speed_sq = float(self._x[6:12] @ self._x[6:12])
+        q[0:6, 0:6] *= speed_sq
+        return q
+
+    def _predict_dt(self, dt: float) -> None:
+        q = self._process_noise()
+        _, j, x = motion_model(self._x, dt)
+        # x = f(x)
+        x[3:6] = (x[3:6] + math.pi) % _TWO_PI - math.pi
+        self._x = x
+        # P = J P J' + Q dt
+        p = j @ self._p @ j.T
+        p += dt * q
+        self._p = 0.5 * (p + p.T)  # keep exact symmetry against rounding
+
+    def _effective(self, m: Measurement) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+        """Measurement vector, covariance and mask after two_d_mode forcing (robot_localization forceTwoD)."""
+        z = m.vector
+        r = m.covariance
+        mask = np.array(m.update_mask, dtype=bool)
+        if self._params.two_d_mode:
+            z = z.copy()
+            r = r.copy()
+            z[_FORCED_MASK] = 0.0
+            # Cross-covariances with the pinned variables are dropped so R stays PSD (forceTwoD keeps them).
+            r[_FORCED_MASK, :] = 0.0
+            r[:, _FORCED_MASK] = 0.0
+            r[_FORCED_MASK, _FORCED_MASK] = TWO_D_FORCED_VARIANCE
+            mask |= _FORCED_MASK
+        return z, r, mask
+
+    def _valid_indices(self, z: FloatArray, r: FloatArray, mask: NDArray[np.bool_]) -> NDArray[np.intp]:
+        # NaN/inf values (or variances) are left out of the update, as in ekf.cpp.
+        valid = mask & np.isfinite(z) & np.isfinite(r.diagonal())
+        return valid.nonzero()[0]
+
+    def _initialize(self, m: Measurement) -> None:
+        """filter_base.cpp processMeasurement's first call: copy the measured values and their covariance."""
+        z, r, mask = self._effective(m)
+        idx = self._valid_indices(z, r, mask)
+        self._x[idx] = z[idx]
+        self._p[np.ix_(idx, idx)] = np.nan_to_num(r[np.ix_(idx, idx)])
+        for i in ANGLE_INDICES:
+            self._x[i] = wrap_angle(self._x[i])
+        self._t = m.t
+        self._initialized = True
+
+    def process(self, m: Measurement) -> bool:
+        """robot_localization's processMeasurement: initialize from the first, else predict to m.t and correct."""
+        if not self._initialized:
+            self._initialize(m)
+            return True
+        if self._t is None or m.t > self._t:
+            self.predict(m.t)
+        return self.correct(m)
+
+    def correct(self, m: Measurement) -> bool:
+        """Fuse one measurement; True if fused, False if gated out or nothing finite was measured."""
+        z, r, mask = self._effective(m)
+        idx = self._valid_indices(z, r, mask)
+        n = idx.size
+        if n == 0:
+            return False
+        r_s = measured_covariance(r, idx, self._params.variance_floor)
+        # innovation z - Hx with H selecting idx, angles wrapped
+        y = z.take(idx) - self._x.take(idx)
+        ang = _IS_ANGLE.take(idx)
+        if ang.any():
+            y[ang] = (y[ang] + math.pi) % _TWO_PI - math.pi
+        # K = P H' (H P H' + R)^-1
+        pht = self._p.take(idx, 1)
+        s_inv = inv_spd(pht.take(idx, 0) + r_s)
+        # Gate on the squared Mahalanobis distance y' S^-1 y; pinned two_d variables do not count as dimensions.
+        d2 = float(y @ s_inv @ y)
+        dim = int(np.count_nonzero(~_FORCED_MASK[idx])) if self._params.two_d_mode else n
+        if d2 >= gate_threshold_sq(m.gate, m.mahalanobis_threshold, dim):
+            return False
+        k_gain = pht @ s_inv
+        # x = x + K (z - Hx)
+        self._x += k_gain @ y
+        # Joseph form: P = (I - KH) P (I - KH)' + K R K'
+        a = self._eye.copy()
+        a[:, idx] -= k_gain
+        p = a @ self._p @ a.T
+        p += k_gain @ r_s @ k_gain.T
+        self._p = 0.5 * (p + p.T)
+        self._x[3:6] = (self._x[3:6] + math.pi) % _TWO_PI - math.pi
+        return True

@@ -1,0 +1,217 @@
+"""Fast path for two_d_mode: an 8-state filter (x, y, yaw, vx, vy, vyaw, ax, ay) equal to the 15-state model.
+
+Why it equals Ekf in two_d_mode: with z, roll, pitch, vz, vroll, vpitch and az held at exactly zero, the
+15-state Jacobian is block diagonal between those seven and the other eight, every measurement measures the
+seven as 0 (innovation 0), so the eight evolve exactly as below. Needs Q and P0 without cross terms between
+the two blocks (checked).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import NDArray
+
+from roverd.core.ekf import (
+    STATE_SIZE,
+    TWO_D_FORCED,
+    EkfParams,
+    EkfSnapshot,
+    FloatArray,
+    StateMember,
+    gate_threshold_sq,
+    inv_spd,
+    measured_covariance,
+    wrap_angle,
+)
+
+if TYPE_CHECKING:
+    from roverd.core.measurement import Measurement
+
+# Full-state index of each 2D state entry.
+PLANAR = np.array(
+    [StateMember.X, StateMember.Y, StateMember.YAW, StateMember.VX, StateMember.VY, StateMember.VYAW,
+     StateMember.AX, StateMember.AY],
+    dtype=np.intp,
+)
+PLANAR_SIZE = 8
+_TO_PLANAR = np.full(STATE_SIZE, -1, dtype=np.intp)
+_TO_PLANAR[PLANAR] = np.arange(PLANAR_SIZE)
+_YAW2 = 2  # index of yaw in the planar state
+_EYE8 = np.eye(PLANAR_SIZE)
+
+
+def _planar_block(mat: FloatArray, name: str) -> FloatArray:
+    forced = np.array(TWO_D_FORCED, dtype=np.intp)
+    if np.any(mat[np.ix_(PLANAR, forced)] != 0.0):
+        raise ValueError(f"{name} has cross terms between planar and pinned variables; use Ekf")
+    return mat[np.ix_(PLANAR, PLANAR)].copy()
+
+
+def planar_motion_model(x: FloatArray, dt: float) -> tuple[FloatArray, FloatArray]:
+    """One planar step of dt seconds: (Jacobian J, new state unwrapped) for the 8-state vector."""
+    yaw, vx, vy, ax, ay = x[2], x[3], x[4], x[6], x[7]
+    sy, cy = math.sin(yaw), math.cos(yaw)
+    h = 0.5 * dt * dt
+    j = _EYE8.copy()
+    j[0, 3], j[0, 4], j[0, 6], j[0, 7] = cy * dt, -sy * dt, cy * h, -sy * h
+    j[1, 3], j[1, 4], j[1, 6], j[1, 7] = sy * dt, cy * dt, sy * h, cy * h
+    j[2, 5] = dt
+    j[3, 6] = dt
+    j[4, 7] = dt
+    new = j @ x
+    # d/dyaw of the position rows
+    j[0, 2] = -(sy * vx + cy * vy) * dt - (sy * ax + cy * ay) * h
+    j[1, 2] = (cy * vx - sy * vy) * dt + (cy * ax - sy * ay) * h
+    return j, new
+
+
+class Ekf2d:
+    """Same API and results as Ekf(params) with params.two_d_mode, on the eight planar variables only."""
+
+    def __init__(self, params: EkfParams) -> None:
+        if not params.two_d_mode:
+            raise ValueError("Ekf2d needs params.two_d_mode = True")
+        self._params = params
+        self._q = _planar_block(params.process_noise_matrix(), "process_noise_covariance")
+        self._p = _planar_block(params.initial_covariance_matrix(), "initial_estimate_covariance")
+        full = params.initial_state_vector()
+        self._x = full[PLANAR].copy()
+        self._t: float | None = None
+        self._initialized = False
+        self._eye = np.eye(PLANAR_SIZE)
+
+    @property
+    def params(self) -> EkfParams:
+        """The parameters the filter was built with."""
+        return self._params
+
+    @property
+    def state(self) -> FloatArray:
+        """15-vector state; the pinned variables are exactly 0."""
+        full = np.zeros(STATE_SIZE)
+        full[PLANAR] = self._x
+        return full
+
+    @property
+    def covariance(self) -> FloatArray:
+        """15x15 covariance; rows and columns of the pinned variables are 0 (Ekf keeps ~1e-6 there)."""
+        full = np.zeros((STATE_SIZE, STATE_SIZE))
+        full[np.ix_(PLANAR, PLANAR)] = self._p
+        return full
+
+    @property
+    def planar_state(self) -> FloatArray:
+        """Copy of the 8-vector (x, y, yaw, vx, vy, vyaw, ax, ay)."""
+        return self._x.copy()
+
+    @property
+    def last_time(self) -> float | None:
+        """Time (s) the state refers to, or None before the first predict/process."""
+        return self._t
+
+    @property
+    def initialized(self) -> bool:
+        """True once process() has seen a measurement or set_state() was called."""
+        return self._initialized
+
+    def set_state(self, state: FloatArray, covariance: FloatArray, t: float) -> None:
+        """Overwrite from a 15-vector, a 15x15 covariance (planar block used) and time t (s)."""
+        self._x = np.asarray(state, dtype=np.float64).reshape(STATE_SIZE)[PLANAR].copy()
+        cov = np.asarray(covariance, dtype=np.float64).reshape(STATE_SIZE, STATE_SIZE)
+        self._p = cov[np.ix_(PLANAR, PLANAR)].copy()
+        self._t = float(t)
+        self._initialized = True
+
+    def snapshot(self) -> EkfSnapshot:
+        """Planar state, covariance and time, for rewinding (fusion_history)."""
+        return EkfSnapshot(self._x.copy(), self._p.copy(), self._t, self._initialized)
+
+    def restore(self, snap: EkfSnapshot) -> None:
+        """Return to a snapshot taken from this filter."""
+        self._x = snap.state.copy()
+        self._p = snap.covariance.copy()
+        self._t = snap.t
+        self._initialized = snap.initialized
+
+    def predict(self, t: float) -> None:
+        """Propagate to absolute time t (s); no-op if t is not after the last time."""
+        if self._t is None:
+            self._t = t
+            return
+        dt = t - self._t
+        if dt <= 0.0:
+            return
+        q = self._q
+        if self._params.dynamic_process_noise_covariance:
+            # |twist|^2 scales the pose block (x, y, yaw here); the pinned velocities are 0.
+            q = q.copy()
+            speed_sq = float(self._x[3:6] @ self._x[3:6])
+            q[0:3, 0:3] *= speed_sq
+        j, x = planar_motion_model(self._x, dt)
+        x[_YAW2] = wrap_angle(float(x[_YAW2]))
+        self._x = x
+        # P = J P J' + Q dt
+        p = j @ self._p @ j.T
+        p += dt * q
+        self._p = 0.5 * (p + p.T)  # keep exact symmetry against rounding
+        self._t = t
+
+    def _planar(self, m: Measurement) -> tuple[NDArray[np.intp], FloatArray, FloatArray]:
+        """(planar indices measured, values, covariance) of a measurement, NaN/inf left out."""
+        z = m.vector.take(PLANAR)
+        r_full = m.covariance
+        mask = np.array(m.update_mask, dtype=bool).take(PLANAR)
+        valid = mask & np.isfinite(z) & np.isfinite(r_full.diagonal().take(PLANAR))
+        idx = valid.nonzero()[0]
+        r = measured_covariance(r_full, PLANAR.take(idx), self._params.variance_floor)
+        return idx, z.take(idx), r
+
+    def _initialize(self, m: Measurement) -> None:
+        idx, z, _ = self._planar(m)
+        self._x[idx] = z
+        # as Ekf: the measured covariance is copied as it is (no floor), NaN entries as 0
+        full_idx = PLANAR[idx]
+        self._p[np.ix_(idx, idx)] = np.nan_to_num(m.covariance[np.ix_(full_idx, full_idx)])
+        self._x[_YAW2] = wrap_angle(float(self._x[_YAW2]))
+        self._t = m.t
+        self._initialized = True
+
+    def process(self, m: Measurement) -> bool:
+        """robot_localization's processMeasurement: initialize from the first, else predict to m.t and correct."""
+        if not self._initialized:
+            self._initialize(m)
+            return True
+        if self._t is None or m.t > self._t:
+            self.predict(m.t)
+        return self.correct(m)
+
+    def correct(self, m: Measurement) -> bool:
+        """Fuse the planar part of a measurement; True if fused (as Ekf in two_d_mode), False if gated out."""
+        idx, z, r_s = self._planar(m)
+        n = idx.size
+        if n == 0:
+            # Ekf in two_d_mode still fuses the pinned zeros (which leave the planar block alone): accepted
+            return True
+        y = z - self._x.take(idx)
+        yaw_at = idx == _YAW2
+        if yaw_at.any():
+            y[yaw_at] = (y[yaw_at] + math.pi) % (2.0 * math.pi) - math.pi
+        # K = P H' (H P H' + R)^-1
+        pht = self._p.take(idx, 1)
+        s_inv = inv_spd(pht.take(idx, 0) + r_s)
+        d2 = float(y @ s_inv @ y)
+        if d2 >= gate_threshold_sq(m.gate, m.mahalanobis_threshold, n):
+            return False
+        k_gain = pht @ s_inv
+        self._x += k_gain @ y
+        # Joseph form: P = (I - KH) P (I - KH)' + K R K'
+        a = self._eye.copy()
+        a[:, idx] -= k_gain
+        p = a @ self._p @ a.T
+        p += k_gain @ r_s @ k_gain.T
+        self._p = 0.5 * (p + p.T)
+        self._x[_YAW2] = wrap_angle(float(self._x[_YAW2]))
+        return True

@@ -1,0 +1,431 @@
+"""Sensor readings -> EKF Measurements (robot_localization's ros_filter prepareTwist/preparePose/prepareAcceleration).
+
+Each helper returns a Measurement whose vector and covariance are full 15-state sized with an update mask;
+only the masked entries matter. Mounting transforms turn sensor-frame data into base_link data: twist with
+the lever arm, IMU orientation, angular velocity and linear acceleration (gravity removed using orientation).
+Pose sources support robot_localization's differential and relative modes. NaN/inf values are passed through
+and left out by the filter; variance floors are applied by the filter (EkfParams.variance_floor).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy.spatial.transform import Rotation
+
+from roverd.core.ekf import STATE_SIZE, FloatArray, Gate
+
+_MASK_EPS = 1e-6  # a rotated mask row longer than this marks the variable as measured (ros_filter.cpp)
+
+
+@dataclass(frozen=True, eq=False)
+class Measurement:
+    """One timestamped measurement: 15-vector, 15x15 covariance, 15-bool update mask and its gate."""
+
+    t: float
+    vector: FloatArray
+    covariance: FloatArray
+    update_mask: tuple[bool, ...]
+    mahalanobis_threshold: float = math.inf  # a probability for Gate.CHI2, sigmas for Gate.SIGMA
+    gate: Gate = Gate.CHI2
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        if self.vector.shape != (STATE_SIZE,) or self.covariance.shape != (STATE_SIZE, STATE_SIZE):
+            raise ValueError("Measurement needs a 15-vector and a 15x15 covariance")
+        if len(self.update_mask) != STATE_SIZE:
+            raise ValueError("Measurement needs a 15-entry update mask")
+        thr = self.mahalanobis_threshold
+        if self.gate is Gate.CHI2 and thr != math.inf and not 0.0 < thr <= 1.0:
+            # a sigma value (say 3) given as a probability would silently disable the gate
+            raise ValueError(f"a chi2 gate threshold is a probability in (0, 1] or inf, got {thr}")
+
+
+@dataclass(frozen=True)
+class Mounting:
+    """A rigid transform parent -> child in m and rad (for sensors: base_link -> sensor frame, REP-103)."""
+
+    x_m: float = 0.0
+    y_m: float = 0.0
+    z_m: float = 0.0
+    roll_rad: float = 0.0
+    pitch_rad: float = 0.0
+    yaw_rad: float = 0.0
+
+    def rotation(self) -> FloatArray:
+        """3x3 rotation taking child-frame vectors into the parent frame."""
+        return rpy_to_matrix(self.roll_rad, self.pitch_rad, self.yaw_rad)
+
+    def translation(self) -> FloatArray:
+        """Child origin in the parent frame (m)."""
+        return np.array([self.x_m, self.y_m, self.z_m])
+
+
+class DifferentialCovariance(Enum):
+    """Covariance of a differential-mode velocity built from two poses dt seconds apart."""
+
+    RL = "rl"  # robot_localization parity: (P_prev + P_cur) * dt
+    PROPAGATED = "propagated"  # first-order propagation: (P_prev + P_cur) / dt^2
+
+
+def rpy_to_matrix(roll_rad: float, pitch_rad: float, yaw_rad: float) -> FloatArray:
+    """Rotation matrix Rz(yaw) Ry(pitch) Rx(roll) (tf2 setRPY convention)."""
+    sr, cr = math.sin(roll_rad), math.cos(roll_rad)
+    sp, cp = math.sin(pitch_rad), math.cos(pitch_rad)
+    sy, cy = math.sin(yaw_rad), math.cos(yaw_rad)
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def matrix_to_rpy(rot: FloatArray) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) in rad of a rotation matrix, inverse of rpy_to_matrix."""
+    pitch = math.asin(max(-1.0, min(1.0, -float(rot[2, 0]))))
+    roll = math.atan2(float(rot[2, 1]), float(rot[2, 2]))
+    yaw = math.atan2(float(rot[1, 0]), float(rot[0, 0]))
+    return roll, pitch, yaw
+
+
+def quat_to_matrix(q_xyzw: ArrayLike) -> FloatArray | None:
+    """Rotation matrix of a quaternion (x, y, z, w); all-zero -> identity (ros_filter), non-finite -> None."""
+    q = np.asarray(q_xyzw, dtype=np.float64).reshape(4)
+    if not np.all(np.isfinite(q)):
+        return None
+    if not np.any(q):
+        return np.eye(3)
+    return np.asarray(Rotation.from_quat(q).as_matrix(), dtype=np.float64)  # normalizes, as tf2 does
+
+
+def config_mask(config: Sequence[bool]) -> tuple[bool, ...]:
+    """A robot_localization 15-bool sensor config (x y z roll pitch yaw vx .. vyaw ax ay az) as a mask."""
+    if len(config) != STATE_SIZE:
+        raise ValueError(f"sensor config needs 15 booleans, got {len(config)}")
+    return tuple(bool(v) for v in config)
+
+
+def _rotate_mask(rot: FloatArray, mask3: Sequence[bool]) -> list[bool]:
+    rotated = rot * np.asarray(mask3, dtype=np.float64)  # R @ diag(mask)
+    return [bool(v) for v in np.linalg.norm(rotated, axis=1) >= _MASK_EPS]
+
+
+def _block2(rot: FloatArray) -> FloatArray:
+    out = np.zeros((6, 6))
+    out[:3, :3] = rot
+    out[3:, 3:] = rot
+    return out
+
+
+def _cov(values: ArrayLike, size: int) -> FloatArray:
+    return np.array(values, dtype=np.float64).reshape(size, size)
+
+
+def twist_measurement(
+    t: float,
+    linear_mps: ArrayLike,
+    angular_rps: ArrayLike,
+    covariance: ArrayLike,
+    config: Sequence[bool],
+    *,
+    mounting: Mounting = Mounting(),
+    state_angular_rps: ArrayLike = (0.0, 0.0, 0.0),
+    threshold: float = math.inf,
+    gate: Gate = Gate.CHI2,
+    source: str = "",
+) -> Measurement:
+    """A sensor-frame twist (m/s, rad/s, 6x6 cov) as a base_link twist measurement at time t (s)."""
+    cfg = config_mask(config)
+    rot = mounting.rotation()
+    lin = np.asarray(linear_mps, dtype=np.float64).reshape(3)
+    ang = np.asarray(angular_rps, dtype=np.float64).reshape(3)
+    omega = np.asarray(state_angular_rps, dtype=np.float64).reshape(3)
+    # v_base = R v_sensor - w x p: remove the velocity the lever arm p adds when the body turns (uses the
+    # filter's angular velocity, as prepareTwist does).
+    lin_b = rot @ lin + np.cross(mounting.translation(), omega)
+    ang_b = rot @ ang
+    mask = [False] * STATE_SIZE
+    mask[6:9] = _rotate_mask(rot, cfg[6:9])
+    mask[9:12] = _rotate_mask(rot, cfg[9:12])
+    b = _block2(rot)
+    vector = np.zeros(STATE_SIZE)
+    vector[6:9] = lin_b
+    vector[9:12] = ang_b
+    cov = np.zeros((STATE_SIZE, STATE_SIZE))
+    cov[6:12, 6:12] = b @ _cov(covariance, 6) @ b.T
+    return Measurement(t, vector, cov, tuple(mask), threshold, gate, source)
+
+
+def position_measurement(
+    t: float,
+    position_m: ArrayLike,
+    covariance: ArrayLike,
+    config: Sequence[bool],
+    *,
+    threshold: float = math.inf,
+    gate: Gate = Gate.CHI2,
+    source: str = "",
+) -> Measurement:
+    """A world-frame position (m, 3x3 cov), e.g. GPS already in the map frame, as a measurement at t (s)."""
+    cfg = config_mask(config)
+    vector = np.zeros(STATE_SIZE)
+    vector[0:3] = np.asarray(position_m, dtype=np.float64).reshape(3)
+    cov = np.zeros((STATE_SIZE, STATE_SIZE))
+    cov[0:3, 0:3] = _cov(covariance, 3)
+    mask = [False] * STATE_SIZE
+    mask[0:3] = cfg[0:3]
+    return Measurement(t, vector, cov, tuple(mask), threshold, gate, source)
+
+
+@dataclass(frozen=True)
+class PoseParams:
+    """A pose source: its 15-bool config, the transform world <- its frame, and its fusion modes."""
+
+    config: tuple[bool, ...]
+    frame: Mounting = Mounting()  # pose of the sensor's world frame in the filter's world frame
+    differential: bool = False
+    relative: bool = False
+    threshold: float = math.inf  # pose_rejection_threshold
+    gate: Gate = Gate.CHI2
+    differential_covariance: DifferentialCovariance = DifferentialCovariance.RL
+    source: str = "pose"
+
+    def __post_init__(self) -> None:
+        config_mask(self.config)
+
+
+class _PoseCore:
+    """preparePose: mask and covariance rotation, IMU mounting, differential and relative modes."""
+
+    def __init__(self, params: PoseParams, imu_mounting: Mounting | None) -> None:
+        self._p = params
+        self._imu_mounting = imu_mounting
+        self._relative = params.relative and not params.differential  # differential wins, as in ros_filter
+        self._initial: tuple[FloatArray, FloatArray] | None = None
+        self._prev: tuple[float, FloatArray, FloatArray, FloatArray] | None = None
+
+    def reset(self) -> None:
+        """Forget the first (relative) and previous (differential) poses."""
+        self._initial = None
+        self._prev = None
+
+    def convert(
+        self, t: float, position_m: FloatArray, rot: FloatArray | None, covariance: FloatArray
+    ) -> Measurement | None:
+        p = self._p
+        cfg = config_mask(p.config)
+        if self._imu_mounting is not None:
+            # IMU orientation is reported in a world frame; only the mounting yaw re-labels roll/pitch, so the
+            # mask and covariance turn by the yaw alone (preparePose imu_data branch).
+            mount_rot = self._imu_mounting.rotation()
+            rot_cov = rpy_to_matrix(0.0, 0.0, self._imu_mounting.yaw_rad)
+            # R_world_base = R_world_imu R_base_imu^T (ros_filter subtracts RPY offsets; same for small tilts)
+            rot = None if rot is None else rot @ mount_rot.T
+            target = Mounting()
+        elif p.differential:
+            # A change of world frame cancels in prev^-1 * cur, so differential data is not transformed.
+            rot_cov = np.eye(3)
+            target = Mounting()
+        else:
+            rot_cov = p.frame.rotation()
+            target = p.frame
+        mask = [False] * STATE_SIZE
+        mask[0:3] = _rotate_mask(rot_cov, cfg[0:3])
+        mask[3:6] = _rotate_mask(rot_cov, cfg[3:6])
+        b = _block2(rot_cov)
+        cov_rot = b @ covariance @ b.T
+        pos = position_m
+
+        if p.differential:
+            if rot is None or not np.all(np.isfinite(pos)):
+                return None
+            prev = self._prev
+            self._prev = (t, pos.copy(), rot.copy(), covariance.copy())
+            if prev is None:
+                return None
+            t0, pos0, rot0, cov0 = prev
+            dt = t - t0
+            if dt <= 0.0:
+                return None
+            # delta = prev^-1 * cur, in the previous pose's frame (the body frame for odometry-like sources)
+            d_rot = rot0.T @ rot
+            d_pos = rot0.T @ (pos - pos0)
+            r, pi, y = matrix_to_rpy(d_rot)
+            cov_sum = cov_rot + b @ cov0 @ b.T
+            if p.differential_covariance is DifferentialCovariance.RL:
+                cov_twist = cov_sum * dt
+            else:
+                cov_twist = cov_sum / (dt * dt)
+            twist_cfg = [False] * STATE_SIZE
+            twist_cfg[6:12] = mask[0:6]
+            return twist_measurement(
+                t, d_pos / dt, np.array([r, pi, y]) / dt, cov_twist, twist_cfg,
+                threshold=p.threshold, gate=p.gate, source=p.source,
+            )
+
+        if self._relative and rot is not None and np.all(np.isfinite(pos)):
+            if self._initial is None:
+                self._initial = (pos.copy(), rot.copy())
+            pos0, rot0 = self._initial
+            pos = rot0.T @ (pos - pos0)
+            rot = rot0.T @ rot
+        t_rot = target.rotation()
+        pos_w = t_rot @ pos + target.translation()
+        vector = np.zeros(STATE_SIZE)
+        vector[0:3] = pos_w
+        if rot is None:
+            vector[3:6] = np.nan
+        else:
+            vector[3:6] = matrix_to_rpy(t_rot @ rot)
+        cov = np.zeros((STATE_SIZE, STATE_SIZE))
+        cov[0:6, 0:6] = cov_rot
+        return Measurement(t, vector, cov, tuple(mask), p.threshold, p.gate, p.source)
+
+
+class PoseSensor:
+    """A pose source (odometry pose, GPS-derived pose, visual odometry) with differential/relative modes."""
+
+    def __init__(self, params: PoseParams) -> None:
+        self._core = _PoseCore(params, None)
+
+    def reset(self) -> None:
+        """Forget the first (relative) and previous (differential) poses."""
+        self._core.reset()
+
+    def measurement(
+        self, t: float, position_m: ArrayLike, orientation_xyzw: ArrayLike, covariance: ArrayLike
+    ) -> Measurement | None:
+        """Pose at t (s): position (m), quaternion (x, y, z, w), 6x6 covariance; None while differential primes."""
+        return self._core.convert(
+            t, np.asarray(position_m, dtype=np.float64).reshape(3), quat_to_matrix(orientation_xyzw),
+            _cov(covariance, 6),
+        )
+
+
+@dataclass(frozen=True)
+class ImuParams:
+    """An IMU source: 15-bool config, base_link -> imu mounting, gravity removal, thresholds and modes."""
+
+    config: tuple[bool, ...]
+    mounting: Mounting = Mounting()
+    remove_gravitational_acceleration: bool = False
+    gravitational_acceleration_mps2: float = 9.80665
+    # also subtract the centripetal term w x (w x p) of a lever arm p (ros_filter leaves it as a todo)
+    lever_arm_acceleration: bool = True
+    differential: bool = False
+    relative: bool = False
+    pose_rejection_threshold: float = math.inf
+    twist_rejection_threshold: float = math.inf
+    linear_acceleration_rejection_threshold: float = math.inf
+    gate: Gate = Gate.CHI2
+    differential_covariance: DifferentialCovariance = DifferentialCovariance.RL
+    source: str = "imu"
+
+    def __post_init__(self) -> None:
+        config_mask(self.config)
+
+
+def _absent(cov: ArrayLike | None) -> bool:
+    # sensor_msgs/Imu: a first covariance entry of -1 means the field is not provided
+    if cov is None:
+        return True
+    first = float(np.asarray(cov, dtype=np.float64).reshape(-1)[0])
+    return abs(first + 1.0) < 1e-9
+
+
+class ImuSensor:
+    """An IMU's orientation, angular velocity and linear acceleration as up to three measurements."""
+
+    def __init__(self, params: ImuParams) -> None:
+        self._p = params
+        cfg = config_mask(params.config)
+        pose_params = PoseParams(
+            config=cfg, differential=params.differential, relative=params.relative,
+            threshold=params.pose_rejection_threshold, gate=params.gate,
+            differential_covariance=params.differential_covariance, source=params.source,
+        )
+        self._orientation = _PoseCore(pose_params, params.mounting)
+        self._use_pose = any(cfg[3:6])
+        self._use_twist = any(cfg[9:12])
+        self._use_accel = any(cfg[12:15])
+
+    def reset(self) -> None:
+        """Forget the first (relative) and previous (differential) orientations."""
+        self._orientation.reset()
+
+    def measurements(
+        self,
+        t: float,
+        state: ArrayLike,
+        *,
+        orientation_xyzw: ArrayLike | None = None,
+        orientation_covariance: ArrayLike | None = None,
+        angular_velocity_rps: ArrayLike | None = None,
+        angular_velocity_covariance: ArrayLike | None = None,
+        linear_acceleration_mps2: ArrayLike | None = None,
+        linear_acceleration_covariance: ArrayLike | None = None,
+    ) -> list[Measurement]:
+        """Measurements from one IMU sample at t (s); `state` is the filter's 15-vector (for fallbacks)."""
+        p = self._p
+        x = np.asarray(state, dtype=np.float64).reshape(STATE_SIZE)
+        out: list[Measurement] = []
+        rot_wi: FloatArray | None = None
+        if orientation_xyzw is not None and not _absent(orientation_covariance):
+            rot_wi = quat_to_matrix(orientation_xyzw)
+            if self._use_pose and orientation_covariance is not None:
+                cov6 = np.zeros((6, 6))
+                cov6[3:, 3:] = _cov(orientation_covariance, 3)
+                m = self._orientation.convert(t, np.zeros(3), rot_wi, cov6)
+                if m is not None:
+                    out.append(m)
+        if self._use_twist and angular_velocity_rps is not None and not _absent(angular_velocity_covariance):
+            assert angular_velocity_covariance is not None
+            cov6 = np.zeros((6, 6))
+            cov6[3:, 3:] = _cov(angular_velocity_covariance, 3)
+            cfg = [False] * STATE_SIZE
+            cfg[9:12] = p.config[9:12]
+            out.append(
+                twist_measurement(
+                    t, np.zeros(3), angular_velocity_rps, cov6, cfg, mounting=p.mounting,
+                    state_angular_rps=x[9:12], threshold=p.twist_rejection_threshold, gate=p.gate,
+                    source=p.source,
+                )
+            )
+        if self._use_accel and linear_acceleration_mps2 is not None and not _absent(
+            linear_acceleration_covariance
+        ):
+            assert linear_acceleration_covariance is not None
+            out.append(self._acceleration(t, x, rot_wi, linear_acceleration_mps2, linear_acceleration_covariance))
+        return out
+
+    def _acceleration(
+        self, t: float, x: FloatArray, rot_wi: FloatArray | None, accel: ArrayLike, covariance: ArrayLike
+    ) -> Measurement:
+        """prepareAcceleration: gravity removal, mounting rotation, optional lever-arm centripetal term."""
+        p = self._p
+        mount_rot = p.mounting.rotation()
+        acc = np.asarray(accel, dtype=np.float64).reshape(3)
+        if p.remove_gravitational_acceleration:
+            if rot_wi is None:
+                # no orientation in the message: use the filter's attitude, carried to the IMU frame
+                rot_wi = rpy_to_matrix(float(x[3]), float(x[4]), float(x[5])) @ mount_rot
+            # an accelerometer at rest reads +g up; in the IMU frame that is R_world_imu^T (0, 0, g)
+            acc = acc - rot_wi.T @ np.array([0.0, 0.0, p.gravitational_acceleration_mps2])
+        acc_b = mount_rot @ acc
+        if p.lever_arm_acceleration:
+            omega = x[9:12]
+            acc_b = acc_b - np.cross(omega, np.cross(omega, p.mounting.translation()))
+        mask = [False] * STATE_SIZE
+        mask[12:15] = _rotate_mask(mount_rot, p.config[12:15])
+        vector = np.zeros(STATE_SIZE)
+        vector[12:15] = acc_b
+        cov = np.zeros((STATE_SIZE, STATE_SIZE))
+        cov[12:15, 12:15] = mount_rot @ _cov(covariance, 3) @ mount_rot.T
+        return Measurement(t, vector, cov, tuple(mask), p.linear_acceleration_rejection_threshold, p.gate, p.source)

@@ -1,0 +1,175 @@
+"""GPS lat/lon/alt <-> the EKF's map frame (robot_localization's navsat_transform, as pure maths).
+
+The map frame is fixed by a datum: either the first good fix together with the robot's pose in the map frame
+and its IMU heading at that moment, or a configured (lat, lon, yaw) (navsat_transform's wait_for_datum +
+datum). Positions go through pyproj to UTM (navsat_transform's default) or to a local tangent plane (ENU) at
+the datum. The IMU heading is taken as ENU yaw (0 = east, CCW positive) and corrected by the magnetic
+declination and a yaw offset, as navsat_transform does: heading = imu_yaw + declination + yaw_offset.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+from pyproj import Transformer
+from pyproj.enums import TransformDirection
+
+from roverd.core.ekf import FloatArray
+from roverd.core.measurement import Mounting, rpy_to_matrix
+
+
+@dataclass(frozen=True)
+class NavSatParams:
+    """navsat_transform parameters (rad, m); antenna is the base_link -> GPS antenna transform."""
+
+    magnetic_declination_rad: float = 0.0  # added to the IMU yaw (navsat's magnetic_declination_radians)
+    yaw_offset_rad: float = 0.0
+    zero_altitude: bool = False
+    antenna: Mounting = Mounting()
+    use_local_cartesian: bool = False  # False: UTM grid; True: local tangent plane at the datum
+    datum: tuple[float, float, float] | None = None  # (lat_deg, lon_deg, yaw_rad), yaw as an IMU would give
+
+
+def utm_zone(lat_deg: float, lon_deg: float) -> int:
+    """UTM zone number of a point, with the Norway and Svalbard exceptions."""
+    zone = int(math.floor((lon_deg + 180.0) / 6.0)) % 60 + 1
+    if 56.0 <= lat_deg < 64.0 and 3.0 <= lon_deg < 12.0:
+        return 32
+    if 72.0 <= lat_deg < 84.0:
+        for lo, hi, z in ((0.0, 9.0, 31), (9.0, 21.0, 33), (21.0, 33.0, 35), (33.0, 42.0, 37)):
+            if lo <= lon_deg < hi:
+                return z
+    return zone
+
+
+def _rz(theta_rad: float) -> FloatArray:
+    c, s = math.cos(theta_rad), math.sin(theta_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+class NavSat:
+    """Holds the datum and converts fixes to map-frame base_link positions and map positions back to lat/lon."""
+
+    def __init__(self, params: NavSatParams) -> None:
+        self._p = params
+        self._proj: Transformer | None = None
+        self._origin_enu = np.zeros(3)  # robot origin in projected coordinates at the datum (m)
+        self._origin_map = np.zeros(3)  # robot position in the map frame at the datum (m)
+        self._theta = 0.0  # rotation of the map frame from the projected (ENU) frame about z (rad)
+        if params.datum is not None:
+            lat, lon, yaw = params.datum
+            self.set_datum(lat, lon, yaw)
+
+    @property
+    def ready(self) -> bool:
+        """True once a datum is set."""
+        return self._proj is not None
+
+    @property
+    def map_rotation_rad(self) -> float:
+        """Yaw of the map frame's x axis relative to east (rad)."""
+        return -self._theta
+
+    def _projection(self, lat_deg: float, lon_deg: float, alt_m: float) -> Transformer:
+        if self._p.use_local_cartesian:
+            return Transformer.from_pipeline(
+                "+proj=pipeline +step +proj=unitconvert +xy_in=deg +xy_out=rad "
+                "+step +proj=cart +ellps=WGS84 "
+                f"+step +proj=topocentric +ellps=WGS84 +lat_0={lat_deg!r} +lon_0={lon_deg!r} +h_0={alt_m!r}"
+            )
+        zone = utm_zone(lat_deg, lon_deg)
+        epsg = (32600 if lat_deg >= 0.0 else 32700) + zone
+        return Transformer.from_crs("EPSG:4326", f"EPSG:{epsg}", always_xy=True)
+
+    def _forward(self, proj: Transformer, lat_deg: float, lon_deg: float, alt_m: float) -> FloatArray:
+        if self._p.use_local_cartesian:
+            e, n, u = proj.transform(lon_deg, lat_deg, alt_m)
+            return np.array([e, n, u], dtype=np.float64)
+        e, n = proj.transform(lon_deg, lat_deg)
+        return np.array([e, n, alt_m], dtype=np.float64)
+
+    def set_datum(self, lat_deg: float, lon_deg: float, yaw_rad: float, alt_m: float = 0.0) -> None:
+        """Configured datum: the map origin at (lat, lon), facing yaw_rad + declination + yaw offset (as rl)."""
+        # navsat_transform's datum service: robot at the map origin with identity orientation, the datum's
+        # yaw treated as an IMU reading (declination and yaw offset added), no antenna correction.
+        proj = self._projection(lat_deg, lon_deg, alt_m)
+        heading = yaw_rad + self._p.magnetic_declination_rad + self._p.yaw_offset_rad
+        self._set(proj, self._forward(proj, lat_deg, lon_deg, alt_m), np.zeros(3), 0.0, heading)
+
+    def set_datum_from_fix(
+        self,
+        lat_deg: float,
+        lon_deg: float,
+        alt_m: float,
+        robot_position_map_m: ArrayLike,
+        robot_yaw_map_rad: float,
+        imu_yaw_rad: float,
+    ) -> None:
+        """Datum from the first good fix, the robot's map pose at that time and its IMU (ENU) yaw."""
+        proj = self._projection(lat_deg, lon_deg, alt_m)
+        heading = imu_yaw_rad + self._p.magnetic_declination_rad + self._p.yaw_offset_rad
+        gps = self._forward(proj, lat_deg, lon_deg, alt_m)
+        # the fix is at the antenna: the robot origin is the antenna minus its offset turned by the heading
+        origin = gps - _rz(heading) @ self._p.antenna.translation()
+        self._set(proj, origin, np.asarray(robot_position_map_m, dtype=np.float64).reshape(3),
+                  robot_yaw_map_rad, heading)
+
+    def _set(self, proj: Transformer, origin_enu: FloatArray, origin_map: FloatArray, map_yaw: float,
+             heading: float) -> None:
+        self._proj = proj
+        self._origin_enu = origin_enu
+        self._origin_map = origin_map
+        # T_map_enu = T_map_base * T_enu_base^-1 with yaw only (roll and pitch do not tilt the map)
+        self._theta = map_yaw - heading
+
+    def _require(self) -> Transformer:
+        if self._proj is None:
+            raise RuntimeError("NavSat has no datum yet")
+        return self._proj
+
+    def enu_to_map(self, enu_m: ArrayLike) -> FloatArray:
+        """A projected (UTM or local ENU) point (m) in the map frame (m)."""
+        self._require()
+        p = np.asarray(enu_m, dtype=np.float64).reshape(3)
+        return _rz(self._theta) @ (p - self._origin_enu) + self._origin_map
+
+    def map_to_enu(self, map_m: ArrayLike) -> FloatArray:
+        """A map-frame point (m) in projected (UTM or local ENU) coordinates (m)."""
+        self._require()
+        p = np.asarray(map_m, dtype=np.float64).reshape(3)
+        return _rz(self._theta).T @ (p - self._origin_map) + self._origin_enu
+
+    def geodetic_to_map(
+        self,
+        lat_deg: float,
+        lon_deg: float,
+        alt_m: float,
+        robot_rpy_map_rad: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ) -> FloatArray:
+        """The base_link position (m, map frame) for a fix, removing the antenna offset at the robot's attitude."""
+        proj = self._require()
+        antenna_map = self.enu_to_map(self._forward(proj, lat_deg, lon_deg, alt_m))
+        base = antenna_map - rpy_to_matrix(*robot_rpy_map_rad) @ self._p.antenna.translation()
+        if self._p.zero_altitude:
+            base[2] = 0.0
+        return base
+
+    def map_to_geodetic(self, map_m: ArrayLike) -> tuple[float, float, float]:
+        """(lat_deg, lon_deg, alt_m) of a map-frame point (e.g. the estimate, for map.lat / map.lon)."""
+        proj = self._require()
+        e, n, u = self.map_to_enu(map_m)
+        if self._p.use_local_cartesian:
+            lon, lat, alt = proj.transform(e, n, u, direction=TransformDirection.INVERSE)
+            return float(lat), float(lon), float(alt)
+        lon, lat = proj.transform(e, n, direction=TransformDirection.INVERSE)
+        return float(lat), float(lon), float(u)
+
+    def covariance_to_map(self, enu_covariance: ArrayLike) -> FloatArray:
+        """A fix's ENU position covariance (3x3, m^2, NavSatFix order) rotated into the map frame."""
+        rot = _rz(self._theta)
+        cov = np.asarray(enu_covariance, dtype=np.float64).reshape(3, 3)
+        out: FloatArray = rot @ cov @ rot.T
+        return out
