@@ -50,3 +50,6 @@ firmware:
 clean:
 	rm -rf $(VENV) build *.egg-info
 	-$(MAKE) -C firmware clean
+
+# install / uninstall (DESTDIR, PREFIX): see scripts/install.sh and docs/operations.md
+include mk/install.mk

@@ -11,6 +11,7 @@ from typing import Any
 
 from roverd import __version__, logs
 from roverd import config as config_mod
+from roverd.doctor import add_doctor_parser
 
 EXIT_CONFIG = 2
 log = logging.getLogger("roverd")
@@ -109,6 +110,8 @@ def build_parser() -> argparse.ArgumentParser:
     show = cfg_sub.add_parser("show", help="print the effective config as TOML")
     show.add_argument("file", metavar="FILE", nargs="?")
     show.set_defaults(func=cmd_config_show)
+
+    add_doctor_parser(sub)
     return p
 
 

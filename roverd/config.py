@@ -133,6 +133,127 @@ class SonarConfig(Section):
     narrow_sweep_when_driving: bool = True
 
 
+def _mask(*indices: int) -> list[bool]:
+    return [i in indices for i in range(15)]
+
+
+# State order: x y z roll pitch yaw vx vy vz vroll vpitch vyaw ax ay az (robot_localization's).
+VX, VY, VYAW, YAW, X, Y = 6, 7, 11, 5, 0, 1
+
+
+class MountingConfig(Section):
+    x_m: float = 0.0
+    y_m: float = 0.0
+    z_m: float = 0.0
+    roll_rad: float = 0.0
+    pitch_rad: float = 0.0
+    yaw_rad: float = 0.0
+
+
+class FusionSensorConfig(Section):
+    source: Literal["odom/wheel", "phone/imu", "phone/gps"]
+    kind: Literal["odometry", "imu", "gps"]
+    config: Annotated[list[bool], Field(min_length=15, max_length=15)]
+    differential: bool = False
+    relative: bool = False
+    pose_rejection_threshold: Positive | None = None  # None: never reject
+    twist_rejection_threshold: Positive | None = None
+    linear_acceleration_rejection_threshold: Positive | None = None
+    remove_gravitational_acceleration: bool = True
+    mounting: MountingConfig = MountingConfig()
+
+    @model_validator(mode="after")
+    def _kind_matches_source(self) -> FusionSensorConfig:
+        expected = {"odometry": "odom/wheel", "imu": "phone/imu", "gps": "phone/gps"}[self.kind]
+        if self.source != expected:
+            raise ValueError(f"a {self.kind} sensor reads {expected}, not {self.source}")
+        return self
+
+
+class FusionFilterConfig(Section):
+    world_frame: Literal["odom", "map"] = "odom"
+    frequency_hz: Annotated[float, Field(gt=0, le=200)] = 30.0
+    sensor_timeout_s: Annotated[float, Field(gt=0, le=10)] = 0.1
+    two_d_mode: bool = True
+    smooth_lagged_data: bool = True
+    history_length_s: Annotated[float, Field(ge=0, le=60)] = 1.0
+    predict_to_current_time: bool = True
+    process_noise_covariance: list[float] | None = None  # 15 (diagonal) or 225 values; None: robot_localization's
+    initial_estimate_covariance: list[float] | None = None
+    dynamic_process_noise_covariance: bool = False
+    rejection_threshold_kind: Literal["chi2", "sigma"] = "chi2"
+    sensors: dict[str, FusionSensorConfig]
+
+    @model_validator(mode="after")
+    def _shapes(self) -> FusionFilterConfig:
+        for name in ("process_noise_covariance", "initial_estimate_covariance"):
+            values = getattr(self, name)
+            if values is not None and len(values) not in (15, 225):
+                raise ValueError(f"{name} needs 15 (diagonal) or 225 (15x15) values, got {len(values)}")
+        if not self.sensors:
+            raise ValueError("a fusion configuration needs at least one sensor")
+        if any(s.kind == "gps" for s in self.sensors.values()) and self.world_frame != "map":
+            raise ValueError("a configuration that fuses GPS has world_frame = \"map\"")
+        return self
+
+
+def _odom_sensor() -> FusionSensorConfig:
+    return FusionSensorConfig(source="odom/wheel", kind="odometry", config=_mask(VX, VY, VYAW))
+
+
+def _imu_sensor() -> FusionSensorConfig:
+    return FusionSensorConfig(source="phone/imu", kind="imu", config=_mask(YAW, VYAW))
+
+
+def _gps_sensor() -> FusionSensorConfig:
+    # 0.999 chi-square gate on the 2D position: the simulator's (and real phones') GPS outliers are refused.
+    return FusionSensorConfig(source="phone/gps", kind="gps", config=_mask(X, Y), pose_rejection_threshold=0.999)
+
+
+def _default_fusion_configs() -> dict[str, FusionFilterConfig]:
+    """The thesis's three configurations (Table 6.1)."""
+    return {
+        "wheel": FusionFilterConfig(sensors={"odom": _odom_sensor()}),
+        "wheel+imu": FusionFilterConfig(sensors={"odom": _odom_sensor(), "imu": _imu_sensor()}),
+        "wheel+imu+gps": FusionFilterConfig(
+            world_frame="map", sensors={"odom": _odom_sensor(), "imu": _imu_sensor(), "gps": _gps_sensor()}
+        ),
+    }
+
+
+class NavsatConfig(Section):
+    # The phone link already turns the rotation vector to true north (phone.magnetic_declination_deg), so
+    # the IMU yaw navsat sees is true: no second declination here unless the IMU source is magnetic.
+    magnetic_declination_rad: Annotated[float, Field(ge=-math.pi, le=math.pi)] = 0.0
+    yaw_offset_rad: Annotated[float, Field(ge=-math.pi, le=math.pi)] = 0.0
+    zero_altitude: bool = True
+    use_local_cartesian: bool = True
+    datum: tuple[float, float, float] | None = None  # (lat_deg, lon_deg, yaw_rad); None: the first good fix
+    antenna: MountingConfig = MountingConfig()
+
+
+class FusionConfig(Section):
+    local: str = "wheel+imu"  # the configuration published on fusion/local (and the state document's odom)
+    global_name: str = Field(default="wheel+imu+gps", alias="global")  # published on fusion/global
+    gravitational_acceleration_mps2: Positive = 9.80665
+    navsat: NavsatConfig = NavsatConfig()
+    configs: dict[str, FusionFilterConfig] = Field(default_factory=_default_fusion_configs)
+
+    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True, populate_by_name=True,
+                              serialize_by_alias=True)
+
+    @model_validator(mode="after")
+    def _names_exist(self) -> FusionConfig:
+        names = ", ".join(sorted(self.configs))
+        if self.local not in self.configs:
+            raise ValueError(f"local = {self.local!r} is not a configuration (have: {names})")
+        if self.configs[self.local].world_frame != "odom":
+            raise ValueError(f"local = {self.local!r} must have world_frame = \"odom\"")
+        if self.global_name and self.global_name not in self.configs:
+            raise ValueError(f"global = {self.global_name!r} is not a configuration (have: {names})")
+        return self
+
+
 class ApiConfig(Section):
     host: str = "127.0.0.1"
     port: Annotated[int, Field(ge=0, le=65535)] = 8080
@@ -180,6 +301,7 @@ class Config(Section):
     odometry: OdometryConfig = OdometryConfig()
     drive: DriveConfig = DriveConfig()
     sonar: SonarConfig = SonarConfig()
+    fusion: FusionConfig = FusionConfig()
     api: ApiConfig = ApiConfig()
     sim: SimConfig = SimConfig()
     shutdown: ShutdownConfig = ShutdownConfig()

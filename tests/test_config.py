@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import tomllib
+import typing
 from pathlib import Path
 from typing import Any
 
@@ -26,9 +28,13 @@ def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
 def dotted_keys(model: type[BaseModel], prefix: str = "") -> list[str]:
     keys = []
     for name, field in model.model_fields.items():
+        name = field.alias or name
         ann = field.annotation
+        args = typing.get_args(ann)
         if isinstance(ann, type) and issubclass(ann, BaseModel):
             keys += dotted_keys(ann, f"{prefix}{name}.")
+        elif typing.get_origin(ann) is dict and isinstance(args[1], type) and issubclass(args[1], BaseModel):
+            keys += dotted_keys(args[1], f"{prefix}{name}.<name>.")  # named tables, e.g. fusion.configs.<name>
         else:
             keys.append(prefix + name)
     return keys
@@ -44,8 +50,10 @@ def test_default_file_documents_every_key_and_equals_the_defaults() -> None:
     text = DEFAULT.read_text()
     for key in dotted_keys(config.Config):
         leaf = key.rsplit(".", 1)[-1]
-        # Every key appears, set or commented out (optional keys whose default is "unset").
-        assert f"{leaf} =" in text, f"etc/roverd.toml does not document {key}"
+        # Every key appears, set or commented out (optional keys whose default is "unset"); keys of named
+        # tables (fusion configurations and their sensors) are documented once in the comment above them.
+        documented = f"{leaf} =" in text or ("<name>" in key and re.search(rf"\b{leaf}\b", text))
+        assert documented, f"etc/roverd.toml does not document {key}"
     assert config.load(DEFAULT) == config.Config()
 
 

@@ -1,0 +1,255 @@
+"""Fusion: one EKF per named configuration, fed from the bus, published on fusion/local and fusion/global.
+
+`FusionEngine` is the whole of one configuration without asyncio or a clock: messages go in with `add()`,
+`step(now)` integrates what is queued in time order (late ones rewind through `FusionHistory`) and returns the
+estimate. The live node calls it at `frequency_hz` with the monotonic clock; `roverd replay` calls it with
+the log's time, so a replay gives exactly what the daemon would have published.
+
+Messages are queued as they come and turned into measurements when they are fused, from the filter state at
+that moment (robot_localization converts on arrival; converting in time order means the GPS datum, the IMU
+gravity fallback and the lever arm all see the state at the measurement's own time). The local chain (odom
+frame) and the global chain (map frame, with GPS through navsat) are separate filters, as in the thesis's
+two-stage setup.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import heapq
+import itertools
+import logging
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from roverd.bus import Bus
+from roverd.config import Config, FusionFilterConfig, FusionSensorConfig, MountingConfig
+from roverd.core.ekf import STATE_SIZE, Ekf, EkfParams, Gate, StateMember
+from roverd.core.ekf2d import Ekf2d
+from roverd.core.fusion_history import FusionHistory
+from roverd.core.measurement import ImuParams, ImuSensor, Measurement, Mounting, position_measurement, twist_measurement
+from roverd.core.navsat import NavSat, NavSatParams
+from roverd.messages import FusedState, GpsFix, ImuSample, WheelOdom
+from roverd.topics import FUSION_GLOBAL, FUSION_LOCAL, ODOM_WHEEL, PHONE_GPS, PHONE_IMU
+
+log = logging.getLogger(__name__)
+
+S = StateMember
+Message = WheelOdom | ImuSample | GpsFix
+
+
+def mounting(m: MountingConfig) -> Mounting:
+    """Config mounting -> core Mounting."""
+    return Mounting(m.x_m, m.y_m, m.z_m, m.roll_rad, m.pitch_rad, m.yaw_rad)
+
+
+def _threshold(value: float | None) -> float:
+    return math.inf if value is None else value
+
+
+def _yaw_of(q: tuple[float, float, float, float]) -> float:
+    x, y, z, w = q
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+class FusionEngine:
+    """One named fusion configuration: its filter, its sensors and (for the map frame) its navsat."""
+
+    def __init__(self, name: str, cfg: FusionFilterConfig, config: Config) -> None:
+        self.name = name
+        self.cfg = cfg
+        self.frame = cfg.world_frame
+        self.gate = Gate.SIGMA if cfg.rejection_threshold_kind == "sigma" else Gate.CHI2
+        kwargs: dict[str, Any] = {"two_d_mode": cfg.two_d_mode,
+                                  "dynamic_process_noise_covariance": cfg.dynamic_process_noise_covariance}
+        if cfg.process_noise_covariance is not None:
+            kwargs["process_noise_covariance"] = tuple(cfg.process_noise_covariance)
+        if cfg.initial_estimate_covariance is not None:
+            kwargs["initial_estimate_covariance"] = tuple(cfg.initial_estimate_covariance)
+        params = EkfParams(**kwargs)
+        self.filter: Ekf | Ekf2d = Ekf2d(params) if cfg.two_d_mode else Ekf(params)
+        self.history = FusionHistory(self.filter, cfg.history_length_s) if cfg.smooth_lagged_data else None
+        self.sensors: dict[str, FusionSensorConfig] = dict(cfg.sensors)
+        self.imu: dict[str, ImuSensor] = {
+            n: ImuSensor(ImuParams(
+                tuple(s.config), mounting=mounting(s.mounting),
+                remove_gravitational_acceleration=s.remove_gravitational_acceleration,
+                gravitational_acceleration_mps2=config.fusion.gravitational_acceleration_mps2,
+                differential=s.differential, relative=s.relative,
+                pose_rejection_threshold=_threshold(s.pose_rejection_threshold),
+                twist_rejection_threshold=_threshold(s.twist_rejection_threshold),
+                linear_acceleration_rejection_threshold=_threshold(s.linear_acceleration_rejection_threshold),
+                gate=self.gate, source=n))
+            for n, s in self.sensors.items() if s.kind == "imu"
+        }
+        nav = config.fusion.navsat
+        self.navsat: NavSat | None = None
+        if any(s.kind == "gps" for s in self.sensors.values()):
+            self.navsat = NavSat(NavSatParams(
+                magnetic_declination_rad=nav.magnetic_declination_rad, yaw_offset_rad=nav.yaw_offset_rad,
+                zero_altitude=nav.zero_altitude, antenna=mounting(nav.antenna),
+                use_local_cartesian=nav.use_local_cartesian, datum=nav.datum))
+            if nav.datum is not None:
+                lat, lon, yaw = nav.datum
+                self.navsat.set_datum(lat, lon, yaw)
+        self._queue: list[tuple[float, int, str, Message]] = []
+        self._seq = itertools.count()
+        self._last_imu_yaw: float | None = None
+        self._last_measurement_t: float | None = None
+        self.accepted = 0
+        self.rejected = 0
+
+    # -- input --
+
+    def sources(self) -> set[str]:
+        """The bus topics this configuration reads."""
+        return {s.source for s in self.sensors.values()}
+
+    def add(self, topic: str, msg: Message) -> None:
+        """Queue one message for every sensor that reads its topic (nothing is fused until step)."""
+        for name, s in self.sensors.items():
+            if s.source == topic:
+                heapq.heappush(self._queue, (msg.t, next(self._seq), name, msg))
+
+    def _measurements(self, name: str, s: FusionSensorConfig, msg: Message) -> list[Measurement]:
+        state = self.filter.state
+        if s.kind == "odometry" and isinstance(msg, WheelOdom):
+            # A skid steer does not slide sideways on purpose: vy = 0 with the same variance as vx.
+            cov = np.diag([msg.var_vx, msg.var_vx, 1e-6, 1e-6, 1e-6, msg.var_vyaw])
+            return [twist_measurement(msg.t, (msg.vx_mps, 0.0, 0.0), (0.0, 0.0, msg.vyaw_rps), cov, s.config,
+                                      mounting=mounting(s.mounting), state_angular_rps=state[9:12],
+                                      threshold=_threshold(s.twist_rejection_threshold), gate=self.gate,
+                                      source=name)]
+        if s.kind == "imu" and isinstance(msg, ImuSample):
+            if msg.orientation_xyzw is not None:
+                self._last_imu_yaw = _yaw_of(msg.orientation_xyzw)
+            return self.imu[name].measurements(
+                msg.t, state, orientation_xyzw=msg.orientation_xyzw, orientation_covariance=msg.orientation_cov,
+                angular_velocity_rps=msg.angular_velocity_rps, angular_velocity_covariance=msg.angular_velocity_cov,
+                linear_acceleration_mps2=msg.linear_accel_mps2, linear_acceleration_covariance=msg.linear_accel_cov)
+        if s.kind == "gps" and isinstance(msg, GpsFix) and self.navsat is not None:
+            return self._gps(name, s, msg, state)
+        return []
+
+    def _gps(self, name: str, s: FusionSensorConfig, fix: GpsFix, state: np.ndarray) -> list[Measurement]:
+        assert self.navsat is not None
+        if not self.navsat.ready:
+            if not self.filter.initialized:
+                return []  # the datum needs the robot's pose in the map frame: wait for the first odometry
+            # navsat_transform: the first good fix, the robot's map pose then, and the IMU heading fix the map.
+            imu_yaw = self._last_imu_yaw if self._last_imu_yaw is not None else float(state[S.YAW])
+            self.navsat.set_datum_from_fix(fix.lat_deg, fix.lon_deg, fix.alt_m if math.isfinite(fix.alt_m) else 0.0,
+                                           (float(state[S.X]), float(state[S.Y]), 0.0), float(state[S.YAW]),
+                                           imu_yaw)
+            log.info("event=navsat_datum config=%s lat=%.7f lon=%.7f", self.name, fix.lat_deg, fix.lon_deg)
+        alt = fix.alt_m if math.isfinite(fix.alt_m) else 0.0
+        pos = self.navsat.geodetic_to_map(fix.lat_deg, fix.lon_deg, alt,
+                                          (float(state[S.ROLL]), float(state[S.PITCH]), float(state[S.YAW])))
+        cov = self.navsat.covariance_to_map(np.asarray(fix.cov_enu_m2).reshape(3, 3))
+        return [position_measurement(fix.t, pos, cov, s.config, threshold=_threshold(s.pose_rejection_threshold),
+                                     gate=self.gate, source=name)]
+
+    # -- integration --
+
+    def step(self, now: float) -> FusedState | None:
+        """Fuse everything queued up to `now` in time order; the estimate at `now` (None before any data)."""
+        while self._queue and self._queue[0][0] <= now:
+            _, _, name, msg = heapq.heappop(self._queue)
+            for m in self._measurements(name, self.sensors[name], msg):
+                ok = self.history.process(m) if self.history is not None else self.filter.process(m)
+                if ok:
+                    self.accepted += 1
+                else:
+                    self.rejected += 1
+                self._last_measurement_t = m.t
+        if not self.filter.initialized:
+            return None
+        t = self.filter.last_time or now
+        x, p = self.filter.state, self.filter.covariance
+        stale = self._last_measurement_t is None or now - self._last_measurement_t > self.cfg.sensor_timeout_s
+        if self.cfg.predict_to_current_time or stale:
+            # Predict a copy to now so the published estimate is current, without disturbing the filter's
+            # own time (late measurements then rewind from where the data really is).
+            snap = self.filter.snapshot()
+            self.filter.predict(now)
+            x, p, t = self.filter.state, self.filter.covariance, now
+            self.filter.restore(snap)
+        return self._message(t, x, p)
+
+    def _message(self, t: float, x: np.ndarray, p: np.ndarray) -> FusedState:
+        lat = lon = None
+        if self.navsat is not None and self.navsat.ready:
+            lat, lon, _ = self.navsat.map_to_geodetic((float(x[S.X]), float(x[S.Y]), 0.0))
+        return FusedState(
+            t=t, frame=self.frame, config=self.name, x_m=float(x[S.X]), y_m=float(x[S.Y]), z_m=float(x[S.Z]),
+            yaw_rad=float(x[S.YAW]), vx_mps=float(x[S.VX]), vy_mps=float(x[S.VY]), vyaw_rps=float(x[S.VYAW]),
+            cov_xy=((float(p[0, 0]), float(p[0, 1])), (float(p[1, 0]), float(p[1, 1]))),
+            var_yaw=float(p[S.YAW, S.YAW]), roll_rad=float(x[S.ROLL]), pitch_rad=float(x[S.PITCH]),
+            lat_deg=lat, lon_deg=lon,
+        )
+
+    @property
+    def state_size(self) -> int:
+        """15: the robot_localization state."""
+        return STATE_SIZE
+
+
+def build_engines(config: Config, names: list[str] | None = None) -> dict[str, FusionEngine]:
+    """An engine per named configuration (all of them by default)."""
+    chosen = names or list(config.fusion.configs)
+    unknown = [n for n in chosen if n not in config.fusion.configs]
+    if unknown:
+        raise KeyError(f"unknown fusion configuration(s) {unknown}; have {sorted(config.fusion.configs)}")
+    return {n: FusionEngine(n, config.fusion.configs[n], config) for n in chosen}
+
+
+class FusionNode:
+    """The live fusion: the local and the global configuration, stepped at their frequency."""
+
+    def __init__(self, bus: Bus, config: Config) -> None:
+        f = config.fusion
+        names = [f.local] + ([f.global_name] if f.global_name and f.global_name != f.local else [])
+        self.engines = build_engines(config, names)
+        self.local = self.engines[f.local]
+        self.global_ = self.engines.get(f.global_name) if f.global_name else None
+        self._out_local = bus.get(FUSION_LOCAL)
+        self._out_global = bus.get(FUSION_GLOBAL)
+        self._unlisten = [
+            bus.get(ODOM_WHEEL).listen("fusion", lambda m: self._add(ODOM_WHEEL.name, m)),
+            bus.get(PHONE_IMU).listen("fusion", lambda m: self._add(PHONE_IMU.name, m)),
+            bus.get(PHONE_GPS).listen("fusion", lambda m: self._add(PHONE_GPS.name, m)),
+        ]
+
+    def _add(self, topic: str, msg: Message) -> None:
+        for engine in self.engines.values():
+            if topic in engine.sources():
+                engine.add(topic, msg)
+
+    def step(self, now: float) -> None:
+        """Integrate and publish both chains at time `now`."""
+        est = self.local.step(now)
+        if est is not None:
+            self._out_local.publish(est)
+        if self.global_ is not None:
+            g = self.global_.step(now)
+            if g is not None:
+                self._out_global.publish(g)
+
+    async def run(self) -> None:
+        """Step at the local configuration's frequency."""
+        period = 1.0 / self.local.cfg.frequency_hz
+        loop = asyncio.get_running_loop()
+        next_tick = loop.time()
+        while True:
+            self.step(time.monotonic())
+            next_tick += period
+            if next_tick < loop.time() - period:
+                next_tick = loop.time()
+            await asyncio.sleep(max(next_tick - loop.time(), 0.0))
+
+    def close(self) -> None:
+        """Stop listening."""
+        for unlisten in self._unlisten:
+            unlisten()

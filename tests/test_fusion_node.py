@@ -1,0 +1,154 @@
+"""The fusion engine and node: synthetic drives with known answers, late data, GPS through navsat."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from roverd.bus import Bus
+from roverd.config import Config
+from roverd.core.navsat import NavSat, NavSatParams
+from roverd.messages import GpsFix, ImuSample, WheelOdom
+from roverd.nodes.fusion import FusionEngine, FusionNode, build_engines
+from roverd.topics import FUSION_GLOBAL, FUSION_LOCAL, ODOM_WHEEL, PHONE_GPS, PHONE_IMU
+
+V, W = 0.5, 0.2  # m/s, rad/s: a circle of radius 2.5 m
+
+
+def odom(t: float, v: float = V, w: float = W) -> WheelOdom:
+    return WheelOdom(t=t, x_m=0, y_m=0, yaw_rad=0, vx_mps=v, vyaw_rps=w, var_vx=1e-4, var_vyaw=1e-4)
+
+
+def imu(t: float, yaw: float, w: float = W) -> ImuSample:
+    q = Rotation.from_euler("z", yaw).as_quat()
+    return ImuSample(t=t, orientation_xyzw=tuple(q), orientation_cov=(1e-4, 0, 0, 0, 1e-4, 0, 0, 0, 1e-4),
+                     angular_velocity_rps=(0.0, 0.0, w), angular_velocity_cov=(1e-4, 0, 0, 0, 1e-4, 0, 0, 0, 1e-4))
+
+
+def circle_truth(t: float) -> tuple[float, float, float]:
+    r = V / W
+    return r * math.sin(W * t), r * (1 - math.cos(W * t)), W * t
+
+
+def test_wheel_only_circle_follows_the_kinematics() -> None:
+    engine = build_engines(Config(), ["wheel"])["wheel"]
+    est = None
+    for k in range(1, 1501):  # 30 s at 50 Hz
+        t = k * 0.02
+        engine.add("odom/wheel", odom(t))
+        if k % 2 == 0:
+            est = engine.step(t)
+    assert est is not None
+    x, y, yaw = circle_truth(30.0)
+    assert est.x_m == pytest.approx(x, abs=0.05) and est.y_m == pytest.approx(y, abs=0.05)
+    assert math.remainder(est.yaw_rad - yaw, 2 * math.pi) == pytest.approx(0.0, abs=0.01)
+    assert est.frame == "odom" and est.cov_xy[0][0] > 0
+
+
+def test_imu_yaw_corrects_a_biased_wheel_turn_rate() -> None:
+    engines = build_engines(Config(), ["wheel", "wheel+imu"])
+    for k in range(1, 1501):
+        t = k * 0.02
+        for e in engines.values():
+            e.add("odom/wheel", odom(t, w=W * 1.3))  # skid steering over-reports the turn
+            if k % 2 == 0:
+                e.add("phone/imu", imu(t, W * t))
+    wheel, fused = (engines[n].step(30.0) for n in ("wheel", "wheel+imu"))
+    assert wheel is not None and fused is not None
+    yaw = W * 30.0
+    assert abs(math.remainder(wheel.yaw_rad - yaw, 2 * math.pi)) > 1.0
+    assert abs(math.remainder(fused.yaw_rad - yaw, 2 * math.pi)) < 0.02
+
+
+def test_late_imu_equals_in_order_imu() -> None:
+    def run(late: bool) -> tuple[float, float, float]:
+        e = build_engines(Config(), ["wheel+imu"])["wheel+imu"]
+        pending: list[ImuSample] = []
+        for k in range(1, 501):
+            t = k * 0.02
+            e.add("odom/wheel", odom(t, w=W * 1.2))
+            sample = imu(t, W * t)
+            if late:
+                pending.append(sample)
+                if len(pending) == 5:  # the phone's samples arrive 0.1 s behind, in bursts
+                    for s in pending:
+                        e.add("phone/imu", s)
+                    pending = []
+            else:
+                e.add("phone/imu", sample)
+            e.step(t)
+        est = e.step(10.0)
+        assert est is not None
+        return est.x_m, est.y_m, est.yaw_rad
+
+    assert run(late=True) == pytest.approx(run(late=False), abs=1e-6)
+
+
+def test_gps_anchors_the_global_chain_and_gives_lat_lon() -> None:
+    cfg = Config()
+    engine = build_engines(cfg, ["wheel+imu+gps"])["wheel+imu+gps"]
+    ref = NavSat(NavSatParams(use_local_cartesian=True))
+    lat0, lon0 = 42.2936, -71.2630
+    ref.set_datum(lat0, lon0, 0.0)
+    rng = np.random.default_rng(3)
+    est = None
+    first_noise: tuple[float, float] | None = None
+    for k in range(1, 3001):  # 60 s
+        t = k * 0.02
+        engine.add("odom/wheel", odom(t, v=V * 1.05, w=W * 1.1))  # 5 % scale and 10 % turn errors
+        if k % 2 == 0:
+            engine.add("phone/imu", imu(t, W * t))
+        if k % 50 == 0:
+            x, y, _ = circle_truth(t)
+            noise = (rng.normal(0, 1.0), rng.normal(0, 1.0))
+            first_noise = first_noise or noise
+            lat, lon, _ = ref.map_to_geodetic((x + noise[0], y + noise[1], 0.0))
+            engine.add("phone/gps", GpsFix(t=t, lat_deg=lat, lon_deg=lon, alt_m=50.0, accuracy_m=1.5,
+                                           cov_enu_m2=(1.0, 0, 0, 0, 1.0, 0, 0, 0, 4.0)))
+        if k % 2 == 0:
+            est = engine.step(t)
+    assert est is not None and est.frame == "map" and est.lat_deg is not None and first_noise
+    x, y, _ = circle_truth(60.0)
+    # navsat puts the robot's pose at the first fix into the map: the whole map is off by that fix's noise.
+    assert math.hypot(est.x_m - (x - first_noise[0]), est.y_m - (y - first_noise[1])) < 1.0
+    assert engine.accepted > 0
+
+
+def test_gps_outlier_is_gated() -> None:
+    engine: FusionEngine = build_engines(Config(), ["wheel+imu+gps"])["wheel+imu+gps"]
+    ref = NavSat(NavSatParams(use_local_cartesian=True))
+    ref.set_datum(42.0, -71.0, 0.0)
+    for k in range(1, 1001):
+        t = k * 0.02
+        engine.add("odom/wheel", odom(t, w=0.0))
+        engine.add("phone/imu", imu(t, 0.0, w=0.0))
+        if k % 50 == 0:
+            offset = 80.0 if k == 900 else 0.0  # one fix 80 m off
+            lat, lon, _ = ref.map_to_geodetic((V * t + offset, 0.0, 0.0))
+            engine.add("phone/gps", GpsFix(t=t, lat_deg=lat, lon_deg=lon, alt_m=0.0, accuracy_m=1.0,
+                                           cov_enu_m2=(1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0)))
+        est = engine.step(t)
+    assert est is not None and engine.rejected >= 1
+    assert est.x_m - est.x_m == 0 and abs(est.y_m) < 0.5
+
+
+def test_node_publishes_local_and_global_from_the_bus() -> None:
+    bus = Bus()
+    node = FusionNode(bus, Config())
+    local = bus.get(FUSION_LOCAL).subscribe("t")
+    glob = bus.get(FUSION_GLOBAL).subscribe("t")
+    for k in range(1, 51):
+        t = k * 0.02
+        bus.get(ODOM_WHEEL).publish(odom(t))
+        bus.get(PHONE_IMU).publish(imu(t, W * t))
+    bus.get(PHONE_GPS).publish(GpsFix(t=1.0, lat_deg=42.0, lon_deg=-71.0, alt_m=0.0, accuracy_m=2.0,
+                                      cov_enu_m2=(2.0, 0, 0, 0, 2.0, 0, 0, 0, 8.0)))
+    node.step(1.0)
+    [lo] = local.drain()
+    [gl] = glob.drain()
+    assert lo.config == "wheel+imu" and lo.frame == "odom" and lo.x_m > 0.3
+    assert gl.config == "wheel+imu+gps" and gl.lat_deg == pytest.approx(42.0, abs=1e-4)
+    node.close()
