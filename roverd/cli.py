@@ -77,6 +77,15 @@ def cmd_config_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    """roverd replay LOG: a recording or a ROS bag through every fusion configuration."""
+    from roverd import replay
+
+    cfg = _load_or_exit(args.config)
+    logs.setup(cfg.log.level if args.log_level is None else args.log_level)
+    return replay.main(args, cfg)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
     p = argparse.ArgumentParser(
@@ -110,6 +119,21 @@ def build_parser() -> argparse.ArgumentParser:
     show = cfg_sub.add_parser("show", help="print the effective config as TOML")
     show.add_argument("file", metavar="FILE", nargs="?")
     show.set_defaults(func=cmd_config_show)
+
+    rep = sub.add_parser("replay", help="replay a recording or ROS bag through the fusion configurations",
+                         description="Feed a roverd MCAP recording (or a ROS1/ROS2 bag) through the odometry and "
+                         "every named fusion configuration in virtual time and print a table like the thesis's "
+                         "Table 6.1 (loop-closure error, filter sigma, true error when the log has sim/truth).")
+    rep.add_argument("log", metavar="LOG", help="a .mcap written by roverd, or a ROS bag (.bag, ROS2 folder)")
+    rep.add_argument("--config", metavar="FILE", help="TOML config (fusion configurations, bag topic map)")
+    rep.add_argument("--fusion", metavar="NAME", action="append", default=[],
+                     help="only this configuration (repeatable; default: all)")
+    rep.add_argument("--json", metavar="OUT.json", help="write the results as JSON")
+    rep.add_argument("--gpx", metavar="OUT.gpx", help="write one GPX track per configuration")
+    rep.add_argument("--geojson", metavar="OUT.geojson", help="write the tracks as GeoJSON")
+    rep.add_argument("--plot", metavar="OUT.png", help="plot paths, fixes, covariance ellipses and errors")
+    rep.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default="warning")
+    rep.set_defaults(func=cmd_replay)
 
     add_doctor_parser(sub)
     return p

@@ -151,7 +151,7 @@ class MountingConfig(Section):
 
 
 class FusionSensorConfig(Section):
-    source: Literal["odom/wheel", "phone/imu", "phone/gps"]
+    source: Literal["odom/wheel", "bag/odom", "phone/imu", "phone/gps"]
     kind: Literal["odometry", "imu", "gps"]
     config: Annotated[list[bool], Field(min_length=15, max_length=15)]
     differential: bool = False
@@ -164,9 +164,9 @@ class FusionSensorConfig(Section):
 
     @model_validator(mode="after")
     def _kind_matches_source(self) -> FusionSensorConfig:
-        expected = {"odometry": "odom/wheel", "imu": "phone/imu", "gps": "phone/gps"}[self.kind]
-        if self.source != expected:
-            raise ValueError(f"a {self.kind} sensor reads {expected}, not {self.source}")
+        expected = {"odometry": ("odom/wheel", "bag/odom"), "imu": ("phone/imu",), "gps": ("phone/gps",)}[self.kind]
+        if self.source not in expected:
+            raise ValueError(f"a {self.kind} sensor reads {' or '.join(expected)}, not {self.source}")
         return self
 
 
@@ -254,6 +254,21 @@ class FusionConfig(Section):
         return self
 
 
+class ReplayConfig(Section):
+    # ROS bag topic -> roverd topic (bag/odom for nav_msgs/Odometry, phone/imu, phone/gps); empty: each
+    # supported message type found on exactly one bag topic is taken.
+    topic_map: dict[str, Literal["bag/odom", "phone/imu", "phone/gps"]] = Field(default_factory=dict)
+
+
+class RecordConfig(Section):
+    directory: str = "recordings"  # where API/page-started recordings go (systemd: /var/lib/roverd)
+    flush_interval_s: Annotated[float, Field(gt=0, le=10)] = 0.5
+    chunk_size_kb: Annotated[int, Field(ge=4, le=65536)] = 64
+    compression: Literal["zstd", "lz4", "none"] = "zstd"
+    rotate_mb: Positive | None = None
+    rotate_s: Positive | None = None
+
+
 class ApiConfig(Section):
     host: str = "127.0.0.1"
     port: Annotated[int, Field(ge=0, le=65535)] = 8080
@@ -302,6 +317,8 @@ class Config(Section):
     drive: DriveConfig = DriveConfig()
     sonar: SonarConfig = SonarConfig()
     fusion: FusionConfig = FusionConfig()
+    record: RecordConfig = RecordConfig()
+    replay: ReplayConfig = ReplayConfig()
     api: ApiConfig = ApiConfig()
     sim: SimConfig = SimConfig()
     shutdown: ShutdownConfig = ShutdownConfig()

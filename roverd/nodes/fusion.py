@@ -32,12 +32,13 @@ from roverd.core.fusion_history import FusionHistory
 from roverd.core.measurement import ImuParams, ImuSensor, Measurement, Mounting, position_measurement, twist_measurement
 from roverd.core.navsat import NavSat, NavSatParams
 from roverd.messages import FusedState, GpsFix, ImuSample, WheelOdom
+from roverd.record.rosbag import BagOdometry
 from roverd.topics import FUSION_GLOBAL, FUSION_LOCAL, ODOM_WHEEL, PHONE_GPS, PHONE_IMU
 
 log = logging.getLogger(__name__)
 
 S = StateMember
-Message = WheelOdom | ImuSample | GpsFix
+Message = WheelOdom | BagOdometry | ImuSample | GpsFix
 
 
 def mounting(m: MountingConfig) -> Mounting:
@@ -115,6 +116,12 @@ class FusionEngine:
 
     def _measurements(self, name: str, s: FusionSensorConfig, msg: Message) -> list[Measurement]:
         state = self.filter.state
+        if s.kind == "odometry" and isinstance(msg, BagOdometry):
+            # nav_msgs/Odometry: the twist in child_frame_id with its full 6x6 covariance.
+            return [twist_measurement(msg.t, msg.linear_mps, msg.angular_rps, np.reshape(msg.twist_cov, (6, 6)),
+                                      s.config, mounting=mounting(s.mounting), state_angular_rps=state[9:12],
+                                      threshold=_threshold(s.twist_rejection_threshold), gate=self.gate,
+                                      source=name)]
         if s.kind == "odometry" and isinstance(msg, WheelOdom):
             # A skid steer does not slide sideways on purpose: vy = 0 with the same variance as vx.
             cov = np.diag([msg.var_vx, msg.var_vx, 1e-6, 1e-6, 1e-6, msg.var_vyaw])

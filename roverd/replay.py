@@ -1,0 +1,383 @@
+"""`roverd replay`: a recorded drive through every named fusion configuration, in virtual time.
+
+The raw inputs of a roverd recording (encoder counts, Arduino status, phone IMU and GPS) go through the same
+odometry and fusion code as on the rover, stepped at each configuration's frequency on the log's own clock:
+the same log gives the same numbers on every run. ROS bags (rosbags library, no ROS needed) bring
+nav_msgs/Odometry as `bag/odom`, sensor_msgs/Imu and NavSatFix.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+from roverd import params
+from roverd.config import Config
+from roverd.core.navsat import NavSat, NavSatParams
+from roverd.core.odometry import WheelOdometry
+from roverd.messages import ArduinoStatus, EncoderTicks, FusedState, GpsFix, ImuSample, SimTruth
+from roverd.nodes.fusion import FusionEngine, build_engines
+from roverd.nodes.odometry import to_message
+from roverd.record.reader import ReadReport, read_log
+from roverd.record.rosbag import BAG_TOPIC_TYPES, BagOdometry, BagReport, is_rosbag, read_bag
+
+RAW_TOPICS = ("arduino/encoders", "arduino/status", "phone/imu", "phone/gps", "sim/truth", "bag/odom")
+
+
+@dataclass
+class Track:
+    """One configuration's published estimates over the log."""
+
+    name: str
+    frame: str
+    states: list[FusedState] = field(default_factory=list)
+
+    @property
+    def final(self) -> FusedState:
+        """The last published estimate."""
+        return self.states[-1]
+
+    def path_length_m(self) -> float:
+        """Length of the estimated path, m."""
+        s = self.states
+        return sum(math.hypot(b.x_m - a.x_m, b.y_m - a.y_m) for a, b in zip(s, s[1:], strict=False))
+
+    def loop_closure_xy(self) -> tuple[float, float]:
+        """Final minus first estimated position (x, y), m: zero for a perfect estimate of a closed loop."""
+        return self.final.x_m - self.states[0].x_m, self.final.y_m - self.states[0].y_m
+
+
+@dataclass
+class ReplayResult:
+    """Everything a replay produced."""
+
+    log: str
+    duration_s: float
+    tracks: dict[str, Track]
+    fixes: list[GpsFix]
+    truth: list[SimTruth]
+    first_imu_yaw: float | None
+    messages: int
+    wall_s: float
+    recovered: bool = False
+
+    def true_final_error_m(self, name: str) -> float | None:
+        """|estimate - truth| at the end after aligning the estimate's start pose to the truth's, m."""
+        track = self.tracks[name]
+        if not self.truth or not track.states:
+            return None
+        a = align(track.states[0], nearest_truth(self.truth, track.states[0].t))
+        final = track.final
+        tr = nearest_truth(self.truth, final.t)
+        x, y = a(final.x_m, final.y_m)
+        return math.hypot(x - tr.x_m, y - tr.y_m)
+
+    def to_json(self) -> dict[str, Any]:
+        """The DESIGN.md `replay --json` document."""
+        out: dict[str, Any] = {"log": self.log, "duration_s": round(self.duration_s, 3), "fusion": {}}
+        for name, track in self.tracks.items():
+            if not track.states:
+                out["fusion"][name] = None
+                continue
+            f = track.final
+            final: dict[str, float] = {"x": f.x_m, "y": f.y_m, "z": f.z_m, "yaw": f.yaw_rad}
+            if f.lat_deg is not None and f.lon_deg is not None:
+                final.update(lat=f.lat_deg, lon=f.lon_deg)
+            lx, ly = track.loop_closure_xy()
+            entry: dict[str, Any] = {
+                "frame": track.frame,
+                "final": final,
+                "final_cov_xy": [list(f.cov_xy[0]), list(f.cov_xy[1])],
+                "path_length_m": track.path_length_m(),
+                "loop_closure_m": math.hypot(lx, ly),
+                "loop_closure_xy_m": [lx, ly],
+            }
+            true_err = self.true_final_error_m(name)
+            if true_err is not None:
+                entry["true_final_error_m"] = true_err
+            out["fusion"][name] = entry
+        return out
+
+
+def nearest_truth(truth: list[SimTruth], t: float) -> SimTruth:
+    """The truth sample closest in time to t (the list is time-ordered)."""
+    lo, hi = 0, len(truth) - 1
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if truth[mid].t < t:
+            lo = mid + 1
+        else:
+            hi = mid
+    if lo > 0 and abs(truth[lo - 1].t - t) < abs(truth[lo].t - t):
+        lo -= 1
+    return truth[lo]
+
+
+def align(est: FusedState, truth: SimTruth) -> Callable[[float, float], tuple[float, float]]:
+    """The rigid transform taking the estimate's frame to the truth's, matching one pose pair."""
+    dyaw = truth.yaw_rad - est.yaw_rad
+    c, s = math.cos(dyaw), math.sin(dyaw)
+
+    def apply(x: float, y: float) -> tuple[float, float]:
+        dx, dy = x - est.x_m, y - est.y_m
+        return truth.x_m + c * dx - s * dy, truth.y_m + s * dx + c * dy
+
+    return apply
+
+
+def _messages(path: str, config: Config, report: ReadReport | BagReport) -> Iterator[tuple[str, Any]]:
+    if is_rosbag(path):
+        assert isinstance(report, BagReport)
+        topic_map = dict(config.replay.topic_map) or None
+        yield from read_bag(path, topic_map, report=report)
+    else:
+        assert isinstance(report, ReadReport)
+        yield from read_log(path, RAW_TOPICS, report=report, types=BAG_TOPIC_TYPES)
+
+
+def replay(path: str, config: Config, names: list[str] | None = None,
+           progress: TextIO | None = None) -> ReplayResult:
+    """Run the log through the chosen fusion configurations (default: all) and collect their estimates."""
+    started = time.perf_counter()
+    engines: dict[str, FusionEngine] = build_engines(config, names)
+    tracks = {n: Track(n, e.frame) for n, e in engines.items()}
+    periods = {n: 1.0 / e.cfg.frequency_hz for n, e in engines.items()}
+    next_tick: dict[str, float] = {}
+    odometry = WheelOdometry(params.odometry(config))
+    fixes: list[GpsFix] = []
+    truth: list[SimTruth] = []
+    first_imu_yaw: float | None = None
+    report: ReadReport | BagReport = BagReport() if is_rosbag(path) else ReadReport()
+    t_first: float | None = None
+    t_last = 0.0
+    count = 0
+    last_progress = time.perf_counter()
+
+    def step_until(t: float) -> None:
+        for name, engine in engines.items():
+            tick = next_tick.setdefault(name, t)
+            while tick <= t:
+                est = engine.step(tick)
+                if est is not None:
+                    tracks[name].states.append(est)
+                tick += periods[name]
+            next_tick[name] = tick
+
+    def feed(topic: str, msg: Any) -> None:
+        for engine in engines.values():
+            if topic in engine.sources():
+                engine.add(topic, msg)
+
+    for topic, msg in _messages(path, config, report):
+        t = msg.t
+        if t_first is None:
+            t_first = t
+        # Fuse up to just before this message, as the live node would have between two arrivals.
+        step_until(t - 1e-9)
+        t_last = max(t_last, t)
+        count += 1
+        if topic == "arduino/encoders" and isinstance(msg, EncoderTicks):
+            feed("odom/wheel", to_message(odometry.update(msg.t, msg.left_ticks, msg.right_ticks)))
+        elif topic == "arduino/status" and isinstance(msg, ArduinoStatus):
+            if msg.event in ("hello", "reset", "disconnected"):
+                odometry.rebase()
+        elif topic == "sim/truth" and isinstance(msg, SimTruth):
+            truth.append(msg)
+        else:
+            if topic == "phone/gps" and isinstance(msg, GpsFix):
+                fixes.append(msg)
+            if topic == "phone/imu" and isinstance(msg, ImuSample) and first_imu_yaw is None \
+                    and msg.orientation_xyzw is not None:
+                x, y, z, w = msg.orientation_xyzw
+                first_imu_yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+            if isinstance(msg, ImuSample | GpsFix | BagOdometry):
+                feed(topic, msg)
+        if progress is not None and time.perf_counter() - last_progress > 1.0:
+            last_progress = time.perf_counter()
+            done = t - (t_first or t)
+            rate = done / max(last_progress - started, 1e-9)
+            progress.write(f"\rreplay: {done:8.1f} s of log, {rate:6.0f}x real time")
+            progress.flush()
+    step_until(t_last)
+    if progress is not None and time.perf_counter() - started > 1.0:
+        progress.write("\n")
+    recovered = isinstance(report, ReadReport) and bool(report.recovered or report.truncated)
+    return ReplayResult(
+        log=str(path), duration_s=t_last - (t_first or t_last), tracks=tracks, fixes=fixes, truth=truth,
+        first_imu_yaw=first_imu_yaw, messages=count, wall_s=time.perf_counter() - started, recovered=recovered,
+    )
+
+
+# --- outputs ------------------------------------------------------------------------------------------------
+
+
+def table(result: ReplayResult) -> str:
+    """A table like the thesis's Table 6.1."""
+    head = f"{'configuration':<18}{'loop x':>9}{'loop y':>9}{'|loop|':>9}{'sigma x':>9}{'sigma y':>9}{'path':>9}"
+    if result.truth:
+        head += f"{'true err':>10}"
+    lines = [f"{result.log}: {result.duration_s:.1f} s, {result.messages} messages, replayed in "
+             f"{result.wall_s:.2f} s ({result.duration_s / max(result.wall_s, 1e-9):.0f}x real time)", head]
+    for name, track in result.tracks.items():
+        if not track.states:
+            lines.append(f"{name:<18}(no estimate: the log lacks this configuration's inputs)")
+            continue
+        lx, ly = track.loop_closure_xy()
+        f = track.final
+        row = (f"{name:<18}{lx:9.2f}{ly:9.2f}{math.hypot(lx, ly):9.2f}{math.sqrt(max(f.cov_xy[0][0], 0)):9.2f}"
+               f"{math.sqrt(max(f.cov_xy[1][1], 0)):9.2f}{track.path_length_m():9.1f}")
+        err = result.true_final_error_m(name)
+        if err is not None:
+            row += f"{err:10.2f}"
+        lines.append(row)
+    lines.append("(metres: loop = final - first estimate; sigma = the filter's final standard deviation"
+                 + ("; true err = |estimate - simulator truth| at the end" if result.truth else "") + ")")
+    return "\n".join(lines)
+
+
+def geodetic_tracks(result: ReplayResult, config: Config) -> dict[str, list[tuple[float, float]]]:
+    """(lat, lon) per configuration: the global estimate's own, or a local track anchored at the first fix."""
+    out: dict[str, list[tuple[float, float]]] = {}
+    datum = config.fusion.navsat.datum
+    for name, track in result.tracks.items():
+        if not track.states:
+            continue
+        if track.final.lat_deg is not None:  # the global chain knows its own lat/lon
+            out[name] = [(s.lat_deg, s.lon_deg) for s in track.states
+                         if s.lat_deg is not None and s.lon_deg is not None]
+            continue
+        nav = NavSat(NavSatParams(use_local_cartesian=True))
+        if result.fixes:
+            fix = result.fixes[0]
+            at = min(track.states, key=lambda s: abs(s.t - fix.t))
+            imu_yaw = result.first_imu_yaw if result.first_imu_yaw is not None else at.yaw_rad
+            nav.set_datum_from_fix(fix.lat_deg, fix.lon_deg, 0.0, (at.x_m, at.y_m, 0.0), at.yaw_rad, imu_yaw)
+        elif datum is not None:
+            nav.set_datum(datum[0], datum[1], datum[2])
+        else:
+            continue
+        out[name] = [nav.map_to_geodetic((s.x_m, s.y_m, 0.0))[:2] for s in track.states]
+    return out
+
+
+def write_gpx(result: ReplayResult, config: Config, path: str) -> None:
+    """One GPX track per configuration (and the GPS fixes as waypoints... as their own track)."""
+    tracks = geodetic_tracks(result, config)
+    parts = ['<?xml version="1.0" encoding="UTF-8"?>',
+             '<gpx version="1.1" creator="roverd" xmlns="http://www.topografix.com/GPX/1/1">']
+    for name, pts in tracks.items():
+        seg = "".join(f'<trkpt lat="{lat:.8f}" lon="{lon:.8f}"/>' for lat, lon in pts[::5] + pts[-1:])
+        parts.append(f"<trk><name>{name}</name><trkseg>{seg}</trkseg></trk>")
+    if result.fixes:
+        seg = "".join(f'<trkpt lat="{f.lat_deg:.8f}" lon="{f.lon_deg:.8f}"/>' for f in result.fixes)
+        parts.append(f"<trk><name>gps fixes</name><trkseg>{seg}</trkseg></trk>")
+    parts.append("</gpx>")
+    Path(path).write_text("\n".join(parts) + "\n")
+
+
+def geojson(result: ReplayResult, config: Config) -> dict[str, Any]:
+    """A GeoJSON FeatureCollection: a LineString per configuration, the fixes as a MultiPoint."""
+    features: list[dict[str, Any]] = []
+    for name, pts in geodetic_tracks(result, config).items():
+        coords = [[lon, lat] for lat, lon in pts[::5] + pts[-1:]]
+        features.append({"type": "Feature", "properties": {"configuration": name},
+                         "geometry": {"type": "LineString", "coordinates": coords}})
+    if result.fixes:
+        features.append({"type": "Feature", "properties": {"configuration": "gps fixes"},
+                         "geometry": {"type": "MultiPoint",
+                                      "coordinates": [[f.lon_deg, f.lat_deg] for f in result.fixes]}})
+    return {"type": "FeatureCollection", "features": features}
+
+
+def plot(result: ReplayResult, config: Config, path: str) -> None:
+    """Paths, GPS fixes, covariance ellipses along the path and, with truth, the error over time (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    has_truth = bool(result.truth)
+    fig, axes = plt.subplots(1, 2 if has_truth else 1, figsize=(14 if has_truth else 8, 7), squeeze=False)
+    ax = axes[0][0]
+    for name, track in result.tracks.items():
+        if not track.states:
+            continue
+        xs = np.array([s.x_m for s in track.states])
+        ys = np.array([s.y_m for s in track.states])
+        if has_truth:
+            a = align(track.states[0], nearest_truth(result.truth, track.states[0].t))
+            pts = np.array([a(x, y) for x, y in zip(xs, ys, strict=True)])
+            xs, ys = pts[:, 0], pts[:, 1]
+        (line,) = ax.plot(xs, ys, label=f"{name} ({track.frame})", lw=1.2)
+        step = max(1, len(track.states) // 12)
+        for i in range(0, len(track.states), step):  # 2-sigma ellipses
+            cov = np.array(track.states[i].cov_xy)
+            vals, vecs = np.linalg.eigh(cov)
+            vals = np.sqrt(np.maximum(vals, 0)) * 2
+            ang = np.linspace(0, 2 * np.pi, 40)
+            ell = vecs @ np.vstack([vals[0] * np.cos(ang), vals[1] * np.sin(ang)])
+            ax.plot(xs[i] + ell[0], ys[i] + ell[1], color=line.get_color(), lw=0.5, alpha=0.6)
+    if has_truth:
+        ax.plot([s.x_m for s in result.truth], [s.y_m for s in result.truth], "k--", lw=1, label="truth")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(Path(result.log).name + (" (estimates aligned to truth at the start)" if has_truth else ""))
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3)
+    if has_truth:
+        ax2 = axes[0][1]
+        for name, track in result.tracks.items():
+            if not track.states:
+                continue
+            a = align(track.states[0], nearest_truth(result.truth, track.states[0].t))
+            sub = track.states[:: max(1, len(track.states) // 500)]
+            err = []
+            for s in sub:
+                tr = nearest_truth(result.truth, s.t)
+                x, y = a(s.x_m, s.y_m)
+                err.append(math.hypot(x - tr.x_m, y - tr.y_m))
+            ax2.plot([s.t - track.states[0].t for s in sub], err, label=name)
+        ax2.set_xlabel("time (s)")
+        ax2.set_ylabel("position error (m)")
+        ax2.set_title("error against simulator truth")
+        ax2.legend(fontsize=8)
+        ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(args: Any, config: Config, out: TextIO = sys.stdout) -> int:
+    """The replay subcommand's body."""
+    import json
+
+    if not Path(args.log).exists():
+        print(f"roverd replay: {args.log}: no such file", file=sys.stderr)
+        return 2
+    try:
+        result = replay(args.log, config, args.fusion or None, progress=sys.stderr if sys.stderr.isatty() else None)
+    except KeyError as exc:
+        print(f"roverd replay: {exc.args[0]}", file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        print(f"roverd replay: {args.log}: {exc}", file=sys.stderr)
+        return 2
+    print(table(result), file=out)
+    if result.recovered:
+        print("note: the log had no index (the writer was killed); every complete message was recovered", file=out)
+    if args.json:
+        Path(args.json).write_text(json.dumps(result.to_json(), indent=2) + "\n")
+    if args.gpx:
+        write_gpx(result, config, args.gpx)
+    if args.geojson:
+        Path(args.geojson).write_text(json.dumps(geojson(result, config)) + "\n")
+    if args.plot:
+        plot(result, config, args.plot)
+    return 0
