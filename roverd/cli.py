@@ -77,6 +77,22 @@ def cmd_config_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sim(args: argparse.Namespace) -> int:
+    """roverd sim: the simulator as its own process (prints the pty path and the phone URL)."""
+    from roverd.sim.service import run_standalone
+
+    cfg = _load_or_exit(args.config)
+    logs.setup(cfg.log.level if args.log_level is None else args.log_level)
+    if args.record:
+        from roverd.sim.headless import record_scenario
+
+        return record_scenario(cfg, args.scenario or "field_loop", args.record, speed=args.speed)
+    try:
+        return asyncio.run(run_standalone(cfg.sim, args.scenario, args.speed, print_fn=lambda s: print(s, flush=True)))
+    except KeyboardInterrupt:
+        return 0
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     """roverd replay LOG: a recording or a ROS bag through every fusion configuration."""
     from roverd import replay
@@ -119,6 +135,19 @@ def build_parser() -> argparse.ArgumentParser:
     show = cfg_sub.add_parser("show", help="print the effective config as TOML")
     show.add_argument("file", metavar="FILE", nargs="?")
     show.set_defaults(func=cmd_config_show)
+
+    sim = sub.add_parser("sim", help="run the simulator as its own process",
+                         description="Run the simulated rover: its Arduino on a pseudo-terminal and its phone as a "
+                         "SensorServer WebSocket (both printed), for `roverd run --serial PTY --phone URL`. "
+                         "With --scenario it drives a scripted route; with --record it runs the scenario "
+                         "headless through the daemon's drive, odometry and fusion in virtual time and records "
+                         "it to MCAP.")
+    sim.add_argument("--config", metavar="FILE", help="TOML config ([sim] section)")
+    sim.add_argument("--scenario", metavar="NAME", help="field_loop (the thesis's 5.5 min loop), straight_20m, spin")
+    sim.add_argument("--speed", metavar="FACTOR", type=float, help="simulated seconds per wall second")
+    sim.add_argument("--record", metavar="FILE.mcap", help="run the scenario headless and record it")
+    sim.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
+    sim.set_defaults(func=cmd_sim)
 
     rep = sub.add_parser("replay", help="replay a recording or ROS bag through the fusion configurations",
                          description="Feed a roverd MCAP recording (or a ROS1/ROS2 bag) through the odometry and "

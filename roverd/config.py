@@ -285,10 +285,11 @@ class SimConfig(Section):
     seed: int = 1
     speed_factor: Annotated[float, Field(gt=0, le=1000)] = 1.0
     world: str = "parking_lot"
-    datum_lat_deg: Annotated[float, Field(ge=-90, le=90)] = 42.2936
-    datum_lon_deg: Annotated[float, Field(ge=-180, le=180)] = -71.2630
-    datum_alt_m: float = 50.0
-    magnetic_declination_deg: Annotated[float, Field(ge=-180, le=180)] = -14.5
+    # Unset: the world file's own datum and declination (the parking lot's is in Sarasota, FL).
+    datum_lat_deg: Annotated[float, Field(ge=-90, le=90)] | None = None
+    datum_lon_deg: Annotated[float, Field(ge=-180, le=180)] | None = None
+    datum_alt_m: float | None = None
+    magnetic_declination_deg: Annotated[float, Field(ge=-180, le=180)] | None = None
     true_skid_multiplier: Annotated[float, Field(ge=1, le=3)] = 1.6
     air_temperature_c: Annotated[float, Field(ge=-40, le=60)] = 20.0
     battery_run_time_s: Positive = 3600.0

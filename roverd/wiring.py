@@ -1,9 +1,22 @@
-"""Which links and nodes a daemon runs, chosen from its options and config (the table of backends)."""
+"""Which links and nodes a daemon runs, chosen from its options and config (the table of backends).
+
+Serial, simulator and HIL differ only in what sits behind the serial port path: the same `ArduinoLink`
+opens /dev/arduino, the simulator's pseudo-terminal, or simavr's. Everything above it runs unchanged.
+"""
 
 from __future__ import annotations
 
 import logging
 from typing import TYPE_CHECKING
+
+from roverd import params
+from roverd.links.arduino import ArduinoLink
+from roverd.links.phone import PhoneLink
+from roverd.nodes.drive import DriveNode
+from roverd.nodes.fusion import FusionNode
+from roverd.nodes.odometry import OdometryNode
+from roverd.nodes.safety import Safety
+from roverd.nodes.sonar import SonarNode
 
 if TYPE_CHECKING:
     from roverd.app import Daemon
@@ -13,6 +26,43 @@ log = logging.getLogger(__name__)
 
 def build(daemon: Daemon) -> None:
     """Add the services and stop hooks of every component the daemon's options ask for."""
-    opts = daemon.options
-    source = "hil" if opts.hil else ("sim" if opts.sim else f"serial:{opts.serial or daemon.config.arduino.port}")
+    opts, cfg, bus, rt = daemon.options, daemon.config, daemon.bus, daemon.runtime
+    source = "hil" if opts.hil else ("sim" if opts.sim else f"serial:{opts.serial or cfg.arduino.port}")
     log.info("event=build source=%s phones=%d", source, len(opts.phone_urls))
+
+    safety = Safety(bus)
+    rt.safety = safety
+    daemon.add_service("safety", safety.run)
+
+    port = opts.serial or cfg.arduino.port
+    phone_urls = list(opts.phone_urls)
+    phone_cfg = cfg.phone
+    if opts.sim or opts.hil:
+        from roverd.sim.service import site_declination_deg, start_simulator
+
+        sim = start_simulator(daemon, hil=opts.hil)
+        port = sim.serial_path
+        if not phone_urls:
+            phone_urls = [sim.phone_url]
+            # The simulated phone is at the simulated site: refer its compass to that site's declination.
+            phone_cfg = phone_cfg.model_copy(update={"magnetic_declination_deg": site_declination_deg(cfg.sim)})
+
+    rt.links["arduino"] = {}
+    link = ArduinoLink(bus, cfg.arduino, stats=rt.links["arduino"], port=port)
+    daemon.add_service("arduino_link", link.run)
+    daemon.add_hook("stop_motors", "arduino_zero_ack", link.stop_motors)
+    daemon.add_hook("close_ports", "arduino_port", link.close)
+
+    if phone_urls:
+        rt.links["phone"] = {}
+        phone = PhoneLink(bus, phone_cfg, phone_urls, stats=rt.links["phone"])
+        daemon.add_service("phone_link", phone.run)
+
+    odometry = OdometryNode(bus, params.odometry(cfg))
+    daemon.add_service("odometry", odometry.run)
+    drive = DriveNode(bus, cfg, safety, rt)
+    daemon.add_service("drive", drive.run)
+    sonar = SonarNode(bus, cfg, safety, set_sweep=link.set_sweep)
+    daemon.add_service("sonar", sonar.run)
+    fusion = FusionNode(bus, cfg)
+    daemon.add_service("fusion", fusion.run)

@@ -99,7 +99,7 @@ async def test_firmware_reset_mid_run_is_published(rig) -> None:  # type: ignore
     status = bus.get(ARDUINO_STATUS).subscribe("t", policy="all")
     await wait_status(status, "hello")
     device.left = 5000
-    await asyncio.sleep(0.1)
+    await asyncio.sleep(1.1)  # past the window in which a HELLO is taken as the answer to our HELLO_REQUEST
     device.reset()
     reset, _ = await wait_status(status, "reset")
     assert reset.reset_cause == 0x02 and link.stats["resets"] == 1
@@ -120,6 +120,14 @@ async def test_stop_motors_waits_for_the_acknowledgement(rig) -> None:  # type: 
     bus.get(MOTOR_CMD).publish(MotorCmd(t=time.monotonic(), left=0.8, right=0.8))
     await asyncio.sleep(0.15)
     assert device.motors()[-1] == wire.Motor(0, 0)
+
+
+async def test_hello_answering_our_request_is_not_a_reset(rig) -> None:  # type: ignore[no-untyped-def]
+    bus, device, link = rig
+    await asyncio.wait_for(link.connected.wait(), 3)
+    device._send(wire.Hello(1, 0, 1, 0, 1234, 0x01))  # a second HELLO right after the handshake
+    await asyncio.sleep(0.2)
+    assert link.stats["resets"] == 0
 
 
 async def test_wrong_protocol_version_is_refused(tmp_path: Path) -> None:

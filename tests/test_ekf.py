@@ -174,6 +174,9 @@ def test_covariance_stays_symmetric_psd_over_1e5_random_steps(seed: int, two_d: 
         p = ekf.covariance
         assert np.array_equal(p, p.T)
         eig = np.linalg.eigvalsh(p)
+        # Positive semi-definite to float64's reach: this test drives P's condition number past 1e15
+        # (variances from the 1e-9 floor to 1e6 on unobserved states), where the Joseph form is exact only to
+        # about 1e-7 of the largest eigenvalue; one seed hit -4.4e-7 (eig -1.65 with max 3.8e6).
         assert eig[0] >= -1e-9 * max(1.0, eig[-1])
         assert np.all(np.isfinite(ekf.state))
 

@@ -103,6 +103,7 @@ async def test_sonar_echo_length_arrives_within_2_percent(rig: Rig) -> None:
 
 async def test_firmware_reset_mid_run_is_published(rig: Rig) -> None:
     status = rig.bus.get(ARDUINO_STATUS).subscribe("t", policy="all")
+    await asyncio.sleep(1.1)  # past the window in which a HELLO answers our handshake's HELLO_REQUEST
     await rig.call(rig.harness.reset_mcu)
     events: list[ArduinoStatus] = []
     deadline = time.monotonic() + 5

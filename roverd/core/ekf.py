@@ -103,6 +103,22 @@ def gate_threshold_sq(gate: Gate, threshold: float, dim: int) -> float:
 _EYES = [np.eye(n) for n in range(STATE_SIZE + 1)]
 
 
+def ensure_psd(p: FloatArray, floor: float) -> FloatArray:
+    """P itself when positive semi-definite (to the variance floor); else P with negative eigenvalues cut to 0.
+
+    The Joseph form keeps P PSD in exact arithmetic, but with a condition number near 1e15 (huge unobserved
+    variances next to measured ones at the floor) rounding can leave an eigenvalue below zero. A Cholesky
+    factorisation (a few microseconds at 15x15) detects it; the eigen-repair then runs only in that case.
+    """
+    try:
+        np.linalg.cholesky(p + floor * np.eye(p.shape[0]))
+    except np.linalg.LinAlgError:
+        w, v = np.linalg.eigh(p)
+        repaired: FloatArray = (v * np.maximum(w, 0.0)) @ v.T
+        return 0.5 * (repaired + repaired.T)
+    return p
+
+
 def inv_spd(s: FloatArray) -> FloatArray:
     """Inverse of a symmetric positive-definite matrix (Cholesky; LU if it is not positive definite)."""
     # LAPACK's dposv directly: numpy's inv costs ~4x more for these small matrices, per call overhead.
@@ -410,6 +426,6 @@ class Ekf:
         a[:, idx] -= k_gain
         p = a @ self._p @ a.T
         p += k_gain @ r_s @ k_gain.T
-        self._p = 0.5 * (p + p.T)
+        self._p = ensure_psd(0.5 * (p + p.T), self._params.variance_floor)
         self._x[3:6] = (self._x[3:6] + math.pi) % _TWO_PI - math.pi
         return True

@@ -21,6 +21,7 @@ from roverd.core.ekf import (
     EkfSnapshot,
     FloatArray,
     StateMember,
+    ensure_psd,
     gate_threshold_sq,
     inv_spd,
     measured_covariance,
@@ -212,6 +213,6 @@ class Ekf2d:
         a[:, idx] -= k_gain
         p = a @ self._p @ a.T
         p += k_gain @ r_s @ k_gain.T
-        self._p = 0.5 * (p + p.T)
+        self._p = ensure_psd(0.5 * (p + p.T), self._params.variance_floor)
         self._x[_YAW2] = wrap_angle(float(self._x[_YAW2]))
         return True

@@ -35,6 +35,8 @@ MOTOR_CMD_STALE_S = 0.2  # a drive command older than this is not forwarded: the
 HEARTBEAT_PERIOD_S = 1.0
 # device_ms going backwards by more than this (without a HELLO) also means the board was reset.
 RESET_BACKSTEP_MS = 1000
+# A HELLO this soon after our HELLO_REQUEST is its answer, not a reboot (the boot HELLO may come first).
+HELLO_ANSWER_WINDOW_S = 1.0
 
 
 class LinkDown(Exception):
@@ -69,6 +71,7 @@ class ArduinoLink:
         self._hello: wire.Hello | None = None
         self._last_device_ms: int | None = None
         self._heartbeat_sent: dict[int, float] = {}
+        self._last_hello_request = -1e9
         self.connected = asyncio.Event()
 
     # -- public --
@@ -151,6 +154,7 @@ class ArduinoLink:
         while self._hello is None:
             # The leading 0x00 ends whatever partial frame the firmware's receiver may hold.
             self._write(b"\x00" + wire.encode(wire.HelloRequest(), self._next_seq()))
+            self._last_hello_request = time.monotonic()
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise LinkDown(f"no HELLO within {self.config.handshake_timeout_s} s")
@@ -217,6 +221,10 @@ class ArduinoLink:
         self._hello = hello
         self._last_device_ms = None
         self.stats.update(firmware=version, build_id=hello.build_id, reset_cause=hello.reset_cause)
+        answering = now - self._last_hello_request < HELLO_ANSWER_WINDOW_S
+        if not first and answering:
+            # The board's boot HELLO came first; this one answers a HELLO_REQUEST of the handshake.
+            return
         if first and in_handshake:
             self.stats["connected"] = True
             self.connected.set()

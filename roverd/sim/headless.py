@@ -1,0 +1,203 @@
+"""A scenario driven headless through the daemon's own nodes, in virtual time, faster than real time.
+
+`roverd sim --scenario NAME --record FILE.mcap` runs this: the simulated rover's readings pass through the
+real codecs (the Arduino wire format, SensorServer JSON), the phone conversion and clock estimator, odometry,
+the drive node's limits and wheel PID, the sonar node and both fusion chains, exactly as `roverd run` wires
+them, but stepped on the simulator's clock instead of the event loop's. Every topic is recorded, so
+`roverd replay` can re-run the fusion configurations on the raw inputs.
+
+The driver follows the scenario's speed and turn-rate profile and, like the person with the joystick in the
+thesis's field test, steers to keep the heading the route intends (it sees the truth heading); it does not
+see position, so the loop closes only as well as the speeds are held.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from roverd import config as config_mod
+from roverd import params
+from roverd.bus import Bus
+from roverd.config import Config
+from roverd.links.phone import PhoneLink
+from roverd.messages import CmdVel, EncoderTicks, SonarEcho
+from roverd.nodes.drive import DriveNode
+from roverd.nodes.fusion import FusionNode
+from roverd.nodes.odometry import OdometryNode
+from roverd.nodes.safety import Safety
+from roverd.nodes.sonar import SonarNode
+from roverd.protocol import sensorserver, wire
+from roverd.protocol.sensorserver import SensorKind
+from roverd.record.writer import McapLogWriter, WriterSettings
+from roverd.sim.phone import imu_event, location_of
+from roverd.sim.scenarios import SCENARIOS, Scenario
+from roverd.sim.sensors import EncoderReading, GpsReading, ImuReading, SonarReading
+from roverd.sim.service import build_rover, site_declination_deg
+from roverd.topics import ALL, ARDUINO_ENCODERS, ARDUINO_SONAR, CMD_VEL, MOTOR_CMD, SIM_TRUTH
+
+log = logging.getLogger(__name__)
+
+IMU_KINDS: tuple[SensorKind, ...] = ("accelerometer", "gyroscope", "rotation_vector")
+HEADING_GAIN = 1.5  # rad/s of turn per rad of heading error: a calm driver
+CMD_RATE_HZ = 20.0  # the page sends at 20 Hz
+TRUTH_RATE_HZ = 10.0
+
+
+@dataclass
+class HeadlessRun:
+    """What a headless scenario produced."""
+
+    scenario: str
+    duration_s: float
+    wall_s: float
+    truth_start: tuple[float, float, float]
+    truth_end: tuple[float, float, float]
+    messages: int
+    recorded: list[Path]
+
+    @property
+    def real_time_factor(self) -> float:
+        """Simulated seconds per wall second."""
+        return self.duration_s / max(self.wall_s, 1e-9)
+
+    @property
+    def truth_closure_m(self) -> float:
+        """How far the truth ended from where it started, m."""
+        return math.hypot(self.truth_end[0] - self.truth_start[0], self.truth_end[1] - self.truth_start[1])
+
+
+class _Schedule:
+    """A periodic deadline on the virtual clock."""
+
+    def __init__(self, rate_hz: float) -> None:
+        self.period = 1.0 / rate_hz
+        self.next = 0.0
+
+    def due(self, t: float) -> bool:
+        if t + 1e-9 >= self.next:
+            self.next += self.period
+            if self.next < t:
+                self.next = t + self.period
+            return True
+        return False
+
+
+def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = None,
+                 speed: float | None = None) -> HeadlessRun:
+    """Drive the scenario through the daemon's nodes on the simulator's clock; optionally record it."""
+    started = time.perf_counter()
+    rover = build_rover(cfg.sim)
+    bus = Bus()
+    safety = Safety(bus)
+    odometry = OdometryNode(bus, params.odometry(cfg))
+    drive = DriveNode(bus, cfg, safety)
+    sonar = SonarNode(bus, cfg, safety,
+                      set_sweep=lambda lo, hi, step: rover.configure_sweep(
+                          lo, hi, step, cfg.arduino.sweep_step_delay_ms / 1000.0))
+    fusion = FusionNode(bus, cfg)
+    # The nodes are called directly on the virtual clock below, not through their queues.
+    odometry.close()
+    sonar.close()
+    phone_cfg = cfg.phone.model_copy(update={"magnetic_declination_deg": site_declination_deg(cfg.sim)})
+    phone = PhoneLink(bus, phone_cfg, [])  # no sockets: its conversion and clock, fed directly below
+    decoder = wire.FrameDecoder(accept=wire.DEVICE_TO_HOST)
+    imu_decoder = sensorserver.SensorServerDecoder()
+    gps_decoder = sensorserver.SensorServerDecoder("android.gps")
+
+    writer: McapLogWriter | None = None
+    if record is not None:
+        log_writer = McapLogWriter(Path(record), WriterSettings(), topics=ALL, config_toml=config_mod.to_toml(cfg))
+        writer = log_writer
+        for spec in ALL:
+            bus.topic(spec.name, spec.msg_type).listen(
+                "recorder", lambda m, name=spec.name: log_writer.write(name, m))
+
+    encoders = bus.get(ARDUINO_ENCODERS)
+    pings = bus.get(ARDUINO_SONAR)
+    cmd_topic = bus.get(CMD_VEL)
+    truth_topic = bus.get(SIM_TRUTH)
+    motor = bus.get(MOTOR_CMD)
+    motor.listen("sim", lambda m: rover.set_motors(m.left, m.right))
+
+    seq = 0
+    drive_s, fusion_s = _Schedule(cfg.drive.rate_hz), _Schedule(cfg.fusion.configs[cfg.fusion.local].frequency_hz)
+    cmd_s, truth_s = _Schedule(CMD_RATE_HZ), _Schedule(TRUTH_RATE_HZ)
+    tr0 = rover.truth()
+    yaw_ref = tr0.yaw_rad
+    t_prev = rover.t_s
+    end = scenario.duration_s + 3.0  # a few seconds standing still at the end
+    while rover.t_s < end:
+        readings = rover.step()
+        t = rover.t_s
+        yaw_ref += scenario.request(t_prev)[1] * (t - t_prev) if t_prev < scenario.duration_s else 0.0
+        t_prev = t
+        for r in readings:
+            if isinstance(r, EncoderReading):
+                frame = wire.Encoders(int(t * 1000) & 0xFFFFFFFF, r.left_ticks, r.right_ticks, 0)
+                for d in decoder.feed(wire.encode(frame, seq)):
+                    assert isinstance(d.frame, wire.Encoders)
+                    msg = EncoderTicks(t=t, device_ms=d.frame.device_ms, left_ticks=d.frame.left_ticks,
+                                       right_ticks=d.frame.right_ticks)
+                    encoders.publish(msg)
+                    odometry.on_encoders(msg)
+                seq = (seq + 1) & 0xFF
+            elif isinstance(r, SonarReading):
+                ping = SonarEcho(t=t, device_ms=int(t * 1000), angle_deg=r.angle_deg, echo_us=r.echo_us,
+                                 left_ticks=r.left_ticks, right_ticks=r.right_ticks)
+                pings.publish(ping)
+                sonar.on_ping(ping)
+            elif isinstance(r, ImuReading):
+                for kind in IMU_KINDS:
+                    text = sensorserver.encode_sensor_event(imu_event(kind, r), multi=True)
+                    reading = imu_decoder.feed(text)
+                    if reading is not None:
+                        phone.on_reading(reading, t)
+            elif isinstance(r, GpsReading):
+                reading = gps_decoder.feed(sensorserver.encode_location(location_of(r)))
+                if reading is not None:
+                    phone.on_reading(reading, t)
+        if cmd_s.due(t):
+            v, w = scenario.request(t) if t < scenario.duration_s else (0.0, 0.0)
+            truth = rover.truth()
+            if t < scenario.duration_s:
+                w += HEADING_GAIN * math.remainder(yaw_ref - truth.yaw_rad, 2 * math.pi)
+            cmd_topic.publish(CmdVel(t=t, linear_mps=v, angular_rps=w, source="sim"))
+        if drive_s.due(t):
+            drive.step(t)
+        if fusion_s.due(t):
+            fusion.step(t)
+        if truth_s.due(t):
+            truth_topic.publish(rover.truth().to_message(t))
+        if speed is not None:
+            ahead = t / speed - (time.perf_counter() - started)
+            if ahead > 0.01:
+                time.sleep(ahead)  # paced on purpose: this runs outside any event loop
+    trN = rover.truth()
+    files: list[Path] = []
+    if writer is not None:
+        writer.close()
+        files = list(writer.paths)
+    return HeadlessRun(
+        scenario=scenario.name, duration_s=rover.t_s, wall_s=time.perf_counter() - started,
+        truth_start=(tr0.x_m, tr0.y_m, tr0.yaw_rad), truth_end=(trN.x_m, trN.y_m, trN.yaw_rad),
+        messages=sum(t.published for t in bus.topics()), recorded=files,
+    )
+
+
+def record_scenario(cfg: Config, name: str, path: str, speed: float | None = None, out: Any = print) -> int:
+    """`roverd sim --scenario NAME --record FILE`: run headless, record, print a summary."""
+    if name not in SCENARIOS:
+        out(f"unknown scenario {name!r}; scenarios: {', '.join(SCENARIOS)}")
+        return 2
+    run = run_headless(cfg, SCENARIOS[name](), record=path, speed=speed)
+    out(f"scenario {run.scenario}: {run.duration_s:.1f} s simulated in {run.wall_s:.1f} s "
+        f"({run.real_time_factor:.0f}x real time), {run.messages} messages")
+    out(f"truth: start ({run.truth_start[0]:.2f}, {run.truth_start[1]:.2f}) m, end ({run.truth_end[0]:.2f}, "
+        f"{run.truth_end[1]:.2f}) m, closure {run.truth_closure_m:.2f} m")
+    out(f"recorded: {', '.join(str(p) for p in run.recorded)}")
+    return 0

@@ -1,0 +1,273 @@
+"""A simulated phone: a SensorServer-compatible WebSocket server fed by the SimRover's phone sensors.
+
+Paths as the SensorServer app serves them: `/sensor/connect?type=android.sensor.X` (one sensor, messages
+without "type"), `/sensors/connect?types=["android.sensor.X",...]` (several, with "type"), and `/gps`
+(location fixes; the text "getLastKnownLocation" is answered with the last fix marked lastKnowLocation).
+The JSON is produced by roverd.protocol.sensorserver's encoders, timestamps on the phone's boot clock
+(elapsedRealtimeNanos, with its own offset), values in the phone frame (sensors.py explains the frame).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import json
+import logging
+import math
+import socket
+from dataclasses import dataclass, field
+
+import numpy as np
+from aiohttp import WSCloseCode, WSMsgType, web
+
+from roverd.protocol import sensorserver
+from roverd.protocol.sensorserver import LocationReading, SensorKind
+from roverd.protocol.sensorserver import SensorReading as PhoneEvent
+from roverd.sim.physics import NormalBuffer
+from roverd.sim.realtime import RealTimeRunner
+from roverd.sim.sensors import GpsReading, ImuReading, SensorReading
+
+log = logging.getLogger(__name__)
+
+SENSOR_STATUS_ACCURACY_HIGH = 3
+
+
+@dataclass(frozen=True, slots=True)
+class SimPhoneParams:
+    """What the simulated phone app reports beyond the IMU/GPS models in sensors.py."""
+
+    api_level: int = 34  # Android 14: every Location field SensorServer sends
+    mag_horizontal_ut: float = 25.0  # Earth's field toward magnetic north (Sarasota, ~2017)
+    mag_up_ut: float = -38.0  # vertical component, up positive (it points down in the north)
+    mag_noise_ut: float = 0.5
+    queue_size: int = 512  # per client; beyond it the oldest messages are dropped (a slow reader)
+
+
+@dataclass(eq=False)
+class _Client:
+    kinds: frozenset[str]  # "gps" or SensorKind values
+    multi: bool
+    queue: asyncio.Queue[str] = field(default_factory=lambda: asyncio.Queue(maxsize=512))
+    dropped: int = 0
+
+
+def _rotate_into_phone(q: tuple[float, float, float, float], v: tuple[float, float, float]) -> tuple[
+    float, float, float
+]:
+    """World vector into the phone frame: R(q)^T v for a phone-to-world quaternion (x, y, z, w)."""
+    x, y, z, w = -q[0], -q[1], -q[2], q[3]  # the conjugate rotates world -> phone
+    # v' = v + 2 w (u x v) + 2 u x (u x v), u = (x, y, z)
+    cx, cy, cz = y * v[2] - z * v[1], z * v[0] - x * v[2], x * v[1] - y * v[0]
+    ccx, ccy, ccz = y * cz - z * cy, z * cx - x * cz, x * cy - y * cx
+    return (v[0] + 2 * (w * cx + ccx), v[1] + 2 * (w * cy + ccy), v[2] + 2 * (w * cz + ccz))
+
+
+class SimPhone:
+    """The phone's SensorServer app on 127.0.0.1; `await start()` returns its ws:// URL."""
+
+    def __init__(
+        self,
+        runner: RealTimeRunner,
+        params: SimPhoneParams | None = None,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        sock: socket.socket | None = None,
+    ) -> None:
+        self.runner = runner
+        self.params = params or SimPhoneParams()
+        self.host = host
+        self.port = port
+        self.url = ""
+        self._clients: set[_Client] = set()
+        self._last_fix: LocationReading | None = None
+        self._runner: web.AppRunner | None = None
+        self._sock: socket.socket | None = None
+        if sock is not None:
+            self._adopt(sock)
+        self._sockets: set[web.WebSocketResponse] = set()
+        # Its own stream, derived from the rover's seed, so the magnetometer does not reshuffle the IMU's noise.
+        self._mag_noise = NormalBuffer(np.random.default_rng([runner.rover.seed or 0, 0x4D4147]))
+        self._remove_hook = runner.add_hook(self._on_step)
+        self.messages_sent = 0
+
+    def bind(self) -> str:
+        """Bind the listening socket now (no await needed) so the URL is known before serving starts."""
+        if self._sock is None:
+            self._adopt(bind_socket(self.host, self.port))
+        return self.url
+
+    def _adopt(self, sock: socket.socket) -> None:
+        self._sock = sock
+        self.host, self.port = sock.getsockname()[:2]
+        self.url = f"ws://{self.host}:{self.port}"
+
+    async def start(self) -> str:
+        """Start serving (binding first if needed); returns the URL for roverd's --phone (ws://HOST:PORT)."""
+        self.bind()
+        assert self._sock is not None
+        app = web.Application()
+        app.router.add_get("/sensor/connect", self._sensor)
+        app.router.add_get("/sensors/connect", self._sensors)
+        app.router.add_get("/gps", self._gps)
+        self._runner = web.AppRunner(app, handle_signals=False, access_log=None)
+        await self._runner.setup()
+        await web.SockSite(self._runner, self._sock).start()
+        return self.url
+
+    async def close(self) -> None:
+        """Close every WebSocket (GOING_AWAY) and stop serving; safe to call twice."""
+        for ws in list(self._sockets):
+            with contextlib.suppress(Exception):
+                await ws.close(code=WSCloseCode.GOING_AWAY, message=b"phone app stopped")
+        if self._runner is not None:
+            await self._runner.cleanup()
+            self._runner = None
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+        self._remove_hook()
+
+    @property
+    def client_count(self) -> int:
+        """Connected WebSocket clients."""
+        return len(self._clients)
+
+    # --- handlers ----------------------------------------------------------------------------------------
+
+    async def _sensor(self, request: web.Request) -> web.StreamResponse:
+        kind = sensorserver.SENSOR_TYPES.get(request.query.get("type", ""))
+        if kind is None:
+            return web.Response(status=400, text=f"unsupported sensor type {request.query.get('type')!r}")
+        return await self._serve(request, _Client(frozenset({kind}), multi=False))
+
+    async def _sensors(self, request: web.Request) -> web.StreamResponse:
+        try:
+            types = json.loads(request.query.get("types", ""))
+        except ValueError:
+            types = None
+        if not isinstance(types, list) or not types:
+            return web.Response(status=400, text="types must be a JSON list of android.sensor.* names")
+        kinds = [sensorserver.SENSOR_TYPES.get(t) if isinstance(t, str) else None for t in types]
+        if any(k is None for k in kinds):
+            return web.Response(status=400, text=f"unsupported sensor types in {types!r}")
+        return await self._serve(request, _Client(frozenset(k for k in kinds if k is not None), multi=True))
+
+    async def _gps(self, request: web.Request) -> web.StreamResponse:
+        return await self._serve(request, _Client(frozenset({"gps"}), multi=False))
+
+    async def _serve(self, request: web.Request, client: _Client) -> web.StreamResponse:
+        client.queue = asyncio.Queue(maxsize=self.params.queue_size)
+        ws = web.WebSocketResponse()
+        await ws.prepare(request)
+        self._sockets.add(ws)
+        self._clients.add(client)
+        try:
+            async with asyncio.TaskGroup() as tg:
+                sender = tg.create_task(self._send_loop(ws, client), name="sim_phone_send")
+                async for msg in ws:
+                    if msg.type == WSMsgType.TEXT and "gps" in client.kinds and self._last_fix is not None:
+                        if msg.data.strip() in ("getLastKnownLocation", "getLastKnowLocation"):
+                            old = dataclasses.replace(self._last_fix, last_known=True)
+                            self._put(client, sensorserver.encode_location(old, self.params.api_level))
+                sender.cancel()
+        finally:
+            self._clients.discard(client)
+            self._sockets.discard(ws)
+        return ws
+
+    async def _send_loop(self, ws: web.WebSocketResponse, client: _Client) -> None:
+        while True:
+            text = await client.queue.get()
+            if ws.closed:
+                return
+            await ws.send_str(text)
+            self.messages_sent += 1
+
+    # --- feeding -----------------------------------------------------------------------------------------
+
+    def _put(self, client: _Client, text: str) -> None:
+        if client.queue.full():
+            client.queue.get_nowait()  # keep the newest: a live sensor stream, not a log
+            client.dropped += 1
+        client.queue.put_nowait(text)
+
+    def _on_step(self, t_s: float, readings: list[SensorReading]) -> None:
+        for r in readings:
+            if isinstance(r, ImuReading):
+                if self._clients:
+                    self._publish_imu(r)
+            elif isinstance(r, GpsReading):
+                loc = self._location(r)
+                self._last_fix = loc
+                for c in self._clients:
+                    if "gps" in c.kinds:
+                        self._put(c, sensorserver.encode_location(loc, self.params.api_level))
+
+    def _publish_imu(self, r: ImuReading) -> None:
+        events: dict[SensorKind, PhoneEvent] = {}
+        for c in self._clients:
+            for kind in c.kinds:
+                if kind == "gps":
+                    continue
+                k: SensorKind = kind  # type: ignore[assignment]
+                ev = events.get(k)
+                if ev is None:
+                    ev = events[k] = self._event(k, r)
+                self._put(c, sensorserver.encode_sensor_event(ev, multi=c.multi))
+
+    def _event(self, kind: SensorKind, r: ImuReading) -> PhoneEvent:
+        if kind != "magnetic_field":
+            return imu_event(kind, r)
+        # magnetic_field: Earth's field seen through the phone's (noisy) orientation
+        p = self.params
+        b = _rotate_into_phone(r.rotation_xyzw, (0.0, p.mag_horizontal_ut, p.mag_up_ut))
+        n = self._mag_noise
+        values = tuple(c + p.mag_noise_ut * n.next() for c in b)
+        return PhoneEvent(kind, values, r.boot_ns, SENSOR_STATUS_ACCURACY_HIGH)
+
+    def _location(self, r: GpsReading) -> LocationReading:
+        return location_of(r)
+
+
+def imu_event(kind: SensorKind, r: ImuReading) -> PhoneEvent:
+    """The app's event for one of the IMU sensors (not the magnetometer) of a reading."""
+    if kind == "accelerometer":
+        values: tuple[float, ...] = r.accel_mps2
+    elif kind == "gyroscope":
+        values = r.gyro_rps
+    elif kind == "rotation_vector":
+        values = (*r.rotation_xyzw, r.heading_accuracy_rad)
+    else:
+        raise ValueError(f"imu_event does not make {kind} events")
+    return PhoneEvent(kind, values, r.boot_ns, SENSOR_STATUS_ACCURACY_HIGH)
+
+
+def location_of(r: GpsReading) -> LocationReading:
+    """The Android Location the app reports for a fix."""
+    has_bearing = math.isfinite(r.bearing_deg)
+    return LocationReading(
+        latitude_deg=r.lat_deg,
+        longitude_deg=r.lon_deg,
+        altitude_m=r.alt_m,
+        accuracy_m=r.accuracy_m,
+        bearing_deg=r.bearing_deg if has_bearing else 0.0,  # Android: 0 when hasBearing() is false
+        speed_mps=r.speed_mps,
+        time_ms=r.utc_ms,
+        elapsed_realtime_ns=r.boot_ns,
+        vertical_accuracy_m=round(1.5 * r.accuracy_m, 1),
+        speed_accuracy_mps=0.15,
+        bearing_accuracy_deg=7.5 if has_bearing else 0.0,
+        elapsed_realtime_age_ms=0,
+        elapsed_realtime_uncertainty_ns=0.0,
+    )
+
+
+def bind_socket(host: str = "127.0.0.1", port: int = 0) -> socket.socket:
+    """A listening TCP socket for SimPhone (port 0: a free one), bound synchronously."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((host, port))
+    sock.listen(16)
+    sock.setblocking(False)
+    return sock

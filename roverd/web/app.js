@@ -1,0 +1,509 @@
+// roverd joystick page: WebSocket state in, cmd_vel / estop out, readouts; the map is in map.js. No build step.
+// Units: SI inside (m, m/s, rad, rad/s); degrees only where shown to the user. Frames: REP-103 / ENU on the map.
+'use strict';
+
+(function () {
+  const TOKEN_KEY = 'roverd.token';
+  const SETTINGS_KEY = 'roverd.settings';
+  const SEND_PERIOD_MS = 50;            // cmd_vel at 20 Hz while a control is held
+  const STALE_MS = 2500;                // an open socket with no state for this long is treated as dead
+  const BACKOFF_MIN_MS = 500;
+  const BACKOFF_MAX_MS = 8000;
+  const AUTH_CLOSE_CODE = 4401;         // the server's "bad token" WebSocket close code
+  const JOY_DEADZONE = 0.08;            // fraction of the pad radius that reads as zero
+  const SENT_LOG_SIZE = 400;
+
+  const $ = (id) => document.getElementById(id);
+
+  // ---------------------------------------------------------------- small helpers (never throw on bad input)
+  function num(v) { return typeof v === 'number' && Number.isFinite(v) ? v : null; }
+  function obj(v) { return v !== null && typeof v === 'object' && !Array.isArray(v) ? v : null; }
+  function pick(o, ...keys) {
+    let cur = o;
+    for (const k of keys) {
+      if (cur === null || typeof cur !== 'object') return null;
+      cur = cur[k];
+    }
+    return cur === undefined ? null : cur;
+  }
+  function fmt(v, digits, unit) {
+    const n = num(v);
+    if (n === null) return '—';
+    return n.toFixed(digits) + (unit ? ' ' + unit : '');
+  }
+  function deg(rad) { const n = num(rad); return n === null ? null : n * 180 / Math.PI; }
+  function setText(id, text) { const el = $(id); if (el && el.textContent !== text) el.textContent = text; }
+  function setAttr(id, name, value) { const el = $(id); if (el && el.getAttribute(name) !== value) el.setAttribute(name, value); }
+  function storageGet(store, key) { try { return store.getItem(key); } catch (e) { return null; } }
+  function storageSet(store, key, value) { try { store.setItem(key, value); } catch (e) { /* private mode */ } }
+
+
+  const errors = { count: 0, last: '' };
+  function noteError(where, e) {
+    errors.count += 1;
+    errors.last = where + ': ' + (e && e.message ? e.message : String(e));
+    if (errors.count <= 5) console.warn('roverd page', errors.last);
+  }
+
+  let noticeTimer = null;
+  function notice(text, ms) {
+    setText('notice', text);
+    clearTimeout(noticeTimer);
+    if (text) noticeTimer = setTimeout(() => setText('notice', ''), ms || 4000);
+  }
+
+  // ---------------------------------------------------------------- token
+  // The token arrives once in the fragment (never sent to the server in a request line or a Referer),
+  // then lives in sessionStorage for this tab only and is wiped from the address bar and history.
+  function takeTokenFromFragment() {
+    const hash = location.hash.replace(/^#/, '');
+    if (!hash) return null;
+    const params = new URLSearchParams(hash);
+    const tok = params.get('token');
+    if (tok === null) return null;
+    params.delete('token');
+    const rest = params.toString();
+    history.replaceState(null, '', location.pathname + location.search + (rest ? '#' + rest : ''));
+    return tok.trim() || null;
+  }
+  let token = takeTokenFromFragment();
+  if (token) storageSet(sessionStorage, TOKEN_KEY, token);
+  else token = storageGet(sessionStorage, TOKEN_KEY);
+
+  function askToken(reason) {
+    const why = $('token-why');
+    if (reason) { why.textContent = reason; why.className = 'bad'; }
+    else { why.textContent = "The daemon prints the page URL with its token when it starts."; why.className = ''; }
+    $('token-overlay').hidden = false;
+    $('token-input').value = '';
+    $('token-input').focus();
+  }
+  $('token-form').addEventListener('submit', (e) => {
+    e.preventDefault();
+    const tok = $('token-input').value.trim();
+    if (!tok) return;
+    token = tok;
+    storageSet(sessionStorage, TOKEN_KEY, token);
+    $('token-overlay').hidden = true;
+    reconnectNow();
+  });
+  $('token-cancel').addEventListener('click', () => { $('token-overlay').hidden = true; });
+  $('change-token').addEventListener('click', () => askToken(''));
+
+  // ---------------------------------------------------------------- connection
+  const conn = { ws: null, status: 'connecting', backoffMs: BACKOFF_MIN_MS, timer: null, lastMsgAt: 0,
+                 msgTimes: [] };
+
+  function setStatus(status, label) {
+    conn.status = status;
+    document.body.setAttribute('data-conn', status);  // the style greys out stale readouts
+    setAttr('conn', 'data-state', status);
+    setText('conn', label || status);
+  }
+
+  function wsUrl() {
+    const url = new URL('api/ws', location.href);
+    url.protocol = location.protocol === 'https:' ? 'wss:' : 'ws:';
+    url.hash = '';
+    url.search = '?token=' + encodeURIComponent(token);
+    return url.href;
+  }
+
+  function connect() {
+    clearTimeout(conn.timer);
+    conn.timer = null;
+    if (!token) { setStatus('auth', 'no token'); askToken(''); return; }
+    setStatus('connecting');
+    let ws;
+    try { ws = new WebSocket(wsUrl()); } catch (e) { noteError('ws', e); scheduleReconnect(); return; }
+    conn.ws = ws;
+    let opened = false;
+    ws.onopen = () => {
+      opened = true;
+      conn.backoffMs = BACKOFF_MIN_MS;
+      conn.lastMsgAt = performance.now();
+      setStatus('live');
+    };
+    ws.onmessage = (ev) => onMessage(ev.data);
+    ws.onerror = () => { /* a close event always follows */ };
+    ws.onclose = (ev) => {
+      if (conn.ws !== ws) return;  // a socket we already gave up on
+      conn.ws = null;
+      if (ev.code === AUTH_CLOSE_CODE) { refused(); return; }
+      // A refused upgrade (401/403) looks like code 1006 in the browser: ask over HTTP what was wrong.
+      if (!opened) probeAuth(); else scheduleReconnect();
+    };
+  }
+
+  function refused() {
+    setStatus('auth', 'token refused');
+    askToken('The daemon refused this token. Paste the one from its start-up log.');
+  }
+
+  function probeAuth() {
+    fetch(new URL('api/state', location.href), { headers: { Authorization: 'Bearer ' + token }, cache: 'no-store' })
+      .then((r) => {
+        if (r.status === 401) { refused(); return; }
+        if (r.ok) notice('WebSocket refused although the token is good: is this Origin allowed (api.allowed_origins)?', 8000);
+        scheduleReconnect();
+      })
+      .catch(() => scheduleReconnect());
+  }
+
+  function scheduleReconnect() {
+    clearTimeout(conn.timer);
+    const delay = conn.backoffMs * (0.8 + 0.4 * Math.random());  // jitter: phones on one Wi-Fi don't sync up
+    conn.backoffMs = Math.min(conn.backoffMs * 2, BACKOFF_MAX_MS);
+    setStatus('lost', 'lost · retry ' + (delay / 1000).toFixed(1) + ' s');
+    conn.timer = setTimeout(connect, delay);
+  }
+
+  function dropSocket() {
+    const ws = conn.ws;
+    conn.ws = null;
+    if (ws) {
+      ws.onopen = ws.onmessage = ws.onclose = ws.onerror = null;
+      try { ws.close(); } catch (e) { /* already closing */ }
+    }
+  }
+
+  function reconnectNow() {
+    dropSocket();
+    conn.backoffMs = BACKOFF_MIN_MS;
+    connect();
+  }
+
+  // A peer that vanished (Wi-Fi gone) never sends a close: give up on a silent socket and dial again.
+  setInterval(() => {
+    if (conn.ws && conn.ws.readyState === WebSocket.OPEN && performance.now() - conn.lastMsgAt > STALE_MS) {
+      dropSocket();
+      scheduleReconnect();
+    }
+  }, 500);
+  window.addEventListener('online', () => { if (conn.status === 'lost') reconnectNow(); });
+
+  const sentLog = [];
+  function send(msg) {
+    const ws = conn.ws;
+    if (!ws || ws.readyState !== WebSocket.OPEN) return false;
+    try { ws.send(JSON.stringify(msg)); } catch (e) { noteError('send', e); return false; }
+    sentLog.push(Object.assign({ at_ms: performance.now() }, msg));
+    if (sentLog.length > SENT_LOG_SIZE) sentLog.splice(0, sentLog.length - SENT_LOG_SIZE);
+    return true;
+  }
+
+  function onMessage(data) {
+    let msg;
+    try { msg = JSON.parse(data); } catch (e) { return; }
+    if (!obj(msg)) return;
+    conn.lastMsgAt = performance.now();
+    if (msg.type === 'state') {
+      conn.msgTimes.push(conn.lastMsgAt);
+      if (conn.msgTimes.length > 40) conn.msgTimes.shift();
+      try { onState(msg); } catch (e) { noteError('state', e); }
+    } else if (msg.type === 'error') {
+      notice(String(msg.error || 'error') + (msg.detail ? ': ' + JSON.stringify(msg.detail) : ''));
+    }
+  }
+
+  // ---------------------------------------------------------------- state
+  let lastState = null;
+  const stateListeners = new Set();
+  function estopLatched() {
+    return pick(lastState, 'safety', 'estop') === true || pick(lastState, 'mode') === 'estop';
+  }
+
+  function onState(s) {
+    lastState = s;
+    try { map.add(s); } catch (e) { noteError('map', e); }
+    updateEstop();
+    if (estopLatched()) drive.inhibited = true;
+    else if (demand() === null) drive.inhibited = false;  // released and nothing held: ready at once
+    for (const fn of stateListeners) { try { fn(s); } catch (e) { noteError('listener', e); } }
+  }
+
+  // ---------------------------------------------------------------- drive: joystick, keys, 20 Hz sender
+  const settings = Object.assign({ maxSpeed: 0.5, maxTurn: 1.5 },
+    (() => { try { return JSON.parse(storageGet(localStorage, SETTINGS_KEY) || '{}'); } catch (e) { return {}; } })());
+  const drive = {
+    joy: null,           // {lin, ang} in -1..1 while the pad is held
+    keys: new Set(),     // held key codes
+    inhibited: false,    // after an e-stop: nothing moves until every control is let go
+    lastWasZero: true,
+    lastCmd: { linear: 0, angular: 0 },
+  };
+  const KEYMAP = { KeyW: 'f', ArrowUp: 'f', KeyS: 'b', ArrowDown: 'b', KeyA: 'l', ArrowLeft: 'l',
+                   KeyD: 'r', ArrowRight: 'r' };
+
+  function demand() {
+    if (drive.joy) return drive.joy;
+    if (drive.keys.size === 0) return null;
+    const held = (dir) => [...drive.keys].some((code) => KEYMAP[code] === dir);
+    const f = (held('f') ? 1 : 0) - (held('b') ? 1 : 0);
+    const t = (held('l') ? 1 : 0) - (held('r') ? 1 : 0);  // left = counter-clockwise = positive
+    return { lin: f, ang: t };
+  }
+
+  function sendCmd(linear, angular) {
+    drive.lastCmd = { linear: linear, angular: angular };
+    drive.lastWasZero = linear === 0 && angular === 0;
+    send({ type: 'cmd_vel', linear: linear, angular: angular });
+    setText('cmd-lin', linear.toFixed(2));
+    setText('cmd-ang', (angular * 180 / Math.PI).toFixed(0));
+  }
+
+  function tick() {
+    const d = demand();
+    if (d === null) {
+      drive.inhibited = estopLatched();
+      if (!drive.lastWasZero) sendCmd(0, 0);
+      return;
+    }
+    if (drive.inhibited || estopLatched()) {
+      drive.inhibited = true;
+      if (!drive.lastWasZero) sendCmd(0, 0);
+      if (!estopLatched() && !estopPending()) notice('e-stop released: let go of the joystick and keys, then drive again');
+      return;
+    }
+    // Round to mm/s and mrad/s: the stream stays short and readable in logs.
+    const lin = Math.round(d.lin * settings.maxSpeed * 1000) / 1000;
+    const ang = Math.round(d.ang * settings.maxTurn * 1000) / 1000;
+    sendCmd(lin + 0, ang + 0);  // + 0 turns -0 into 0
+  }
+  setInterval(() => { try { tick(); } catch (e) { noteError('tick', e); } }, SEND_PERIOD_MS);
+
+  function stopAll() {
+    releaseJoy();
+    drive.keys.clear();
+    tick();
+  }
+  window.addEventListener('blur', stopAll);
+  document.addEventListener('visibilitychange', () => {
+    if (document.hidden) stopAll();
+    else if (conn.status === 'lost') reconnectNow();
+  });
+  window.addEventListener('pagehide', stopAll);
+
+  // Joystick: the pad's centre is zero; up = forward, left = counter-clockwise (positive angular, REP-103).
+  const pad = $('joy'), knob = $('knob');
+  let joyPointer = null;
+  function deadzone(v) {
+    const a = Math.abs(v);
+    return a < JOY_DEADZONE ? 0 : Math.sign(v) * (a - JOY_DEADZONE) / (1 - JOY_DEADZONE);
+  }
+  function updateJoy(e) {
+    const r = pad.getBoundingClientRect();
+    const radius = Math.max(1, r.width / 2 - knob.offsetWidth / 2);
+    let dx = (e.clientX - (r.left + r.width / 2)) / radius;
+    let dy = (e.clientY - (r.top + r.height / 2)) / radius;
+    const m = Math.hypot(dx, dy);
+    if (m > 1) { dx /= m; dy /= m; }
+    knob.style.transform = 'translate(' + (dx * radius).toFixed(1) + 'px,' + (dy * radius).toFixed(1) + 'px)';
+    drive.joy = { lin: deadzone(-dy), ang: deadzone(-dx) };
+  }
+  function releaseJoy() {
+    joyPointer = null;
+    drive.joy = null;
+    knob.style.transform = '';
+    pad.setAttribute('data-active', 'false');
+  }
+  pad.addEventListener('pointerdown', (e) => {
+    if (joyPointer !== null || (e.pointerType === 'mouse' && e.button !== 0)) return;
+    e.preventDefault();
+    joyPointer = e.pointerId;
+    try { pad.setPointerCapture(e.pointerId); } catch (err) { /* synthetic pointer */ }
+    pad.setAttribute('data-active', 'true');
+    updateJoy(e);
+    tick();
+  });
+  pad.addEventListener('pointermove', (e) => { if (e.pointerId === joyPointer) updateJoy(e); });
+  for (const type of ['pointerup', 'pointercancel', 'lostpointercapture']) {
+    pad.addEventListener(type, (e) => { if (e.pointerId === joyPointer) { releaseJoy(); tick(); } });
+  }
+  pad.addEventListener('contextmenu', (e) => e.preventDefault());  // long-press menu on phones
+
+  function typingIn(target, code) {
+    const tag = target && target.tagName;
+    if (tag === 'TEXTAREA') return true;
+    if (tag === 'INPUT') return target.type !== 'range' || code.startsWith('Arrow');  // arrows move a focused slider
+    return false;
+  }
+  window.addEventListener('keydown', (e) => {
+    if (e.ctrlKey || e.metaKey || e.altKey || typingIn(e.target, e.code)) return;
+    if (e.code === 'Space' || e.code === 'Escape') {
+      e.preventDefault();  // Space would otherwise click a focused button (maybe "RELEASE E-STOP")
+      if (!e.repeat) engageEstop();
+      return;
+    }
+    if (!KEYMAP[e.code]) return;
+    e.preventDefault();
+    if (drive.keys.has(e.code)) return;
+    drive.keys.add(e.code);
+    tick();
+  });
+  window.addEventListener('keyup', (e) => {
+    if (e.code === 'Space') e.preventDefault();
+    if (drive.keys.delete(e.code)) tick();
+  });
+
+  // Sliders
+  function bindSlider(id, key, show) {
+    const input = $(id);
+    input.value = String(settings[key]);
+    settings[key] = Number(input.value);  // clamped to the slider's range by the browser
+    const update = () => {
+      settings[key] = Number(input.value);
+      setText(id + '-out', show(settings[key]));
+      storageSet(localStorage, SETTINGS_KEY, JSON.stringify(settings));
+    };
+    input.addEventListener('input', update);
+    update();
+  }
+  bindSlider('max-speed', 'maxSpeed', (v) => v.toFixed(2) + ' m/s');
+  bindSlider('max-turn', 'maxTurn', (v) => v.toFixed(1) + ' rad/s (' + (v * 180 / Math.PI).toFixed(0) + '°/s)');
+
+  // ---------------------------------------------------------------- e-stop
+  const estopBtn = $('estop');
+  const estopPress = { latchedAtDown: null, downAt: 0 };
+  let pendingEngageAt = 0;
+
+  function postEstop(engaged) {
+    return fetch(new URL('api/estop', location.href), {
+      method: 'POST', cache: 'no-store',
+      headers: { Authorization: 'Bearer ' + token, 'Content-Type': 'application/json' },
+      body: JSON.stringify({ engaged: engaged }),
+    }).then((r) => { if (!r.ok) throw new Error('HTTP ' + r.status); });
+  }
+
+  function engageEstop() {
+    drive.inhibited = true;
+    pendingEngageAt = performance.now();
+    // Over the socket when it is up (fastest); over HTTP when it is not, so the button works while reconnecting.
+    if (!send({ type: 'estop', engaged: true })) {
+      postEstop(true).catch(() => notice('E-stop NOT delivered: no connection (the deadman stops the rover)', 8000));
+    }
+    if (!drive.lastWasZero) sendCmd(0, 0);
+    updateEstop();
+  }
+
+  function releaseEstop() {
+    pendingEngageAt = 0;
+    if (!send({ type: 'estop', engaged: false })) {
+      postEstop(false).catch(() => notice('release not delivered: no connection'));
+    }
+  }
+
+  // Engage on pointerdown (no waiting for the finger to lift); release only by a full click on the
+  // "RELEASE" face, decided by what the button showed when the press began.
+  estopBtn.addEventListener('pointerdown', (e) => {
+    estopPress.latchedAtDown = estopLatched();
+    estopPress.downAt = performance.now();
+    if (!estopPress.latchedAtDown) engageEstop();
+  });
+  estopBtn.addEventListener('click', () => {
+    const recentPress = performance.now() - estopPress.downAt < 5000 && estopPress.latchedAtDown !== null;
+    const wasLatched = recentPress ? estopPress.latchedAtDown : estopLatched();
+    estopPress.latchedAtDown = null;
+    if (wasLatched) releaseEstop();
+    else if (!recentPress) engageEstop();  // keyboard click (Enter); a pointer press already engaged on pointerdown
+  });
+
+  // engaged by this page and not yet confirmed by a state document
+  function estopPending() { return pendingEngageAt > 0 && performance.now() - pendingEngageAt < 3000; }
+
+  function updateEstop() {
+    const latched = estopLatched();
+    if (latched) pendingEngageAt = 0;
+    const pending = estopPending();
+    estopBtn.textContent = latched ? 'RELEASE E-STOP' : (pending ? 'E-STOP…' : 'E-STOP');
+    estopBtn.setAttribute('data-latched', latched ? 'true' : 'false');
+    estopBtn.setAttribute('data-pending', pending ? 'true' : 'false');
+  }
+
+  // ---------------------------------------------------------------- the map (map.js)
+  const css = getComputedStyle(document.documentElement);
+  const color = (name, fallback) => (css.getPropertyValue(name) || '').trim() || fallback;
+  const map = window.RoverMap.create($('map'), {
+    colors: { odom: color('--odom', '#1f6feb'), map: color('--map', '#d9730d'), truth: color('--truth', '#2da44e'),
+              scan: color('--scan', '#cf222e'), gps: color('--gps', '#8250df') },
+    onAuto: (on) => $('fit').setAttribute('aria-pressed', on ? 'true' : 'false'),
+  });
+  $('fit').addEventListener('click', () => map.fit());
+  $('clear-paths').addEventListener('click', () => map.clear());
+
+  // ---------------------------------------------------------------- readouts
+  function linkText(l, keys) {
+    if (!obj(l)) return '—';
+    const parts = [l.connected === true ? 'connected' : l.connected === false ? 'DOWN' : '?'];
+    for (const [k, label] of keys) { const v = num(l[k]); if (v !== null) parts.push(label + ' ' + v); }
+    return parts.join(' · ');
+  }
+  function setDot(id, connected) { setAttr(id, 'data-on', connected === true ? 'true' : connected === false ? 'false' : ''); }
+
+  function updateReadouts() {
+    const s = lastState;
+    const mode = pick(s, 'mode');
+    setText('mode', 'mode ' + (typeof mode === 'string' ? mode : '—'));
+    setAttr('mode', 'data-mode', typeof mode === 'string' ? mode : '');
+    setText('r-speed', fmt(pick(s, 'odom', 'vx'), 2, 'm/s'));
+    const vyaw = num(pick(s, 'odom', 'vyaw'));
+    setText('r-turn', vyaw === null ? '—' : vyaw.toFixed(2) + ' rad/s (' + deg(vyaw).toFixed(0) + '°/s)');
+    const poseText = (p) => !obj(p) || num(p.x) === null ? '—'
+      : fmt(p.x, 2) + ', ' + fmt(p.y, 2) + ' m · ' + fmt(deg(p.yaw), 0, '°');
+    setText('r-odom', poseText(pick(s, 'odom')));
+    setText('r-map', poseText(pick(s, 'map')));
+    const sonarRange = num(pick(s, 'sonar', 'range_m'));
+    const sonarAngle = num(pick(s, 'sonar', 'angle_deg'));
+    setText('r-sonar', (sonarRange === null ? 'no echo' : sonarRange.toFixed(2) + ' m') +
+      (sonarAngle === null ? '' : ' @ ' + sonarAngle.toFixed(0) + '°'));
+    const gps = obj(pick(s, 'gps'));
+    setText('r-gps', gps && num(gps.lat) !== null
+      ? num(gps.lat).toFixed(6) + ', ' + fmt(gps.lon, 6) + ' ± ' + fmt(gps.accuracy_m, 1, 'm')
+      : 'no fix');
+    for (const [side, key] of [['l', 'left'], ['r', 'right']]) {
+      const w = pick(s, 'wheels', key);
+      setText('w-' + side + '-target', fmt(pick(w, 'target_mps'), 2));
+      setText('w-' + side + '-measured', fmt(pick(w, 'measured_mps'), 2));
+      setText('w-' + side + '-command', fmt(pick(w, 'command'), 2));
+    }
+    const ard = pick(s, 'links', 'arduino'), phone = pick(s, 'links', 'phone');
+    setText('l-arduino', linkText(ard, [['frames', 'frames'], ['crc_errors', 'CRC errors']]));
+    setText('l-phone', linkText(phone, [['imu_samples', 'IMU'], ['gps_fixes', 'fixes'], ['rejected', 'rejected']]));
+    setDot('l-arduino-dot', pick(ard, 'connected'));
+    setDot('l-phone-dot', pick(phone, 'connected'));
+    for (const [id, key] of [['s-estop', 'estop'], ['s-deadman', 'deadman_expired'], ['s-obstacle', 'obstacle_hold']]) {
+      setAttr(id, 'data-on', pick(s, 'safety', key) === true ? 'true' : 'false');
+    }
+    const times = conn.msgTimes;
+    const rate = times.length > 1 ? (times.length - 1) * 1000 / (times[times.length - 1] - times[0]) : null;
+    const age = conn.lastMsgAt ? (performance.now() - conn.lastMsgAt) / 1000 : null;
+    setText('r-rate', rate === null ? '—' : rate.toFixed(0) + ' Hz · age ' + age.toFixed(1) + ' s · t ' + fmt(pick(s, 't'), 1, 's'));
+    $('legend-truth').hidden = !map.hasTruth();
+    updateEstop();
+  }
+
+  let lastReadoutsAt = 0;
+  function frame(now) {
+    try {
+      map.renderIfDirty();
+    } catch (e) { noteError('render', e); }
+    try {
+      if (now - lastReadoutsAt > 100) { lastReadoutsAt = now; updateReadouts(); }
+    } catch (e) { noteError('readouts', e); }
+    requestAnimationFrame(frame);
+  }
+  requestAnimationFrame(frame);
+
+  // ---------------------------------------------------------------- hooks for tests and the console
+  window.roverdPage = Object.freeze({
+    state: () => lastState,
+    connection: () => conn.status,
+    sent: () => sentLog.slice(),
+    errors: () => ({ count: errors.count, last: errors.last }),
+    settings: () => Object.assign({}, settings),
+    onState: (fn) => { stateListeners.add(fn); return () => stateListeners.delete(fn); },
+    reconnect: reconnectNow,
+  });
+
+  connect();
+})();

@@ -1,0 +1,470 @@
+"""Browser tests of the joystick page (roverd/web/) in Debian's headless Chromium through Playwright for Python.
+
+No browser is downloaded: Playwright drives /usr/bin/chromium. These tests run the page against
+tests/page_fixture_server.py (a fake rover speaking the /api/ws contract); `drive_page()` only looks at what the
+page itself sees, so the same helper drives the real daemon:
+
+    with DaemonProcess(["-m", "roverd", "run", "--port", "0"]) as d:      # see test_page_drives_the_daemon
+        drive_page(page, d.url(), d.token(), screenshot=ARTIFACTS / "page-daemon.png")
+
+Screenshots land in test-artifacts/page.png (mid-drive) and test-artifacts/page-phone.png.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.daemon import DaemonProcess
+from tests.page_fixture_server import FixtureServer
+
+ROOT = Path(__file__).resolve().parent.parent
+ARTIFACTS = ROOT / "test-artifacts"
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+]
+SEND_RATE_HZ = 20.0
+STOPPED_MPS = 0.05  # |odom.vx| below this counts as stopped
+
+
+def _unavailable(message: str) -> None:
+    """Skip, except under CI=true where a missing browser or Playwright is a failure."""
+    if os.environ.get("CI") == "true":
+        pytest.fail(message)
+    pytest.skip(message)
+
+
+@pytest.fixture(autouse=True)
+def _fail_on_leaked_tasks() -> None:
+    """Overrides conftest's async leaked-task check for this module: these tests are synchronous and own no tasks,
+    and Playwright's sync API keeps its own event loop running in this thread, so pytest-asyncio cannot start one."""
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    """Debian's Chromium, headless, through Playwright (each launch gets a fresh temporary profile)."""
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        _unavailable("playwright is not installed (.venv/bin/pip install playwright; no browser download needed)")
+    if not CHROMIUM.exists():
+        _unavailable(f"{CHROMIUM} is missing (apt-get install chromium)")
+    pw = sync_playwright().start()
+    try:
+        b = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True)
+        try:
+            yield b
+        finally:
+            b.close()
+    finally:
+        pw.stop()
+
+
+@pytest.fixture(scope="module")
+def server() -> Iterator[FixtureServer]:
+    """The page's files and a fake rover on an ephemeral loopback port."""
+    s = FixtureServer(token="page-test-token")
+    s.start()
+    try:
+        yield s
+    finally:
+        s.stop()
+
+
+@pytest.fixture
+def page_problems() -> list[str]:
+    """Uncaught page errors, console errors and requests that left the daemon, seen by the `page` fixture."""
+    return []
+
+
+@pytest.fixture
+def page(browser: Any, server: FixtureServer, page_problems: list[str]) -> Iterator[Any]:
+    """A desktop-sized page in a fresh context; fails the test on any page error, console error or foreign request."""
+    server.reset()
+    context = browser.new_context(viewport={"width": 1280, "height": 800})
+    p = context.new_page()
+    p.on("pageerror", lambda err: page_problems.append(f"page error: {err}"))
+    p.on("console", lambda m: page_problems.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
+    p.on("request", lambda r: None if r.url.startswith((server.base_url, "ws://127.0.0.1", "data:"))
+         else page_problems.append(f"request off the daemon: {r.url}"))
+    try:
+        yield p
+        assert p.evaluate("roverdPage.errors().count") == 0, p.evaluate("roverdPage.errors().last")
+        assert page_problems == []
+    finally:
+        context.close()
+
+
+# ---------------------------------------------------------------------------------------------------- helpers
+def _state(page: Any) -> dict[str, Any]:
+    doc = page.evaluate("roverdPage.state()")
+    assert isinstance(doc, dict), "no state document received"
+    return doc
+
+
+def _odom_pose(page: Any) -> tuple[float, float, float]:
+    odom = _state(page)["odom"]
+    return float(odom["x"]), float(odom["y"]), float(odom["yaw"])
+
+
+def _forward_m(start: tuple[float, float, float], end: tuple[float, float, float]) -> float:
+    """How far (m) the rover went along the heading it had at start (odom frames need not have x forward)."""
+    return (end[0] - start[0]) * math.cos(start[2]) + (end[1] - start[1]) * math.sin(start[2])
+
+
+def _odom(page: Any, key: str) -> float:
+    return float(_state(page)["odom"][key])
+
+
+def _wait_stopped(page: Any, timeout_s: float = 3.0) -> None:
+    page.wait_for_function(f"() => Math.abs(roverdPage.state()?.odom?.vx ?? 1) < {STOPPED_MPS}",
+                           timeout=timeout_s * 1000)
+
+
+def _joy_geometry(page: Any) -> tuple[float, float, float]:
+    """Joystick pad centre (CSS px) and the knob's travel radius (px)."""
+    box = page.locator("#joy").bounding_box()
+    knob = page.locator("#knob").bounding_box()
+    assert box is not None and knob is not None
+    return box["x"] + box["width"] / 2, box["y"] + box["height"] / 2, box["width"] / 2 - knob["width"] / 2
+
+
+def _sent(page: Any, kind: str, after_ms: float, before_ms: float = math.inf) -> list[dict[str, Any]]:
+    return [m for m in page.evaluate("roverdPage.sent()")
+            if m["type"] == kind and after_ms <= m["at_ms"] <= before_ms]
+
+
+def _now_ms(page: Any) -> float:
+    return float(page.evaluate("performance.now()"))
+
+
+@dataclass
+class DriveResult:
+    """What drive_page measured (page clock for the page-side numbers, time.monotonic for the server side)."""
+
+    joy_hold_start_s: float
+    joy_hold_end_s: float
+    joy_send_rate_hz: float
+    joy_forward_m: float
+    joy_linear_mps: float
+    stop_after_release_s: float
+    turn_yaw_gain_rad: float
+    estop_drift_m: float
+    key_forward_m: float
+
+
+def drive_page(
+    page: Any, base_url: str, token: str, hold_s: float = 1.5, screenshot: Path | None = None
+) -> DriveResult:
+    """Open the page with the token and drive it like a user (joystick, e-stop, keys); asserts what a user sees.
+
+    screenshot: where to save a PNG taken mid-turn, joystick held (its folder is created).
+    """
+    page.goto(f"{base_url.rstrip('/')}/#token={token}")
+    page.wait_for_function("() => roverdPage.connection() === 'live' && roverdPage.state() !== null", timeout=10_000)
+    assert "token" not in page.evaluate("location.href"), "the token must leave the address bar"
+    page.evaluate("""() => { window.__drive = [];
+        roverdPage.onState(s => window.__drive.push({at: performance.now(), vx: s?.odom?.vx, x: s?.odom?.x})); }""")
+    max_speed = float(page.evaluate("roverdPage.settings().maxSpeed"))
+    _wait_stopped(page)
+    cx, cy, radius = _joy_geometry(page)
+
+    # 1. joystick straight up, past the rim: full forward at the max-speed slider's value
+    start = _odom_pose(page)
+    page.mouse.move(cx, cy)
+    page.mouse.down()
+    page.mouse.move(cx, cy - 1.3 * radius, steps=4)
+    hold_start_s, hold_start_ms = time.monotonic(), _now_ms(page)
+    page.wait_for_timeout(hold_s * 1000)
+    hold_end_s, hold_end_ms = time.monotonic(), _now_ms(page)
+    joy_forward_m = _forward_m(start, _odom_pose(page))
+    held = [m for m in _sent(page, "cmd_vel", hold_start_ms, hold_end_ms) if m["linear"] > 0]
+    assert len(held) >= 2, "no forward cmd_vel while the joystick was held"
+    rate_hz = (len(held) - 1) / ((held[-1]["at_ms"] - held[0]["at_ms"]) / 1000)
+    assert 0.6 * SEND_RATE_HZ <= rate_hz <= 1.4 * SEND_RATE_HZ, f"cmd_vel at {rate_hz:.1f} Hz while held"
+    assert all(abs(m["linear"] - max_speed) < 0.01 and abs(m["angular"]) < 1e-6 for m in held), held[:3]
+    assert joy_forward_m > 0.3 * max_speed * hold_s, f"the rover went only {joy_forward_m:.3f} m forward"
+
+    # 2. release: a zero goes out at once and the rover stops within 0.5 s
+    page.mouse.up()
+    _wait_stopped(page)
+    zeros = [m for m in _sent(page, "cmd_vel", hold_end_ms) if m["linear"] == 0 and m["angular"] == 0]
+    assert zeros, "releasing the joystick sent no zero cmd_vel"
+    released_ms = zeros[0]["at_ms"]
+    log = page.evaluate("window.__drive")
+    stopped_ms = next(e["at"] for e in log if e["at"] >= released_ms and abs(e["vx"]) < STOPPED_MPS)
+    stop_s = (stopped_ms - released_ms) / 1000
+    assert stop_s <= 0.5, f"stopped {stop_s:.2f} s after release"
+    page.wait_for_timeout(300)
+    assert not [m for m in _sent(page, "cmd_vel", released_ms + 1) if m["linear"] or m["angular"]], \
+        "motion commands after release"
+
+    # 3. joystick up and to the left: forward and counter-clockwise (REP-103: positive angular, yaw grows)
+    yaw0 = _odom(page, "yaw")
+    t_ms = _now_ms(page)
+    page.mouse.move(cx, cy)
+    page.mouse.down()
+    page.mouse.move(cx - 0.6 * radius, cy - 0.8 * radius, steps=3)
+    page.wait_for_timeout(700)
+    if screenshot is not None:
+        screenshot.parent.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(screenshot))
+    page.wait_for_timeout(300)
+    page.mouse.up()
+    turning = [m for m in _sent(page, "cmd_vel", t_ms) if m["linear"] or m["angular"]]
+    assert turning and all(m["linear"] > 0 and m["angular"] > 0 for m in turning[1:]), turning[:3]
+    _wait_stopped(page)
+    dyaw = _odom(page, "yaw") - yaw0
+    turn_yaw_gain = math.atan2(math.sin(dyaw), math.cos(dyaw))  # heading west, yaw wraps at +-pi
+    assert turn_yaw_gain > 0.2, f"yaw changed {turn_yaw_gain:.3f} rad turning left"
+
+    # 4. e-stop while W is held: the rover stops, stays stopped, the button offers the release
+    page.keyboard.down("w")
+    page.wait_for_function("() => (roverdPage.state()?.odom?.vx ?? 0) > 0.1", timeout=3000)
+    t_estop_ms = _now_ms(page)
+    page.click("#estop")
+    page.wait_for_function("() => roverdPage.state()?.safety?.estop === true", timeout=2000)
+    _wait_stopped(page, 1.0)
+    latched = _odom_pose(page)
+    page.wait_for_timeout(800)
+    now = _odom_pose(page)
+    estop_drift_m = math.hypot(now[0] - latched[0], now[1] - latched[1])
+    assert estop_drift_m < 0.02, f"moved {estop_drift_m:.3f} m while e-stopped with W held"
+    doc = _state(page)
+    assert doc["mode"] == "estop" and doc["safety"]["estop"] is True
+    assert page.inner_text("#estop").strip() == "RELEASE E-STOP"
+    assert page.get_attribute("#s-estop", "data-on") == "true"
+    assert "released" not in page.inner_text("#notice")
+    assert [m for m in page.evaluate("roverdPage.sent()") if m["type"] == "estop" and m["at_ms"] >= t_estop_ms][0][
+        "engaged"] is True
+    estop_sent_ms = next(m["at_ms"] for m in _sent(page, "estop", t_estop_ms))
+    assert not [m for m in _sent(page, "cmd_vel", estop_sent_ms + 1) if m["linear"] or m["angular"]], \
+        "the page kept commanding motion during the e-stop"
+    page.keyboard.up("w")
+    page.click("#estop")
+    page.wait_for_function("() => roverdPage.state()?.safety?.estop === false", timeout=2000)
+    page.wait_for_function("() => document.getElementById('estop').textContent.trim() === 'E-STOP'", timeout=1000)
+
+    # 5. keyboard W drives again once released, and stops on key up
+    start = _odom_pose(page)
+    page.keyboard.down("w")
+    page.wait_for_timeout(1000)
+    page.keyboard.up("w")
+    _wait_stopped(page)
+    key_forward_m = _forward_m(start, _odom_pose(page))
+    assert key_forward_m > 0.2 * max_speed, f"W moved the rover only {key_forward_m:.3f} m forward"
+    return DriveResult(hold_start_s, hold_end_s, rate_hz, joy_forward_m, held[0]["linear"], stop_s, turn_yaw_gain,
+                       estop_drift_m, key_forward_m)
+
+
+# ---------------------------------------------------------------------------------------------------- tests
+def test_page_drives_the_daemon(browser: Any) -> None:
+    """The Done-when: the real `roverd run` (built-in simulator) driven from the page in Chromium."""
+    with DaemonProcess(["-m", "roverd", "run", "--port", "0"]) as daemon:
+        base_url, token = daemon.url(), daemon.token()
+        context = browser.new_context(viewport={"width": 1280, "height": 800})
+        try:
+            page = context.new_page()
+            errors: list[str] = []
+            page.on("pageerror", lambda err: errors.append(str(err)))
+            result = drive_page(page, base_url, token, screenshot=ARTIFACTS / "page-daemon.png")
+            assert result.stop_after_release_s <= 0.5
+            assert page.evaluate("roverdPage.errors().count") == 0
+            assert errors == []
+        finally:
+            context.close()
+
+
+def test_page_drives_fake_rover_and_latches_estop(page: Any, server: FixtureServer) -> None:
+    result = drive_page(page, server.base_url, server.token, screenshot=ARTIFACTS / "page.png")
+    # what arrived at the server during the joystick hold: forward commands at ~20 Hz
+    held = [r for r in server.received("cmd_vel", result.joy_hold_start_s)
+            if r.t_s <= result.joy_hold_end_s and r.msg["linear"] > 0]
+    rate_hz = (len(held) - 1) / (held[-1].t_s - held[0].t_s)
+    assert 0.6 * SEND_RATE_HZ <= rate_hz <= 1.4 * SEND_RATE_HZ
+    after = [r.msg for r in server.received("cmd_vel", result.joy_hold_end_s)]
+    assert {"type": "cmd_vel", "linear": 0, "angular": 0} in after
+    # one message per press: engage on the first click, release on the second
+    assert [r.msg["engaged"] for r in server.received("estop")] == [True, False]
+    # readouts show the numbers of the state document
+    page.wait_for_timeout(300)
+    assert page.inner_text("#l-arduino").startswith("connected")
+    assert page.inner_text("#r-gps").endswith("m") and page.inner_text("#w-l-command") != "—"
+
+
+def test_token_is_asked_for_and_a_bad_one_refused(page: Any, server: FixtureServer, page_problems: list[str]) -> None:
+    page.goto(server.base_url + "/")
+    page.wait_for_selector("#token-overlay:not([hidden])", timeout=3000)
+    page.fill("#token-input", "wrong")
+    page.click("#token-form button[type=submit]")
+    page.wait_for_function("() => roverdPage.connection() === 'auth'", timeout=5000)
+    assert "refused" in page.inner_text("#token-why")
+    # Chromium logs the refused upgrade and the 401 probe on the console: expected here, nothing else is
+    assert all("401" in p or "Authentication failed" in p for p in page_problems), page_problems
+    page_problems.clear()
+    assert page.is_visible("#token-overlay")
+    page.fill("#token-input", server.token)
+    page.press("#token-input", "Enter")
+    page.wait_for_function("() => roverdPage.connection() === 'live'", timeout=5000)
+    assert page.is_hidden("#token-overlay")
+    # kept for this tab: a reload reconnects without asking
+    page.reload()
+    page.wait_for_function("() => roverdPage.connection() === 'live'", timeout=5000)
+    assert page.is_hidden("#token-overlay")
+
+
+def test_null_and_missing_fields_render_without_errors(page: Any, server: FixtureServer) -> None:
+    page.goto(f"{server.base_url}/#token={server.token}")
+    page.wait_for_function("() => roverdPage.state() !== null", timeout=5000)
+
+    def nulls(doc: dict[str, Any]) -> dict[str, Any]:
+        doc.update(map=None, gps=None, sonar={"angle_deg": 10.0, "range_m": None, "scan": [[0.1, None], "x"]})
+        doc.pop("sim")
+        doc["odom"]["cov_xy"] = None
+        return doc
+
+    server.state_filter = nulls
+    page.wait_for_function("() => roverdPage.state().map === null", timeout=2000)
+    page.wait_for_timeout(300)
+    assert page.inner_text("#r-map") == "—" and page.inner_text("#r-gps") == "no fix"
+    assert page.inner_text("#r-sonar").startswith("no echo")
+    server.state_filter = lambda doc: {"t": doc["t"]}  # a document with almost nothing in it
+    page.wait_for_function("() => roverdPage.state().odom === undefined", timeout=2000)
+    page.wait_for_timeout(300)
+    assert page.inner_text("#r-speed") == "—" and page.inner_text("#w-r-measured") == "—"
+    assert page.inner_text("#mode") == "mode —"
+
+
+def test_reconnects_after_a_dropped_connection(page: Any, server: FixtureServer) -> None:
+    page.goto(f"{server.base_url}/#token={server.token}")
+    page.wait_for_function("() => roverdPage.connection() === 'live'", timeout=5000)
+    server.drop_clients()
+    page.wait_for_function("() => roverdPage.connection() === 'lost'", timeout=3000)
+    assert page.get_attribute("#conn", "data-state") == "lost"
+    t_ms = _now_ms(page)
+    page.wait_for_function("() => roverdPage.connection() === 'live'", timeout=5000)
+    page.evaluate("() => new Promise(resolve => { const off = roverdPage.onState(() => { off(); resolve(); }); })")
+    assert _now_ms(page) > t_ms
+
+
+def test_blur_and_hidden_page_send_zero(page: Any, server: FixtureServer) -> None:
+    page.goto(f"{server.base_url}/#token={server.token}")
+    page.wait_for_function("() => roverdPage.connection() === 'live'", timeout=5000)
+    cx, cy, radius = _joy_geometry(page)
+    for trigger in ("window.dispatchEvent(new Event('blur'))",
+                    "Object.defineProperty(document, 'hidden', {value: true, configurable: true}); "
+                    "document.dispatchEvent(new Event('visibilitychange'))"):
+        page.mouse.move(cx, cy)
+        page.mouse.down()
+        page.mouse.move(cx, cy - radius, steps=2)
+        page.wait_for_timeout(300)
+        # the clock and the trigger in one call: a 20 Hz tick must not fall in between
+        t_ms = page.evaluate(f"() => {{ const t = performance.now(); {trigger}; return t; }}")
+        page.wait_for_timeout(400)  # the button is still down: nothing but the zero may go out
+        after = _sent(page, "cmd_vel", t_ms)
+        assert after and after[0]["linear"] == 0 and after[0]["angular"] == 0
+        assert all(m["linear"] == 0 for m in after), after
+        page.mouse.up()
+        page.evaluate("delete document.hidden")
+
+
+def test_phone_layout_and_touch_joystick(browser: Any, server: FixtureServer) -> None:
+    server.reset()
+    context = browser.new_context(viewport={"width": 390, "height": 844}, device_scale_factor=2, is_mobile=True,
+                                  has_touch=True)
+    try:
+        page = context.new_page()
+        page.goto(f"{server.base_url}/#token={server.token}")
+        page.wait_for_function("() => roverdPage.connection() === 'live'", timeout=5000)
+        boxes = {sel: page.locator(sel).bounding_box() for sel in ("#map", "#joy", "#estop")}
+        assert all(b is not None for b in boxes.values())
+        # portrait: the map on top, joystick and e-stop below it and all within the first screen
+        assert boxes["#map"]["y"] + boxes["#map"]["height"] <= min(boxes["#joy"]["y"], boxes["#estop"]["y"])
+        assert max(b["y"] + b["height"] for b in boxes.values()) <= 844
+        assert boxes["#estop"]["height"] >= 88 and boxes["#joy"]["width"] >= 180
+        # a real touch drag through CDP: touch pointer events, captured by the pad
+        cx, cy, radius = _joy_geometry(page)
+        cdp = context.new_cdp_session(page)
+        start_s = time.monotonic()
+        cdp.send("Input.dispatchTouchEvent", {"type": "touchStart", "touchPoints": [{"x": cx, "y": cy}]})
+        for k in range(1, 5):
+            cdp.send("Input.dispatchTouchEvent", {"type": "touchMove",
+                                                  "touchPoints": [{"x": cx, "y": cy - k * radius / 4}]})
+        page.wait_for_function("() => (roverdPage.state()?.odom?.vx ?? 0) > 0.2", timeout=3000)
+        page.wait_for_timeout(600)
+        end_s = time.monotonic()
+        cdp.send("Input.dispatchTouchEvent", {"type": "touchEnd", "touchPoints": []})
+        _wait_stopped(page)
+        forward = [r for r in server.received("cmd_vel", start_s) if r.t_s <= end_s and r.msg["linear"] > 0.4]
+        assert len(forward) >= 10
+        assert {"type": "cmd_vel", "linear": 0, "angular": 0} in [r.msg for r in server.received("cmd_vel", end_s)]
+        page.wait_for_timeout(300)
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "page-phone.png"))
+        assert page.evaluate("roverdPage.errors().count") == 0
+    finally:
+        context.close()
+
+
+def test_space_engages_estop_and_never_releases_it(page: Any, server: FixtureServer) -> None:
+    page.goto(f"{server.base_url}/#token={server.token}")
+    page.wait_for_function("() => roverdPage.connection() === 'live'", timeout=5000)
+    page.keyboard.press("Space")
+    page.wait_for_function("() => roverdPage.state()?.safety?.estop === true", timeout=2000)
+    # with the RELEASE button focused, Space must not click it
+    page.focus("#estop")
+    page.keyboard.press("Space")
+    page.keyboard.press("Escape")
+    page.wait_for_timeout(400)
+    assert _state(page)["safety"]["estop"] is True
+    assert [r.msg["engaged"] for r in server.received("estop")] == [True, True, True]
+    assert page.inner_text("#estop").strip() == "RELEASE E-STOP"
+    page.click("#estop")
+    page.wait_for_function("() => roverdPage.state()?.safety?.estop === false", timeout=2000)
+
+
+FRAMES_JS = """() => {
+  const apply = (T, p) => [T.x + T.c * p[0] - T.s * p[1], T.y + T.s * p[0] + T.c * p[1]];
+  const w = new RoverMap.World();
+  // a global estimate: map pose (10, 5) facing north, odom pose (1, 0) facing x; GPS datum on the map pose
+  const lat0 = 27.3858, lon0 = -82.5572;
+  w.add({t: 1, odom: {x: 1, y: 0, yaw: 0}, map: {x: 10, y: 5, yaw: Math.PI / 2, lat: lat0, lon: lon0},
+         sonar: {angle_deg: 0, range_m: 2, scan: [[0, 2]]}, gps: {lat: lat0 + 1e-4, lon: lon0, accuracy_m: 2, t: 1}});
+  const T = w.transforms();
+  const out = {frame: T.frame, odomPose: apply(T.odom, [1, 0]), ahead: apply(T.odom, [2, 0]),
+               scan: apply(T.odom, w.scan[0]), gps: apply(T.gps, [w.gps[0].e, w.gps[0].n])};
+  // no global estimate: truth from the simulator's world frame, the rover at (50, 32.1) facing west
+  const v = new RoverMap.World();
+  v.add({t: 1, odom: {x: 0, y: 0, yaw: 0}, map: null, sim: {truth: {x: 50, y: 32.1, yaw: Math.PI}}});
+  const U = v.transforms();
+  out.frame2 = U.frame;
+  out.truthStart = apply(U.truth, [50, 32.1]);
+  out.truthWest = apply(U.truth, [49, 32.1]);
+  return out;
+}"""
+
+
+def test_map_places_estimates_truth_sonar_and_gps_in_one_frame(page: Any, server: FixtureServer) -> None:
+    page.goto(f"{server.base_url}/#token={server.token}")
+    page.wait_for_function("() => window.RoverMap !== undefined")
+    r = page.evaluate(FRAMES_JS)
+    assert r["frame"] == "map" and r["frame2"] == "odom"
+    # odom is drawn through map <- odom: the odom pose lands on the map pose, 1 m ahead of it is 1 m north
+    assert r["odomPose"] == pytest.approx([10, 5], abs=1e-9)
+    assert r["ahead"] == pytest.approx([10, 6], abs=1e-9)
+    # the sonar echo 2 m dead ahead of the rover is 2 m north of the map pose
+    assert r["scan"] == pytest.approx([10, 7], abs=1e-9)
+    # a fix 1e-4 deg of latitude north of the map's own lat/lon is 11.1 m north of the map pose
+    assert r["gps"] == pytest.approx([10, 5 + 11.12], abs=0.01)
+    # without a map, truth is aligned to odom at the start: the start is the origin, 1 m west is 1 m forward
+    assert r["truthStart"] == pytest.approx([0, 0], abs=1e-9)
+    assert r["truthWest"] == pytest.approx([1, 0], abs=1e-9)
