@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -87,6 +88,13 @@ class _Schedule:
         return False
 
 
+def _writer_for(writer: McapLogWriter, topic: str) -> Callable[[Any], None]:
+    def write(msg: Any) -> None:
+        writer.write(topic, msg)
+
+    return write
+
+
 def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = None,
                  speed: float | None = None) -> HeadlessRun:
     """Drive the scenario through the daemon's nodes on the simulator's clock; optionally record it."""
@@ -114,8 +122,7 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
         log_writer = McapLogWriter(Path(record), WriterSettings(), topics=ALL, config_toml=config_mod.to_toml(cfg))
         writer = log_writer
         for spec in ALL:
-            bus.topic(spec.name, spec.msg_type).listen(
-                "recorder", lambda m, name=spec.name: log_writer.write(name, m))
+            bus.topic(spec.name, spec.msg_type).listen("recorder", _writer_for(log_writer, spec.name))
 
     encoders = bus.get(ARDUINO_ENCODERS)
     pings = bus.get(ARDUINO_SONAR)
