@@ -14,6 +14,7 @@ from roverd.config import Config
 
 if TYPE_CHECKING:
     from roverd.nodes.safety import Safety
+    from roverd.record.writer import Recorder
 
 
 @dataclass
@@ -29,6 +30,7 @@ class Runtime:
     loop_lag_s: float = 0.0
     node_restarts: dict[str, int] = field(default_factory=dict)
     safety: Safety | None = None
+    recorder: Recorder | None = None
     last_teleop_t: float = -1e9  # monotonic time of the last accepted teleop command
 
     def teleop_active(self) -> bool:

@@ -7,9 +7,12 @@ opens /dev/arduino, the simulator's pseudo-terminal, or simavr's. Everything abo
 from __future__ import annotations
 
 import logging
+from collections.abc import Awaitable, Callable
 from typing import TYPE_CHECKING
 
-from roverd import params
+from roverd import config as config_mod
+from roverd import params, topics
+from roverd.config import Config
 from roverd.links.arduino import ArduinoLink
 from roverd.links.phone import PhoneLink
 from roverd.nodes.drive import DriveNode
@@ -17,6 +20,7 @@ from roverd.nodes.fusion import FusionNode
 from roverd.nodes.odometry import OdometryNode
 from roverd.nodes.safety import Safety
 from roverd.nodes.sonar import SonarNode
+from roverd.record.writer import Recorder, WriterSettings
 
 if TYPE_CHECKING:
     from roverd.app import Daemon
@@ -66,3 +70,24 @@ def build(daemon: Daemon) -> None:
     daemon.add_service("sonar", sonar.run)
     fusion = FusionNode(bus, cfg)
     daemon.add_service("fusion", fusion.run)
+
+    recorder = Recorder(bus, list(topics.ALL), recorder_settings(cfg), config_toml=config_mod.to_toml(cfg))
+    rt.recorder = recorder
+    daemon.add_service("recorder", recorder.run)
+    daemon.add_hook("close_ports", "recorder", _closer(recorder))
+    if opts.record:
+        log.info("event=recording path=%s", recorder.start(opts.record))
+
+
+def recorder_settings(cfg: Config) -> WriterSettings:
+    """MCAP writer settings from the [record] section."""
+    r = cfg.record
+    return WriterSettings(chunk_size_bytes=r.chunk_size_kb * 1024, flush_interval_s=r.flush_interval_s,
+                          compression=r.compression, rotate_mb=r.rotate_mb, rotate_s=r.rotate_s)
+
+
+def _closer(recorder: Recorder) -> Callable[[], Awaitable[None]]:
+    async def close() -> None:
+        recorder.close()
+
+    return close

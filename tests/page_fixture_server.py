@@ -191,6 +191,7 @@ class FixtureServer:
     def __init__(self, token: str = "test-token", rate_hz: float = 20.0, seed: int = 1) -> None:
         self.token = token
         self.rate_hz = rate_hz
+        self.recording = False
         self.rover = FakeRover(seed=seed)
         # Applied to every state document before sending (tests use it to send nulls and partial documents).
         self.state_filter: Callable[[dict[str, Any]], dict[str, Any]] | None = None
@@ -260,6 +261,17 @@ class FixtureServer:
         self._record({"type": "estop", "engaged": bool(body.get("engaged")), "via": "http"})
         self.rover.on_estop(bool(body.get("engaged")))
         return web.json_response({"estop": self.rover.estop})
+
+    async def _record_toggle(self, request: web.Request) -> web.Response:
+        # The daemon's recorder as the page sees it: GET the state, POST {"recording": bool} to toggle.
+        if not self._authorised(request, allow_query=False):
+            return self._unauthorised()
+        if request.method == "POST":
+            body = await request.json()
+            self.recording = bool(body.get("recording"))
+            self._record({"type": "record", "recording": self.recording, "via": "http"})
+        return web.json_response({"recording": self.recording, "available": True,
+                                  "path": "recordings/fixture.mcap" if self.recording else None})
 
     async def _ws(self, request: web.Request) -> web.StreamResponse:
         if not self._authorised(request, allow_query=True):
@@ -331,6 +343,8 @@ class FixtureServer:
         app.router.add_get("/", self._static)
         app.router.add_get("/api/state", self._state)
         app.router.add_post("/api/estop", self._estop)
+        app.router.add_get("/api/record", self._record_toggle)
+        app.router.add_post("/api/record", self._record_toggle)
         app.router.add_get("/api/ws", self._ws)
         app.router.add_get("/{name:[A-Za-z0-9_.-]+\\.(?:js|css|html)}", self._static)
         return app

@@ -232,3 +232,30 @@ async def test_state_falls_back_to_wheel_odometry(rig: Rig) -> None:
     doc = await (await rig.client.get("/api/state", headers=AUTH)).json()
     assert doc["odom"]["x"] == 2.0 and doc["odom"]["cov_xy"] == [[0.1, 0.0], [0.0, 0.2]]
     assert doc["wheels"]["left"]["measured_mps"] == 0.29
+
+
+async def test_record_toggle_starts_and_stops_a_recording(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from roverd.record.reader import read_log
+    from roverd.record.writer import Recorder
+    from roverd.topics import ALL
+
+    async for rig in make_rig(parse({"api": {"token": TOKEN}, "record": {"directory": str(tmp_path)}})):
+        rec = Recorder(rig.bus, list(ALL), poll_s=0.02)
+        rig.runtime.recorder = rec
+        task = asyncio.create_task(rec.run())
+        c = rig.client
+        assert (await (await c.get("/api/record", headers=AUTH)).json())["recording"] is False
+        evil = await c.post("/api/record", json={"recording": True, "name": "../evil.mcap"}, headers=AUTH)
+        assert evil.status == 422
+        resp = await c.post("/api/record", json={"recording": True, "name": "drive1.mcap"}, headers=AUTH)
+        assert resp.status == 200 and (await resp.json())["recording"] is True
+        for _ in range(5):
+            await c.post("/api/cmd_vel", json={"linear": 0.2, "angular": 0}, headers=AUTH)
+        await asyncio.sleep(0.1)
+        status = await (await c.post("/api/record", json={"recording": False}, headers=AUTH)).json()
+        assert status["recording"] is False
+        rec.close()
+        await asyncio.wait_for(task, 2)
+        cmds = [m for topic, m in read_log(tmp_path / "drive1.mcap") if topic == "cmd/vel"]
+        assert len(cmds) == 5 and cmds[0].linear_mps == 0.2
+        assert (await c.post("/api/record", json={"recording": True}, headers={})).status == 401

@@ -468,3 +468,17 @@ def test_map_places_estimates_truth_sonar_and_gps_in_one_frame(page: Any, server
     # without a map, truth is aligned to odom at the start: the start is the origin, 1 m west is 1 m forward
     assert r["truthStart"] == pytest.approx([0, 0], abs=1e-9)
     assert r["truthWest"] == pytest.approx([1, 0], abs=1e-9)
+
+
+def test_record_button_toggles_the_daemons_recorder(page: Any, server: FixtureServer) -> None:
+    server.recording = False
+    page.goto(f"{server.base_url}/#token={server.token}")
+    page.wait_for_function("() => roverdPage.connection() === 'live'", timeout=5000)
+    button = page.locator("#record")
+    assert button.text_content() == "● Rec"
+    button.click()
+    page.wait_for_function("() => document.querySelector('#record').dataset.recording === 'true'", timeout=3000)
+    assert server.recording and button.text_content() == "■ Stop rec"
+    button.click()
+    page.wait_for_function("() => document.querySelector('#record').dataset.recording === 'false'", timeout=3000)
+    assert not server.recording

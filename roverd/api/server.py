@@ -53,7 +53,8 @@ WS_CLOSE_UNAUTHORIZED = 4401
 
 
 class _Body(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: "0.5" and false are not speeds (lax mode would coerce them); JSON integers still are.
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
 
 class CmdVelBody(_Body):
@@ -69,6 +70,14 @@ class EstopBody(_Body):
     """Engage (true) or release (false) the latched emergency stop."""
 
     engaged: StrictBool
+
+
+class RecordBody(_Body):
+    """Start (true) or stop (false) recording every topic to an MCAP file in the record directory."""
+
+    recording: StrictBool
+    name: Annotated[str | None, Field(default=None, pattern=r"^[A-Za-z0-9_.-]{1,80}\.mcap$",
+                                      description="file name in the record directory; default: a timestamp")]
 
 
 class WsCmdVel(CmdVelBody):
@@ -187,7 +196,12 @@ async def json_errors(request: web.Request, handler: Handler) -> web.StreamRespo
         if exc.status < 400:
             raise
         detail = exc.text if exc.text and not exc.text.startswith(f"{exc.status}:") else None
-        return error_response(exc.status, exc.reason.lower().replace(" ", "_"), detail)
+        resp = error_response(exc.status, exc.reason.lower().replace(" ", "_"), detail)
+        # Keep the headers the error carries (405's Allow is required by RFC 9110), not its text body's type.
+        for name, value in exc.headers.items():
+            if name.lower() not in ("content-type", "content-length"):
+                resp.headers[name] = value
+        return resp
 
 
 def _client_key(request: web.Request) -> str:
@@ -294,6 +308,45 @@ async def post_estop(request: web.Request) -> web.Response:
     assert isinstance(body, EstopBody)
     set_estop(request.app[RUNTIME], body.engaged, f"http:{_client_key(request)}")
     return web.json_response({"estop": body.engaged})
+
+
+def _record_status(rt: Runtime) -> dict[str, Any]:
+    if rt.recorder is None:
+        return {"recording": False, "available": False}
+    st = rt.recorder.status()
+    return {"recording": st.recording, "available": True, "path": st.path, "files": st.files,
+            "messages": st.messages, "bytes": st.bytes, "dropped": st.dropped, "error": st.error}
+
+
+@requires_token
+async def get_record(request: web.Request) -> web.Response:
+    """GET /api/record: the recorder's state."""
+    return web.json_response(_record_status(request.app[RUNTIME]))
+
+
+@requires_token
+async def post_record(request: web.Request) -> web.Response:
+    """POST /api/record: start or stop a recording."""
+    body = await _read_body(request, RecordBody)
+    if isinstance(body, web.Response):
+        return body
+    assert isinstance(body, RecordBody)
+    rt = request.app[RUNTIME]
+    if rt.recorder is None:
+        return error_response(503, "no_recorder", "this daemon has no recorder")
+    if body.recording:
+        name = body.name or time.strftime("roverd-%Y%m%d-%H%M%S.mcap")
+        directory = Path(rt.config.record.directory)
+        try:
+            await asyncio.to_thread(directory.mkdir, parents=True, exist_ok=True)
+            path = rt.recorder.start(directory / name)  # on the loop: it subscribes to the bus
+        except OSError as exc:
+            return error_response(507, "cannot_record", f"{directory / name}: {exc.strerror or exc}")
+        log.info("event=recording_started path=%s", path)
+    else:
+        files = rt.recorder.stop()
+        log.info("event=recording_stopped files=%s", ",".join(str(f) for f in files))
+    return web.json_response(_record_status(rt))
 
 
 def _origin_allowed(request: web.Request) -> bool:
@@ -437,6 +490,8 @@ def create_app(bus: Bus, config: Config, runtime: Runtime | None = None) -> web.
     r.add_get("/api/state", get_state)
     r.add_post("/api/cmd_vel", post_cmd_vel)
     r.add_post("/api/estop", post_estop)
+    r.add_get("/api/record", get_record)
+    r.add_post("/api/record", post_record)
     r.add_get("/api/openapi.json", openapi)
     r.add_get("/api/ws", websocket)
     r.add_get("/metrics", metrics_handler)
@@ -447,7 +502,7 @@ def create_app(bus: Bus, config: Config, runtime: Runtime | None = None) -> web.
 def openapi_document() -> dict[str, Any]:
     """OpenAPI 3.1 for every endpoint, request bodies generated from the pydantic models."""
     schemas: dict[str, Any] = {}
-    for model in (CmdVelBody, EstopBody):
+    for model in (CmdVelBody, EstopBody, RecordBody):
         schemas[model.__name__] = model.model_json_schema(ref_template="#/components/schemas/{model}")
     schemas["Error"] = {
         "type": "object",
@@ -482,11 +537,18 @@ def openapi_document() -> dict[str, Any]:
                 "summary": "engage or release the latched e-stop", "security": auth,
                 "requestBody": body("EstopBody"),
                 "responses": {"200": json_ok, "401": err, "413": err, "422": err}}},
+            "/api/record": {
+                "get": {"summary": "the recorder's state", "security": auth, "responses": {"200": json_ok, "401": err}},
+                "post": {"summary": "start or stop recording to MCAP", "security": auth,
+                         "requestBody": body("RecordBody"),
+                         "responses": {"200": json_ok, "401": err, "413": err, "422": err, "503": err,
+                                       "507": err}}},
             "/api/openapi.json": {"get": {"summary": "this document", "responses": {"200": json_ok}}},
             "/api/ws": {"get": {"summary": "WebSocket: state at up to 30 Hz; send cmd_vel and estop messages",
                                 "security": auth, "parameters": [{"name": "token", "in": "query",
                                                                   "schema": {"type": "string"}}],
-                                "responses": {"101": {"description": "upgrade"}, "401": err, "403": err}}},
+                                "responses": {"101": {"description": "upgrade"}, "400": err, "401": err,
+                                              "403": err}}},
             "/metrics": {"get": {"summary": "Prometheus metrics",
                                  "responses": {"200": {"description": "text",
                                                        "content": {"text/plain": {"schema": {"type": "string"}}}}}}},

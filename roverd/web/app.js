@@ -494,6 +494,34 @@
   }
   requestAnimationFrame(frame);
 
+  // ---------------------------------------------------------------- recording toggle
+  // The recorder lives in the daemon (POST /api/record); the button shows its state, polled every 2 s.
+  const recordBtn = $('record');
+  let recording = false;
+  function showRecording(st) {
+    recording = !!(st && st.recording);
+    recordBtn.setAttribute('data-recording', recording ? 'true' : 'false');
+    recordBtn.textContent = recording ? '■ Stop rec' : '● Rec';
+    recordBtn.title = recording && st.path ? 'Recording to ' + st.path : 'Record every topic to an MCAP file on the rover';
+    recordBtn.hidden = !!(st && st.available === false);
+  }
+  function recordRequest(method, body) {
+    if (!token) return Promise.resolve(null);
+    return fetch(new URL('api/record', location.href), {
+      method: method, cache: 'no-store',
+      headers: Object.assign({ Authorization: 'Bearer ' + token }, body ? { 'Content-Type': 'application/json' } : {}),
+      body: body ? JSON.stringify(body) : undefined,
+    }).then((r) => (r.ok ? r.json() : null)).catch(() => null);
+  }
+  function pollRecording() { recordRequest('GET').then((st) => { if (st) showRecording(st); }); }
+  recordBtn.addEventListener('click', () => {
+    recordRequest('POST', { recording: !recording }).then((st) => {
+      if (st) showRecording(st); else notice('recording could not be toggled');
+    });
+  });
+  setInterval(pollRecording, 2000);
+  pollRecording();
+
   // ---------------------------------------------------------------- hooks for tests and the console
   window.roverdPage = Object.freeze({
     state: () => lastState,
