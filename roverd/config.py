@@ -291,6 +291,16 @@ class SimConfig(Section):
     datum_alt_m: float | None = None
     magnetic_declination_deg: Annotated[float, Field(ge=-180, le=180)] | None = None
     true_skid_multiplier: Annotated[float, Field(ge=1, le=3)] = 1.6
+    # The simulated rover's true build, a little off the nominal geometry so that calibration has work to do:
+    # geometric track as tape-measured (the same as geometry.track_m), and rolling diameters per side that give
+    # 517.2 and 522.2 counts per metre instead of the nominal 527.4 (-1.9 %, -1.0 %).
+    track_m: Annotated[float, Field(gt=0, le=2)] = 0.255
+    left_wheel_diameter_m: Annotated[float, Field(gt=0, le=1)] = 0.1231
+    right_wheel_diameter_m: Annotated[float, Field(gt=0, le=1)] = 0.1219
+    start_battery_v: Annotated[float, Field(ge=6.0, le=8.4)] = 8.4  # 2S Li-ion: 8.4 full, 7.0 sagged
+    # Both encoder counters when the simulated board first boots (a reset restarts them at 0); set near 2^31
+    # to exercise the int32 wrap.
+    encoder_start_counts: Annotated[int, Field(ge=-(2**31), lt=2**31)] = 0
     air_temperature_c: Annotated[float, Field(ge=-40, le=60)] = 20.0
     battery_run_time_s: Positive = 3600.0
     noise: bool = True

@@ -1,7 +1,8 @@
 """Test infrastructure shared by every test.
 
-- Every asyncio loop runs in debug mode with slow_callback_duration = 50 ms, and any callback that held the
-  loop longer fails the test: a blocking call inside a coroutine would make the PID loop jitter on the rover.
+- Every asyncio loop runs in debug mode with slow_callback_duration = 50 ms, and any task or callback that
+  held the loop longer fails the test: a blocking call inside a coroutine would make the PID loop jitter on
+  the rover. Steps of the test coroutine itself are not counted (they are the test's own code).
   Tests that block on purpose (the watchdog test) mark themselves `allow_blocking`.
 - An async test that leaves tasks running fails: every coroutine must have an owner that ends it.
 - `require_tool()` skips when a Debian tool is missing, except under CI=true where it fails.
@@ -59,8 +60,12 @@ def _fail_on_blocked_loop(request: pytest.FixtureRequest) -> Iterator[None]:
         yield
     finally:
         logger.removeHandler(handler)
-    if handler.hits and request.node.get_closest_marker("allow_blocking") is None:
-        pytest.fail(f"event loop blocked for more than {BLOCK_LIMIT_S * 1000:.0f} ms:\n" + "\n".join(handler.hits))
+    # A step of the test coroutine itself (its own synchronous set-up, pytest.raises formatting a traceback
+    # on a loaded machine) is not a blocking call in the daemon: only other tasks and callbacks count.
+    own = f"coro=<{request.node.originalname}()" if hasattr(request.node, "originalname") else None
+    hits = [h for h in handler.hits if own is None or own not in h]
+    if hits and request.node.get_closest_marker("allow_blocking") is None:
+        pytest.fail(f"event loop blocked for more than {BLOCK_LIMIT_S * 1000:.0f} ms:\n" + "\n".join(hits))
 
 
 @pytest.fixture(autouse=True)

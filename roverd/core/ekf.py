@@ -110,13 +110,13 @@ def ensure_psd(p: FloatArray, floor: float) -> FloatArray:
     variances next to measured ones at the floor) rounding can leave an eigenvalue below zero. A Cholesky
     factorisation (a few microseconds at 15x15) detects it; the eigen-repair then runs only in that case.
     """
-    try:
-        np.linalg.cholesky(p + floor * np.eye(p.shape[0]))
-    except np.linalg.LinAlgError:
-        w, v = np.linalg.eigh(p)
-        repaired: FloatArray = (v * np.maximum(w, 0.0)) @ v.T
-        return 0.5 * (repaired + repaired.T)
-    return p
+    # LAPACK's dpotrf directly: numpy's cholesky costs ~5x more at this size, all of it call overhead.
+    _, info = lapack.dpotrf(p + _EYES[p.shape[0]] * floor, lower=1, clean=0)
+    if info == 0:
+        return p
+    w, v = np.linalg.eigh(p)
+    repaired: FloatArray = (v * np.maximum(w, 0.0)) @ v.T
+    return 0.5 * (repaired + repaired.T)
 
 
 def inv_spd(s: FloatArray) -> FloatArray:

@@ -42,6 +42,11 @@ _TO_PLANAR = np.full(STATE_SIZE, -1, dtype=np.intp)
 _TO_PLANAR[PLANAR] = np.arange(PLANAR_SIZE)
 _YAW2 = 2  # index of yaw in the planar state
 _EYE8 = np.eye(PLANAR_SIZE)
+# Entries of the planar Jacobian beyond the identity (flat indices), in the order planar_motion_model fills them.
+_J_AT = np.array([r * PLANAR_SIZE + c for r, c in (
+    (0, 3), (0, 4), (0, 6), (0, 7), (1, 3), (1, 4), (1, 6), (1, 7), (2, 5), (3, 6), (4, 7))], dtype=np.intp)
+_PLANAR_LIST = [int(i) for i in PLANAR]
+_IS_YAW = np.arange(PLANAR_SIZE) == 2
 
 
 def _planar_block(mat: FloatArray, name: str) -> FloatArray:
@@ -53,15 +58,11 @@ def _planar_block(mat: FloatArray, name: str) -> FloatArray:
 
 def planar_motion_model(x: FloatArray, dt: float) -> tuple[FloatArray, FloatArray]:
     """One planar step of dt seconds: (Jacobian J, new state unwrapped) for the 8-state vector."""
-    yaw, vx, vy, ax, ay = x[2], x[3], x[4], x[6], x[7]
+    _, _, yaw, vx, vy, _, ax, ay = x.tolist()
     sy, cy = math.sin(yaw), math.cos(yaw)
     h = 0.5 * dt * dt
     j = _EYE8.copy()
-    j[0, 3], j[0, 4], j[0, 6], j[0, 7] = cy * dt, -sy * dt, cy * h, -sy * h
-    j[1, 3], j[1, 4], j[1, 6], j[1, 7] = sy * dt, cy * dt, sy * h, cy * h
-    j[2, 5] = dt
-    j[3, 6] = dt
-    j[4, 7] = dt
+    j.put(_J_AT, (cy * dt, -sy * dt, cy * h, -sy * h, sy * dt, cy * dt, sy * h, cy * h, dt, dt, dt))
     new = j @ x
     # d/dyaw of the position rows
     j[0, 2] = -(sy * vx + cy * vy) * dt - (sy * ax + cy * ay) * h
@@ -162,13 +163,22 @@ class Ekf2d:
 
     def _planar(self, m: Measurement) -> tuple[NDArray[np.intp], FloatArray, FloatArray]:
         """(planar indices measured, values, covariance) of a measurement, NaN/inf left out."""
-        z = m.vector.take(PLANAR)
+        mask = m.update_mask
+        vec = m.vector
         r_full = m.covariance
-        mask = np.array(m.update_mask, dtype=bool).take(PLANAR)
-        valid = mask & np.isfinite(z) & np.isfinite(r_full.diagonal().take(PLANAR))
-        idx = valid.nonzero()[0]
-        r = measured_covariance(r_full, PLANAR.take(idx), self._params.variance_floor)
-        return idx, z.take(idx), r
+        # plain Python over 8 entries: cheaper than the equivalent handful of numpy calls
+        keep = [k for k, f in enumerate(_PLANAR_LIST) if mask[f]]
+        full = [_PLANAR_LIST[k] for k in keep]
+        if full:
+            zs = vec.take(full)
+            ok = np.isfinite(zs) & np.isfinite(r_full.ravel().take([f * (STATE_SIZE + 1) for f in full]))
+            if not ok.all():
+                keep = [k for k, good in zip(keep, ok.tolist(), strict=True) if good]
+                full = [_PLANAR_LIST[k] for k in keep]
+        idx = np.array(keep, dtype=np.intp)
+        fidx = np.array(full, dtype=np.intp)
+        r = measured_covariance(r_full, fidx, self._params.variance_floor)
+        return idx, vec.take(fidx), r
 
     def _initialize(self, m: Measurement) -> None:
         idx, z, _ = self._planar(m)
@@ -192,27 +202,30 @@ class Ekf2d:
     def correct(self, m: Measurement) -> bool:
         """Fuse the planar part of a measurement; True if fused (as Ekf in two_d_mode), False if gated out."""
         idx, z, r_s = self._planar(m)
-        n = idx.size
-        if n == 0:
+        if idx.size == 0:
             # Ekf in two_d_mode still fuses the pinned zeros (which leave the planar block alone): accepted
             return True
+        return self._correct_planar(idx, z, r_s, gate_threshold_sq(m.gate, m.mahalanobis_threshold, idx.size))
+
+    def _correct_planar(self, idx: NDArray[np.intp], z: FloatArray, r_s: FloatArray, gate_sq: float) -> bool:
         y = z - self._x.take(idx)
-        yaw_at = idx == _YAW2
+        yaw_at = _IS_YAW.take(idx)
         if yaw_at.any():
             y[yaw_at] = (y[yaw_at] + math.pi) % (2.0 * math.pi) - math.pi
         # K = P H' (H P H' + R)^-1
         pht = self._p.take(idx, 1)
         s_inv = inv_spd(pht.take(idx, 0) + r_s)
-        d2 = float(y @ s_inv @ y)
-        if d2 >= gate_threshold_sq(m.gate, m.mahalanobis_threshold, n):
+        sy = s_inv @ y
+        if float(y @ sy) >= gate_sq:
             return False
         k_gain = pht @ s_inv
-        self._x += k_gain @ y
+        x = self._x + pht @ sy
         # Joseph form: P = (I - KH) P (I - KH)' + K R K'
-        a = self._eye.copy()
+        a = _EYE8.copy()
         a[:, idx] -= k_gain
         p = a @ self._p @ a.T
         p += k_gain @ r_s @ k_gain.T
         self._p = ensure_psd(0.5 * (p + p.T), self._params.variance_floor)
-        self._x[_YAW2] = wrap_angle(float(self._x[_YAW2]))
+        x[_YAW2] = (x[_YAW2] + math.pi) % (2.0 * math.pi) - math.pi
+        self._x = x
         return True

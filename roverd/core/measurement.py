@@ -16,7 +16,6 @@ from enum import Enum
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.spatial.transform import Rotation
 
 from roverd.core.ekf import STATE_SIZE, FloatArray, Gate
 
@@ -65,6 +64,11 @@ class Mounting:
         """Child origin in the parent frame (m)."""
         return np.array([self.x_m, self.y_m, self.z_m])
 
+    @property
+    def is_identity(self) -> bool:
+        """True for the identity transform (no offset, no rotation): helpers then skip the rotations."""
+        return not (self.x_m or self.y_m or self.z_m or self.roll_rad or self.pitch_rad or self.yaw_rad)
+
 
 class DifferentialCovariance(Enum):
     """Covariance of a differential-mode velocity built from two poses dt seconds apart."""
@@ -100,9 +104,17 @@ def quat_to_matrix(q_xyzw: ArrayLike) -> FloatArray | None:
     q = np.asarray(q_xyzw, dtype=np.float64).reshape(4)
     if not np.all(np.isfinite(q)):
         return None
-    if not np.any(q):
+    x, y, z, w = q.tolist()
+    n2 = x * x + y * y + z * z + w * w
+    if n2 == 0.0:
         return np.eye(3)
-    return np.asarray(Rotation.from_quat(q).as_matrix(), dtype=np.float64)  # normalizes, as tf2 does
+    # the unit quaternion's matrix, normalized as tf2 does (written out: scipy's Rotation costs ~10x more)
+    s = 2.0 / n2
+    return np.array([
+        [1.0 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)],
+        [s * (x * y + z * w), 1.0 - s * (x * x + z * z), s * (y * z - x * w)],
+        [s * (x * z - y * w), s * (y * z + x * w), 1.0 - s * (x * x + y * y)],
+    ])
 
 
 def config_mask(config: Sequence[bool]) -> tuple[bool, ...]:
@@ -143,6 +155,15 @@ def twist_measurement(
 ) -> Measurement:
     """A sensor-frame twist (m/s, rad/s, 6x6 cov) as a base_link twist measurement at time t (s)."""
     cfg = config_mask(config)
+    if mounting.is_identity:
+        # base_link is the sensor frame: no rotation and no lever arm (the common wheel-odometry case)
+        vector = np.zeros(STATE_SIZE)
+        vector[6:9] = linear_mps
+        vector[9:12] = angular_rps
+        cov = np.zeros((STATE_SIZE, STATE_SIZE))
+        cov[6:12, 6:12] = _cov(covariance, 6)
+        mask = (False,) * 6 + cfg[6:12] + (False,) * 3
+        return Measurement(t, vector, cov, mask, threshold, gate, source)
     rot = mounting.rotation()
     lin = np.asarray(linear_mps, dtype=np.float64).reshape(3)
     ang = np.asarray(angular_rps, dtype=np.float64).reshape(3)
@@ -210,6 +231,30 @@ class _PoseCore:
         self._relative = params.relative and not params.differential  # differential wins, as in ros_filter
         self._initial: tuple[FloatArray, FloatArray] | None = None
         self._prev: tuple[float, FloatArray, FloatArray, FloatArray] | None = None
+        # Everything that depends only on the parameters, computed once (convert runs per measurement).
+        cfg = config_mask(params.config)
+        self._mount_rot: FloatArray | None = None
+        if imu_mounting is not None:
+            # IMU orientation is reported in a world frame; only the mounting yaw re-labels roll/pitch, so the
+            # mask and covariance turn by the yaw alone (preparePose imu_data branch).
+            self._mount_rot = imu_mounting.rotation()
+            rot_cov = rpy_to_matrix(0.0, 0.0, imu_mounting.yaw_rad)
+            self._target = Mounting()
+        elif params.differential:
+            # A change of world frame cancels in prev^-1 * cur, so differential data is not transformed.
+            rot_cov = np.eye(3)
+            self._target = Mounting()
+        else:
+            rot_cov = params.frame.rotation()
+            self._target = params.frame
+        mask = [False] * STATE_SIZE
+        mask[0:3] = _rotate_mask(rot_cov, cfg[0:3])
+        mask[3:6] = _rotate_mask(rot_cov, cfg[3:6])
+        self._mask = tuple(mask)
+        self._b = _block2(rot_cov)
+        self._b_identity = bool(np.array_equal(rot_cov, np.eye(3)))
+        self._t_rot = self._target.rotation()
+        self._t_identity = self._target.is_identity
 
     def reset(self) -> None:
         """Forget the first (relative) and previous (differential) poses."""
@@ -220,27 +265,12 @@ class _PoseCore:
         self, t: float, position_m: FloatArray, rot: FloatArray | None, covariance: FloatArray
     ) -> Measurement | None:
         p = self._p
-        cfg = config_mask(p.config)
-        if self._imu_mounting is not None:
-            # IMU orientation is reported in a world frame; only the mounting yaw re-labels roll/pitch, so the
-            # mask and covariance turn by the yaw alone (preparePose imu_data branch).
-            mount_rot = self._imu_mounting.rotation()
-            rot_cov = rpy_to_matrix(0.0, 0.0, self._imu_mounting.yaw_rad)
+        if self._mount_rot is not None and rot is not None:
             # R_world_base = R_world_imu R_base_imu^T (ros_filter subtracts RPY offsets; same for small tilts)
-            rot = None if rot is None else rot @ mount_rot.T
-            target = Mounting()
-        elif p.differential:
-            # A change of world frame cancels in prev^-1 * cur, so differential data is not transformed.
-            rot_cov = np.eye(3)
-            target = Mounting()
-        else:
-            rot_cov = p.frame.rotation()
-            target = p.frame
-        mask = [False] * STATE_SIZE
-        mask[0:3] = _rotate_mask(rot_cov, cfg[0:3])
-        mask[3:6] = _rotate_mask(rot_cov, cfg[3:6])
-        b = _block2(rot_cov)
-        cov_rot = b @ covariance @ b.T
+            rot = rot @ self._mount_rot.T
+        mask = list(self._mask)
+        b = self._b
+        cov_rot = covariance if self._b_identity else b @ covariance @ b.T
         pos = position_m
 
         if p.differential:
@@ -276,17 +306,21 @@ class _PoseCore:
             pos0, rot0 = self._initial
             pos = rot0.T @ (pos - pos0)
             rot = rot0.T @ rot
-        t_rot = target.rotation()
-        pos_w = t_rot @ pos + target.translation()
         vector = np.zeros(STATE_SIZE)
-        vector[0:3] = pos_w
-        if rot is None:
+        if self._t_identity:
+            vector[0:3] = pos
+            world_rot = rot
+        else:
+            t_rot = self._t_rot
+            vector[0:3] = t_rot @ pos + self._target.translation()
+            world_rot = None if rot is None else t_rot @ rot
+        if world_rot is None:
             vector[3:6] = np.nan
         else:
-            vector[3:6] = matrix_to_rpy(t_rot @ rot)
+            vector[3:6] = matrix_to_rpy(world_rot)
         cov = np.zeros((STATE_SIZE, STATE_SIZE))
         cov[0:6, 0:6] = cov_rot
-        return Measurement(t, vector, cov, tuple(mask), p.threshold, p.gate, p.source)
+        return Measurement(t, vector, cov, self._mask, p.threshold, p.gate, p.source)
 
 
 class PoseSensor:
@@ -429,3 +463,28 @@ class ImuSensor:
         cov = np.zeros((STATE_SIZE, STATE_SIZE))
         cov[12:15, 12:15] = mount_rot @ _cov(covariance, 3) @ mount_rot.T
         return Measurement(t, vector, cov, tuple(mask), p.linear_acceleration_rejection_threshold, p.gate, p.source)
+
+
+def merge_measurements(ms: list[Measurement]) -> list[Measurement]:
+    """Measurements of one instant with disjoint masks and no gate, as one (equal to fusing them in turn).
+
+    With a selection H and block-diagonal R, one joint update equals the sequential ones exactly (up to
+    rounding) and costs one update instead of several. Gated measurements are left apart: a joint gate
+    is not the same test as one per measurement.
+    """
+    if len(ms) < 2:
+        return ms
+    first = ms[0]
+    used = np.zeros(STATE_SIZE, dtype=bool)
+    for m in ms:
+        mask = np.array(m.update_mask, dtype=bool)
+        if m.t != first.t or m.mahalanobis_threshold != math.inf or (used & mask).any():
+            return ms
+        used |= mask
+    vector = np.zeros(STATE_SIZE)
+    cov = np.zeros((STATE_SIZE, STATE_SIZE))
+    for m in ms:
+        mask = np.array(m.update_mask, dtype=bool)
+        vector[mask] = m.vector[mask]
+        cov[np.ix_(mask, mask)] = m.covariance[np.ix_(mask, mask)]
+    return [Measurement(first.t, vector, cov, tuple(bool(v) for v in used), math.inf, first.gate, first.source)]

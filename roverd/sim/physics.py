@@ -24,7 +24,12 @@ class PhysicsParams:
     """Rover body, drive train and battery; defaults are the thesis's Lynxmotion A4WD1 on 2S Li-ion."""
 
     step_hz: float = 200.0
-    wheel_diameter_m: float = 0.1207  # 4.75 in
+    wheel_diameter_m: float = 0.1207  # 4.75 in, nominal (what the daemon assumes until `calibrate ticks`)
+    # True rolling diameters per side (None: the nominal). Tyre wear and pressure make them differ by a
+    # percent or two, which is what `roverd calibrate ticks` measures; the encoders count wheel angle, so the
+    # true counts per metre of a side are counts_per_rev / (pi x its diameter).
+    left_wheel_diameter_m: float | None = None
+    right_wheel_diameter_m: float | None = None
     max_wheel_rpm: float = 200.0  # at full_battery_v and full command
     full_battery_v: float = 8.4
     cutoff_battery_v: float = 6.0  # the Sabertooth's lithium cut-off: motors stop
@@ -32,7 +37,9 @@ class PhysicsParams:
     battery_run_time_s: float = 5400.0  # full -> cut-off with both sides at full command
     idle_load: float = 0.05  # drain with the motors stopped, as a fraction of the full-load drain
     motor_tau_s: float = 0.1  # first-order lag from command to wheel speed
-    track_m: float = 0.28  # geometric, wheel centre to wheel centre (estimate; calibrate)
+    # Geometric track, wheel centre to wheel centre: the tape-measured value that geometry.track_m holds too,
+    # so that `calibrate track` recovers track_multiplier itself.
+    track_m: float = 0.255
     track_multiplier: float = 1.6  # effective / geometric track (skid-steer scrub; 1.5-1.9 in peers)
     track_slip_std: float = 0.02  # relative std of the effective track (Gauss-Markov)
     track_slip_tau_s: float = 5.0
@@ -50,6 +57,18 @@ class PhysicsParams:
     def wheel_radius_m(self) -> float:
         """Wheel radius (m)."""
         return self.wheel_diameter_m / 2.0
+
+    @property
+    def left_wheel_radius_m(self) -> float:
+        """True rolling radius of the left wheels (m)."""
+        d = self.wheel_diameter_m if self.left_wheel_diameter_m is None else self.left_wheel_diameter_m
+        return d / 2.0
+
+    @property
+    def right_wheel_radius_m(self) -> float:
+        """True rolling radius of the right wheels (m)."""
+        d = self.wheel_diameter_m if self.right_wheel_diameter_m is None else self.right_wheel_diameter_m
+        return d / 2.0
 
     @property
     def max_wheel_rps(self) -> float:
@@ -102,6 +121,7 @@ class SkidSteerPhysics:
         self._q_track = params.track_slip_std * math.sqrt(1.0 - self._a_track**2)
         self._a_long = math.exp(-dt / params.longitudinal_slip_tau_s)
         self._q_long = params.longitudinal_slip_std * math.sqrt(1.0 - self._a_long**2)
+        self._r_left, self._r_right = params.left_wheel_radius_m, params.right_wheel_radius_m
         self._drain_vps = (params.full_battery_v - params.cutoff_battery_v) / params.battery_run_time_s
         # White yaw-rate noise with std density / sqrt(dt) integrates to a step-rate independent random walk.
         self._yaw_noise = params.yaw_noise_rad_per_sqrt_s / math.sqrt(dt) / max(params.max_speed_mps, 1e-9)
@@ -154,8 +174,7 @@ class SkidSteerPhysics:
 
         self.track_slip = self._a_track * self.track_slip + self._q_track * self._n.next()
         self.long_slip = self._a_long * self.long_slip + self._q_long * self._n.next()
-        r = p.wheel_radius_m
-        vl, vr = self.wheel_l_rps * r, self.wheel_r_rps * r
+        vl, vr = self.wheel_l_rps * self._r_left, self.wheel_r_rps * self._r_right
         track = p.effective_track_m * (1.0 + self.track_slip)
         v = 0.5 * (vl + vr) * (1.0 + self.long_slip)
         w = (vr - vl) / track

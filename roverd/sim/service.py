@@ -70,7 +70,13 @@ def build_rover(cfg: SimConfig) -> SimRover:
         )
     )
     physics = replace(
-        PhysicsParams(), track_multiplier=cfg.true_skid_multiplier, battery_run_time_s=cfg.battery_run_time_s
+        PhysicsParams(),
+        track_m=cfg.track_m,
+        track_multiplier=cfg.true_skid_multiplier,
+        left_wheel_diameter_m=cfg.left_wheel_diameter_m,
+        right_wheel_diameter_m=cfg.right_wheel_diameter_m,
+        start_battery_v=cfg.start_battery_v,
+        battery_run_time_s=cfg.battery_run_time_s,
     )
     sensors = SensorParams()
     sensors = replace(sensors, sonar=replace(sensors.sonar, air_temp_c=cfg.air_temperature_c))
@@ -134,6 +140,8 @@ class Simulator:
             else:
                 self.arduino = SimArduino(runner)
                 self.arduino.open(self._pty)
+                if self.cfg.encoder_start_counts:
+                    preset_counts(self.arduino, self.cfg.encoder_start_counts)
             self.phone = SimPhone(runner, sock=self._sock)
             await self.phone.start()
             if self.on_truth is not None:
@@ -186,6 +194,14 @@ class Simulator:
             rover.set_motors(*feed_forward(*scenario.request(t_s - t0), physics))
 
         return hook
+
+
+def preset_counts(arduino: SimArduino, counts: int) -> None:
+    """Make the board's encoder counters read `counts` now, as if it had been counting for weeks."""
+    # The firmware's counters are rover counts minus the counts at its boot; moving that baseline (SimArduino
+    # has no public setter) shifts both counters without a step in the wheel angles.
+    left, right = arduino.rover.encoder_counts()
+    arduino._enc_offset = (left - counts, right - counts)
 
 
 def site_declination_deg(cfg: SimConfig) -> float:
