@@ -136,9 +136,13 @@ class DriveNode:
         next_tick = loop.time()
         while True:
             self.step(time.monotonic())
-            next_tick += period
-            if next_tick < loop.time() - period:
-                next_tick = loop.time()  # we were stalled: resynchronise instead of bursting
+            now = loop.time()
+            # Only the scheduled step advances the schedule: a command-triggered step in between must not
+            # use up the next tick, or the fixed-rate periods stretch under teleop.
+            if now >= next_tick - 1e-4:
+                next_tick += period
+                if next_tick < now - period:
+                    next_tick = now  # we were stalled: resynchronise instead of bursting
             # Wake at the next tick, or earlier when a new command is queued (low teleop latency).
             timeout = max(next_tick - loop.time(), 0.0)
             if len(self._cmds) == 0:
