@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 
 from aiohttp import web
 
+from roverd import wiring
+from roverd.api.server import create_app
 from roverd.bus import Bus
 from roverd.config import Config
 from roverd.notify import Notifier
@@ -106,8 +108,6 @@ class Daemon:
 
     async def run(self) -> int:
         """Run until stopped; returns the process exit code."""
-        from roverd import wiring  # late import: wiring imports the links and nodes, which import us
-
         self._install_signals()
         try:
             wiring.build(self)
@@ -129,8 +129,6 @@ class Daemon:
         return self.exit_code
 
     async def _start_http(self) -> None:
-        from roverd.api.server import create_app
-
         app = create_app(self.bus, self.config, self.runtime)
         self._runner = web.AppRunner(app, handle_signals=False, access_log=None, shutdown_timeout=0.5)
         await self._runner.setup()

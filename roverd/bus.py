@@ -30,6 +30,7 @@ T = TypeVar("T")
 Policy = Literal["latest", "all"]
 
 log = logging.getLogger(__name__)
+YIELD_EVERY = 32  # backlog messages delivered before an async consumer is made to yield once
 
 
 @dataclass
@@ -55,6 +56,7 @@ class Subscription(Generic[T]):
         self._maxlen = maxlen
         self._waiter: asyncio.Future[None] | None = None
         self._closed = False
+        self._unbroken = 0  # messages delivered since the consumer last suspended
 
     # -- producer side (called by Topic.publish) --
 
@@ -84,7 +86,15 @@ class Subscription(Generic[T]):
         return self
 
     async def __anext__(self) -> T:
+        if self._queue:
+            # A consumer working through a backlog would otherwise never suspend (the queue is not empty, so
+            # nothing is awaited) and could hold the loop, and the control loop with it, for the whole backlog.
+            self._unbroken += 1
+            if self._unbroken >= YIELD_EVERY:
+                self._unbroken = 0
+                await asyncio.sleep(0)
         while not self._queue:
+            self._unbroken = 0
             if self._closed:
                 raise StopAsyncIteration
             self._waiter = asyncio.get_running_loop().create_future()

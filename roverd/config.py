@@ -124,11 +124,11 @@ class SonarConfig(Section):
     max_range_m: Annotated[float, Field(gt=0, le=10)] = 3.0
     servo_offset_deg: Annotated[float, Field(ge=-45, le=45)] = 0.0
     servo_direction: Literal[1, -1] = 1
-    mount_x_m: float = 0.1
+    mount_x_m: float = 0.12
     mount_y_m: float = 0.0
     cone_half_angle_deg: Annotated[float, Field(gt=0, le=90)] = 20.0
-    stop_margin_m: NonNegative = 0.25
-    reaction_time_s: NonNegative = 0.2
+    stop_margin_m: NonNegative = 0.3
+    reaction_time_s: NonNegative = 0.4
     max_decel_mps2: Positive = 1.5
     narrow_sweep_when_driving: bool = True
 
@@ -230,6 +230,14 @@ class NavsatConfig(Section):
     use_local_cartesian: bool = True
     datum: tuple[float, float, float] | None = None  # (lat_deg, lon_deg, yaw_rad); None: the first good fix
     antenna: MountingConfig = MountingConfig()
+    # A datum from a fix puts the robot at that fix, whose error is metres: keep that error as the robot's
+    # position variance in the map frame (navsat_transform pins it to zero: the filter is then overconfident).
+    uncertain_datum: bool = True
+    # Phone GPS errors are correlated over minutes (multipath, atmosphere, the chipset's own smoothing);
+    # fused as independent they make the filter overconfident. Each fix's covariance is scaled by
+    # (1 + rho) / (1 - rho), rho = exp(-dt / tau), the variance factor of the mean of such a process.
+    # Outliers are still gated against the fix's own covariance. 0: fixes are independent (r_l).
+    gps_error_correlation_s: Annotated[float, Field(ge=0, le=3600)] = 30.0
 
 
 class FusionConfig(Section):

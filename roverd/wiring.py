@@ -21,6 +21,7 @@ from roverd.nodes.odometry import OdometryNode
 from roverd.nodes.safety import Safety
 from roverd.nodes.sonar import SonarNode
 from roverd.record.writer import Recorder, WriterSettings
+from roverd.sim.service import site_declination_deg, start_simulator
 
 if TYPE_CHECKING:
     from roverd.app import Daemon
@@ -42,8 +43,6 @@ def build(daemon: Daemon) -> None:
     phone_urls = list(opts.phone_urls)
     phone_cfg = cfg.phone
     if opts.sim or opts.hil:
-        from roverd.sim.service import site_declination_deg, start_simulator
-
         sim = start_simulator(daemon, hil=opts.hil)
         port = sim.serial_path
         if not phone_urls:

@@ -37,8 +37,8 @@ def test_range_bearing_and_odom_point() -> None:
     _, node, _, _ = make()
     msg = node.on_ping(SonarEcho(t=1.0, device_ms=1000, angle_deg=90, echo_us=echo_for(1.5)))
     assert msg.range_m == pytest.approx(1.5, abs=1e-3) and msg.bearing_rad == pytest.approx(0.0)
-    # Rover at (1, 2) facing +y; sensor 0.1 m ahead of the centre: the echo is at (1, 2 + 0.1 + 1.5).
-    assert msg.odom_xy_m == pytest.approx((1.0, 3.6), abs=2e-3)
+    # Rover at (1, 2) facing +y; sensor 0.12 m ahead of the centre: the echo is at (1, 2 + 0.12 + 1.5).
+    assert msg.odom_xy_m == pytest.approx((1.0, 3.62), abs=2e-3)
     none = node.on_ping(SonarEcho(t=1.1, device_ms=1100, angle_deg=91, echo_us=0))
     assert none.range_m == math.inf and none.odom_xy_m is None
 
@@ -46,7 +46,7 @@ def test_range_bearing_and_odom_point() -> None:
 def test_obstacle_in_cone_holds_until_clear_with_hysteresis() -> None:
     _, node, safety, _ = make(speed=0.5)
     stop = node.stop_distance(0.5)
-    assert stop == pytest.approx(0.25 + 0.5 * 0.2 + 0.25 / 3.0)
+    assert stop == pytest.approx(0.3 + 0.5 * 0.4 + 0.25 / 3.0)
     ping(node, 1.0, 95, stop - 0.05)
     assert safety.obstacle_hold
     ping(node, 1.1, 95, stop + 0.02)  # inside the hysteresis band: still held

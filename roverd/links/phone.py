@@ -36,7 +36,8 @@ log = logging.getLogger(__name__)
 
 IMU_KINDS: tuple[sensorserver.SensorKind, ...] = ("accelerometer", "gyroscope", "rotation_vector")
 SCHEMES = ("ws", "wss", "sensagram+udp", "nmea+udp", "nmea+tcp")
-FLUSH_PERIOD_S = 0.05  # release IMU samples whose other parts never came
+FLUSH_PERIOD_S = 0.05
+YIELD_EVERY = 16  # messages handled between two yields to the event loop  # release IMU samples whose other parts never came
 
 
 class PhoneUrlError(ValueError):
@@ -228,12 +229,18 @@ class PhoneLink:
                 )
 
     async def _read_ws(self, ws: aiohttp.ClientWebSocketResponse, decoder: sensorserver.SensorServerDecoder) -> None:
+        handled = 0
         async for msg in ws:
             now = time.monotonic()
             if msg.type in (aiohttp.WSMsgType.TEXT, aiohttp.WSMsgType.BINARY):
                 self._feed(decoder, msg.data, now)
             elif msg.type == aiohttp.WSMsgType.ERROR:
                 break
+            handled += 1
+            if handled % YIELD_EVERY == 0:
+                # Buffered messages are returned without suspending: after a network stall a burst of
+                # hundreds would otherwise be converted in one go and hold the loop (and the PID) for tens of ms.
+                await asyncio.sleep(0)
         raise ConnectionError(f"phone WebSocket closed (code {ws.close_code})")
 
     def _feed(self, decoder: sensorserver.SensorServerDecoder, data: str | bytes, now: float) -> None:

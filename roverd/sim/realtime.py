@@ -28,7 +28,7 @@ class RealTimeRunner:
         rover: SimRover,
         speed: float = 1.0,
         tick_s: float = 0.005,
-        max_burst_s: float = 0.25,
+        max_burst_s: float = 0.05,  # 10 physics steps: a catch-up never holds the daemon's loop for long
         clock: Callable[[], float] | None = None,
     ) -> None:
         """clock: an external simulated clock (s) to follow instead of the wall clock x speed (HIL: simavr's)."""

@@ -1,0 +1,164 @@
+"""Sonar against the simulator, through the whole daemon (pty Arduino, sonar node, drive node, safety).
+
+Five approaches to a wall inside the forward cone: the obstacle hold stops the rover with room to spare, and
+reversing away works during the hold. A standing rover's scan matches the simulator's own geometry.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import pytest
+
+from roverd import config
+from roverd.app import Daemon, RunOptions
+from roverd.messages import CmdVel, SimTruth
+from roverd.sim.world import load_world
+from roverd.topics import CMD_VEL, SIM_TRUTH, SONAR_SCAN
+
+WALL_X = 5.0  # the wall's face
+BODY_RADIUS_M = 0.23  # the simulator's collision footprint
+WORLD = """
+name = "wall"
+[datum]
+lat_deg = 27.3858
+lon_deg = -82.5572
+[bounds]
+min_x_m = -20.0
+min_y_m = -20.0
+max_x_m = 20.0
+max_y_m = 20.0
+[start]
+x_m = {x}
+y_m = 0.0
+yaw_deg = {yaw}
+[[rect]]
+name = "wall"
+x_m = {wall_centre}
+y_m = 0.0
+length_m = 0.4
+width_m = 30.0
+"""
+
+
+CLUTTER = """
+name = "clutter"
+[datum]
+lat_deg = 27.3858
+lon_deg = -82.5572
+[bounds]
+min_x_m = -20.0
+min_y_m = -20.0
+max_x_m = 20.0
+max_y_m = 20.0
+[start]
+x_m = 0.0
+y_m = 0.0
+yaw_deg = 0.0
+[[rect]]
+name = "wall_ahead"
+x_m = 2.2
+y_m = 0.0
+length_m = 0.3
+width_m = 3.0
+[[rect]]
+name = "car_right"
+x_m = 0.5
+y_m = -1.8
+length_m = 4.0
+width_m = 1.8
+[[circle]]
+name = "pole_left"
+x_m = 0.3
+y_m = 1.4
+radius_m = 0.15
+[[polygon]]
+name = "kerb_left_ahead"
+points_m = [[1.0, 2.2], [2.0, 1.6], [2.6, 2.4], [1.4, 2.9]]
+"""
+
+
+@contextlib.asynccontextmanager
+async def run_daemon(world: Path, speed: float = 1.0) -> AsyncIterator[Daemon]:
+    cfg = config.load(None, env={}, overrides={"api.port": 0, "sim.world": str(world), "sim.speed_factor": speed})
+    daemon = Daemon(cfg, RunOptions(sim=True))
+    task = asyncio.create_task(daemon.run(), name="daemon")
+    try:
+        for _ in range(200):
+            await asyncio.sleep(0.05)
+            if daemon.runtime.links.get("arduino", {}).get("connected") and daemon.bus.get(SIM_TRUTH).last:
+                break
+        yield daemon
+    finally:
+        daemon.request_stop("test")
+        await asyncio.wait_for(task, 10)
+
+
+async def drive_for(daemon: Daemon, v: float, seconds: float, until=None) -> None:  # type: ignore[no-untyped-def]
+    topic = daemon.bus.get(CMD_VEL)
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        topic.publish(CmdVel(t=time.monotonic(), linear_mps=v, angular_rps=0.0, source="auto"))
+        await asyncio.sleep(0.1)
+        if until is not None and until():
+            return
+
+
+def wall_gap(t: SimTruth) -> float:
+    """Free space between the rover's body and the wall, m."""
+    return WALL_X - t.x_m - BODY_RADIUS_M
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("approach_deg", [-15, -7, 0, 7, 15])
+async def test_obstacle_hold_stops_before_the_wall_and_allows_reversing(tmp_path: Path, approach_deg: int) -> None:
+    world = tmp_path / "wall.toml"
+    world.write_text(WORLD.format(x=2.0, yaw=approach_deg, wall_centre=WALL_X + 0.2))
+    async with run_daemon(world) as daemon:
+        truth = daemon.bus.get(SIM_TRUTH)
+        gaps: list[float] = []
+        unsub = truth.listen("test", lambda m: gaps.append(wall_gap(m)))
+        await drive_for(daemon, 0.5, 12.0, until=lambda: daemon.runtime.safety and daemon.runtime.safety.obstacle_hold
+                        and abs(truth.last.vx_mps) < 0.01)
+        await drive_for(daemon, 0.5, 1.0)  # keep asking to go forward: the hold must keep refusing
+        held = truth.last
+        assert held is not None and daemon.runtime.safety is not None and daemon.runtime.safety.obstacle_hold
+        assert min(gaps) >= 0.1, f"only {min(gaps):.3f} m to spare at {approach_deg} deg"
+        assert dict(held.extra)["collisions"] == 0.0
+        assert held.x_m > 2.5  # it did drive towards the wall first
+        await drive_for(daemon, -0.3, 1.5)  # reversing away works during the hold
+        assert truth.last is not None and truth.last.x_m < held.x_m - 0.2
+        unsub()
+
+
+@pytest.mark.slow
+async def test_scan_matches_the_simulators_geometry(tmp_path: Path) -> None:
+    world_file = tmp_path / "clutter.toml"
+    world_file.write_text(CLUTTER)
+    async with run_daemon(world_file, speed=3.0) as daemon:
+        scans = daemon.bus.get(SONAR_SCAN).subscribe("test", policy="all")
+        truth = daemon.bus.get(SIM_TRUTH)
+        scan = None
+        async with asyncio.timeout(30):
+            while scan is None or len(scan.points) < 150:
+                scan = await scans.__anext__()
+        pose = truth.last
+        assert pose is not None
+        world = load_world(world_file)
+        mount_x = daemon.config.sonar.mount_x_m
+        errors, both_empty = [], 0
+        sx, sy = pose.x_m + mount_x * math.cos(pose.yaw_rad), pose.y_m + mount_x * math.sin(pose.yaw_rad)
+        for bearing, rng, _t in scan.points:
+            true = world.nearest_in_cone(sx, sy, pose.yaw_rad + bearing, math.radians(10.0), 3.0)
+            if math.isinf(rng) and math.isinf(true):
+                both_empty += 1
+            elif math.isfinite(rng) and math.isfinite(true):
+                errors.append(abs(rng - true))
+        assert errors, "the scan should see something in the parking lot"
+        errors.sort()
+        assert errors[len(errors) // 2] <= 0.02, f"median error {errors[len(errors) // 2]:.3f} m"
