@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+import numpy as np
+
 from roverd import params
 from roverd.config import Config
 from roverd.core.navsat import NavSat, NavSatParams
@@ -65,6 +67,50 @@ class ReplayResult:
     messages: int
     wall_s: float
     recovered: bool = False
+    navsat: dict[str, NavSat] = field(default_factory=dict)  # each map-frame configuration's datum
+
+    def errors(self, name: str, every_s: float = 1.0) -> list[tuple[float, float, float, float]]:
+        """(t, error x, error y, NEES) against the truth about every every_s seconds (empty without truth).
+
+        Odom-frame estimates are aligned to the truth at their first pose (their frame starts there); map-frame
+        ones are compared with the truth's lat/lon put through the configuration's own datum, so the datum's
+        error counts. NEES = e' P^-1 e of the 2D position (2 degrees of freedom).
+        """
+        track = self.tracks[name]
+        nav = self.navsat.get(name)
+        if not self.truth or not track.states or (track.frame == "map" and (nav is None or not nav.ready)):
+            return []
+        first = track.states[0]
+        t0 = nearest_truth(self.truth, first.t)
+        dyaw = t0.yaw_rad - first.yaw_rad
+        c, s = math.cos(dyaw), math.sin(dyaw)
+        out: list[tuple[float, float, float, float]] = []
+        next_t = -math.inf
+        for st in track.states:
+            if st.t < next_t:
+                continue
+            next_t = st.t + every_s
+            tr = nearest_truth(self.truth, st.t)
+            p = np.array(st.cov_xy)
+            if track.frame == "map":
+                assert nav is not None
+                if tr.lat_deg is None or tr.lon_deg is None:
+                    continue
+                tx, ty, _ = nav.geodetic_to_map(tr.lat_deg, tr.lon_deg, 0.0)
+                e = np.array([tx - st.x_m, ty - st.y_m])
+            else:
+                dx, dy = st.x_m - first.x_m, st.y_m - first.y_m
+                ex = tr.x_m - (t0.x_m + c * dx - s * dy)
+                ey = tr.y_m - (t0.y_m + s * dx + c * dy)
+                rot = np.array([[c, -s], [s, c]])
+                p = rot @ p @ rot.T
+                e = np.array([ex, ey])
+            try:
+                nees = float(e @ np.linalg.solve(p, e))
+            except np.linalg.LinAlgError:
+                nees = math.inf
+            out.append((st.t, float(e[0]), float(e[1]), nees))
+        return out
 
     def true_final_error_m(self, name: str) -> float | None:
         """|estimate - truth| at the end after aligning the estimate's start pose to the truth's, m."""
@@ -210,6 +256,7 @@ def replay(path: str, config: Config, names: list[str] | None = None,
     return ReplayResult(
         log=str(path), duration_s=t_last - (t_first or t_last), tracks=tracks, fixes=fixes, truth=truth,
         first_imu_yaw=first_imu_yaw, messages=count, wall_s=time.perf_counter() - started, recovered=recovered,
+        navsat={n: e.navsat for n, e in engines.items() if e.navsat is not None},
     )
 
 
@@ -300,7 +347,6 @@ def plot(result: ReplayResult, config: Config, path: str) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     has_truth = bool(result.truth)
     fig, axes = plt.subplots(1, 2 if has_truth else 1, figsize=(14 if has_truth else 8, 7), squeeze=False)

@@ -46,6 +46,18 @@ _EYE8 = np.eye(PLANAR_SIZE)
 _J_AT = np.array([r * PLANAR_SIZE + c for r, c in (
     (0, 3), (0, 4), (0, 6), (0, 7), (1, 3), (1, 4), (1, 6), (1, 7), (2, 5), (3, 6), (4, 7))], dtype=np.intp)
 _PLANAR_LIST = [int(i) for i in PLANAR]
+
+
+def _layout(mask: tuple[bool, ...]) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]:
+    """(planar indices, full-state indices, flat indices of their variances) a 15-entry mask selects."""
+    keep = [k for k, f in enumerate(_PLANAR_LIST) if mask[f]]
+    full = [_PLANAR_LIST[k] for k in keep]
+    return (np.array(keep, dtype=np.intp), np.array(full, dtype=np.intp),
+            np.array([f * (STATE_SIZE + 1) for f in full], dtype=np.intp))
+
+
+# Measurements come with a handful of distinct masks; their index arrays are computed once.
+_LAYOUTS: dict[tuple[bool, ...], tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]] = {}
 _IS_YAW = np.arange(PLANAR_SIZE) == 2
 
 
@@ -164,21 +176,19 @@ class Ekf2d:
     def _planar(self, m: Measurement) -> tuple[NDArray[np.intp], FloatArray, FloatArray]:
         """(planar indices measured, values, covariance) of a measurement, NaN/inf left out."""
         mask = m.update_mask
+        layout = _LAYOUTS.get(mask)
+        if layout is None:
+            layout = _LAYOUTS[mask] = _layout(mask)
+        idx, fidx, dflat = layout
         vec = m.vector
         r_full = m.covariance
-        # plain Python over 8 entries: cheaper than the equivalent handful of numpy calls
-        keep = [k for k, f in enumerate(_PLANAR_LIST) if mask[f]]
-        full = [_PLANAR_LIST[k] for k in keep]
-        if full:
-            zs = vec.take(full)
-            ok = np.isfinite(zs) & np.isfinite(r_full.ravel().take([f * (STATE_SIZE + 1) for f in full]))
-            if not ok.all():
-                keep = [k for k, good in zip(keep, ok.tolist(), strict=True) if good]
-                full = [_PLANAR_LIST[k] for k in keep]
-        idx = np.array(keep, dtype=np.intp)
-        fidx = np.array(full, dtype=np.intp)
+        zs = vec.take(fidx)
+        if not math.isfinite(float(zs.sum() + r_full.take(dflat).sum())):
+            # some value or variance is NaN/inf: leave those entries out
+            ok = (np.isfinite(zs) & np.isfinite(r_full.take(dflat))).nonzero()[0]
+            idx, fidx, zs = idx.take(ok), fidx.take(ok), zs.take(ok)
         r = measured_covariance(r_full, fidx, self._params.variance_floor)
-        return idx, vec.take(fidx), r
+        return idx, zs, r
 
     def _initialize(self, m: Measurement) -> None:
         idx, z, _ = self._planar(m)
@@ -220,7 +230,7 @@ class Ekf2d:
             return False
         k_gain = pht @ s_inv
         x = self._x + pht @ sy
-        # Joseph form: P = (I - KH) P (I - KH)' + K R K'
+        # Joseph form: P = (I - KH) P (I - KH)' + K R K' (as Ekf: the short form can lose definiteness)
         a = _EYE8.copy()
         a[:, idx] -= k_gain
         p = a @ self._p @ a.T

@@ -162,8 +162,7 @@ def twist_measurement(
         vector[9:12] = angular_rps
         cov = np.zeros((STATE_SIZE, STATE_SIZE))
         cov[6:12, 6:12] = _cov(covariance, 6)
-        mask = (False,) * 6 + cfg[6:12] + (False,) * 3
-        return Measurement(t, vector, cov, mask, threshold, gate, source)
+        return Measurement(t, vector, cov, (False,) * 6 + cfg[6:12] + (False,) * 3, threshold, gate, source)
     rot = mounting.rotation()
     lin = np.asarray(linear_mps, dtype=np.float64).reshape(3)
     ang = np.asarray(angular_rps, dtype=np.float64).reshape(3)
@@ -475,16 +474,15 @@ def merge_measurements(ms: list[Measurement]) -> list[Measurement]:
     if len(ms) < 2:
         return ms
     first = ms[0]
+    masks = [np.array(m.update_mask, dtype=bool) for m in ms]
     used = np.zeros(STATE_SIZE, dtype=bool)
-    for m in ms:
-        mask = np.array(m.update_mask, dtype=bool)
+    for m, mask in zip(ms, masks, strict=True):
         if m.t != first.t or m.mahalanobis_threshold != math.inf or (used & mask).any():
             return ms
         used |= mask
     vector = np.zeros(STATE_SIZE)
     cov = np.zeros((STATE_SIZE, STATE_SIZE))
-    for m in ms:
-        mask = np.array(m.update_mask, dtype=bool)
-        vector[mask] = m.vector[mask]
-        cov[np.ix_(mask, mask)] = m.covariance[np.ix_(mask, mask)]
-    return [Measurement(first.t, vector, cov, tuple(bool(v) for v in used), math.inf, first.gate, first.source)]
+    for m, mask in zip(ms, masks, strict=True):
+        vector += np.where(mask, m.vector, 0.0)
+        cov += np.where(np.outer(mask, mask), m.covariance, 0.0)
+    return [Measurement(first.t, vector, cov, tuple(used.tolist()), math.inf, first.gate, first.source)]

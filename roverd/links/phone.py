@@ -36,8 +36,8 @@ log = logging.getLogger(__name__)
 
 IMU_KINDS: tuple[sensorserver.SensorKind, ...] = ("accelerometer", "gyroscope", "rotation_vector")
 SCHEMES = ("ws", "wss", "sensagram+udp", "nmea+udp", "nmea+tcp")
-FLUSH_PERIOD_S = 0.05
-YIELD_EVERY = 16  # messages handled between two yields to the event loop  # release IMU samples whose other parts never came
+FLUSH_PERIOD_S = 0.05  # release IMU samples whose other parts never came
+YIELD_EVERY = 16  # messages handled between two yields to the event loop
 
 
 class PhoneUrlError(ValueError):

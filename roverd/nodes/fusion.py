@@ -26,10 +26,26 @@ import numpy as np
 
 from roverd.bus import Bus
 from roverd.config import Config, FusionFilterConfig, FusionSensorConfig, MountingConfig
-from roverd.core.ekf import STATE_SIZE, Ekf, EkfParams, Gate, StateMember
+from roverd.core.ekf import (
+    RL_DEFAULT_INITIAL_COVARIANCE,
+    STATE_SIZE,
+    Ekf,
+    EkfParams,
+    Gate,
+    StateMember,
+    gate_threshold_sq,
+)
 from roverd.core.ekf2d import Ekf2d
 from roverd.core.fusion_history import FusionHistory
-from roverd.core.measurement import ImuParams, ImuSensor, Measurement, Mounting, position_measurement, twist_measurement
+from roverd.core.measurement import (
+    ImuParams,
+    ImuSensor,
+    Measurement,
+    Mounting,
+    merge_measurements,
+    position_measurement,
+    twist_measurement,
+)
 from roverd.core.navsat import NavSat, NavSatParams
 from roverd.messages import FusedState, GpsFix, ImuSample, WheelOdom
 from roverd.record.rosbag import BagOdometry
@@ -39,6 +55,7 @@ log = logging.getLogger(__name__)
 
 S = StateMember
 Message = WheelOdom | BagOdometry | ImuSample | GpsFix
+UNKNOWN_POSITION_VAR_M2 = 1e6  # map-frame position prior before the first fix: (1 km)^2, i.e. unknown
 
 
 def mounting(m: MountingConfig) -> Mounting:
@@ -48,6 +65,19 @@ def mounting(m: MountingConfig) -> Mounting:
 
 def _threshold(value: float | None) -> float:
     return math.inf if value is None else value
+
+
+def correlated_variance_factor(dt_s: float | None, tau_s: float) -> float:
+    """Variance factor (1 + rho) / (1 - rho), rho = exp(-dt / tau), for a fix dt_s after the last one.
+
+    N samples of a first-order Gauss-Markov error with correlation rho have a mean whose variance is that
+    factor times the independent-sample value; scaling each fix's covariance by it makes the filter's
+    running average of fixes as uncertain as it really is. The first fix (dt None) or tau 0: 1.
+    """
+    if dt_s is None or tau_s <= 0.0:
+        return 1.0
+    rho = math.exp(-max(dt_s, 0.0) / tau_s)
+    return (1.0 + rho) / max(1.0 - rho, 1e-12)
 
 
 def _yaw_of(q: tuple[float, float, float, float]) -> float:
@@ -67,12 +97,21 @@ class FusionEngine:
                                   "dynamic_process_noise_covariance": cfg.dynamic_process_noise_covariance}
         if cfg.process_noise_covariance is not None:
             kwargs["process_noise_covariance"] = tuple(cfg.process_noise_covariance)
+        nav = config.fusion.navsat
+        has_gps = any(s.kind == "gps" for s in cfg.sensors.values())
         if cfg.initial_estimate_covariance is not None:
             kwargs["initial_estimate_covariance"] = tuple(cfg.initial_estimate_covariance)
+        elif has_gps and nav.uncertain_datum and nav.datum is None:
+            # Where the robot is in the map frame is unknown until the first fix; a large prior lets that fix
+            # (fused like the others) leave its own error as the position variance instead of pinning it.
+            p0 = list(RL_DEFAULT_INITIAL_COVARIANCE)
+            p0[S.X] = p0[S.Y] = UNKNOWN_POSITION_VAR_M2
+            kwargs["initial_estimate_covariance"] = tuple(p0)
         params = EkfParams(**kwargs)
         self.filter: Ekf | Ekf2d = Ekf2d(params) if cfg.two_d_mode else Ekf(params)
         self.history = FusionHistory(self.filter, cfg.history_length_s) if cfg.smooth_lagged_data else None
         self.sensors: dict[str, FusionSensorConfig] = dict(cfg.sensors)
+        self._mountings = {n: mounting(sc.mounting) for n, sc in self.sensors.items()}
         self.imu: dict[str, ImuSensor] = {
             n: ImuSensor(ImuParams(
                 tuple(s.config), mounting=mounting(s.mounting),
@@ -85,9 +124,10 @@ class FusionEngine:
                 gate=self.gate, source=n))
             for n, s in self.sensors.items() if s.kind == "imu"
         }
-        nav = config.fusion.navsat
         self.navsat: NavSat | None = None
-        if any(s.kind == "gps" for s in self.sensors.values()):
+        self.gps_correlation_s = nav.gps_error_correlation_s
+        self._last_fix_t: float | None = None
+        if has_gps:
             self.navsat = NavSat(NavSatParams(
                 magnetic_declination_rad=nav.magnetic_declination_rad, yaw_offset_rad=nav.yaw_offset_rad,
                 zero_altitude=nav.zero_altitude, antenna=mounting(nav.antenna),
@@ -119,23 +159,24 @@ class FusionEngine:
         if s.kind == "odometry" and isinstance(msg, BagOdometry):
             # nav_msgs/Odometry: the twist in child_frame_id with its full 6x6 covariance.
             return [twist_measurement(msg.t, msg.linear_mps, msg.angular_rps, np.reshape(msg.twist_cov, (6, 6)),
-                                      s.config, mounting=mounting(s.mounting), state_angular_rps=state[9:12],
+                                      s.config, mounting=self._mountings[name], state_angular_rps=state[9:12],
                                       threshold=_threshold(s.twist_rejection_threshold), gate=self.gate,
                                       source=name)]
         if s.kind == "odometry" and isinstance(msg, WheelOdom):
             # A skid steer does not slide sideways on purpose: vy = 0 with the same variance as vx.
             cov = np.diag([msg.var_vx, msg.var_vx, 1e-6, 1e-6, 1e-6, msg.var_vyaw])
             return [twist_measurement(msg.t, (msg.vx_mps, 0.0, 0.0), (0.0, 0.0, msg.vyaw_rps), cov, s.config,
-                                      mounting=mounting(s.mounting), state_angular_rps=state[9:12],
+                                      mounting=self._mountings[name], state_angular_rps=state[9:12],
                                       threshold=_threshold(s.twist_rejection_threshold), gate=self.gate,
                                       source=name)]
         if s.kind == "imu" and isinstance(msg, ImuSample):
             if msg.orientation_xyzw is not None:
                 self._last_imu_yaw = _yaw_of(msg.orientation_xyzw)
-            return self.imu[name].measurements(
+            # orientation and angular velocity of one sample: one joint update (equal, and half the cost)
+            return merge_measurements(self.imu[name].measurements(
                 msg.t, state, orientation_xyzw=msg.orientation_xyzw, orientation_covariance=msg.orientation_cov,
                 angular_velocity_rps=msg.angular_velocity_rps, angular_velocity_covariance=msg.angular_velocity_cov,
-                linear_acceleration_mps2=msg.linear_accel_mps2, linear_acceleration_covariance=msg.linear_accel_cov)
+                linear_acceleration_mps2=msg.linear_accel_mps2, linear_acceleration_covariance=msg.linear_accel_cov))
         if s.kind == "gps" and isinstance(msg, GpsFix) and self.navsat is not None:
             return self._gps(name, s, msg, state)
         return []
@@ -155,8 +196,21 @@ class FusionEngine:
         pos = self.navsat.geodetic_to_map(fix.lat_deg, fix.lon_deg, alt,
                                           (float(state[S.ROLL]), float(state[S.PITCH]), float(state[S.YAW])))
         cov = self.navsat.covariance_to_map(np.asarray(fix.cov_enu_m2).reshape(3, 3))
-        return [position_measurement(fix.t, pos, cov, s.config, threshold=_threshold(s.pose_rejection_threshold),
-                                     gate=self.gate, source=name)]
+        dims = [i for i in (S.X, S.Y, S.Z) if s.config[i] and not (i == S.Z and self.cfg.two_d_mode)]
+        threshold = _threshold(s.pose_rejection_threshold)
+        if dims and threshold != math.inf:
+            # Gate on the fix's own covariance (an outlier is far from where this fix should be), before the
+            # covariance is widened for correlation below, which would let outliers through.
+            d = np.array(dims)
+            y = pos[d] - state[d]
+            innov = self.filter.covariance[np.ix_(d, d)] + cov[np.ix_(d, d)]
+            if float(y @ np.linalg.solve(innov, y)) >= gate_threshold_sq(self.gate, threshold, len(dims)):
+                self.rejected += 1
+                return []
+        factor = correlated_variance_factor(
+            None if self._last_fix_t is None else fix.t - self._last_fix_t, self.gps_correlation_s)
+        self._last_fix_t = fix.t
+        return [position_measurement(fix.t, pos, cov * factor, s.config, gate=self.gate, source=name)]
 
     # -- integration --
 
@@ -174,15 +228,16 @@ class FusionEngine:
         if not self.filter.initialized:
             return None
         t = self.filter.last_time or now
-        x, p = self.filter.state, self.filter.covariance
         stale = self._last_measurement_t is None or now - self._last_measurement_t > self.cfg.sensor_timeout_s
-        if self.cfg.predict_to_current_time or stale:
+        if (self.cfg.predict_to_current_time or stale) and now > t:
             # Predict a copy to now so the published estimate is current, without disturbing the filter's
             # own time (late measurements then rewind from where the data really is).
             snap = self.filter.snapshot()
             self.filter.predict(now)
             x, p, t = self.filter.state, self.filter.covariance, now
             self.filter.restore(snap)
+        else:
+            x, p = self.filter.state, self.filter.covariance
         return self._message(t, x, p)
 
     def _message(self, t: float, x: np.ndarray, p: np.ndarray) -> FusedState:
