@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import secrets
 import signal
@@ -118,6 +119,10 @@ class Daemon:
                 if self.notifier.watchdog_s:
                     self._tasks.append(tg.create_task(self._run_watchdog(), name="watchdog"))
                 await self._start_http()
+                # Everything built so far lives as long as the daemon: move it out of the collector's sight,
+                # so a full collection (tens of ms over the imported libraries' objects) cannot stall the
+                # control loop later. (No gc.collect() first: that would be the very pause we avoid.)
+                gc.freeze()
                 self.notifier.ready(f"serving {self.url}")
                 await self._stop.wait()
                 self.notifier.stopping()

@@ -11,6 +11,7 @@ from typing import Any
 
 from roverd import __version__, logs
 from roverd import config as config_mod
+from roverd.calibrate import add_calibrate_parser
 from roverd.doctor import add_doctor_parser
 
 EXIT_CONFIG = 2
@@ -164,6 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default="warning")
     rep.set_defaults(func=cmd_replay)
 
+    add_calibrate_parser(sub)
     add_doctor_parser(sub)
     return p
 

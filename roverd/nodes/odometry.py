@@ -28,6 +28,10 @@ class OdometryNode:
     def on_status(self, status: ArduinoStatus) -> None:
         """A reset or a new session means counts restart near zero: rebase so the pose does not jump."""
         if status.event in ("hello", "reset", "disconnected"):
+            # Status comes through a listener, encoder samples through a queue: samples sent before the
+            # reset are still queued and belong to the old baseline, so integrate them before rebasing.
+            for msg in self._encoders.drain():
+                self.on_encoders(msg)
             self.odometry.rebase()
 
     def on_encoders(self, msg: EncoderTicks) -> WheelOdom:

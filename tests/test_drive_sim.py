@@ -1,0 +1,158 @@
+"""The drive's Done-when against the simulator over the real serial path (the whole daemon, pty in between).
+
+The step is judged on the wheel speeds the encoder counts give on the firmware's clock (see
+calibrate.speeds_from_counts); odom/wheel's own 0.1 s estimate carries the pty's delivery jitter.
+These run the daemon for seconds on a loaded machine, where other components (phone decoding, fusion) now and
+then hold the loop for a little over 50 ms; what matters here is measured, so they allow that.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+
+from roverd import config as config_mod
+from roverd.app import RunOptions
+from roverd.calibrate import (
+    STEP_OVERSHOOT_MAX,
+    STEP_SETTLE_MAX_S,
+    CalibrationDaemon,
+    Probe,
+    StepMetrics,
+    as_step,
+    drive_until,
+    run_in_daemon,
+    stop_and_settle,
+    wait_for,
+)
+from roverd.config import Config
+from roverd.core.odometry import WheelOdometry
+from roverd.messages import ArduinoStatus, CmdVel, EncoderTicks, MotorCmd
+from roverd.params import odometry
+from roverd.sim.sensors import SensorReading
+from roverd.topics import ARDUINO_ENCODERS, ARDUINO_STATUS, CMD_VEL, MOTOR_CMD
+
+pytestmark = pytest.mark.allow_blocking
+SIM = RunOptions(sim=True)
+
+
+def sim_config(**overrides: object) -> Config:
+    return config_mod.load(None, overrides={"api.port": 0, **overrides})
+
+
+@pytest.mark.parametrize("battery_v", [8.4, 7.0], ids=["full", "sagged"])
+async def test_step_to_half_a_metre_per_second_full_and_sagged_battery(battery_v: float) -> None:
+    from roverd.calibrate import step_response
+
+    cfg = as_step(sim_config(**{"sim.start_battery_v": battery_v}))
+
+    async def step(d: CalibrationDaemon, p: Probe) -> dict[str, StepMetrics]:
+        return await step_response(d, p, 0.5, hold_s=1.5)
+
+    m = await run_in_daemon(cfg, SIM, step)
+    for w in ("left", "right"):
+        print(f"{battery_v} V {w}: within 5 % after {m[w].settle_s:.3f} s, overshoot {m[w].overshoot:.1%} "
+              f"(odom/wheel's estimate: {m['odom_' + w].settle_s:.3f} s, {m['odom_' + w].overshoot:.1%})")
+        assert m[w].settle_s <= STEP_SETTLE_MAX_S
+        assert m[w].overshoot <= STEP_OVERSHOOT_MAX
+        assert m[w].final_mps == pytest.approx(0.5, rel=0.03)
+
+
+async def test_deadman_zeroes_the_motors_within_the_timeout_plus_one_period() -> None:
+    cfg = sim_config()
+    motor: list[MotorCmd] = []
+
+    async def teleop_then_silence(d: CalibrationDaemon, p: Probe) -> tuple[float, float]:
+        d.bus.get(MOTOR_CMD).listen("test", motor.append)
+        cmd = d.bus.get(CMD_VEL)
+        last = [0.0]
+
+        def sent_for(duration_s: float) -> bool:
+            now = time.monotonic()
+            cmd.publish(CmdVel(t=now, linear_mps=0.4, angular_rps=0.0, source="api"))
+            last[0] = now
+            return now - start >= duration_s
+
+        start = time.monotonic()
+        await wait_for(lambda: sent_for(1.0), 5.0, "teleop", poll_s=0.05)
+        await wait_for(lambda: time.monotonic() - last[0] > 1.5, 5.0, "the deadman")
+        stopped = next(m.t for m in motor if m.t > last[0] and m.left == 0.0 and m.right == 0.0)
+        await stop_and_settle(d.bus, p)
+        return last[0], stopped
+
+    last, stopped = await run_in_daemon(cfg, SIM, teleop_then_silence)
+    period = 1.0 / cfg.drive.rate_hz
+    driving = [m for m in motor if last - 0.5 < m.t <= last]
+    assert driving and all(m.left > 0.1 and m.right > 0.1 for m in driving)
+    delay = stopped - last
+    print(f"deadman: motor_cmd zero {delay * 1000:.1f} ms after the last teleop command "
+          f"(limit {(cfg.drive.deadman_timeout_s + period) * 1000:.0f} ms)")
+    assert delay <= cfg.drive.deadman_timeout_s + period
+    assert delay >= cfg.drive.deadman_timeout_s - period  # the command really was held for the deadman
+    # after it: zero, and only zero
+    assert all(m.left == 0.0 and m.right == 0.0 for m in motor if m.t >= stopped)
+
+
+async def test_int32_wrap_and_a_firmware_reset_mid_drive_leave_the_pose_continuous() -> None:
+    start_counts = 2**31 - 700  # about 1.3 m before both counters wrap
+    cfg = sim_config(**{"sim.encoder_start_counts": start_counts})
+    one_tick_m = 1.0 / cfg.geometry.ticks_per_m("left")
+    seen: list[EncoderTicks] = []
+    events: list[str] = []
+
+    async def drive(d: CalibrationDaemon, p: Probe) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        d.bus.get(ARDUINO_ENCODERS).listen("test", seen.append)
+        d.bus.get(ARDUINO_STATUS).listen("test", lambda s: events.append(s.event) if isinstance(s, ArduinoStatus)
+                                         else None)
+        sim = d.simulator
+        arduino, rover = sim.arduino, sim.rover
+        # The physical truth: the wheels' own counts (never wrapped by the board, never reset), sampled with
+        # every ENCODERS frame the board sends, integrated offline with the daemon's own odometry maths.
+        truth = WheelOdometry(odometry(d.config))
+        reset_at: list[float] = []
+
+        def hook(t_s: float, _: list[SensorReading]) -> None:
+            if arduino.device_ms % 20 == 0:  # this step sent ENCODERS
+                left, right = rover.encoder_counts()
+                truth.update(t_s, left, right)
+                # Reset right after a frame, so no ticks are lost between the last frame and the reset (a
+                # real board loses those; that is the firmware's loss, not the odometry's).
+                if reset_at and t_s >= reset_at[0]:
+                    reset_at.clear()
+                    arduino.reset()
+
+        remove = arduino.runner.add_hook(hook)
+        try:
+            await stop_and_settle(d.bus, p)
+            o0 = p.odom
+            tr0 = truth.update(rover.t_s, *rover.encoder_counts())
+            t0 = time.monotonic()
+            await drive_until(d.bus, 0.5, 0.0, lambda: time.monotonic() - t0 > 3.5, 10.0)
+            reset_at.append(rover.t_s)  # past the wrap (about 2.6 s in): reset the board while driving
+            await drive_until(d.bus, 0.5, 0.0, lambda: time.monotonic() - t0 > 5.0, 10.0)
+            await stop_and_settle(d.bus, p)
+            o1 = p.odom
+            tr1 = truth.update(rover.t_s, *rover.encoder_counts())
+        finally:
+            remove()
+        assert o0 is not None and o1 is not None
+        daemon_delta = (o1.x_m - o0.x_m, o1.y_m - o0.y_m, o1.yaw_rad - o0.yaw_rad)
+        truth_delta = (tr1.x_m - tr0.x_m, tr1.y_m - tr0.y_m, tr1.yaw_rad - tr0.yaw_rad)
+        return daemon_delta, truth_delta
+
+    (dx, dy, dyaw), (tx, ty, tyaw) = await run_in_daemon(cfg, SIM, drive)
+    lefts = [m.left_ticks for m in seen]
+    assert any(v > 2**31 - 800 for v in lefts) and any(v < -(2**31) + 5000 for v in lefts)  # it wrapped
+    assert "reset" in events  # and the board reset mid-drive
+    after_reset = [m.left_ticks for m in seen[lefts.index(min(lefts, key=abs)):]]
+    assert min(abs(v) for v in after_reset) < 50  # counting from zero again
+    assert math.hypot(tx, ty) > 2.0
+    err_m = math.hypot(dx - tx, dy - ty)
+    print(f"wrap + reset over {math.hypot(tx, ty):.2f} m: pose differs from the unbroken count by "
+          f"{err_m * 1000:.2f} mm (one tick {one_tick_m * 1000:.2f} mm), "
+          f"yaw by {math.degrees(abs(dyaw - tyaw)):.4f} deg")
+    assert err_m < one_tick_m
+    b = cfg.geometry.track_m * cfg.geometry.skid_multiplier
+    assert abs(dyaw - tyaw) < one_tick_m / b
