@@ -233,6 +233,10 @@ class NavsatConfig(Section):
     # A datum from a fix puts the robot at that fix, whose error is metres: keep that error as the robot's
     # position variance in the map frame (navsat_transform pins it to zero: the filter is then overconfident).
     uncertain_datum: bool = True
+    # Without a configured datum, fixes over this long after the first one refine it (median of where they
+    # land against the dead-reckoned pose; none is fused meanwhile): one fix's metres of error then no longer
+    # shift the whole map. 0: the first fix alone (navsat_transform).
+    datum_window_s: Annotated[float, Field(ge=0, le=600)] = 10.0
     # Phone GPS errors are correlated over minutes (multipath, atmosphere, the chipset's own smoothing);
     # fused as independent they make the filter overconfident. Each fix's covariance is scaled by
     # (1 + rho) / (1 - rho), rho = exp(-dt / tau), the variance factor of the mean of such a process.

@@ -362,10 +362,13 @@ def plot(result: ReplayResult, config: Config, path: str) -> None:
             xs, ys = pts[:, 0], pts[:, 1]
         (line,) = ax.plot(xs, ys, label=f"{name} ({track.frame})", lw=1.2)
         step = max(1, len(track.states) // 12)
+        extent = max(float(np.ptp(xs)), float(np.ptp(ys)), 1.0)
         for i in range(0, len(track.states), step):  # 2-sigma ellipses
             cov = np.array(track.states[i].cov_xy)
             vals, vecs = np.linalg.eigh(cov)
             vals = np.sqrt(np.maximum(vals, 0)) * 2
+            if vals.max() > extent:
+                continue  # e.g. the map frame before its datum: position unknown, nothing to draw
             ang = np.linspace(0, 2 * np.pi, 40)
             ell = vecs @ np.vstack([vals[0] * np.cos(ang), vals[1] * np.sin(ang)])
             ax.plot(xs[i] + ell[0], ys[i] + ell[1], color=line.get_color(), lw=0.5, alpha=0.6)

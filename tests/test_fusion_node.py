@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from roverd.bus import Bus
-from roverd.config import Config
+from roverd.config import Config, load
 from roverd.core.navsat import NavSat, NavSatParams
 from roverd.messages import GpsFix, ImuSample, WheelOdom
 from roverd.nodes.fusion import FusionEngine, FusionNode, build_engines
@@ -88,7 +88,8 @@ def test_late_imu_equals_in_order_imu() -> None:
 
 
 def test_gps_anchors_the_global_chain_and_gives_lat_lon() -> None:
-    cfg = Config()
+    # navsat_transform's own semantics (no datum window): the first fix alone anchors the map.
+    cfg = load(None, env={}, overrides={"fusion.navsat.datum_window_s": 0.0})
     engine = build_engines(cfg, ["wheel+imu+gps"])["wheel+imu+gps"]
     ref = NavSat(NavSatParams(use_local_cartesian=True))
     lat0, lon0 = 42.2936, -71.2630

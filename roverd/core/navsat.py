@@ -125,6 +125,11 @@ class NavSat:
         # T_map_enu = T_map_base * T_enu_base^-1 with yaw only (roll and pitch do not tilt the map)
         self._theta = map_yaw - heading
 
+    def shift_map(self, delta_m: ArrayLike) -> None:
+        """Move the datum so every fix lands delta_m (m, map frame) further: a refined datum, same rotation."""
+        self._require()
+        self._origin_map = self._origin_map + np.asarray(delta_m, dtype=np.float64).reshape(3)
+
     def _require(self) -> Transformer:
         if self._proj is None:
             raise RuntimeError("NavSat has no datum yet")

@@ -127,6 +127,9 @@ class FusionEngine:
         self.navsat: NavSat | None = None
         self.gps_correlation_s = nav.gps_error_correlation_s
         self._last_fix_t: float | None = None
+        self._datum_window_s = 0.0 if nav.datum is not None else nav.datum_window_s
+        self._datum_t0: float | None = None  # time of the fix that set the datum, while it is being refined
+        self._datum_residuals: list[np.ndarray] = []
         if has_gps:
             self.navsat = NavSat(NavSatParams(
                 magnetic_declination_rad=nav.magnetic_declination_rad, yaw_offset_rad=nav.yaw_offset_rad,
@@ -192,9 +195,36 @@ class FusionEngine:
                                            (float(state[S.X]), float(state[S.Y]), 0.0), float(state[S.YAW]),
                                            imu_yaw)
             log.info("event=navsat_datum config=%s lat=%.7f lon=%.7f", self.name, fix.lat_deg, fix.lon_deg)
+            if self._datum_window_s > 0.0:
+                self._datum_t0 = fix.t
         alt = fix.alt_m if math.isfinite(fix.alt_m) else 0.0
-        pos = self.navsat.geodetic_to_map(fix.lat_deg, fix.lon_deg, alt,
-                                          (float(state[S.ROLL]), float(state[S.PITCH]), float(state[S.YAW])))
+        rpy = (float(state[S.ROLL]), float(state[S.PITCH]), float(state[S.YAW]))
+        pos = self.navsat.geodetic_to_map(fix.lat_deg, fix.lon_deg, alt, rpy)
+        if self._datum_t0 is not None:
+            # Refining the datum: where each fix lands relative to where odometry and IMU put the robot. Over
+            # a short drive that dead reckoning is good to decimetres, so the median of these offsets is the
+            # first fix's error with the white noise (and any outlier) averaged out; the map then moves by it.
+            self._datum_residuals.append(pos - np.array([state[S.X], state[S.Y], pos[2]]))
+            if fix.t - self._datum_t0 < self._datum_window_s:
+                return []
+            residuals = np.array(self._datum_residuals)
+            offset = np.median(residuals, axis=0)
+            self.navsat.shift_map(-offset)
+            threshold = _threshold(s.pose_rejection_threshold)
+            if threshold != math.inf:
+                # the window's outliers: far from the median by the gate on the fix's own covariance
+                c = np.asarray(fix.cov_enu_m2).reshape(3, 3)[:2, :2]
+                dev = residuals[:, :2] - offset[:2]
+                d2 = np.einsum("ij,ij->i", dev @ np.linalg.inv(c), dev)
+                self.rejected += int(np.count_nonzero(d2 >= gate_threshold_sq(self.gate, threshold, 2)))
+            log.info("event=navsat_datum_refined config=%s fixes=%d shift_x=%.2f shift_y=%.2f", self.name,
+                     len(self._datum_residuals), -offset[0], -offset[1])
+            self._datum_t0 = None
+            self._datum_residuals = []
+            # The robot is now where dead reckoning has it in the refined map, as uncertain as a fix (the
+            # median keeps the slowly varying part of the GPS error): fuse that, not this one fix, which
+            # would put its own white error back into the map pose.
+            pos = np.array([state[S.X], state[S.Y], pos[2] - offset[2]])
         cov = self.navsat.covariance_to_map(np.asarray(fix.cov_enu_m2).reshape(3, 3))
         dims = [i for i in (S.X, S.Y, S.Z) if s.config[i] and not (i == S.Z and self.cfg.two_d_mode)]
         threshold = _threshold(s.pose_rejection_threshold)

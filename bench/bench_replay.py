@@ -1,0 +1,62 @@
+"""Replay speed of the simulated 5.5-minute field loop through the three fusion configurations, and the
+headless recording speed, both as multiples of real time; with where the replay's time goes."""
+
+from __future__ import annotations
+
+import logging
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from roverd import config as config_mod
+from roverd.record.reader import ReadReport, read_log
+from roverd.record.rosbag import BAG_TOPIC_TYPES
+from roverd.replay import RAW_TOPICS, replay
+from roverd.sim.headless import run_headless
+from roverd.sim.scenarios import field_loop
+
+
+def run(quick: bool = False) -> dict[str, float | int | str]:
+    """Record the loop headless once, replay it (3 configurations) several times; medians."""
+    logging.getLogger("roverd").setLevel(logging.WARNING)
+    scenario = field_loop(long_leg_m=12.0, short_leg_m=7.0, duration_s=60.0) if quick else field_loop()
+    repeats = 1 if quick else 3
+    cfg = config_mod.Config()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "loop.mcap"
+        rec = run_headless(cfg, scenario, record=path)
+        walls, read_walls = [], []
+        duration = 0.0
+        names = list(cfg.fusion.configs)
+        per_config: dict[str, list[float]] = {n: [] for n in names}
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            n = sum(1 for _ in read_log(path, RAW_TOPICS, report=ReadReport(), types=BAG_TOPIC_TYPES))
+            read_walls.append(time.perf_counter() - t0)
+            result = replay(str(path), cfg)
+            walls.append(result.wall_s)
+            duration = result.duration_s
+            for name in names:
+                per_config[name].append(replay(str(path), cfg, [name]).wall_s)
+        wall = statistics.median(walls)
+        read = statistics.median(read_walls)
+        out: dict[str, float | int | str] = {
+            "scenario_s": round(duration, 1),
+            "messages": n,
+            "replay_3_configs_x_real_time": round(duration / wall, 1),
+            "replay_3_configs_s": round(wall, 3),
+            "read_decode_only_x_real_time": round(duration / read, 1),
+            "read_decode_share_of_replay": round(read / wall, 3),
+            "headless_record_x_real_time": round(rec.real_time_factor, 1),
+            "goal_replay_x_real_time": 200,
+        }
+        for name in names:
+            key = name.replace("+", "_")
+            out[f"replay_{key}_only_x_real_time"] = round(duration / statistics.median(per_config[name]), 1)
+        return out
+
+
+if __name__ == "__main__":
+    for k, v in run().items():
+        print(f"{k:40s} {v}")

@@ -1,0 +1,137 @@
+"""Record a simulated drive headless, replay it: deterministic, equal to the live run, crash-safe, valid MCAP."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import pytest
+from mcap.reader import make_reader
+
+from roverd import config as config_mod
+from roverd.messages import FusedState
+from roverd.record.reader import ReadReport, read_log
+from roverd.replay import replay
+from roverd.sim.headless import HeadlessRun, run_headless
+from roverd.sim.scenarios import field_loop
+from roverd.topics import FUSION_LOCAL
+
+
+def _drive_60s() -> Any:
+    """A 60 s version of the field loop (small rectangle, same turns and pauses)."""
+    return field_loop(long_leg_m=9.0, short_leg_m=5.0, duration_s=60.0)
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[HeadlessRun, Path]:
+    path = tmp_path_factory.mktemp("rec") / "drive.mcap"
+    run = run_headless(config_mod.Config(), _drive_60s(), record=path)
+    return run, path
+
+
+def _strict_json(data: bytes) -> Any:
+    def refuse(token: str) -> None:
+        raise AssertionError(f"non-standard JSON token {token}")
+
+    return json.loads(data, parse_constant=refuse)
+
+
+def test_two_replays_are_identical(recorded: tuple[HeadlessRun, Path]) -> None:
+    _, path = recorded
+    cfg = config_mod.Config()
+    a, b = replay(str(path), cfg), replay(str(path), cfg)
+    assert a.duration_s == pytest.approx(63.0, abs=0.5)
+    assert set(a.tracks) == {"wheel", "wheel+imu", "wheel+imu+gps"}
+    for name in a.tracks:
+        assert len(a.tracks[name].states) > 1500  # 30 Hz for a minute
+        assert a.tracks[name].states == b.tracks[name].states  # every field of every estimate, bit for bit
+    assert a.to_json() == b.to_json()
+
+
+def test_replayed_local_estimate_ends_within_1cm_of_the_live_one(recorded: tuple[HeadlessRun, Path]) -> None:
+    _, path = recorded
+    cfg = config_mod.Config()
+    live = [m for _, m in read_log(path, [FUSION_LOCAL.name]) if isinstance(m, FusedState)]
+    assert live and live[-1].config == cfg.fusion.local
+    result = replay(str(path), cfg, [cfg.fusion.local])
+    track = result.tracks[cfg.fusion.local].states
+    end = live[-1]
+    mine = min(track, key=lambda s: abs(s.t - end.t))
+    assert abs(mine.t - end.t) < 0.04
+    # the drive ends standing still, so a step's difference in publish time moves nothing
+    assert math.hypot(mine.x_m - end.x_m, mine.y_m - end.y_m) < 0.01
+    # yaw within a degree: the two may sit on either side of one IMU sample (noisy heading, 20 ms apart)
+    assert abs(math.remainder(mine.yaw_rad - end.yaw_rad, math.tau)) < math.radians(1.0)
+    # and the drive itself went somewhere: a 28 m loop
+    assert result.tracks[cfg.fusion.local].path_length_m() > 20.0
+
+
+def test_mcap_library_reads_the_headless_recording_and_every_message_validates(
+    recorded: tuple[HeadlessRun, Path],
+) -> None:
+    run, path = recorded
+    validators: dict[int, jsonschema.Draft202012Validator] = {}
+    topics: set[str] = set()
+    n = 0
+    with open(path, "rb") as fp:
+        reader = make_reader(fp, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None and summary.chunk_indexes
+        for sch, channel, message in reader.iter_messages(log_time_order=True):
+            assert sch is not None and sch.encoding == "jsonschema" and channel.message_encoding == "json"
+            if sch.id not in validators:
+                doc = json.loads(sch.data)
+                jsonschema.Draft202012Validator.check_schema(doc)
+                validators[sch.id] = jsonschema.Draft202012Validator(doc)
+            validators[sch.id].validate(_strict_json(message.data))
+            topics.add(channel.topic)
+            n += 1
+    assert n > 10_000
+    for topic in ("arduino/encoders", "phone/imu", "phone/gps", "odom/wheel", "fusion/local", "fusion/global",
+                  "cmd/vel", "sim/truth"):
+        assert topic in topics
+    assert run.recorded == [path]
+
+
+_CHILD = """
+import sys, time
+from roverd import config
+from roverd.sim.headless import run_headless
+from roverd.sim.scenarios import field_loop
+print(time.time(), flush=True)
+run_headless(config.Config(), field_loop(long_leg_m=9.0, short_leg_m=5.0, duration_s=60.0), record=sys.argv[1],
+             speed=1.0)
+"""
+
+
+def test_kill_9_while_recording_leaves_a_file_that_replays_missing_at_most_about_1s(tmp_path: Path) -> None:
+    path = tmp_path / "killed.mcap"
+    child = subprocess.Popen([sys.executable, "-c", _CHILD, str(path)], stdout=subprocess.PIPE, text=True,
+                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        assert child.stdout is not None
+        started = float(child.stdout.readline())  # wall clock just before the run: sim time 0
+        time.sleep(max(0.0, started + 6.0 - time.time()))
+        killed_at_sim_s = time.time() - started  # paced at real time
+        os.kill(child.pid, signal.SIGKILL)
+    finally:
+        child.wait(timeout=30)
+    assert child.returncode == -signal.SIGKILL
+    report = ReadReport()
+    messages = list(read_log(path, report=report))
+    assert report.recovered == [path] and messages
+    last_t = max(m.t for _, m in messages)
+    # the writer flushes every 0.5 s; allow the start-up before the first step and scheduling noise
+    assert last_t > killed_at_sim_s - 1.5
+    result = replay(str(path), config_mod.Config())
+    assert result.recovered
+    assert result.duration_s > killed_at_sim_s - 1.5
+    assert all(len(t.states) > 100 for t in result.tracks.values())
