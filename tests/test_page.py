@@ -277,6 +277,7 @@ def test_page_drives_the_daemon(browser: Any) -> None:
             errors: list[str] = []
             page.on("pageerror", lambda err: errors.append(str(err)))
             result = drive_page(page, base_url, token, screenshot=ARTIFACTS / "page-daemon.png")
+            print(f"page on the daemon: stopped {result.stop_after_release_s:.3f} s after release")
             assert result.stop_after_release_s <= 0.5
             assert page.evaluate("roverdPage.errors().count") == 0
             assert errors == []

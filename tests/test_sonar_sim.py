@@ -114,7 +114,10 @@ def wall_gap(t: SimTruth) -> float:
     return WALL_X - t.x_m - BODY_RADIUS_M
 
 
+# The daemon and the simulator share this test's event loop, on 2 cores: a 50 ms scheduling hiccup is not the
+# point here (tests/test_lifecycle.py and the unit tests police blocking); the obstacle behaviour is.
 @pytest.mark.slow
+@pytest.mark.allow_blocking
 @pytest.mark.parametrize("approach_deg", [-15, -7, 0, 7, 15])
 async def test_obstacle_hold_stops_before_the_wall_and_allows_reversing(tmp_path: Path, approach_deg: int) -> None:
     world = tmp_path / "wall.toml"
@@ -137,6 +140,7 @@ async def test_obstacle_hold_stops_before_the_wall_and_allows_reversing(tmp_path
 
 
 @pytest.mark.slow
+@pytest.mark.allow_blocking
 async def test_scan_matches_the_simulators_geometry(tmp_path: Path) -> None:
     world_file = tmp_path / "clutter.toml"
     world_file.write_text(CLUTTER)

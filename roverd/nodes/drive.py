@@ -14,7 +14,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from roverd.bus import Bus
 from roverd.config import Config
@@ -52,6 +52,12 @@ class DriveNode:
         self.runtime = runtime
         self.geometry = drive_geometry(config)
         self.linear = SpeedLimiter(linear_limits(config))
+        # Slowing towards zero (a released joystick, a deadman, an obstacle hold) may brake harder than the
+        # rover is allowed to accelerate: stop_decel_mps2, like diff_drive_controller's separate deceleration.
+        self.linear_brake = SpeedLimiter(replace(linear_limits(config),
+                                                 max_acceleration=max(config.drive.stop_decel_mps2,
+                                                                      config.drive.max_linear_accel_mps2),
+                                                 min_acceleration=None))
         self.angular = SpeedLimiter(angular_limits(config))
         self.pids = (WheelPid(pid(config)), WheelPid(pid(config)))
         self._cmds = bus.get(CMD_VEL).subscribe("drive", policy="all", maxlen=256)
@@ -99,6 +105,7 @@ class DriveNode:
             sel = Selected(0.0, 0.0, "estop")
             force_zero = True
             self.linear.reset(0.0)
+            self.linear_brake.reset(0.0)
             self.angular.reset(0.0)
         elif self.safety.obstacle_hold and sel.linear_mps > 0.0:
             sel = Selected(0.0, sel.angular_rps, "safety")  # turning and reversing stay allowed
@@ -108,7 +115,10 @@ class DriveNode:
                 log.info("event=deadman_expired timeout_s=%.2f", self.config.drive.deadman_timeout_s)
         self._deadman_was_active = teleop_expired
 
-        v = self.linear.step(sel.linear_mps, dt)
+        last = self.linear.last
+        braking = abs(sel.linear_mps) < abs(last) and sel.linear_mps * last >= 0.0
+        v = (self.linear_brake if braking else self.linear).step(sel.linear_mps, dt)
+        (self.linear if braking else self.linear_brake).reset(v)  # both limiters share one history
         w = self.angular.step(sel.angular_rps, dt)
         left_t, right_t = twist_to_wheels(v, w, self.geometry)
         left_t, right_t = scale_to_wheel_limit(left_t, right_t, self.config.geometry.max_wheel_speed_mps)
