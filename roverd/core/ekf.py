@@ -270,7 +270,27 @@ def motion_model(x: FloatArray, dt: float) -> tuple[FloatArray, FloatArray, Floa
     return f, j, f @ x
 
 
-class Ekf:
+class Rewindable:
+    """Snapshot and restore of a filter's own state (x, P, time), for FusionHistory; shared by Ekf and Ekf2d."""
+
+    _x: FloatArray
+    _p: FloatArray
+    _t: float | None
+    _initialized: bool
+
+    def snapshot(self) -> EkfSnapshot:
+        """State, covariance and time (in the filter's own layout), for rewinding."""
+        return EkfSnapshot(self._x.copy(), self._p.copy(), self._t, self._initialized)
+
+    def restore(self, snap: EkfSnapshot) -> None:
+        """Return to a snapshot taken from this filter."""
+        self._x = snap.state.copy()
+        self._p = snap.covariance.copy()
+        self._t = snap.t
+        self._initialized = snap.initialized
+
+
+class Ekf(Rewindable):
     """The 15-state filter: predict(t) to an absolute time, correct(measurement) -> accepted."""
 
     def __init__(self, params: EkfParams) -> None:
@@ -313,17 +333,6 @@ class Ekf:
         self._p = np.array(covariance, dtype=np.float64).reshape(STATE_SIZE, STATE_SIZE)
         self._t = float(t)
         self._initialized = True
-
-    def snapshot(self) -> EkfSnapshot:
-        """State, covariance and time, for rewinding (fusion_history)."""
-        return EkfSnapshot(self._x.copy(), self._p.copy(), self._t, self._initialized)
-
-    def restore(self, snap: EkfSnapshot) -> None:
-        """Return to a snapshot taken from this filter."""
-        self._x = snap.state.copy()
-        self._p = snap.covariance.copy()
-        self._t = snap.t
-        self._initialized = snap.initialized
 
     def predict(self, t: float) -> None:
         """Propagate state and covariance to absolute time t (s); no-op if t is not after the last time."""

@@ -18,8 +18,8 @@ from roverd.core.ekf import (
     STATE_SIZE,
     TWO_D_FORCED,
     EkfParams,
-    EkfSnapshot,
     FloatArray,
+    Rewindable,
     StateMember,
     ensure_psd,
     gate_threshold_sq,
@@ -82,7 +82,7 @@ def planar_motion_model(x: FloatArray, dt: float) -> tuple[FloatArray, FloatArra
     return j, new
 
 
-class Ekf2d:
+class Ekf2d(Rewindable):
     """Same API and results as Ekf(params) with params.two_d_mode, on the eight planar variables only."""
 
     def __init__(self, params: EkfParams) -> None:
@@ -138,17 +138,6 @@ class Ekf2d:
         self._p = cov[np.ix_(PLANAR, PLANAR)].copy()
         self._t = float(t)
         self._initialized = True
-
-    def snapshot(self) -> EkfSnapshot:
-        """Planar state, covariance and time, for rewinding (fusion_history)."""
-        return EkfSnapshot(self._x.copy(), self._p.copy(), self._t, self._initialized)
-
-    def restore(self, snap: EkfSnapshot) -> None:
-        """Return to a snapshot taken from this filter."""
-        self._x = snap.state.copy()
-        self._p = snap.covariance.copy()
-        self._t = snap.t
-        self._initialized = snap.initialized
 
     def predict(self, t: float) -> None:
         """Propagate to absolute time t (s); no-op if t is not after the last time."""
