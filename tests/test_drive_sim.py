@@ -119,7 +119,9 @@ async def test_int32_wrap_and_a_firmware_reset_mid_drive_leave_the_pose_continuo
                 truth.update(t_s, left, right)
                 # Reset right after a frame, so no ticks are lost between the last frame and the reset (a
                 # real board loses those; that is the firmware's loss, not the odometry's).
-                if reset_at and t_s >= reset_at[0]:
+                # ... and once that frame has left the board: a reset drops what is still in the UART's
+                # transmit buffer (as on a real Uno), which under load would be the frame just sent.
+                if reset_at and t_s >= reset_at[0] and not arduino._tx:
                     reset_at.clear()
                     arduino.reset()
 
