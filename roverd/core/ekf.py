@@ -218,11 +218,17 @@ _F_AT = _flat(
 _J_AT = _flat([(0, 3), (1, 3), (2, 3), (0, 4), (1, 4), (2, 4), (0, 5), (1, 5), (3, 3), (3, 4), (4, 3), (5, 3), (5, 4)])
 
 
+MIN_COS_PITCH = 0.01  # |sec(pitch)| <= 100 in the motion model and its Jacobian
+
+
 def motion_model(x: FloatArray, dt: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     """One omnidirectional-model step of dt seconds: (transfer function F, its Jacobian J, F @ x unwrapped)."""
     _, _, _, roll, pitch, yaw, vx, vy, vz, _, vpitch, vyaw, ax, ay, az = x.tolist()
     sp, cp = math.sin(pitch), math.cos(pitch)
-    cpi = 1.0 / cp
+    # The Euler-rate terms carry 1 / cos(pitch), which is infinite at +-90 deg (gimbal lock): one step
+    # there multiplied P by 1e10 and overflowed it (tests/test_ekf.py, seed 933). Bounding the secant only
+    # changes anything within 0.6 deg of the singularity, where a ground vehicle never is.
+    cpi = 1.0 / math.copysign(max(abs(cp), MIN_COS_PITCH), cp)
     tp = sp * cpi
     sr, cr = math.sin(roll), math.cos(roll)
     sy, cy = math.sin(yaw), math.cos(yaw)
@@ -271,12 +277,22 @@ def motion_model(x: FloatArray, dt: float) -> tuple[FloatArray, FloatArray, Floa
 
 
 class Rewindable:
-    """Snapshot and restore of a filter's own state (x, P, time), for FusionHistory; shared by Ekf and Ekf2d."""
+    """Time, initialization and snapshot/restore of a filter's own (x, P), for FusionHistory; Ekf and Ekf2d."""
 
     _x: FloatArray
     _p: FloatArray
     _t: float | None
     _initialized: bool
+
+    @property
+    def last_time(self) -> float | None:
+        """Time (s) the state refers to, or None before the first predict/process."""
+        return self._t
+
+    @property
+    def initialized(self) -> bool:
+        """True once process() has seen a measurement or set_state() was called."""
+        return self._initialized
 
     def snapshot(self) -> EkfSnapshot:
         """State, covariance and time (in the filter's own layout), for rewinding."""
@@ -316,16 +332,6 @@ class Ekf(Rewindable):
     def covariance(self) -> FloatArray:
         """Copy of the 15x15 estimate error covariance."""
         return self._p.copy()
-
-    @property
-    def last_time(self) -> float | None:
-        """Time (s) the state refers to, or None before the first predict/process."""
-        return self._t
-
-    @property
-    def initialized(self) -> bool:
-        """True once process() has seen a measurement or set_state() was called."""
-        return self._initialized
 
     def set_state(self, state: FloatArray, covariance: FloatArray, t: float) -> None:
         """Overwrite state (15), covariance (15x15) and time t (s); marks the filter initialized."""
