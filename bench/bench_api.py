@@ -40,10 +40,7 @@ import json
 import os
 import re
 import signal
-import subprocess
-import sys
 import tempfile
-import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -52,7 +49,9 @@ from typing import Any
 import aiohttp
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+# The same subprocess-with-log-reader the integration tests use (tests/daemon.py is tooling, not a test).
+from tests.daemon import DaemonProcess
+
 STATE_PREFIX = '{"type":"state","t":'
 GO = (0.5, 2.0)  # m/s, rad/s: both wheels get a non-zero target (and the obstacle hold cannot zero turning)
 TELEOP_HZ = 20.0
@@ -63,50 +62,6 @@ DRIVE_PERIOD_S = 0.02  # the drive node's default 50 Hz
 # --- processes ---------------------------------------------------------------------------------------------
 
 
-class Child:
-    """A subprocess whose output lines are collected by a thread."""
-
-    def __init__(self, argv: Sequence[str]) -> None:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        env.pop("NOTIFY_SOCKET", None)
-        env.pop("WATCHDOG_USEC", None)
-        self.proc = subprocess.Popen([sys.executable, *argv], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True)
-        self.lines: list[str] = []
-        self._cond = threading.Condition()
-        self._thread = threading.Thread(target=self._read, daemon=True)
-        self._thread.start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            with self._cond:
-                self.lines.append(line.rstrip("\n"))
-                self._cond.notify_all()
-
-    def wait_for(self, pattern: str, timeout_s: float = 20.0) -> re.Match[str]:
-        """The first output line matching pattern (RuntimeError with the output on timeout or exit)."""
-        rx = re.compile(pattern)
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while True:
-                for line in self.lines:
-                    if m := rx.search(line):
-                        return m
-                if time.monotonic() > deadline or self.proc.poll() is not None:
-                    raise RuntimeError(f"no line matching {pattern!r}:\n" + "\n".join(self.lines[-40:]))
-                self._cond.wait(0.1)
-
-    def stop(self, timeout_s: float = 5.0) -> None:
-        """SIGTERM, then SIGKILL after timeout_s."""
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._thread.join(2)
 
 
 def cpu_s(pid: int) -> float:
@@ -298,13 +253,13 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
     clients, main_s, quiet_s = (10, 5.0, 2.0) if quick else (100, 30.0, 4.0)
     with tempfile.TemporaryDirectory(prefix="bench_api_") as tmp:
         out = Path(tmp) / "motor_frames.json"
-        sim = Child(["-m", "bench.bench_api", "--sim-child", str(out)])
-        daemon: Child | None = None
+        sim = DaemonProcess(["-m", "bench.bench_api", "--sim-child", str(out)])
+        daemon: DaemonProcess | None = None
         try:
-            serial = sim.wait_for(r"^serial (\S+)").group(1)
-            phone = sim.wait_for(r"^phone (\S+)").group(1)
-            daemon = Child(["-m", "roverd", "run", "--port", "0", "--serial", serial, "--phone", phone])
-            hit = daemon.wait_for(r"event=serving url=(\S+?)#token=(\S+)")
+            serial = sim.wait_for(r"^serial (\S+)", 20.0).group(1)
+            phone = sim.wait_for(r"^phone (\S+)", 20.0).group(1)
+            daemon = DaemonProcess(["-m", "roverd", "run", "--port", "0", "--serial", serial, "--phone", phone])
+            hit = daemon.wait_for(r"event=serving url=(\S+?)#token=(\S+)", 20.0)
             url, token = hit.group(1), hit.group(2)
             m, cpu = asyncio.run(_drive(url, token, clients, main_s, quiet_s, daemon.proc.pid, sim.proc.pid))
         finally:

@@ -121,16 +121,6 @@ class Ekf2d(Rewindable):
         """Copy of the 8-vector (x, y, yaw, vx, vy, vyaw, ax, ay)."""
         return self._x.copy()
 
-    @property
-    def last_time(self) -> float | None:
-        """Time (s) the state refers to, or None before the first predict/process."""
-        return self._t
-
-    @property
-    def initialized(self) -> bool:
-        """True once process() has seen a measurement or set_state() was called."""
-        return self._initialized
-
     def set_state(self, state: FloatArray, covariance: FloatArray, t: float) -> None:
         """Overwrite from a 15-vector, a 15x15 covariance (planar block used) and time t (s)."""
         self._x = np.asarray(state, dtype=np.float64).reshape(STATE_SIZE)[PLANAR].copy()
