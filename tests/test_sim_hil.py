@@ -37,6 +37,9 @@ def sim() -> Simulator:
     return Simulator(SimConfig(noise=False), hil=True)
 
 
+# In HIL the physics follows simavr's clock, read over the harness's pipe synchronously each tick: a slow
+# answer from simavr on a busy machine holds the loop (a known cost of `--hil`, a development mode).
+@pytest.mark.allow_blocking
 async def test_the_firmware_in_simavr_drives_the_simulated_rover(sim: Simulator) -> None:
     task = asyncio.create_task(sim.run(), name="simulator")
     fd = hil.open_pty_raw(sim.serial_path)

@@ -103,6 +103,9 @@ def gate_threshold_sq(gate: Gate, threshold: float, dim: int) -> float:
 _EYES = [np.eye(n) for n in range(STATE_SIZE + 1)]
 
 
+MAX_VARIANCE = 1e12  # any state's variance (m^2, rad^2, ...): far above anything physical, far below overflow
+
+
 def ensure_psd(p: FloatArray, floor: float) -> FloatArray:
     """P itself when positive semi-definite (to the variance floor); else P with negative eigenvalues cut to 0.
 
@@ -117,6 +120,22 @@ def ensure_psd(p: FloatArray, floor: float) -> FloatArray:
     w, v = np.linalg.eigh(p)
     repaired: FloatArray = (v * np.maximum(w, 0.0)) @ v.T
     return 0.5 * (repaired + repaired.T)
+
+
+def cap_variances(p: FloatArray, cap: float = MAX_VARIANCE) -> FloatArray:
+    """P with every variance at most cap: P <- S P S, S = diag(min(1, sqrt(cap / P_ii))).
+
+    A congruence keeps P symmetric positive semi-definite and its correlations unchanged. Nothing a rover
+    measures has a variance near 1e12, but an unobserved state pushed through a near-singular Jacobian grows
+    geometrically until P overflows to inf and NaN; capped, the filter stays finite and recovers as soon as
+    the state is measured again. One comparison per predict when nothing is capped.
+    """
+    d = np.diagonal(p)
+    if d.max() <= cap:
+        return p
+    s = np.sqrt(np.minimum(1.0, cap / np.maximum(d, cap * 1e-300)))
+    capped: FloatArray = p * s[:, None] * s[None, :]
+    return capped
 
 
 def inv_spd(s: FloatArray) -> FloatArray:
@@ -369,7 +388,7 @@ class Ekf(Rewindable):
         # P = J P J' + Q dt
         p = j @ self._p @ j.T
         p += dt * q
-        self._p = 0.5 * (p + p.T)  # keep exact symmetry against rounding
+        self._p = cap_variances(0.5 * (p + p.T))  # keep exact symmetry against rounding
 
     def _effective(self, m: Measurement) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
         """Measurement vector, covariance and mask after two_d_mode forcing (robot_localization forceTwoD)."""
