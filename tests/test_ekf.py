@@ -520,3 +520,21 @@ def _rot(q: tuple[float, float, float, float]) -> np.ndarray:
     r = quat_to_matrix(q)
     assert r is not None
     return r
+
+
+def test_variance_cap_keeps_p_symmetric_psd_and_its_correlations() -> None:
+    from roverd.core.ekf import cap_variances
+
+    rng = np.random.default_rng(7)
+    for _ in range(100):
+        a = rng.normal(0, 1, (STATE_SIZE, STATE_SIZE)) * 10 ** rng.uniform(0, 8, (STATE_SIZE, 1))
+        p = a @ a.T
+        c = cap_variances(p, 1e6)
+        assert np.array_equal(c, c.T)
+        assert np.diagonal(c).max() <= 1e6 * (1 + 1e-12)
+        eig = np.linalg.eigvalsh(c)
+        assert eig[0] >= -1e-9 * max(1.0, eig[-1])
+        corr = lambda m: m / np.sqrt(np.outer(np.diagonal(m), np.diagonal(m)))  # noqa: E731
+        np.testing.assert_allclose(corr(c), corr(p), atol=1e-9)
+    small = np.eye(STATE_SIZE)
+    assert cap_variances(small, 1e6) is small  # nothing to cap: untouched, no copy

@@ -135,7 +135,7 @@ def cap_variances(p: FloatArray, cap: float = MAX_VARIANCE) -> FloatArray:
         return p
     s = np.sqrt(np.minimum(1.0, cap / np.maximum(d, cap * 1e-300)))
     capped: FloatArray = p * s[:, None] * s[None, :]
-    return capped
+    return 0.5 * (capped + capped.T)  # (p_ij s_i) s_j and (p_ji s_j) s_i round differently
 
 
 def inv_spd(s: FloatArray) -> FloatArray:
