@@ -34,7 +34,9 @@ class Runtime:
     last_teleop_t: float = -1e9  # monotonic time of the last accepted teleop command
 
     def teleop_active(self) -> bool:
-        """True while the last teleop command is younger than the deadman timeout."""
+        """True while the last teleop command is younger than the deadman and newer than any e-stop release."""
+        if self.safety is not None and self.last_teleop_t < self.safety.released_t:
+            return False
         return time.monotonic() - self.last_teleop_t < self.config.drive.deadman_timeout_s
 
     def uptime_s(self) -> float:

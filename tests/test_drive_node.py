@@ -17,7 +17,7 @@ PERIOD = 0.02
 class Rig:
     def __init__(self, config: Config | None = None) -> None:
         self.bus = Bus()
-        self.safety = Safety(self.bus)
+        self.safety = Safety(self.bus, clock=lambda: self.t)
         self.node = DriveNode(self.bus, config or Config(), self.safety)
         self.t = 100.0
         self.targets = self.bus.get(WHEEL_TARGETS)
@@ -71,6 +71,30 @@ def test_estop_forces_zero_at_once_and_latches() -> None:
     assert rig.targets.last is not None and rig.targets.last.left_mps == 0.0
     rig.safety.release_estop("test")
     rig.cmd(0.5)
+    assert any(left > 0 for _, left, _ in rig.run(0.2))
+
+
+@pytest.mark.parametrize("held_one_period", [True, False])
+@pytest.mark.parametrize("source", ["ws", "api", "auto"])
+def test_estop_release_does_not_resume_the_command_given_before(source: str, held_one_period: bool) -> None:
+    rig = Rig()
+    rig.cmd(0.3, source=source)
+    rig.run(0.1)
+    assert rig.targets.last is not None and rig.targets.last.left_mps > 0.05
+    rig.safety.engage_estop("test")
+    if held_one_period:
+        rig.run(0.02)
+    rig.t += 0.001
+    rig.safety.release_estop("test")
+    # Well inside both the deadman (0.5 s) and the autonomous timeout (1 s) of the old command; an e-stop
+    # released before the drive node's next period still stops the rover at once, targets included.
+    trace = rig.run(PERIOD)
+    assert rig.targets.last.left_mps == 0.0
+    trace += rig.run(0.3)
+    assert all(left == 0.0 and right == 0.0 for _, left, right in trace)
+    assert rig.targets.last.left_mps == 0.0 and rig.targets.last.right_mps == 0.0
+    assert rig.node.select(rig.t).source == "none" and rig.safety.deadman_expired
+    rig.cmd(0.3, source=source)  # a command given after the release drives again
     assert any(left > 0 for _, left, _ in rig.run(0.2))
 
 

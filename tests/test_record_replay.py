@@ -35,6 +35,17 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[HeadlessRun, Pat
     return run, path
 
 
+def test_every_topic_of_a_headless_recording_is_on_the_simulators_clock(recorded: tuple[HeadlessRun, Path]) -> None:
+    _, path = recorded
+    spans: dict[str, list[float]] = {}
+    for topic, msg in read_log(path):
+        lo_hi = spans.setdefault(topic, [math.inf, -math.inf])
+        lo_hi[0], lo_hi[1] = min(lo_hi[0], msg.t), max(lo_hi[1], msg.t)
+    assert "safety/state" in spans
+    for topic, (lo, hi) in spans.items():  # 60 s of scenario and 3 s standing still, from t = 0
+        assert -0.01 <= lo and hi <= 63.5, (topic, lo, hi)
+
+
 def test_two_replays_are_identical(recorded: tuple[HeadlessRun, Path]) -> None:
     _, path = recorded
     cfg = config_mod.Config()

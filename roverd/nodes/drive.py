@@ -93,15 +93,21 @@ class DriveNode:
         dt = 1.0 / self.config.drive.rate_hz if self._last_step is None else max(now - self._last_step, 1e-4)
         if self._last_step is not None and len(self.periods) < 100_000:
             self.periods.append(dt)
+        # An e-stop engaged and released since the last period still stops the rover at once: the limiters
+        # start again from zero instead of ramping down from the speed the rover had.
+        estopped = self.safety.estop or (self._last_step is not None and self.safety.released_t >= self._last_step)
         self._last_step = now
         for cmd in self._cmds.drain():
             self._latest[cmd.source] = cmd
+        released_t = self.safety.released_t
+        for source in [s for s, c in self._latest.items() if c.t < released_t]:
+            del self._latest[source]  # given before the last e-stop release: never resumed
 
         sel = self.select(now)
         teleop_expired = sel.source == "none" and any(s in TELEOP for s in self._latest)
         self.safety.set_deadman_expired(sel.source == "none")
         force_zero = False
-        if self.safety.estop or (self.runtime is not None and not self.runtime.accepting_commands):
+        if estopped or (self.runtime is not None and not self.runtime.accepting_commands):
             sel = Selected(0.0, 0.0, "estop")
             force_zero = True
             self.linear.reset(0.0)

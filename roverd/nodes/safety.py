@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
+from collections.abc import Callable
 
 from roverd.bus import Bus
 from roverd.messages import SafetyState
@@ -20,11 +22,15 @@ log = logging.getLogger(__name__)
 class Safety:
     """The rover's safety flags; every change is published at once, and the state again at 5 Hz."""
 
-    def __init__(self, bus: Bus) -> None:
+    def __init__(self, bus: Bus, clock: Callable[[], float] = time.monotonic) -> None:
         self._topic = bus.get(SAFETY_STATE)
+        self._clock = clock
         self.estop = False
         self.deadman_expired = True  # nothing has commanded motion yet
         self.obstacle_hold = False
+        # Monotonic time of the last e-stop release: a command stamped before it was given to a rover that
+        # was then stopped, so it must never resume on release (the drive node and the state's mode void it).
+        self.released_t = -math.inf
 
     def engage_estop(self, source: str) -> None:
         """Latch the e-stop: the motors stop until release_estop()."""
@@ -34,9 +40,10 @@ class Safety:
         self.publish()
 
     def release_estop(self, source: str) -> None:
-        """Release a latched e-stop (motion needs a fresh command afterwards)."""
+        """Release a latched e-stop; motion needs a command given after the release."""
         if self.estop:
             log.info("event=estop_released source=%s", source)
+            self.released_t = self._clock()
         self.estop = False
         self.publish()
 
@@ -55,7 +62,7 @@ class Safety:
 
     def state(self) -> SafetyState:
         """The current flags as a message."""
-        return SafetyState(t=time.monotonic(), estop=self.estop, deadman_expired=self.deadman_expired,
+        return SafetyState(t=self._clock(), estop=self.estop, deadman_expired=self.deadman_expired,
                            obstacle_hold=self.obstacle_hold)
 
     def publish(self) -> None:

@@ -101,7 +101,7 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     started = time.perf_counter()
     rover = build_rover(cfg.sim)
     bus = Bus()
-    safety = Safety(bus)
+    safety = Safety(bus, clock=lambda: rover.t_s)  # safety/state on the simulator's clock, like every topic
     odometry = OdometryNode(bus, params.odometry(cfg))
     drive = DriveNode(bus, cfg, safety)
     sonar = SonarNode(bus, cfg, safety,
