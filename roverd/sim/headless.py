@@ -96,8 +96,11 @@ def _writer_for(writer: McapLogWriter, topic: str) -> Callable[[Any], None]:
 
 
 def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = None,
-                 speed: float | None = None) -> HeadlessRun:
-    """Drive the scenario through the daemon's nodes on the simulator's clock; optionally record it."""
+                 speed: float | None = None, watch: Callable[[Bus], None] | None = None) -> HeadlessRun:
+    """Drive the scenario through the daemon's nodes on the simulator's clock; optionally record it.
+
+    `watch` is called with the bus before the first step, so a caller can listen to any topic (sim/truth too).
+    """
     started = time.perf_counter()
     rover = build_rover(cfg.sim)
     bus = Bus()
@@ -130,6 +133,8 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     truth_topic = bus.get(SIM_TRUTH)
     motor = bus.get(MOTOR_CMD)
     motor.listen("sim", lambda m: rover.set_motors(m.left, m.right))
+    if watch is not None:
+        watch(bus)
 
     seq = 0
     drive_s, fusion_s = _Schedule(cfg.drive.rate_hz), _Schedule(cfg.fusion.configs[cfg.fusion.local].frequency_hz)
