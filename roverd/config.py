@@ -127,9 +127,11 @@ class SonarConfig(Section):
     mount_x_m: float = 0.12
     mount_y_m: float = 0.0
     cone_half_angle_deg: Annotated[float, Field(gt=0, le=90)] = 20.0
-    stop_margin_m: NonNegative = 0.3
+    beam_half_angle_deg: Annotated[float, Field(gt=0, le=45)] = 10.0
+    stop_margin_m: NonNegative = 0.4
     reaction_time_s: NonNegative = 0.4
     max_decel_mps2: Positive = 1.5
+    memory_timeout_s: Annotated[float, Field(gt=0, le=600)] = 30.0
     narrow_sweep_when_driving: bool = True
 
 

@@ -1,4 +1,5 @@
-"""PING))) maths: echo to range at 0 and 35 deg C, REP-117 infinities, bearings, frames, scans, stop distance."""
+"""PING))) maths: echo to range at 0 and 35 deg C, REP-117 infinities, bearings, frames, scans, stop distance,
+the obstacle memory in the odom frame and the latched hold."""
 
 from __future__ import annotations
 
@@ -9,11 +10,14 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from roverd.core.sonar import (
+    ObstacleMemory,
+    Pose,
     ScanAssembler,
     SonarParams,
     base_to_odom,
     echo_to_range_m,
     forward_cone_blocked,
+    next_hold,
     point_in_base,
     servo_to_bearing_rad,
     speed_of_sound_mps,
@@ -143,3 +147,141 @@ def test_scan_assembler_drops_a_sweep_after_a_gap() -> None:
     assert sa.add(10.0, 80, 1.0) is None  # turned round, but after a 9 s silence: no partial scan
     assert len(sa.current) == 1
     assert sa.last_scan == ()
+
+
+# --- obstacle memory and hold -------------------------------------------------------------------------------
+
+MOUNTED = SonarParams(mount_x_m=0.12, mount_y_m=-0.02, sensor_radius_m=0.01)
+LOOK = math.radians(2.1)  # half a 4 deg sweep step, plus slack
+HALF_CONE = math.radians(20)
+ORIGIN: Pose = (0.0, 0.0, 0.0)
+poses = st.tuples(st.floats(-50, 50), st.floats(-50, 50), st.floats(-math.pi, math.pi))
+
+
+def memory(timeout_s: float = 30.0) -> ObstacleMemory:
+    return ObstacleMemory(MOUNTED, timeout_s)
+
+
+@given(poses, st.floats(-1.5, 1.5), st.floats(0.05, 2.9), poses)
+def test_kept_echoes_stay_put_in_the_odom_frame(seen_from: Pose, bearing: float, rng: float, now_at: Pose) -> None:
+    # However the rover moves after the ping, the echo's bearing and range from the new pose lead back to the
+    # same odom point (the memory moves relative to the rover exactly as the world does).
+    mem = memory()
+    mem.observe(1.0, bearing, rng, seen_from, LOOK)
+    [kept] = mem.points
+    expected = base_to_odom(point_in_base(bearing, rng, MOUNTED) or (math.nan, math.nan), *seen_from)
+    assert (kept.x_m, kept.y_m) == pytest.approx(expected, abs=1e-9)
+    [(b, r, _)] = mem.polar(now_at)
+    again = base_to_odom(point_in_base(b, r, MOUNTED) or (math.nan, math.nan), *now_at)
+    assert again == pytest.approx(expected, abs=1e-6)
+    if seen_from == now_at:
+        assert (b, r) == pytest.approx((bearing, rng), abs=1e-9)
+
+
+def test_driving_forward_closes_the_remembered_range() -> None:
+    mem = memory()
+    mem.observe(0.0, 0.0, 1.5, ORIGIN, LOOK)
+    assert mem.nearest_in_cone(ORIGIN, HALF_CONE) == pytest.approx(1.5)
+    assert mem.nearest_in_cone((0.6, 0.0, 0.0), HALF_CONE) == pytest.approx(0.9, abs=1e-3)
+
+
+def test_looking_elsewhere_keeps_an_echo_looking_again_clear_forgets_it() -> None:
+    mem = memory()
+    mem.observe(0.0, 0.0, 0.5, ORIGIN, LOOK)
+    for i, deg in enumerate(range(-90, -10, 4)):  # the sweep looks away: nothing there
+        mem.observe(0.1 * (i + 1), math.radians(deg), math.inf, ORIGIN, LOOK)
+    mem.observe(9.0, math.radians(4), math.inf, ORIGIN, LOOK)  # one step off: not the same look
+    assert mem.nearest_in_cone(ORIGIN, HALF_CONE) == pytest.approx(0.5)
+    mem.observe(9.1, math.radians(2), math.inf, ORIGIN, LOOK)  # within half a step: looked again, clear
+    assert mem.nearest_in_cone(ORIGIN, HALF_CONE) == math.inf
+
+
+def test_looking_again_replaces_the_echo_with_the_new_range() -> None:
+    mem = memory()
+    mem.observe(0.0, 0.0, 0.5, ORIGIN, LOOK)
+    mem.observe(1.0, 0.0, 2.0, ORIGIN, LOOK)  # what was at 0.5 m has gone; something at 2 m
+    assert [round(r, 6) for _, r, _ in mem.polar(ORIGIN)] == [2.0]
+    mem.observe(2.0, 0.0, 0.3, ORIGIN, LOOK)  # someone stepped in: the nearer echo is what the beam sees
+    assert [round(r, 6) for _, r, _ in mem.polar(ORIGIN)] == [0.3]
+    assert mem.points[0].t == 2.0
+
+
+def test_a_pole_seen_by_several_looks_survives_a_dropout_and_a_look_past_it() -> None:
+    # A pole straight ahead inside a 10 deg half beam is seen by the looks at -8 ... +8 deg. One dropped echo
+    # (or a look at the beam's edge that misses it) clears only its own look; the others keep the hold.
+    mem = memory()
+    for i, deg in enumerate(range(-8, 9, 4)):
+        mem.observe(0.1 * i, math.radians(deg), 0.6, ORIGIN, LOOK)
+    mem.observe(1.0, 0.0, math.inf, ORIGIN, LOOK)
+    mem.observe(1.1, math.radians(8), math.inf, ORIGIN, LOOK)
+    assert mem.nearest_in_cone(ORIGIN, HALF_CONE) == pytest.approx(0.6, abs=0.01)
+
+
+def test_too_close_to_measure_is_kept_at_the_minimum_range_and_nan_is_ignored() -> None:
+    mem = memory()
+    mem.observe(0.0, 0.0, -math.inf, ORIGIN, LOOK)
+    assert mem.nearest_in_cone(ORIGIN, HALF_CONE) == pytest.approx(MOUNTED.min_range_m)
+    mem.observe(0.1, 0.0, math.nan, ORIGIN, LOOK)
+    assert len(mem.points) == 1
+
+
+def test_turning_away_takes_the_echo_out_of_the_cone() -> None:
+    mem = memory()
+    mem.observe(0.0, 0.0, 0.4, ORIGIN, LOOK)
+    turned: Pose = (0.0, 0.0, math.radians(-40))  # turned right: the echo is now 40 deg to the left
+    assert mem.nearest_in_cone(turned, HALF_CONE) == math.inf
+    mem.expire(1.0, turned)
+    assert len(mem.points) == 1  # still in the servo's reach: turning back brings the hold back
+    assert mem.nearest_in_cone(ORIGIN, HALF_CONE) == pytest.approx(0.4)
+
+
+def test_expiry_timeout_reach_and_range() -> None:
+    mem = memory(timeout_s=30.0)
+    mem.observe(0.0, 0.0, 0.5, ORIGIN, LOOK)
+    mem.expire(30.0, ORIGIN)
+    assert len(mem.points) == 1
+    mem.expire(30.1, ORIGIN)
+    assert mem.points == ()  # never looked at again: aged out
+
+    mem.observe(0.0, 0.0, 0.5, ORIGIN, LOOK)
+    mem.expire(1.0, (0.0, 0.0, math.pi))  # turned round: the servo cannot point at it, nothing can clear it
+    assert mem.points == ()
+
+    mem.observe(0.0, 0.0, 2.5, ORIGIN, LOOK)
+    mem.expire(1.0, (-0.6, 0.0, 0.0))  # reversed until it is beyond the sensor's range
+    assert mem.points == ()
+
+
+def test_memory_is_bounded() -> None:
+    mem = ObstacleMemory(MOUNTED, 30.0, max_points=5)
+    for i in range(20):
+        mem.observe(float(i), 0.0, 1.0, (0.1 * i, 10.0 * i, 0.0), LOOK)
+    assert len(mem.points) == 5
+    assert mem.points[-1].t == 19.0
+
+
+def test_memory_rejects_bad_parameters() -> None:
+    with pytest.raises(ValueError, match="timeout_s"):
+        ObstacleMemory(MOUNTED, 0.0)
+
+
+def test_hold_engages_latches_and_releases_beyond_the_largest_stop_distance() -> None:
+    assert next_hold(0.7, 0.68, None, 0.05) is None
+    held = next_hold(0.6, 0.68, None, 0.05)
+    assert held == pytest.approx(0.68)
+    # Stopped: the stop distance for speed 0 is only d0, but the hold keeps the distance it engaged for.
+    held = next_hold(0.45, 0.4, held, 0.05)
+    assert held == pytest.approx(0.68)
+    assert next_hold(0.72, 0.4, held, 0.05) is not None  # inside the hysteresis
+    assert next_hold(0.74, 0.4, held, 0.05) is None  # reversed clear of it
+    assert next_hold(math.inf, 0.4, held, 0.05) is None  # turned away or found gone
+
+
+@given(st.floats(0.0, 5.0), st.floats(0.0, 2.0), st.none() | st.floats(0.0, 2.0), st.floats(0.0, 0.2))
+def test_hold_never_allows_forward_inside_the_stop_distance(nearest: float, stop: float, held: float | None,
+                                                              hysteresis: float) -> None:
+    after = next_hold(nearest, stop, held, hysteresis)
+    if nearest < stop:
+        assert after is not None and after >= stop
+    if after is not None and held is not None:
+        assert after >= held  # a held stop distance only grows until release

@@ -1,7 +1,9 @@
 """Sonar against the simulator, through the whole daemon (pty Arduino, sonar node, drive node, safety).
 
 Five approaches to a wall inside the forward cone: the obstacle hold stops the rover with room to spare, and
-reversing away works during the hold. A standing rover's scan matches the simulator's own geometry.
+reversing away works during the hold. A standing rover's scan matches the simulator's own geometry. Forward
+held for 30 s towards obstacles that only some looks of the sweep see (a car's narrow end, a light pole, a
+0.3 m box), headless on virtual time: the rover stops short and stays stopped.
 """
 
 from __future__ import annotations
@@ -10,15 +12,21 @@ import asyncio
 import contextlib
 import math
 import time
+import tomllib
 from collections.abc import AsyncIterator
 from pathlib import Path
 
 import pytest
+import tomli_w
 
 from roverd import config
 from roverd.app import Daemon, RunOptions
+from roverd.bus import Bus
 from roverd.messages import CmdVel, SimTruth
-from roverd.sim.world import load_world
+from roverd.sim.headless import run_headless
+from roverd.sim.physics import PhysicsParams
+from roverd.sim.scenarios import Scenario, Segment
+from roverd.sim.world import DEFAULT_WORLD, load_world
 from roverd.topics import CMD_VEL, SIM_TRUTH, SONAR_SCAN
 
 WALL_X = 5.0  # the wall's face
@@ -159,3 +167,47 @@ async def test_scan_matches_the_simulators_geometry(tmp_path: Path) -> None:
         assert errors, "the scan should see something in the parking lot"
         errors.sort()
         assert errors[len(errors) // 2] <= 0.02, f"median error {errors[len(errors) // 2]:.3f} m"
+
+
+# Targets in the default parking lot, each approached head-on from 3 m (chassis centre to the near face):
+# start pose (x m, y m, yaw deg), and an obstacle to add to the world if it has none of that kind.
+TARGETS: dict[str, tuple[tuple[float, float, float], dict[str, object] | None]] = {
+    # car_north_48's narrow end, its face at y = 36.70: the path of the report (2 m west of the start, north)
+    "car_narrow_end": ((48.0, 33.70, 90.0), None),
+    # pole_east, radius 0.15 m at (53.5, 21.0), from the north
+    "light_pole": ((53.5, 24.15, -90.0), None),
+    # a 0.3 m box 3 m ahead of the world's own start
+    "box_0.3m": ((50.0, 32.1, 180.0),
+                 {"name": "box", "x_m": 46.85, "y_m": 32.1, "length_m": 0.3, "width_m": 0.3}),
+}
+
+
+@pytest.mark.parametrize("target", list(TARGETS))
+def test_forward_held_towards_a_narrow_obstacle_stops_short_without_creeping(tmp_path: Path, target: str) -> None:
+    (x0, y0, yaw_deg), extra = TARGETS[target]
+    data = tomllib.loads(DEFAULT_WORLD.read_text())
+    data["start"] = {"x_m": x0, "y_m": y0, "yaw_deg": yaw_deg}
+    if extra is not None:
+        data["rect"].append(extra)
+    world_file = tmp_path / f"{target}.toml"
+    world_file.write_text(tomli_w.dumps(data))
+    cfg = config.load(None, env={}, overrides={"sim.world": str(world_file)})
+    trace: list[SimTruth] = []
+
+    def watch(bus: Bus) -> None:
+        bus.get(SIM_TRUTH).listen("test", trace.append)
+
+    run = run_headless(cfg, Scenario(target, "joystick held forward", (Segment(30.0, 0.5),)), watch=watch)
+    assert run.duration_s >= 30.0
+
+    world = load_world(world_file)
+    body_m = PhysicsParams().radius_m  # the simulator's footprint; the front of the chassis is on it
+    heading = math.radians(yaw_deg)
+    progress = [(m.x_m - x0) * math.cos(heading) + (m.y_m - y0) * math.sin(heading) for m in trace]
+    first_stop = next(i for i, m in enumerate(trace) if progress[i] > 1.0 and abs(m.vx_mps) < 0.01)
+    gap = world.clearance_m(trace[-1].x_m, trace[-1].y_m) - body_m
+    creep = max(progress[first_stop:]) - progress[first_stop]
+    assert progress[first_stop] > 2.0, "it should have driven most of the way first"
+    assert gap >= 0.25, f"{target}: ended {gap:.3f} m short"
+    assert creep < 0.02, f"{target}: crept {creep:.3f} m after the first stop"
+    assert dict(trace[-1].extra)["collisions"] == 0.0

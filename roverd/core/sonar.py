@@ -134,3 +134,100 @@ class ScanAssembler:
         self._last_angle = angle_deg
         self._last_t = t
         return completed
+
+
+# (x m, y m, yaw rad) of base_link in the odom frame
+Pose = tuple[float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class Remembered:
+    """One echo kept by ObstacleMemory: where it was in the odom frame, m, and when a ping last showed it, s."""
+
+    x_m: float
+    y_m: float
+    t: float
+
+
+class ObstacleMemory:
+    """Echoes kept in the odom frame, one per look of the sweep, until the sweep looks at that bearing again.
+
+    A PING))) reports the nearest reflector anywhere inside its beam, so one echo only says "something at this
+    range, within a beam half-width of the axis"; it is kept at the axis. A later ping speaks for every kept
+    echo whose bearing from the sensor (seen from where the rover is now) lies within `look_half_angle_rad` of
+    its own axis: those are replaced by what it measured (nothing, for no echo). Kept narrower than the beam,
+    that tolerance makes "looked again and found it gone" mean that the new beam covered nearly all of where
+    the old reflector could have been. A reflector at the edge of one beam was also seen by the looks nearer
+    to it, whose echoes stay, so one look past it (or a dropped echo) does not forget it.
+
+    An echo is also forgotten once the servo can no longer point at it or it is beyond the sensor's range
+    (nothing could confirm or clear it), and after `timeout_s` without a look that showed it again.
+    """
+
+    def __init__(self, params: SonarParams, timeout_s: float, max_points: int = 720) -> None:
+        if not timeout_s > 0.0 or max_points < 1:
+            raise ValueError("need timeout_s > 0 and max_points >= 1")
+        self.params = params
+        self.timeout_s = timeout_s
+        self.max_points = max_points  # a bound on the work per ping whatever the sweep does
+        ends = (servo_to_bearing_rad(0.0, params), servo_to_bearing_rad(180.0, params))
+        self._reach = (min(ends), max(ends))  # bearings the servo can point at, rad
+        self._points: list[Remembered] = []
+
+    @property
+    def points(self) -> tuple[Remembered, ...]:
+        """The kept echoes, oldest look first."""
+        return tuple(self._points)
+
+    def sensor_pose(self, pose: Pose) -> Pose:
+        """The servo axis in the odom frame (x m, y m, yaw rad) for a base_link pose in odom."""
+        sx, sy = base_to_odom((self.params.mount_x_m, self.params.mount_y_m), *pose)
+        return sx, sy, pose[2]
+
+    def polar(self, pose: Pose) -> list[tuple[float, float, Remembered]]:
+        """Each kept echo as (bearing rad in base_link, range m from the transducer, echo) seen from pose."""
+        sx, sy, yaw = self.sensor_pose(pose)
+        out = []
+        for p in self._points:
+            dx, dy = p.x_m - sx, p.y_m - sy
+            bearing = math.remainder(math.atan2(dy, dx) - yaw, math.tau)
+            out.append((bearing, math.hypot(dx, dy) - self.params.sensor_radius_m, p))
+        return out
+
+    def observe(self, t: float, bearing_rad: float, range_m: float, pose: Pose, look_half_angle_rad: float) -> None:
+        """Take one ping at time t, s (bearing rad, range m, REP-117) made from pose; forget what it no longer sees."""
+        if math.isnan(range_m):
+            return  # not a measurement: it neither shows nor clears anything
+        kept = [p for b, _r, p in self.polar(pose)
+                if abs(math.remainder(b - bearing_rad, math.tau)) > look_half_angle_rad]
+        # -inf (closer than measurable) is kept at the minimum range: something is at least that close.
+        shown = self.params.min_range_m if range_m == -math.inf else range_m
+        point = point_in_base(bearing_rad, shown, self.params)
+        if point is not None:
+            x, y = base_to_odom(point, *pose)
+            kept.append(Remembered(x, y, t))
+        self._points = kept[-self.max_points:]
+
+    def expire(self, t: float, pose: Pose) -> None:
+        """Forget echoes not shown again for timeout_s, out of the servo's reach, or beyond the range limit."""
+        lo, hi = self._reach
+        self._points = [p for b, r, p in self.polar(pose)
+                        if t - p.t <= self.timeout_s and lo <= b <= hi and r <= self.params.max_range_m]
+
+    def nearest_in_cone(self, pose: Pose, half_angle_rad: float) -> float:
+        """Range, m, from the transducer to the nearest kept echo within +-half_angle_rad of ahead; inf if none."""
+        return min((r for b, r, _p in self.polar(pose) if abs(b) <= half_angle_rad), default=math.inf)
+
+
+def next_hold(nearest_m: float, stop_m: float, held_stop_m: float | None, hysteresis_m: float) -> float | None:
+    """The obstacle hold after one update: None (forward allowed) or the stop distance it holds for, m.
+
+    It engages when the nearest range in the cone, m, is inside the stop distance for the current speed,
+    stop_m. Once engaged it keeps the largest stop distance it has held for and releases only when the range
+    is clear of that plus hysteresis_m: standing still shrinks the stop distance to d0, and releasing on that
+    would let the rover move again, engage again a little closer, and creep up to d0 in steps.
+    """
+    if held_stop_m is None:
+        return stop_m if nearest_m < stop_m else None
+    latched = max(held_stop_m, stop_m)
+    return latched if nearest_m < latched + hysteresis_m else None

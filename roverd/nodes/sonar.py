@@ -1,9 +1,13 @@
 """Sonar node: `arduino/sonar` -> `sonar/range` and `sonar/scan`, and the obstacle hold.
 
-Obstacle hold: the latest range at each servo angle inside the forward cone is kept for a short time; if any
-is closer than the stop distance d0 + v t_react + v^2 / (2 a_max) for the current forward speed, forward motion
-is forbidden (turning and reversing stay allowed) until every fresh range in the cone is clear again, with a
-small hysteresis so the hold does not chatter at the boundary.
+Obstacle hold: every echo is kept in the odom frame (core.sonar.ObstacleMemory), so it stays where it was
+relative to the rover as the rover drives, turns or reverses, until the sweep looks at that bearing again and
+measures it clear, the rover leaves it out of the servo's reach or range, or it ages out. If a kept echo inside
+the forward cone is closer than the stop distance d0 + v t_react + v^2 / (2 a_max) for the current forward
+speed, forward motion is forbidden (turning and reversing stay allowed). The hold keeps the largest stop
+distance it engaged for and releases beyond it plus a small hysteresis, so standing still does not shrink the
+distance and let the rover creep. A car's narrow end or a pole is seen only by the looks that point at it;
+the memory is what keeps the hold while the sweep looks elsewhere.
 
 While the rover drives forward the sweep is narrowed to the cone (with a coarser step) so the cone is
 refreshed several times a second; it widens again when the rover stops.
@@ -18,9 +22,12 @@ from collections.abc import Callable
 from roverd.bus import Bus
 from roverd.config import Config
 from roverd.core.sonar import (
+    ObstacleMemory,
+    Pose,
     ScanAssembler,
     base_to_odom,
     echo_to_range_m,
+    next_hold,
     point_in_base,
     servo_to_bearing_rad,
     stop_distance_m,
@@ -35,6 +42,9 @@ log = logging.getLogger(__name__)
 CLEAR_HYSTERESIS_M = 0.05
 DRIVING_MPS = 0.05  # forward speed above which the sweep narrows to the cone
 NARROW_STEP_DEG = 4
+# A ping speaks for kept echoes within half a sweep step of its axis, so every bearing the sweep crosses is
+# looked at again; the slack covers a bearing that falls exactly between two steps.
+LOOK_SLACK_DEG = 0.1
 
 SweepSetter = Callable[[int, int, int], None]  # (min_deg, max_deg, step_deg)
 
@@ -53,19 +63,28 @@ class SonarNode:
         self._odom = bus.get(ODOM_WHEEL)
         self._range = bus.get(SONAR_RANGE)
         self._scan = bus.get(SONAR_SCAN)
-        self._cone: dict[int, tuple[float, float]] = {}  # servo angle -> (t, range)
+        self.memory = ObstacleMemory(self.params, config.sonar.memory_timeout_s)
+        self._held_stop_m: float | None = None  # the stop distance the hold engaged for; None: not held
         self._narrow = False
-        # A cone reading is fresh for two narrowed sweeps across the cone.
-        steps = max(1, int(2 * math.degrees(self.half_angle) / NARROW_STEP_DEG))
-        self.fresh_s = 2.5 * steps * config.arduino.sweep_step_delay_ms / 1000.0
+        self._step_deg = config.arduino.sweep_step_deg
 
     def stop_distance(self, speed_mps: float) -> float:
         """Range needed to stop from speed_mps, m."""
         s = self.config.sonar
         return stop_distance_m(speed_mps, s.stop_margin_m, s.reaction_time_s, s.max_decel_mps2)
 
+    def look_half_angle_rad(self) -> float:
+        """How far from a ping's axis it speaks for kept echoes, rad: half the sweep step, at most the beam's half."""
+        half = math.radians(self._step_deg / 2.0 + LOOK_SLACK_DEG)
+        return min(half, math.radians(self.config.sonar.beam_half_angle_deg))
+
+    def pose(self) -> Pose:
+        """The latest wheel-odometry pose; the odom origin before the first one (the rover cannot drive yet)."""
+        odom: WheelOdom | None = self._odom.last
+        return (odom.x_m, odom.y_m, odom.yaw_rad) if odom else (0.0, 0.0, 0.0)
+
     def on_ping(self, ping: SonarEcho) -> SonarRange:
-        """Convert and publish one ping; update the scan and the obstacle hold."""
+        """Convert and publish one ping; update the scan, the obstacle memory and the hold."""
         rng = echo_to_range_m(ping.echo_us, self.params)
         bearing = servo_to_bearing_rad(ping.angle_deg, self.params)
         odom: WheelOdom | None = self._odom.last
@@ -76,19 +95,17 @@ class SonarNode:
         scan = self.assembler.add(ping.t, ping.angle_deg, rng)
         if scan is not None:
             self._scan.publish(SonarScan(t=ping.t, points=scan))
-        if abs(bearing) <= self.half_angle:
-            self._cone[ping.angle_deg] = (ping.t, rng)
+        self.memory.observe(ping.t, bearing, rng, self.pose(), self.look_half_angle_rad())
         self.update_hold(ping.t, odom.vx_mps if odom else 0.0)
         return msg
 
     def update_hold(self, now: float, speed_mps: float) -> bool:
-        """Recompute the obstacle hold from fresh cone readings at forward speed speed_mps."""
-        fresh = [r for t, r in self._cone.values() if now - t <= self.fresh_s]
-        limit = self.stop_distance(speed_mps)
-        if self.safety.obstacle_hold:
-            hold = any(r < limit + CLEAR_HYSTERESIS_M for r in fresh)
-        else:
-            hold = any(r < limit for r in fresh)
+        """Recompute the obstacle hold at time now, s, from the kept echoes at forward speed speed_mps."""
+        pose = self.pose()
+        self.memory.expire(now, pose)
+        nearest = self.memory.nearest_in_cone(pose, self.half_angle)
+        self._held_stop_m = next_hold(nearest, self.stop_distance(speed_mps), self._held_stop_m, CLEAR_HYSTERESIS_M)
+        hold = self._held_stop_m is not None
         self.safety.set_obstacle_hold(hold)
         self._adapt_sweep(speed_mps)
         return hold
@@ -105,8 +122,10 @@ class SonarNode:
             half = math.degrees(self.half_angle)
             ahead = self.params.servo_ahead_deg - self.params.servo_offset_deg
             lo, hi = max(0, int(ahead - half)), min(180, int(math.ceil(ahead + half)))
-            self.set_sweep(lo, hi, max(a.sweep_step_deg, NARROW_STEP_DEG))
+            self._step_deg = max(a.sweep_step_deg, NARROW_STEP_DEG)
+            self.set_sweep(lo, hi, self._step_deg)
         else:
+            self._step_deg = a.sweep_step_deg
             self.set_sweep(a.sweep_min_deg, a.sweep_max_deg, a.sweep_step_deg)
 
     async def run(self) -> None:
