@@ -26,7 +26,7 @@ from roverd.messages import CmdVel, SimTruth
 from roverd.sim.headless import run_headless
 from roverd.sim.physics import PhysicsParams
 from roverd.sim.scenarios import Scenario, Segment
-from roverd.sim.world import DEFAULT_WORLD, load_world
+from roverd.sim.world import DEFAULT_WORLD, World, load_world
 from roverd.topics import CMD_VEL, SIM_TRUTH, SONAR_SCAN
 
 WALL_X = 5.0  # the wall's face
@@ -182,8 +182,8 @@ TARGETS: dict[str, tuple[tuple[float, float, float], dict[str, object] | None]] 
 }
 
 
-@pytest.mark.parametrize("target", list(TARGETS))
-def test_forward_held_towards_a_narrow_obstacle_stops_short_without_creeping(tmp_path: Path, target: str) -> None:
+def held_forward(tmp_path: Path, target: str, segments: tuple[Segment, ...]) -> tuple[list[SimTruth], World]:
+    """Run the segments headless from the target's start; the truth every 0.1 s and the world it ran in."""
     (x0, y0, yaw_deg), extra = TARGETS[target]
     data = tomllib.loads(DEFAULT_WORLD.read_text())
     data["start"] = {"x_m": x0, "y_m": y0, "yaw_deg": yaw_deg}
@@ -197,10 +197,15 @@ def test_forward_held_towards_a_narrow_obstacle_stops_short_without_creeping(tmp
     def watch(bus: Bus) -> None:
         bus.get(SIM_TRUTH).listen("test", trace.append)
 
-    run = run_headless(cfg, Scenario(target, "joystick held forward", (Segment(30.0, 0.5),)), watch=watch)
-    assert run.duration_s >= 30.0
+    run = run_headless(cfg, Scenario(target, "joystick held forward", segments), watch=watch)
+    assert run.duration_s >= sum(seg.duration_s for seg in segments)
+    return trace, load_world(world_file)
 
-    world = load_world(world_file)
+
+@pytest.mark.parametrize("target", list(TARGETS))
+def test_forward_held_towards_a_narrow_obstacle_stops_short_without_creeping(tmp_path: Path, target: str) -> None:
+    trace, world = held_forward(tmp_path, target, (Segment(30.0, 0.5),))
+    (x0, y0, yaw_deg), _ = TARGETS[target]
     body_m = PhysicsParams().radius_m  # the simulator's footprint; the front of the chassis is on it
     heading = math.radians(yaw_deg)
     progress = [(m.x_m - x0) * math.cos(heading) + (m.y_m - y0) * math.sin(heading) for m in trace]
@@ -211,3 +216,13 @@ def test_forward_held_towards_a_narrow_obstacle_stops_short_without_creeping(tmp
     assert gap >= 0.25, f"{target}: ended {gap:.3f} m short"
     assert creep < 0.02, f"{target}: crept {creep:.3f} m after the first stop"
     assert dict(trace[-1].extra)["collisions"] == 0.0
+
+
+def test_turning_away_from_a_held_obstacle_lets_forward_go_on(tmp_path: Path) -> None:
+    # Held at the car's narrow end, turn left a quarter in place: the remembered car leaves the forward cone.
+    segments = (Segment(12.0, 0.5), Segment(math.pi / 2, 0.0, 1.0), Segment(4.0, 0.5))
+    trace, _ = held_forward(tmp_path, "car_narrow_end", segments)
+    held = next(m for m in trace if m.t >= 12.0)
+    end = trace[-1]
+    assert held.x_m - end.x_m > 1.5, "it should have driven west after turning"
+    assert dict(end.extra)["collisions"] == 0.0
