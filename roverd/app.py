@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from aiohttp import web
 
 from roverd import wiring
+from roverd.api.http import make_runner
 from roverd.api.server import create_app
 from roverd.bus import Bus
 from roverd.config import Config
@@ -135,7 +136,7 @@ class Daemon:
 
     async def _start_http(self) -> None:
         app = create_app(self.bus, self.config, self.runtime)
-        self._runner = web.AppRunner(app, handle_signals=False, access_log=None, shutdown_timeout=0.5)
+        self._runner = make_runner(app, shutdown_timeout=0.5)
         await self._runner.setup()
         site = web.TCPSite(self._runner, self.config.api.host, self.config.api.port)
         await site.start()

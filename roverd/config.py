@@ -303,6 +303,10 @@ class ApiConfig(Section):
     cmd_rate_limit_hz: Annotated[float, Field(gt=0, le=1000)] = 60.0
     ws_heartbeat_s: Annotated[float, Field(gt=0, le=10)] = 0.5
     ws_lag_close_s: Annotated[float, Field(gt=0, le=60)] = 5.0
+    ws_max_per_client: Annotated[int, Field(ge=1, le=1000)] = 4
+    ws_max_total: Annotated[int, Field(ge=1, le=10000)] = 16
+    idle_timeout_s: Annotated[float, Field(gt=0, le=3600)] = 10.0
+    body_timeout_s: Annotated[float, Field(gt=0, le=300)] = 5.0
 
 
 class SimConfig(Section):

@@ -318,7 +318,8 @@ async def _drive_every_way_and_grep(daemon: DaemonProcess, expected_token: str |
         assert token not in json.dumps(await _state(http, url, token))
     assert await asyncio.to_thread(daemon.stop) == 0
     log = daemon.lines
-    assert any("event=ws_refused reason=origin" in line for line in log)  # the refusals were logged...
+    # The refusals were logged (one line per client per minute: the first, a wrong token, says so)...
+    assert any("event=input_refused client=127.0.0.1 reason=unauthorized" in line for line in log)
     leaks = [line for line in log if token in line or token[:-1] in line]
     # ...and the token appears once: the start-up line with the page URL.
     assert len(leaks) == 1 and "event=serving url=" in leaks[0], leaks

@@ -1,13 +1,17 @@
 """The HTTP and WebSocket API (contract in DESIGN.md): `create_app(bus, config)` builds it, app.py runs it.
 
 Safety rules that shape this file:
-- nothing that moves the rover works without the token (constant-time compare), and a WebSocket from a
-  foreign Origin is refused before the upgrade;
-- every body is validated by a pydantic model; invalid input answers 4xx with {"error", "detail"} and
-  publishes nothing;
+- nothing that moves the rover works without the token (constant-time compare), and a WebSocket from an
+  Origin other than the addresses this server is reached at (or configured ones) is refused before the upgrade;
+- every body is parsed and validated by a pydantic model in one step (bounded nesting, strict types); invalid
+  input answers 4xx with {"error", "detail"}, is counted, and publishes nothing; decisions are taken on the
+  parsed, typed message only, never on raw text;
+- motion commands are rate-limited per client address across all its connections (roverd/api/limits.py);
 - a motion command only holds for the deadman timeout (the drive node enforces it); a WebSocket teleop client
   that disconnects publishes a zero command at once instead of waiting for the deadman;
-- a slow WebSocket client misses state frames (latest-value semantics) and never slows anyone else.
+- a slow WebSocket client misses state frames (latest-value semantics) and never slows anyone else;
+- what the protocol layer refuses (malformed requests, unmasked frames) is answered and logged by
+  roverd/api/http.py, which never logs request text.
 """
 
 from __future__ import annotations
@@ -15,8 +19,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hmac
+import ipaddress
 import json
 import logging
+import socket
 import time
 from collections.abc import Awaitable, Callable
 from pathlib import Path
@@ -27,7 +33,9 @@ from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, TypeAdapter, ValidationError
 
 from roverd.api import metrics
-from roverd.api.state import build_state
+from roverd.api.http import REFUSALS, Refusals
+from roverd.api.limits import ClientLimits
+from roverd.api.state import build_state, public_links
 from roverd.bus import Bus
 from roverd.config import Config
 from roverd.messages import CmdVel
@@ -40,7 +48,10 @@ WEB_DIR = Path(__file__).resolve().parent.parent / "web"
 RUNTIME = web.AppKey("runtime", Runtime)
 REGISTRY = web.AppKey("registry", CollectorRegistry)
 CLIENTS: web.AppKey[set[web.WebSocketResponse]] = web.AppKey("clients")
-LIMITER = web.AppKey("limiter", dict[str, "TokenBucket"])
+LIMITS = web.AppKey("limits", ClientLimits)
+STATIC: web.AppKey[dict[str, Path]] = web.AppKey("static")
+PUBLIC_REGISTRY = web.AppKey("public_registry", CollectorRegistry)
+ERROR_KEY = web.ResponseKey("roverd_error", str)  # error_response notes its error name here, for the counters
 
 
 MAX_LINEAR_MPS = 5.0  # far above the rover's 1.26 m/s: anything larger is a client bug, refused with 422
@@ -102,30 +113,13 @@ WS_MESSAGE: TypeAdapter[WsCmdVel | WsEstop] = TypeAdapter(
 
 def error_response(status: int, error: str, detail: Any = None) -> web.Response:
     """The JSON error body every 4xx/5xx answer carries."""
-    return web.json_response({"error": error, "detail": detail}, status=status)
+    resp = web.json_response({"error": error, "detail": detail}, status=status)
+    resp[ERROR_KEY] = error
+    return resp
 
 
 def _validation_detail(err: ValidationError) -> list[dict[str, Any]]:
     return [{"field": ".".join(str(p) for p in e["loc"]), "problem": e["msg"]} for e in err.errors()]
-
-
-class TokenBucket:
-    """Per-client command rate limit: `rate_hz` sustained, bursts up to one second's worth."""
-
-    def __init__(self, rate_hz: float) -> None:
-        self.rate_hz = rate_hz
-        self.tokens = rate_hz
-        self.stamp = time.monotonic()
-
-    def take(self) -> bool:
-        """True when the client may send one more command now."""
-        now = time.monotonic()
-        self.tokens = min(self.rate_hz, self.tokens + (now - self.stamp) * self.rate_hz)
-        self.stamp = now
-        if self.tokens >= 1.0:
-            self.tokens -= 1.0
-            return True
-        return False
 
 
 class StateCache:
@@ -164,8 +158,10 @@ def _token_ok(request: web.Request, allow_query: bool) -> bool:
         supplied = header[len("Bearer "):].strip()
     elif allow_query:
         supplied = request.query.get("token", "")
-    # compare_digest: the time taken does not reveal how much of the token was right.
-    return bool(supplied) and hmac.compare_digest(supplied.encode(), expected)
+    # Bytes that are not UTF-8 reach us as lone surrogates (aiohttp decodes headers with surrogateescape);
+    # surrogatepass turns any str into bytes, which then simply do not match. compare_digest: the time taken
+    # does not reveal how much of the token was right.
+    return bool(supplied) and hmac.compare_digest(supplied.encode("utf-8", "surrogatepass"), expected)
 
 
 Handler = Callable[[web.Request], Awaitable[web.StreamResponse]]
@@ -176,6 +172,7 @@ def requires_token(handler: Handler) -> Handler:
 
     async def wrapped(request: web.Request) -> web.StreamResponse:
         if not _token_ok(request, allow_query=request.path == "/api/ws"):
+            request.app[REFUSALS].warn(_client_key(request), "unauthorized", path=request.path)
             resp = error_response(401, "unauthorized", "send Authorization: Bearer TOKEN (the token is in the "
                                   "daemon's start-up log line event=serving)")
             resp.headers["WWW-Authenticate"] = 'Bearer realm="roverd"'
@@ -189,9 +186,9 @@ def requires_token(handler: Handler) -> Handler:
 
 @web.middleware
 async def json_errors(request: web.Request, handler: Handler) -> web.StreamResponse:
-    """Turn aiohttp's HTTP errors (404, 405, 413, ...) into the JSON error shape."""
+    """Turn aiohttp's HTTP errors (404, 405, 413, ...) into the JSON error shape; count every refusal."""
     try:
-        return await handler(request)
+        resp = await handler(request)
     except web.HTTPException as exc:
         if exc.status < 400:
             raise
@@ -201,7 +198,10 @@ async def json_errors(request: web.Request, handler: Handler) -> web.StreamRespo
         for name, value in exc.headers.items():
             if name.lower() not in ("content-type", "content-length"):
                 resp.headers[name] = value
-        return resp
+    error = resp.get(ERROR_KEY)
+    if error is not None and error != "unauthorized":  # 401s were counted where they were refused
+        request.app[REFUSALS].count(error)
+    return resp
 
 
 def _client_key(request: web.Request) -> str:
@@ -213,31 +213,36 @@ def _allow_command(request: web.Request) -> web.Response | None:
     rt = request.app[RUNTIME]
     if not rt.accepting_commands:
         return error_response(503, "shutting_down", "the daemon is stopping and refuses motion commands")
-    buckets = request.app[LIMITER]
-    key = _client_key(request)
-    bucket = buckets.get(key)
-    if bucket is None:
-        if len(buckets) > 1000:
-            buckets.clear()  # bound memory against a client that rotates addresses
-        bucket = buckets[key] = TokenBucket(rt.config.api.cmd_rate_limit_hz)
-    if not bucket.take():
-        return error_response(429, "rate_limited", f"at most {rt.config.api.cmd_rate_limit_hz:g} commands/s")
+    if not request.app[LIMITS].take_command(_client_key(request)):
+        return error_response(429, "rate_limited",
+                              f"at most {rt.config.api.cmd_rate_limit_hz:g} commands/s per client")
     return None
 
 
 async def _read_body(request: web.Request, model: type[_Body]) -> _Body | web.Response:
+    cfg = request.app[RUNTIME].config.api
     try:
-        raw = await request.read()
+        async with asyncio.timeout(cfg.body_timeout_s):
+            raw = await request.read()
     except web.HTTPRequestEntityTooLarge:
-        limit = request.app[RUNTIME].config.api.max_body_bytes
-        return error_response(413, "body_too_large", f"request bodies are limited to {limit} bytes")
+        return error_response(413, "body_too_large", f"request bodies are limited to {cfg.max_body_bytes} bytes")
+    except TimeoutError:
+        request.app[REFUSALS].warn(_client_key(request), "body_timeout", path=request.path)
+        resp = error_response(408, "body_timeout", f"the body must arrive within {cfg.body_timeout_s:g} s")
+        resp.force_close()  # the rest of the body may still come: this connection cannot be reused
+        return resp
+    except web.RequestPayloadError:
+        # Content-Encoding that does not decode, a broken chunked encoding, a body cut short.
+        resp = error_response(400, "invalid_body_encoding", "the body does not decode as its headers declare")
+        resp.force_close()
+        return resp
     try:
-        data = json.loads(raw or b"null")
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        return error_response(422, "invalid_json", str(exc))
-    try:
-        return model.model_validate(data)
+        # One step, in pydantic's JSON parser: nesting is bounded there (a deep document is invalid JSON,
+        # not a RecursionError), and no intermediate Python object is built.
+        return model.model_validate_json(raw)
     except ValidationError as err:
+        if any(e["type"] == "json_invalid" for e in err.errors()):
+            return error_response(422, "invalid_json", err.errors()[0]["msg"])
         return error_response(422, "invalid_body", _validation_detail(err))
 
 
@@ -261,19 +266,19 @@ def set_estop(rt: Runtime, engaged: bool, source: str) -> None:
 
 
 async def health(request: web.Request) -> web.Response:
-    """GET /api/health: ok when every configured link is connected, degraded otherwise."""
+    """GET /api/health (public): ok when every configured link is connected; connected flags and counts only."""
     rt = request.app[RUNTIME]
-    links = {name: dict(info) for name, info in rt.links.items()}
-    ok = all(bool(info.get("connected")) for info in links.values() if info.get("configured", True))
+    links = public_links(rt)
+    ok = all(info["connected"] for info in links.values() if info.get("configured", True))
     return web.json_response(
         {"status": "ok" if ok else "degraded", "links": links, "uptime_s": round(rt.uptime_s(), 3)}
     )
 
 
 async def metrics_handler(request: web.Request) -> web.Response:
-    """GET /metrics: Prometheus text format."""
-    body = metrics.render(request.app[REGISTRY])
-    return web.Response(body=body, headers={"Content-Type": CONTENT_TYPE_LATEST})
+    """GET /metrics: Prometheus text; link and bus health for anyone, everything with the bearer token."""
+    registry = request.app[REGISTRY] if _token_ok(request, allow_query=False) else request.app[PUBLIC_REGISTRY]
+    return web.Response(body=metrics.render(registry), headers={"Content-Type": CONTENT_TYPE_LATEST})
 
 
 @requires_token
@@ -349,42 +354,93 @@ async def post_record(request: web.Request) -> web.Response:
     return web.json_response(_record_status(rt))
 
 
+LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
+WILDCARD_HOSTS = ("", "0.0.0.0", "::")
+
+
+def _own_origins(request: web.Request) -> set[str]:
+    """The Origins a page served by this socket can have, from what the server knows, never what the client says.
+
+    The local address of the connection (for a wildcard bind: the interface address the client reached), the
+    loopback names when that address is loopback, the configured host name, and this machine's host name
+    (plain and mDNS `.local`); each with the local port.
+    """
+    api = request.app[RUNTIME].config.api
+    sock = request.transport.get_extra_info("sockname") if request.transport is not None else None
+    if not isinstance(sock, tuple) or len(sock) < 2:
+        return set()
+    address, port = str(sock[0]).split("%", 1)[0], int(sock[1])
+    names = {address, socket.gethostname(), f"{socket.gethostname()}.local"}
+    with contextlib.suppress(ValueError):
+        if ipaddress.ip_address(address).is_loopback:
+            names.update(LOOPBACK_NAMES)
+    if api.host not in WILDCARD_HOSTS:
+        names.add(api.host)
+    origins = set()
+    for name in names:
+        host = f"[{name}]" if ":" in name else name
+        origins.add(f"{request.scheme}://{host}:{port}".lower())
+        if port == (443 if request.scheme == "https" else 80):
+            origins.add(f"{request.scheme}://{host}".lower())
+    return origins
+
+
 def _origin_allowed(request: web.Request) -> bool:
     origin = request.headers.get("Origin")
     if origin is None:
         return True  # not a browser (curl, python scripts): the token still guards it
-    own = f"{request.scheme}://{request.host}"
-    allowed = {own, *request.app[RUNTIME].config.api.allowed_origins}
-    return origin in allowed
+    configured = {o.lower() for o in request.app[RUNTIME].config.api.allowed_origins}
+    return origin.lower() in configured or origin.lower() in _own_origins(request)
 
 
 @requires_token
 async def websocket(request: web.Request) -> web.StreamResponse:
     """GET /api/ws: state pushed at state_rate_hz; teleop and e-stop messages from the client."""
+    key = _client_key(request)
+    refusals = request.app[REFUSALS]
     if not _origin_allowed(request):
-        log.warning("event=ws_refused reason=origin origin=%s", request.headers.get("Origin"))
+        refusals.warn(key, "ws_origin", origin=json.dumps(request.headers.get("Origin", "")[:200]))
         return error_response(403, "forbidden_origin", "WebSocket Origin must be this server's own")
     rt = request.app[RUNTIME]
     cfg = rt.config.api
+    limits = request.app[LIMITS]
+    full = limits.open_websocket(key)
+    if full is not None:
+        refusals.warn(key, f"ws_limit_{full}")
+        if full == "total":
+            return error_response(503, "too_many_websockets", f"at most {cfg.ws_max_total} WebSockets in all")
+        return error_response(429, "too_many_websockets", f"at most {cfg.ws_max_per_client} WebSockets per client")
+    try:
+        return await _serve_websocket(request, rt, key)
+    finally:
+        limits.close_websocket(key)
+
+
+async def _serve_websocket(request: web.Request, rt: Runtime, key: str) -> web.WebSocketResponse:
+    cfg = rt.config.api
+    refusals = request.app[REFUSALS]
     ws = web.WebSocketResponse(heartbeat=cfg.ws_heartbeat_s, max_msg_size=cfg.max_body_bytes)
     await ws.prepare(request)
     request.app[CLIENTS].add(ws)
-    client = f"{_client_key(request)}:{id(ws):x}"
+    client = f"{key}:{id(ws):x}"
     log.info("event=ws_open client=%s", client)
-    bucket = TokenBucket(cfg.cmd_rate_limit_hz)
     sent_motion = False
     sender = asyncio.create_task(_run_state_sender(ws, request, client), name=f"ws_sender_{client}")
     try:
         async for msg in ws:
-            if msg.type != WSMsgType.TEXT:
-                if msg.type == WSMsgType.BINARY:
-                    await ws.send_json({"type": "error", "error": "binary_not_supported", "detail": None})
-                continue
-            reply = _handle_ws_text(rt, msg.data, bucket, client)
-            if reply is not None:
-                await ws.send_json(reply)
-            elif '"cmd_vel"' in msg.data:
-                sent_motion = True
+            if msg.type == WSMsgType.TEXT:
+                reply, moved = _handle_ws_text(request.app, msg.data, key, client)
+                sent_motion = sent_motion or moved
+                if reply is not None:
+                    refusals.count(f"ws_{reply['error']}")
+                    await ws.send_json(reply)
+            elif msg.type == WSMsgType.BINARY:
+                refusals.count("ws_binary_not_supported")
+                await ws.send_json({"type": "error", "error": "binary_not_supported", "detail": None})
+            elif msg.type == WSMsgType.ERROR:
+                # aiohttp has already closed with the matching code (1002 protocol error, 1007 bad UTF-8,
+                # 1009 too big); the exception's text is not logged, it may quote the frame.
+                refusals.warn(key, "ws_protocol_error", code=ws.close_code)
     finally:
         sender.cancel()
         with contextlib.suppress(asyncio.CancelledError):
@@ -397,23 +453,25 @@ async def websocket(request: web.Request) -> web.StreamResponse:
     return ws
 
 
-def _handle_ws_text(rt: Runtime, text: str, bucket: TokenBucket, client: str) -> dict[str, Any] | None:
-    """Apply one client message; returns an error message to send back, or None when accepted."""
+def _handle_ws_text(app: web.Application, text: str, key: str, client: str) -> tuple[dict[str, Any] | None, bool]:
+    """Apply one client message: (an error message to send back or None, whether a motion command went out)."""
+    rt = app[RUNTIME]
     try:
         msg = WS_MESSAGE.validate_json(text)
     except ValidationError as err:
-        return {"type": "error", "error": "invalid_message", "detail": _validation_detail(err)}
+        return {"type": "error", "error": "invalid_message", "detail": _validation_detail(err)}, False
     if isinstance(msg, WsEstop):
         set_estop(rt, msg.engaged, f"ws:{client}")
-        return None
+        return None, False
     if not rt.accepting_commands:
-        return {"type": "error", "error": "shutting_down", "detail": None}
-    if not bucket.take():
-        return {"type": "error", "error": "rate_limited", "detail": f"at most {bucket.rate_hz:g} commands/s"}
+        return {"type": "error", "error": "shutting_down", "detail": None}, False
+    if not app[LIMITS].take_command(key):
+        rate = rt.config.api.cmd_rate_limit_hz
+        return {"type": "error", "error": "rate_limited", "detail": f"at most {rate:g} commands/s per client"}, False
     if rt.safety is not None and rt.safety.estop and (msg.linear or msg.angular):
-        return {"type": "error", "error": "estop_engaged", "detail": "release the e-stop first"}
+        return {"type": "error", "error": "estop_engaged", "detail": "release the e-stop first"}, False
     publish_cmd(rt, msg.linear, msg.angular, "ws")
-    return None
+    return None, True
 
 
 async def _run_state_sender(ws: web.WebSocketResponse, request: web.Request, client: str) -> None:
@@ -448,9 +506,9 @@ async def _run_state_sender(ws: web.WebSocketResponse, request: web.Request, cli
 
 async def page(request: web.Request) -> web.StreamResponse:
     """GET / and its static files: the joystick page (no build step, nothing from a CDN)."""
-    name = request.match_info.get("name", "index.html")
-    path = (WEB_DIR / name).resolve()
-    if path.parent != WEB_DIR or not path.is_file():
+    # Only the files listed when the app was built: a requested name never reaches the file system.
+    path = request.app[STATIC].get(request.match_info.get("name", "index.html"))
+    if path is None:
         raise web.HTTPNotFound()
     resp = web.FileResponse(path)
     resp.headers["Cache-Control"] = "no-cache"
@@ -477,11 +535,23 @@ def create_app(bus: Bus, config: Config, runtime: Runtime | None = None) -> web.
     rt = runtime if runtime is not None else Runtime(config=config, bus=bus)
     if not rt.token:
         rt.token = config.api.token or ""
-    app = web.Application(client_max_size=config.api.max_body_bytes, middlewares=[json_errors])
+    api = config.api
+    app = web.Application(
+        client_max_size=api.max_body_bytes,
+        middlewares=[json_errors],
+        # aiohttp's keep-alive timer runs from the connection's start and from each answer, and closes the
+        # connection if no complete request head has arrived by then: idle and stalled-header peers alike.
+        # An unread body of a refused request is drained for at most the body timeout, then the connection closes.
+        handler_args={"keepalive_timeout": api.idle_timeout_s, "lingering_time": api.body_timeout_s},
+    )
+    refusals = Refusals()
     app[RUNTIME] = rt
-    app[REGISTRY] = metrics.make_registry(rt)
+    app[REFUSALS] = refusals
+    app[REGISTRY] = metrics.make_registry(rt, refusals, public=False)
+    app[PUBLIC_REGISTRY] = metrics.make_registry(rt, refusals, public=True)
     app[CLIENTS] = set()
-    app[LIMITER] = {}
+    app[LIMITS] = ClientLimits(api.cmd_rate_limit_hz, api.ws_max_per_client, api.ws_max_total)
+    app[STATIC] = {p.name: p for p in WEB_DIR.iterdir() if p.is_file()}
     app[STATE_CACHE] = StateCache(bus, rt, min_period_s=1 / 30)
     app.on_shutdown.append(_close_websockets)
     r = app.router

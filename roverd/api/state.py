@@ -29,6 +29,13 @@ from roverd.topics import (
 ARDUINO_DEFAULTS = {"connected": False, "frames": 0, "crc_errors": 0}
 PHONE_DEFAULTS = {"connected": False, "imu_samples": 0, "gps_fixes": 0, "rejected": 0}
 
+# What anyone may learn about a link without the token (GET /api/health, /metrics): whether it is up, and
+# counters of its health. Device paths, URLs (which may carry credentials), versions and the last motor command
+# stay behind the token, in the state document.
+PUBLIC_LINK_FLAGS = ("connected", "configured")
+PUBLIC_LINK_COUNTERS = ("frames", "crc_errors", "decode_errors", "lost_frames", "reconnects", "resets",
+                        "imu_samples", "gps_fixes", "rejected")
+
 
 def _num(x: float | None, digits: int = 4) -> float | None:
     """A JSON-safe rounded number: NaN and inf become None (JSON has neither)."""
@@ -52,6 +59,21 @@ def _odom_block(fused: FusedState | None, wheel: WheelOdom | None) -> dict[str, 
                 "var_yaw": _num(p[8], 6)}
     return {"x": 0.0, "y": 0.0, "yaw": 0.0, "vx": 0.0, "vyaw": 0.0, "cov_xy": [[0.0, 0.0], [0.0, 0.0]],
             "var_yaw": 0.0}
+
+
+def public_link(info: dict[str, Any]) -> dict[str, Any]:
+    """The non-sensitive part of one link's statistics: its flags as bools and its health counters."""
+    out: dict[str, Any] = {k: bool(info[k]) for k in PUBLIC_LINK_FLAGS if k in info}
+    out.update({k: info[k] for k in PUBLIC_LINK_COUNTERS
+                if isinstance(info.get(k), int) and not isinstance(info.get(k), bool)})
+    out.setdefault("connected", False)
+    return out
+
+
+def public_links(runtime: Runtime) -> dict[str, dict[str, Any]]:
+    """Both links of the health contract; one the daemon does not run is reported as not configured."""
+    return {name: public_link(runtime.links[name]) if name in runtime.links else
+            {"connected": False, "configured": False} for name in ("arduino", "phone")}
 
 
 def build_state(bus: Bus, runtime: Runtime) -> dict[str, Any]:

@@ -1,13 +1,19 @@
-"""The API app in-process over aiohttp's TestServer, with a runtime and a subscription to cmd/vel."""
+"""The API app in-process over aiohttp's TestServer, with a runtime and a subscription to cmd/vel.
+
+The server runs on the daemon's own runner (roverd.api.http.make_runner: its protocol class, no access log, no
+handler cancellation), so what a test sees on the socket and in the log is what the daemon does.
+"""
 
 from __future__ import annotations
 
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
+from typing import Any
 
 from aiohttp import web
-from aiohttp.test_utils import TestClient, TestServer
+from aiohttp.test_utils import BaseRunner, TestClient, TestServer
 
+from roverd.api.http import make_runner
 from roverd.api.server import create_app
 from roverd.bus import Bus, Subscription
 from roverd.config import Config, parse
@@ -15,6 +21,14 @@ from roverd.messages import CmdVel
 from roverd.nodes.safety import Safety
 from roverd.runtime import Runtime
 from roverd.topics import CMD_VEL
+
+
+class DaemonTestServer(TestServer):
+    """TestServer on the daemon's runner instead of a plain AppRunner."""
+
+    async def _make_runner(self, **kwargs: Any) -> BaseRunner:
+        kwargs.pop("handler_cancellation", None)  # make_runner decides, as for the daemon
+        return make_runner(self.app, **kwargs)
 
 
 @dataclass
@@ -34,5 +48,5 @@ async def make_rig(token: str, config: Config | None = None) -> AsyncIterator[Ri
     rt.safety = Safety(bus)
     cmds = bus.get(CMD_VEL).subscribe("test", policy="all", maxlen=10_000)
     app = create_app(bus, cfg, rt)
-    async with TestClient(TestServer(app)) as client:
+    async with TestClient(DaemonTestServer(app)) as client:
         yield Rig(client, app, bus, rt, cmds)
