@@ -23,6 +23,7 @@ from hypothesis import HealthCheck, settings
 from schemathesis import GenerationMode
 from schemathesis.specs.openapi.checks import positive_data_acceptance
 
+from roverd.api.http import make_runner
 from roverd.api.server import MAX_ANGULAR_RPS, MAX_LINEAR_MPS, create_app, openapi_document
 from roverd.bus import Bus, Subscription
 from roverd.config import parse
@@ -65,7 +66,7 @@ def live_app(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveApp]:
     box: dict[str, object] = {}
 
     async def serve() -> None:
-        runner = web.AppRunner(create_app(bus, cfg, rt))
+        runner = make_runner(create_app(bus, cfg, rt))
         await runner.setup()
         site = web.TCPSite(runner, "127.0.0.1", 0)
         await site.start()
