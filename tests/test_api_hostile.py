@@ -416,6 +416,21 @@ async def test_idle_and_stalled_header_connections_are_closed(stage: str) -> Non
         writer.close()
 
 
+async def test_an_open_websocket_outlives_the_idle_timeout() -> None:
+    cfg = parse({"api": {"token": TOKEN, "idle_timeout_s": 0.1}})
+    async for rig in make_rig(cfg):
+        ws = await rig.client.ws_connect(f"/api/ws?token={TOKEN}")
+        frames = 0
+        loop = asyncio.get_running_loop()
+        until = loop.time() + 0.5  # five idle timeouts
+        while loop.time() < until:
+            msg = await ws.receive(timeout=1.0)
+            assert msg.type == aiohttp.WSMsgType.TEXT, msg
+            frames += 1
+        assert not ws.closed and frames >= 5
+        await ws.close()
+
+
 async def test_a_stalled_body_is_answered_408_and_closed(logs: pytest.LogCaptureFixture) -> None:
     cfg = parse({"api": {"token": TOKEN, "body_timeout_s": 0.3}})
     async for rig in make_rig(cfg):

@@ -11,6 +11,7 @@ the same behaviour.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections import Counter
@@ -108,10 +109,10 @@ class ApiRequestHandler(web.RequestHandler):
             log.debug("event=client_gone client=%s", self._client())
             detail = None
         elif status >= 500:
-            # A bug in roverd, not bad input: the traceback is wanted. The query string is left out: the
-            # WebSocket token travels there.
-            log.error("event=http_error status=%d method=%s path=%s", status, request.method, request.path,
-                      exc_info=exc)
+            # A bug in roverd, not bad input: the traceback is wanted. The query string is left out (the
+            # WebSocket token travels there); the path is quoted, so it cannot forge a log line.
+            log.error("event=http_error status=%d method=%s path=%s", status, json.dumps(request.method[:16]),
+                      json.dumps(request.path[:200]), exc_info=exc)
             detail = None
         else:
             kind = type(exc).__name__ if exc is not None else "unknown"

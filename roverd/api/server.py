@@ -172,7 +172,7 @@ def requires_token(handler: Handler) -> Handler:
 
     async def wrapped(request: web.Request) -> web.StreamResponse:
         if not _token_ok(request, allow_query=request.path == "/api/ws"):
-            request.app[REFUSALS].warn(_client_key(request), "unauthorized", path=request.path)
+            request.app[REFUSALS].warn(_client_key(request), "unauthorized", route=_route(request))
             resp = error_response(401, "unauthorized", "send Authorization: Bearer TOKEN (the token is in the "
                                   "daemon's start-up log line event=serving)")
             resp.headers["WWW-Authenticate"] = 'Bearer realm="roverd"'
@@ -208,6 +208,12 @@ def _client_key(request: web.Request) -> str:
     return request.remote or "unknown"
 
 
+def _route(request: web.Request) -> str:
+    """The matched route's own pattern, for logs: fixed text, unlike the client's path."""
+    resource = request.match_info.route.resource
+    return resource.canonical if resource is not None else "?"
+
+
 def _allow_command(request: web.Request) -> web.Response | None:
     """None if a motion command may be processed now; else the error response to send."""
     rt = request.app[RUNTIME]
@@ -227,7 +233,7 @@ async def _read_body(request: web.Request, model: type[_Body]) -> _Body | web.Re
     except web.HTTPRequestEntityTooLarge:
         return error_response(413, "body_too_large", f"request bodies are limited to {cfg.max_body_bytes} bytes")
     except TimeoutError:
-        request.app[REFUSALS].warn(_client_key(request), "body_timeout", path=request.path)
+        request.app[REFUSALS].warn(_client_key(request), "body_timeout", route=_route(request))
         resp = error_response(408, "body_timeout", f"the body must arrive within {cfg.body_timeout_s:g} s")
         resp.force_close()  # the rest of the body may still come: this connection cannot be reused
         return resp
