@@ -64,6 +64,10 @@ class PhoneConfig(Section):
     reconnect_min_s: Positive = 0.5
     reconnect_max_s: Positive = 5.0
     max_message_bytes: Annotated[int, Field(ge=1024, le=1 << 20)] = 65536
+    max_nmea_lines_per_s: Annotated[float, Field(ge=10, le=10_000)] = 200.0
+    max_sensor_messages_per_s: Annotated[float, Field(ge=10, le=20_000)] = 1000.0
+    max_gps_fixes_per_s: Annotated[float, Field(ge=1, le=100)] = 20.0
+    gps_max_speed_mps: Annotated[float, Field(gt=0, le=1000)] = 50.0
 
 
 class GeometryConfig(Section):

@@ -106,17 +106,45 @@ def test_phone_reboot_resets_and_relocks() -> None:
     assert max(abs(e) for e in errs) < 0.005
 
 
-def test_laptop_suspend_resets_immediately() -> None:
+def test_laptop_suspend_resets_after_a_few_agreeing_samples() -> None:
     clock = ClockSync()
     rng = np.random.default_rng(4)
     d, truth, _ = simulate(clock, rng, duration_s=10.0)
     # CLOCK_MONOTONIC stops during suspend, elapsedRealtime does not: the offset drops by the sleep.
     sleep_s = 120.0
-    d_next = d[-1] + sleep_s
-    t_next = truth[-1] + 0.02
-    stamp = clock.update(d_next, t_next + 0.004)
+    for k in range(ClockSyncConfig().jump_confirm):
+        d_next = d[-1] + sleep_s + 0.02 * k
+        t_next = truth[-1] + 0.02 * (k + 1)
+        stamp = clock.update(d_next, t_next + 0.004)
+        assert stamp == pytest.approx(t_next + 0.004)  # stamped on arrival, then relocked on it
     assert clock.stats().resets == 1
-    assert stamp == pytest.approx(t_next + 0.004)  # relocked on the new sample
+
+
+def test_one_absurd_stamp_changes_nothing_and_the_statistics_recover() -> None:
+    clock = ClockSync()
+    rng = np.random.default_rng(9)
+    d, truth, _ = simulate(clock, rng, duration_s=10.0, drift_ppm=0.0)
+    before = clock.stats()
+    # one datagram stamped 1e30 ns, one stamped at device time zero, one NaN: none moves the estimate
+    now = float(truth[-1] + 0.02)
+    for bogus in (1e21, 0.0, 5e9, math.nan):
+        assert clock.update(bogus, now) == now
+    after = clock.stats()
+    assert after.resets == 0 and after.offset_s == before.offset_s
+    assert after.jitter_p99_s == before.jitter_p99_s and after.outliers == 3
+    # and the stream goes on as before
+    d2, truth2, stamps = simulate(clock, rng, duration_s=5.0, drift_ppm=0.0, d0=float(d[-1] + 0.04))
+    assert clock.stats().resets == 0 and clock.stats().jitter_p99_s < 0.031
+
+
+def test_absurd_first_stamp_is_forgotten_once_real_samples_persist() -> None:
+    clock = ClockSync()
+    assert clock.update(5e9, 1000.0) == 1000.0  # locks on garbage
+    stamps = [clock.update(200.0 + 0.02 * i, 1000.05 + 0.02 * i) for i in range(200)]
+    # late by 5e9 s on the garbage line: never believed, stamped on arrival, and the estimator resets
+    assert all(abs(s - (1000.05 + 0.02 * i)) <= 0.06 for i, s in enumerate(stamps))
+    assert clock.stats().resets == 1
+    assert clock.stats().jitter_p99_s < 0.01
 
 
 def test_network_stall_burst_keeps_estimate_and_stamps() -> None:

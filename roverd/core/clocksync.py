@@ -8,6 +8,11 @@ convex hull that spans the window's middle, as in Moon et al., "Estimation and r
 network delay measurements", 1999) tracks the slow drift between the two crystals. A stamp is d + line(d),
 never later than the arrival.
 
+Absurd device stamps (a corrupt or hostile message) must not steer the estimate: a sample far off the line is
+never a jitter residual; one that arrives "before it was sent" resets the estimate only when `jump_confirm`
+consecutive samples agree on the new offset, and a late one only when it stays late in both clocks. A stamp
+that would place a message more than `max_delay_s` before its arrival is not trusted: it gets the arrival time.
+
 The unknowable part is delay_min itself (one-way delays cannot be told apart from an offset); on USB or a
 LAN it is about a millisecond, and `min_delay_s` removes a known floor.
 """
@@ -31,6 +36,8 @@ class ClockSyncConfig:
     max_skew_ppm: float = 200.0  # crystals drift tens of ppm; a larger fitted skew is noise
     jump_threshold_s: float = 0.5  # a residual this large means the clock jumped (reboot, suspend)
     jump_persist_s: float = 2.0  # ... if it lasts this long in both clocks (not a burst after a stall)
+    jump_confirm: int = 3  # consecutive early samples with one new offset confirm a forward jump
+    max_delay_s: float = 5.0  # a stamp earlier than arrival - this is not believed: arrival instead
     min_delay_s: float = 0.0  # known transport latency floor subtracted from every stamp
     jitter_history: int = 2000  # residuals kept for the percentile statistics
 
@@ -47,6 +54,7 @@ class ClockStats:
     jitter_p50_s: float
     jitter_p99_s: float
     jitter_max_s: float
+    outliers: int  # samples off the line by more than the jump threshold (not in the jitter statistics)
 
 
 class ClockSync:
@@ -57,6 +65,7 @@ class ClockSync:
         self._cfg = config or ClockSyncConfig()
         self._resets = 0
         self._samples = 0
+        self._outliers = 0
         self._residuals: deque[float] = deque(maxlen=self._cfg.jitter_history)
         self._clear()
 
@@ -68,6 +77,7 @@ class ClockSync:
         self._s = 0.0
         self._dirty = False
         self._late_since: tuple[float, float] | None = None  # (now, d) when residuals went large
+        self._early: list[float] = []  # r = now - d of consecutive early samples (a forward jump, or garbage)
 
     def reset(self) -> None:
         """Forget the estimate (call when the device may have rebooted, e.g. after a reconnect)."""
@@ -93,7 +103,12 @@ class ClockSync:
         `now` before locking."""
         if self._ref is None or not math.isfinite(device_t_s):
             return now
-        return min(self.to_local(device_t_s), now)
+        return self._bounded(self.to_local(device_t_s), now)
+
+    def _bounded(self, t: float, now: float) -> float:
+        if not now - self._cfg.max_delay_s <= t:
+            return now
+        return min(t, now)
 
     def update(self, device_t_s: float, now: float) -> float:
         """Record a message measured at device time d (s) that arrived at laptop time `now` (s); return the
@@ -104,14 +119,20 @@ class ClockSync:
         r = now - device_t_s
         if self._ref is not None:
             e = r - self._line(device_t_s)
-            if self._is_jump(e, device_t_s, now):
+            if abs(e) <= self._cfg.jump_threshold_s:
+                self._late_since = None
+                self._early.clear()
+                self._residuals.append(e)
+            elif self._is_jump(e, r, device_t_s, now):
                 self.reset()
             else:
-                self._residuals.append(e)
+                self._outliers += 1
+                if e < 0.0:
+                    return now  # not learnt from: the line says it arrived before it was measured
         if self._ref is None:
             self._ref = device_t_s
         self._add(device_t_s, r)
-        return min(self.to_local(device_t_s), now)
+        return self._bounded(self.to_local(device_t_s), now)
 
     def stats(self) -> ClockStats:
         """Offset, drift and arrival-jitter percentiles (delay above the envelope) for /metrics."""
@@ -136,6 +157,7 @@ class ClockSync:
             jitter_p50_s=p50,
             jitter_p99_s=p99,
             jitter_max_s=pmax,
+            outliers=self._outliers,
         )
 
     # --- internals -------------------------------------------------------------------------------------
@@ -146,21 +168,24 @@ class ClockSync:
         assert self._ref is not None
         return self._a + self._s * (d - self._ref)
 
-    def _is_jump(self, e: float, d: float, now: float) -> bool:
+    def _is_jump(self, e: float, r: float, d: float, now: float) -> bool:
         cfg = self._cfg
-        if e < -cfg.jump_threshold_s:
-            # Arriving long before it could have been sent: the clocks moved, not the network.
-            return True
-        if e > cfg.jump_threshold_s:
-            if self._late_since is None:
-                self._late_since = (now, d)
-                return False
-            n0, d0 = self._late_since
-            # A stalled link delivers a burst late: device time advances, laptop time barely does. A device
-            # clock that jumped back stays late while both clocks run on.
-            return now - n0 >= cfg.jump_persist_s and d - d0 >= cfg.jump_persist_s / 2.0
-        self._late_since = None
-        return False
+        if e < 0.0:
+            self._late_since = None
+            # Arriving long before it could have been sent: the clocks moved (laptop suspend), or the stamp is
+            # garbage. Only a run of samples that agree on the new offset tells the two apart.
+            if self._early and abs(r - self._early[0]) > cfg.jump_threshold_s:
+                self._early.clear()
+            self._early.append(r)
+            return len(self._early) >= cfg.jump_confirm
+        self._early.clear()
+        if self._late_since is None or d < self._late_since[1]:
+            self._late_since = (now, d)
+            return False
+        n0, d0 = self._late_since
+        # A stalled link delivers a burst late: device time advances, laptop time barely does. A device
+        # clock that jumped back stays late while both clocks run on.
+        return now - n0 >= cfg.jump_persist_s and d - d0 >= cfg.jump_persist_s / 2.0
 
     def _add(self, d: float, r: float) -> None:
         cfg = self._cfg

@@ -393,3 +393,64 @@ def gps_fix_from_location(
         speed_mps=speed_mps if speed_mps is not None else math.nan,
         bearing_deg=bearing_deg if bearing_deg is not None else math.nan,
     )
+
+
+# --- plausibility of successive fixes -----------------------------------------------------------------------
+
+EARTH_RADIUS_M = 6371008.8  # mean radius (IUGG): a great-circle distance good to 0.5 %, plenty for a gate
+
+
+def great_circle_m(lat1_deg: float, lon1_deg: float, lat2_deg: float, lon2_deg: float) -> float:
+    """Haversine distance (m) between two positions on the mean-radius sphere."""
+    p1, p2 = math.radians(lat1_deg), math.radians(lat2_deg)
+    dp, dl = p2 - p1, math.radians(lon2_deg - lon1_deg)
+    h = math.sin(dp / 2.0) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2.0) ** 2
+    return 2.0 * EARTH_RADIUS_M * math.asin(math.sqrt(min(1.0, h)))
+
+
+@dataclass(frozen=True, slots=True)
+class FixGateConfig:
+    """How far a fix may be from the last accepted one: max_speed * dt + slack + factor * both accuracies."""
+
+    max_speed_mps: float = 50.0  # generous for a rover; also covers being carried in a car between sessions
+    slack_m: float = 100.0
+    accuracy_factor: float = 3.0
+    max_accuracy_credit_m: float = 500.0  # a fix claiming a worse accuracy gets no wider gate for it
+    # This many consecutive rejected fixes that agree with each other move the anchor to them: the first fix
+    # may itself have been the outlier (a phone's cached position from its last session, far away).
+    reanchor_fixes: int = 5
+
+
+class FixGate:
+    """Rejects fixes implausibly far from the previous accepted one given the elapsed time; the first fix is
+    accepted anywhere on Earth."""
+
+    def __init__(self, config: FixGateConfig | None = None) -> None:
+        """No anchor yet: the next fix is accepted."""
+        self.config = config or FixGateConfig()
+        self.rejected = 0
+        self._anchor: GpsFix | None = None
+        self._candidates: list[GpsFix] = []
+
+    def _reachable(self, a: GpsFix, b: GpsFix) -> bool:
+        cfg = self.config
+        acc = sum(min(f.accuracy_m, cfg.max_accuracy_credit_m) if math.isfinite(f.accuracy_m) else 0.0
+                  for f in (a, b))
+        allowed = cfg.max_speed_mps * abs(b.t - a.t) + cfg.slack_m + cfg.accuracy_factor * acc
+        return great_circle_m(a.lat_deg, a.lon_deg, b.lat_deg, b.lon_deg) <= allowed
+
+    def accept(self, fix: GpsFix) -> bool:
+        """True if the fix is plausible after the accepted ones (it becomes the anchor); False counts it."""
+        if self._anchor is None or self._reachable(self._anchor, fix):
+            self._anchor = fix
+            self._candidates.clear()
+            return True
+        if self._candidates and not self._reachable(self._candidates[-1], fix):
+            self._candidates.clear()
+        self._candidates.append(fix)
+        if len(self._candidates) >= self.config.reanchor_fixes:
+            self._anchor = fix
+            self._candidates.clear()
+            return True
+        self.rejected += 1
+        return False

@@ -6,26 +6,36 @@ monotonic clock with a min-filtered `ClockSync`, converts with `roverd.core.phon
 `phone/imu` and `phone/gps`. Bad input is counted and dropped; a lost connection is reported and retried
 with backoff while the rest of the daemon carries on.
 
-URL forms: ws://HOST:PORT (SensorServer), sensagram+udp://:PORT, nmea+udp://:PORT, nmea+tcp://HOST:PORT.
+URL forms: ws://HOST:PORT (SensorServer), sensagram+udp://[HOST]:PORT, nmea+udp://[HOST]:PORT,
+nmea+tcp://HOST:PORT. A UDP URL names the local address to listen on: empty means 127.0.0.1 (this machine
+only), 0.0.0.0 or an interface address listens on the network. `?from=ADDR[,CIDR...]` accepts datagrams only
+from those senders; the others are dropped and counted (`refused_senders`).
+
+Bounded work, whatever the peers send: a datagram callback only appends to a bounded queue (the oldest is
+dropped when it is full); the consumers handle at most `BATCH` messages per wake-up and then yield; and the
+decoding itself is rate-limited per stream (NMEA lines, JSON messages per KiB, GPS fixes), far above what a
+phone or receiver sends but far below a flood. Everything dropped unread is counted as `overrun`.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import ipaddress
 import logging
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
-from urllib.parse import urlsplit
+from urllib.parse import parse_qs, urlsplit
 
 import aiohttp
 
 from roverd.bus import Bus
 from roverd.config import PhoneConfig
 from roverd.core.clocksync import ClockSync
-from roverd.core.phone import GpsConfig, ImuConfig, ImuConverter, PhoneMount
+from roverd.core.phone import FixGate, FixGateConfig, GpsConfig, ImuConfig, ImuConverter, PhoneMount
 from roverd.messages import GpsFix, ImuSample
 from roverd.protocol import nmea, sensorserver
 from roverd.protocol.sensorserver import LocationReading, SensorReading
@@ -38,6 +48,12 @@ IMU_KINDS: tuple[sensorserver.SensorKind, ...] = ("accelerometer", "gyroscope", 
 SCHEMES = ("ws", "wss", "sensagram+udp", "nmea+udp", "nmea+tcp")
 FLUSH_PERIOD_S = 0.05  # release IMU samples whose other parts never came
 YIELD_EVERY = 16  # messages handled between two yields to the event loop
+BATCH = YIELD_EVERY  # datagrams handled per wake-up of a UDP consumer
+UDP_QUEUE = 256  # datagrams waiting for the consumer; beyond, the oldest is dropped (a flood's backlog is stale)
+JSON_COST_BYTES = 1024  # a JSON message costs one unit of the message budget per started KiB
+DEFAULT_UDP_HOST = "127.0.0.1"
+
+Network = ipaddress.IPv4Network | ipaddress.IPv6Network
 
 
 class PhoneUrlError(ValueError):
@@ -51,6 +67,7 @@ class PhoneUrl:
     scheme: str
     host: str
     port: int
+    allowed_from: tuple[Network, ...] = ()  # UDP: accepted senders (empty: any)
 
     @classmethod
     def parse(cls, url: str) -> PhoneUrl:
@@ -69,7 +86,75 @@ class PhoneUrl:
         host = parts.hostname or ""
         if parts.scheme in ("ws", "wss", "nmea+tcp") and not host:
             raise PhoneUrlError(f"{url!r}: a host is required")
-        return cls(parts.scheme, host, port)
+        allowed: tuple[Network, ...] = ()
+        if parts.scheme.endswith("+udp"):
+            allowed = _parse_from(url, parts.query)
+        return cls(parts.scheme, host, port, allowed)
+
+    @property
+    def bind_host(self) -> str:
+        """The local address a UDP URL listens on: loopback unless the URL names one."""
+        return self.host or DEFAULT_UDP_HOST
+
+    def sender_allowed(self, address: str) -> bool:
+        """True if a datagram from `address` is accepted (any sender when no ?from= was given)."""
+        if not self.allowed_from:
+            return True
+        try:
+            ip = ipaddress.ip_address(address.split("%", 1)[0])
+        except ValueError:
+            return False
+        if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
+            ip = ip.ipv4_mapped  # a dual-stack socket reports IPv4 senders as ::ffff:a.b.c.d
+        return any(ip in net for net in self.allowed_from)
+
+
+def _parse_from(url: str, query: str) -> tuple[Network, ...]:
+    try:
+        q = parse_qs(query, keep_blank_values=True, strict_parsing=bool(query))
+    except ValueError:
+        raise PhoneUrlError(f"{url!r}: the query must be ?from=ADDRESS[,CIDR...]") from None
+    unknown = set(q) - {"from"}
+    if unknown:
+        raise PhoneUrlError(f"{url!r}: unknown query key {sorted(unknown)[0]!r} (allowed: from)")
+    nets: list[Network] = []
+    for item in (a.strip() for v in q.get("from", []) for a in v.split(",")):
+        try:
+            nets.append(ipaddress.ip_network(item, strict=False))
+        except ValueError:
+            raise PhoneUrlError(f"{url!r}: from={item!r} is not an IP address or CIDR "
+                                "(e.g. ?from=192.168.43.1 or ?from=192.168.43.0/24)") from None
+    return tuple(nets)
+
+
+class RateBudget:
+    """Token bucket: `rate_per_s` units per second, at most `burst` saved up; `now` is passed in."""
+
+    def __init__(self, rate_per_s: float, burst: float | None = None) -> None:
+        """Full at the start: a normal stream's first burst is never cut."""
+        self.rate_per_s = rate_per_s
+        self.burst = burst if burst is not None else rate_per_s
+        self._tokens = self.burst
+        self._t: float | None = None
+
+    def available(self, now: float) -> int:
+        """Whole units that may be spent at laptop time `now` (s)."""
+        if self._t is not None and now > self._t:
+            self._tokens = min(self.burst, self._tokens + (now - self._t) * self.rate_per_s)
+        if self._t is None or now > self._t:
+            self._t = now
+        return int(self._tokens)
+
+    def take(self, now: float, units: float = 1.0) -> bool:
+        """Spend `units` if they are available at `now`; False (nothing spent) otherwise."""
+        if self.available(now) < units:
+            return False
+        self._tokens -= units
+        return True
+
+    def spend(self, units: float) -> None:
+        """Spend units already checked with `available`."""
+        self._tokens -= units
 
 
 def imu_config(cfg: PhoneConfig) -> ImuConfig:
@@ -97,12 +182,15 @@ class PhoneStats:
     imu_samples: int = 0
     gps_fixes: int = 0
     rejected: int = 0
+    overrun: int = 0  # messages, lines or datagrams dropped unread: queue full or over the rate budget
+    refused_senders: int = 0  # UDP datagrams from senders outside ?from=
     reconnects: int = 0
 
     def export(self, out: dict[str, Any], clock: ClockSync | None) -> None:
         """Write the public view into `out` (runtime.links["phone"])."""
         out.update(connected=any(self.streams.values()), configured=bool(self.streams),
                    imu_samples=self.imu_samples, gps_fixes=self.gps_fixes, rejected=self.rejected,
+                   overrun=self.overrun, refused_senders=self.refused_senders,
                    reconnects=self.reconnects, streams=dict(self.streams))
         if clock is not None:
             s = clock.stats()
@@ -121,6 +209,8 @@ class PhoneLink:
         self.converter = ImuConverter(imu_config(config))
         self.gps_cfg = gps_config(config)
         self.clock = ClockSync()
+        self.gate = FixGate(FixGateConfig(max_speed_mps=config.gps_max_speed_mps))
+        self._fix_budget = RateBudget(config.max_gps_fixes_per_s)
         self._imu = bus.get(PHONE_IMU)
         self._gps = bus.get(PHONE_GPS)
         self._url_text = list(urls)
@@ -137,10 +227,21 @@ class PhoneLink:
             self._imu.publish(s)
         self.stats.imu_samples += len(samples)
 
-    def _publish_fix(self, fix: GpsFix | None) -> None:
-        if fix is not None:
-            self._gps.publish(fix)
-            self.stats.gps_fixes += 1
+    def _publish_fix(self, fix: GpsFix | None, now: float) -> None:
+        if fix is None:
+            return
+        if not self._fix_budget.take(now):
+            self.stats.overrun += 1
+            return
+        if not self.gate.accept(fix):
+            self.stats.rejected += 1
+            log.debug("event=phone_rejected reason=implausible_jump lat=%.6f lon=%.6f", fix.lat_deg, fix.lon_deg)
+            return
+        self._gps.publish(fix)
+        self.stats.gps_fixes += 1
+
+    def _json_budget(self) -> RateBudget:
+        return RateBudget(self.config.max_sensor_messages_per_s)
 
     def on_reading(self, reading: SensorReading | LocationReading, now: float) -> None:
         """Convert one decoded reading received at laptop time `now`."""
@@ -148,7 +249,7 @@ class PhoneLink:
             dev = reading.device_t_s
             # A fix arrives long after it was taken: map its time, but do not let it steer the estimator.
             t = self.clock.stamp(dev, now) if dev is not None and self.clock.locked else now
-            self._publish_fix(sensorserver.fix_from_location(reading, t, self.gps_cfg))
+            self._publish_fix(sensorserver.fix_from_location(reading, t, self.gps_cfg), now)
             return
         self._last_reading = now
         dev_t = reading.device_t_s
@@ -223,17 +324,21 @@ class PhoneLink:
                     session.ws_connect(base + "/gps", **kw) as gps_ws:
                 self._connected(text)
                 await until_first_exits(
-                    self._read_ws(imu_ws, sensorserver.SensorServerDecoder()),
-                    self._read_ws(gps_ws, sensorserver.SensorServerDecoder("android.gps")),
+                    self._read_ws(imu_ws, sensorserver.SensorServerDecoder(), self._json_budget()),
+                    self._read_ws(gps_ws, sensorserver.SensorServerDecoder("android.gps"), self._json_budget()),
                     names=("phone_imu_ws", "phone_gps_ws"),
                 )
 
-    async def _read_ws(self, ws: aiohttp.ClientWebSocketResponse, decoder: sensorserver.SensorServerDecoder) -> None:
+    async def _read_ws(self, ws: aiohttp.ClientWebSocketResponse, decoder: sensorserver.SensorServerDecoder,
+                       budget: RateBudget) -> None:
         handled = 0
         async for msg in ws:
             now = time.monotonic()
             if msg.type in (aiohttp.WSMsgType.TEXT, aiohttp.WSMsgType.BINARY):
-                self._feed(decoder, msg.data, now)
+                if budget.take(now, _json_cost(msg.data)):
+                    self._feed(decoder, msg.data, now)
+                else:
+                    self.stats.overrun += 1
             elif msg.type == aiohttp.WSMsgType.ERROR:
                 break
             handled += 1
@@ -261,6 +366,7 @@ class PhoneLink:
         async with asyncio.timeout(3.0):
             reader, writer = await asyncio.open_connection(url.host, url.port)
         stream = nmea.NmeaStream(nmea.NmeaConfig(gps=self.gps_cfg))
+        budget = RateBudget(self.config.max_nmea_lines_per_s)
         try:
             self._connected(text)
             while True:
@@ -268,47 +374,111 @@ class PhoneLink:
                     data = await reader.read(4096)
                 if not data:
                     raise ConnectionError("NMEA server closed the connection")
-                self._feed_nmea(stream, data, time.monotonic(), datagram=False)
+                self._feed_nmea(stream, data, time.monotonic(), budget, datagram=False)
+                # read() returns buffered bytes without suspending: a fast sender would otherwise keep us here.
+                await asyncio.sleep(0)
         finally:
             writer.close()
             with contextlib.suppress(Exception):
                 await writer.wait_closed()
 
-    def _feed_nmea(self, stream: nmea.NmeaStream, data: bytes, now: float, datagram: bool) -> None:
-        before = stream.counters.rejected_total
-        fixes = stream.feed_datagram(data, now) if datagram else stream.feed(data, now)
-        self.stats.rejected += stream.counters.rejected_total - before
+    def _feed_nmea(self, stream: nmea.NmeaStream, data: bytes, now: float, budget: RateBudget,
+                   datagram: bool) -> None:
+        c = stream.counters
+        before_rejected, before_lines, before_overrun = c.rejected_total, c.lines, c.overrun
+        allowed = budget.available(now)
+        fixes = stream.feed_datagram(data, now, allowed) if datagram else stream.feed(data, now, allowed)
+        budget.spend(c.lines - before_lines)
+        self.stats.rejected += c.rejected_total - before_rejected
+        self.stats.overrun += c.overrun - before_overrun
         for fix in fixes:
-            self._publish_fix(fix)
+            self._publish_fix(fix, now)
 
     async def _run_udp(self, url: PhoneUrl, text: str) -> None:
         loop = asyncio.get_running_loop()
-        queue: asyncio.Queue[tuple[bytes, float]] = asyncio.Queue(maxsize=1024)
-        link = self
-
-        class Protocol(asyncio.DatagramProtocol):
-            def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-                try:
-                    queue.put_nowait((data, time.monotonic()))
-                except asyncio.QueueFull:
-                    link.stats.rejected += 1
-
-        transport, _ = await loop.create_datagram_endpoint(Protocol, local_addr=(url.host or "0.0.0.0", url.port))
-        stream = nmea.NmeaStream(nmea.NmeaConfig(gps=self.gps_cfg))
+        queue = DatagramQueue(url, self.stats)
+        transport, _ = await loop.create_datagram_endpoint(lambda: queue, local_addr=(url.bind_host, url.port))
         try:
+            log.info("event=phone_listening url=%s bind=%s:%d from=%s", text, url.bind_host, url.port,
+                     ",".join(str(n) for n in url.allowed_from) or "any")
             self._connected(text)  # listening; UDP has no connection to lose
-            while True:
-                data, now = await queue.get()
-                if url.scheme == "nmea+udp":
-                    self._feed_nmea(stream, data, now, datagram=True)
-                elif len(data) > self.config.max_message_bytes:
-                    self.stats.rejected += 1
-                else:
-                    r = sensorserver.decode_sensagram(data)
-                    if isinstance(r, sensorserver.Rejected):
-                        self.stats.rejected += 1
-                        log.debug("event=phone_rejected reason=%s", r.reason)
-                    else:
-                        self.on_reading(r, now)
+            await self.consume_datagrams(url, queue)
         finally:
             transport.close()
+
+    async def consume_datagrams(self, url: PhoneUrl, queue: DatagramQueue) -> None:
+        """Decode queued datagrams until cancelled: at most BATCH per wake-up, within the stream's budget."""
+        stream = nmea.NmeaStream(nmea.NmeaConfig(gps=self.gps_cfg))
+        if url.scheme == "nmea+udp":
+            budget = RateBudget(self.config.max_nmea_lines_per_s)
+        else:
+            budget = self._json_budget()
+        while True:
+            await queue.wait()
+            handled = 0
+            while queue.items:
+                data, now = queue.items.popleft()
+                self.handle_datagram(url, stream, budget, data, now)
+                handled += 1
+                if handled % BATCH == 0:
+                    await asyncio.sleep(0)
+
+    def handle_datagram(self, url: PhoneUrl, stream: nmea.NmeaStream, budget: RateBudget, data: bytes,
+                        now: float) -> None:
+        """Decode one datagram received at `now`, counting what is rejected or over the budget."""
+        if url.scheme == "nmea+udp":
+            self._feed_nmea(stream, data, now, budget, datagram=True)
+        elif len(data) > self.config.max_message_bytes:
+            self.stats.rejected += 1
+        elif not budget.take(now, _json_cost(data)):
+            self.stats.overrun += 1
+        else:
+            r = sensorserver.decode_sensagram(data)
+            if isinstance(r, sensorserver.Rejected):
+                self.stats.rejected += 1
+                log.debug("event=phone_rejected reason=%s", r.reason)
+            else:
+                self.on_reading(r, now)
+
+
+def _json_cost(data: str | bytes) -> int:
+    """Budget units of one JSON message: one per started KiB, so big messages cannot buy more decoding."""
+    return 1 + len(data) // JSON_COST_BYTES
+
+
+class DatagramQueue(asyncio.DatagramProtocol):
+    """The UDP socket's protocol: checks the sender, stamps and enqueues; all decoding is left to the consumer."""
+
+    def __init__(self, url: PhoneUrl, stats: PhoneStats, maxlen: int = UDP_QUEUE) -> None:
+        """A bounded queue of (datagram, receipt time); drops are counted in `stats`."""
+        self.url = url
+        self.stats = stats
+        self.items: deque[tuple[bytes, float]] = deque(maxlen=maxlen)
+        self._ready = asyncio.Event()
+        self._senders: dict[str, bool] = {}  # verdict per sender address, bounded below
+
+    def datagram_received(self, data: bytes, addr: tuple[str | Any, int]) -> None:
+        """Enqueue one datagram (the oldest waiting one is dropped and counted when the queue is full)."""
+        host = str(addr[0])
+        ok = self._senders.get(host)
+        if ok is None:
+            ok = self.url.sender_allowed(host)
+            if len(self._senders) < 1024:  # a spoofing flood must not grow the cache
+                self._senders[host] = ok
+        if not ok:
+            self.stats.refused_senders += 1
+            return
+        if len(self.items) == self.items.maxlen:
+            self.stats.overrun += 1
+        self.items.append((data, time.monotonic()))
+        self._ready.set()
+
+    def error_received(self, exc: Exception) -> None:
+        """ICMP errors on a listening socket say nothing about the stream."""
+        log.debug("event=phone_udp_error reason=%r", exc)
+
+    async def wait(self) -> None:
+        """Until at least one datagram is queued."""
+        while not self.items:
+            self._ready.clear()
+            await self._ready.wait()

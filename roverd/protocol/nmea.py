@@ -7,6 +7,11 @@ Altitude: GGA/GNS give height above mean sea level plus the geoid separation, so
 
 Never raises on input: lines without '$', without or with a wrong checksum, non-ASCII, overlong or unparsable
 are counted by reason and dropped. No-fix sentences (GGA quality 0, RMC status V, GNS mode N) give no fix.
+Values are range-checked here, at the boundary: a time of day past 23:59:60, minutes of arc >= 60, a latitude
+beyond 90 or longitude beyond 180 degrees, an altitude outside [-1000, 20000] m, a negative or absurd HDOP, GST
+sigma, speed or course reject the sentence (counted as out_of_range), so nothing downstream sees them.
+`feed` and `feed_datagram` take a line budget: beyond it the oldest complete lines of the call are skipped
+unparsed and counted as `overrun`, which bounds the work per call whatever the sender does.
 """
 
 from __future__ import annotations
@@ -42,6 +47,11 @@ _TIME = re.compile(r"\d{6}(\.\d*)?")
 _LAT = re.compile(r"\d{4}(\.\d*)?")
 _LON = re.compile(r"\d{5}(\.\d*)?")
 _POS_FIELDS = {"GGA": (1, 2, 3, 4, 5), "GNS": (1, 2, 3, 4, 5), "RMC": (1, 3, 4, 5, 6), "GST": (1, 0, 0, 0, 0)}
+# Physical bounds of what a receiver on a ground vehicle can report; beyond them the sentence is corrupt.
+ALT_RANGE_M = (-1000.0, 20000.0)  # ellipsoidal height: Dead Sea shore to well above any road
+MAX_HDOP = 100.0  # NMEA prints at most 99.99
+MAX_SIGMA_M = 1e5  # GST sigmas: beyond 100 km the "fix" says nothing, and squaring it must stay finite
+MAX_SPEED_KN = 1000.0  # RMC speed over ground
 
 
 class NmeaReject(StrEnum):
@@ -76,6 +86,7 @@ class NmeaCounters:
 
     lines: int = 0
     fixes: int = 0
+    overrun: int = 0  # complete lines skipped unparsed because a call's line budget was spent
     no_fix: int = 0  # valid sentences that said "no fix"
     merged: int = 0  # further position sentences of an epoch that already gave a fix
     comments: int = 0  # '#' lines (gpsd log comments)
@@ -102,6 +113,17 @@ def sentence(body: str) -> str:
     return f"${body}*{checksum(body)}"
 
 
+class _OutOfRange(Exception):
+    """A well-formed value outside what a receiver can report: the sentence is rejected."""
+
+
+def _bounded(v: float | None, lo: float, hi: float) -> float | None:
+    """v itself (None stays None); raises _OutOfRange outside [lo, hi]."""
+    if v is not None and not lo <= v <= hi:
+        raise _OutOfRange
+    return v
+
+
 def _f(v: object) -> float | None:
     if isinstance(v, bool) or not isinstance(v, int | float):
         return None
@@ -109,18 +131,37 @@ def _f(v: object) -> float | None:
     return f if math.isfinite(f) else None
 
 
-def _fields_ok(kind: str, fields: list[str]) -> bool:
+def _time_ok(text: str) -> bool:
+    # hhmmss[.ss]: 60 s is a leap second
+    return int(text[0:2]) < 24 and int(text[2:4]) < 60 and float(text[4:]) < 61.0
+
+
+def _angle_ok(text: str, deg_digits: int, max_deg: int) -> bool:
+    deg, minutes = int(text[:deg_digits]), float(text[deg_digits:])
+    return minutes < 60.0 and deg + minutes / 60.0 <= max_deg
+
+
+def _check_fields(kind: str, fields: list[str]) -> NmeaReject | None:
+    """None when the time and position fields are well-formed and in range, else why not."""
     it, ilat, ins, ilon, iew = _POS_FIELDS[kind]
     if len(fields) <= max(it, ilat, ins, ilon, iew):
-        return False
-    if fields[it] and not _TIME.fullmatch(fields[it]):
-        return False
+        return NmeaReject.BAD_FIELD
+    if fields[it]:
+        if not _TIME.fullmatch(fields[it]):
+            return NmeaReject.BAD_FIELD
+        if not _time_ok(fields[it]):
+            return NmeaReject.OUT_OF_RANGE
     if ilat == 0:
-        return True
+        return None
     lat, ns, lon, ew = fields[ilat], fields[ins], fields[ilon], fields[iew]
     if lat and not (_LAT.fullmatch(lat) and ns in ("N", "S")):
-        return False
-    return not lon or bool(_LON.fullmatch(lon) and ew in ("E", "W"))
+        return NmeaReject.BAD_FIELD
+    if lon and not (_LON.fullmatch(lon) and ew in ("E", "W")):
+        return NmeaReject.BAD_FIELD
+    # pynmeagps would turn 2799.000 into 28.65 degrees: minutes of arc must be below 60.
+    if (lat and not _angle_ok(lat, 2, 90)) or (lon and not _angle_ok(lon, 3, 180)):
+        return NmeaReject.OUT_OF_RANGE
+    return None
 
 
 def _tod(v: object) -> float | None:
@@ -165,30 +206,21 @@ class NmeaStream:
         self._alt_source_seen = False  # a GGA/GNS position arrived: RMC no longer makes fixes
         self._rmc_epochs_alone = 0
 
-    def feed(self, data: bytes, now: float) -> list[GpsFix]:
-        """Bytes from a stream (any chunking) -> fixes completed by them, stamped `now` - latency."""
-        out: list[GpsFix] = []
-        start = 0
-        while True:
-            nl = data.find(b"\n", start)
-            if nl < 0:
-                break
-            chunk = data[start:nl]
-            start = nl + 1
+    def feed(self, data: bytes, now: float, max_lines: int | None = None) -> list[GpsFix]:
+        """Bytes from a stream (any chunking) -> fixes completed by them, stamped `now` - latency; at most
+        `max_lines` complete lines are parsed (the newest), the older ones are counted as overrun."""
+        lines = data.split(b"\n")
+        rest = lines.pop()
+        if lines:
             if self._discarding:
+                # the tail of an overlong line
                 self._discarding = False
                 self._buf.clear()
-                continue
-            if self._buf:
-                self._buf += chunk
-                line = bytes(self._buf)
+                lines[0] = b""
+            elif self._buf:
+                self._buf += lines[0]
+                lines[0] = bytes(self._buf)
                 self._buf.clear()
-            else:
-                line = chunk
-            fix = self.feed_line(line, now)
-            if fix is not None:
-                out.append(fix)
-        rest = data[start:]
         if rest and not self._discarding:
             self._buf += rest
             if len(self._buf) > self.config.max_line_bytes:
@@ -196,16 +228,26 @@ class NmeaStream:
                 self.counters.rejected[NmeaReject.OVERLONG] += 1
                 self._buf.clear()
                 self._discarding = True
-        return out
+        return self._parse_lines(lines, now, max_lines)
 
-    def feed_datagram(self, data: bytes, now: float) -> list[GpsFix]:
-        """One UDP datagram (one or more sentences; the last need not end with a newline)."""
+    def feed_datagram(self, data: bytes, now: float, max_lines: int | None = None) -> list[GpsFix]:
+        """One UDP datagram (one or more sentences; the last need not end with a newline); at most
+        `max_lines` of its lines are parsed (the newest), the older ones are counted as overrun."""
+        return self._parse_lines(data.split(b"\n"), now, max_lines)
+
+    def _parse_lines(self, lines: list[bytes], now: float, max_lines: int | None) -> list[GpsFix]:
+        if max_lines is not None:
+            lines = [ln for ln in lines if ln.strip()]
+            skip = len(lines) - max(0, max_lines)
+            if skip > 0:
+                # The newest lines are the ones worth the work: a backlog of old epochs is stale anyway.
+                self.counters.overrun += skip
+                lines = lines[skip:]
         out: list[GpsFix] = []
-        for line in data.split(b"\n"):
-            if line.strip():
-                fix = self.feed_line(line, now)
-                if fix is not None:
-                    out.append(fix)
+        for line in lines:
+            fix = self.feed_line(line, now)
+            if fix is not None:
+                out.append(fix)
         return out
 
     def feed_line(self, raw: bytes, now: float) -> GpsFix | None:
@@ -246,8 +288,9 @@ class NmeaStream:
             # bounded: a stream of checksummed nonsense must not grow the counter without limit
             c.ignored[kind if kind in c.ignored or len(c.ignored) < 64 else "other"] += 1
             return None
-        if not _fields_ok(kind, text[1:star].split(",")):
-            c.rejected[NmeaReject.BAD_FIELD] += 1
+        bad = _check_fields(kind, text[1:star].split(","))
+        if bad is not None:
+            c.rejected[bad] += 1
             return None
         try:
             # The checksum is already verified above; pynmeagps only has to split and convert fields.
@@ -260,6 +303,9 @@ class NmeaStream:
             return None
         try:
             return self._handle(kind, msg, now)
+        except _OutOfRange:
+            c.rejected[NmeaReject.OUT_OF_RANGE] += 1
+            return None
         except (TypeError, ValueError, AttributeError, OverflowError):
             c.rejected[NmeaReject.PARSE_ERROR] += 1
             return None
@@ -291,7 +337,9 @@ class NmeaStream:
         alt = _f(getattr(msg, "alt", None))
         sep = _f(getattr(msg, "sep", None)) or 0.0
         h = alt + sep if alt is not None else math.nan
-        hdop = _f(getattr(msg, "HDOP", None))
+        if alt is not None:
+            _bounded(h, *ALT_RANGE_M)
+        hdop = _bounded(_f(getattr(msg, "HDOP", None)), 0.0, MAX_HDOP)
         return self._emit(lat, lon, h, hdop, tod, now)
 
     def _bad_position(self, lat: float, lon: float) -> None:
@@ -306,13 +354,16 @@ class NmeaStream:
         if tod is None or s_lat is None or s_lon is None or s_lat <= 0.0 or s_lon <= 0.0:
             self.counters.no_fix += 1
             return
+        sigmas = [_f(getattr(msg, k, None)) for k in ("stdAlt", "stdMajor", "stdMinor")]
+        for v in (s_lat, s_lon, *sigmas):
+            _bounded(v, -MAX_SIGMA_M, MAX_SIGMA_M)
         cov = cov_from_gst(
             s_lat,
             s_lon,
-            _f(getattr(msg, "stdAlt", None)),
-            _f(getattr(msg, "stdMajor", None)),
-            _f(getattr(msg, "stdMinor", None)),
-            _f(getattr(msg, "orient", None)),
+            sigmas[0],
+            sigmas[1],
+            sigmas[2],
+            _bounded(_f(getattr(msg, "orient", None)), -360.0, 360.0),
             self.config.gps,
         )
         self._gst = _Gst(tod, cov)
@@ -331,8 +382,8 @@ class NmeaStream:
         if not valid_position(lat, lon):
             self._bad_position(lat, lon)
             return None
-        spd = _f(getattr(msg, "spd", None))
-        cog = _f(getattr(msg, "cog", None))
+        spd = _bounded(_f(getattr(msg, "spd", None)), 0.0, MAX_SPEED_KN)
+        cog = _bounded(_f(getattr(msg, "cog", None)), 0.0, 360.0)
         self._rmc = _Rmc(tod, spd * KNOTS_TO_MPS if spd is not None else math.nan, cog if cog is not None else math.nan)
         if self._alt_source_seen:
             return None
@@ -358,6 +409,8 @@ class NmeaStream:
             s = cfg.gps.fallback_sigma_m
             cov = (s * s, 0.0, 0.0, 0.0, s * s, 0.0, 0.0, 0.0, (cfg.gps.vertical_sigma_factor * s) ** 2)
         acc = accuracy_from_cov(cov)
+        if not math.isfinite(acc):
+            raise _OutOfRange
         if acc > cfg.gps.max_accuracy_m:
             c.no_fix += 1
             return None

@@ -11,6 +11,9 @@ Shapes, as the apps' sources write them (Jackson, no spaces, insertion order):
   {"type":"android.gps", ...same location keys without lastKnowLocation}.
 `timestamp` and `elapsedRealtimeNanos` are on the phone's elapsedRealtimeNanos clock. Extra keys are ignored.
 Jackson writes a NaN float as the string "NaN", which is rejected as non-finite.
+Values are range-checked here, so nothing downstream sees what no phone can measure: sensor values beyond
+`SENSOR_LIMITS`, device times outside a Java long, altitudes outside `ALT_RANGE_M`, negative or absurd
+accuracies, speeds and bearings are rejected as out_of_range.
 """
 
 from __future__ import annotations
@@ -47,6 +50,20 @@ _MIN_VALUES: dict[SensorKind, int] = {
     "rotation_vector": 3,  # API < 18 sends x, y, z only
 }
 _NON_FINITE_STRINGS = frozenset({"NaN", "Infinity", "-Infinity", "+Infinity"})
+# |value| limits per sensor, well above any phone's full scale (accelerometers: 16-32 g, gyroscopes: 2000-4000
+# deg/s, magnetometers: ~5000 uT); the rotation vector is a unit quaternion, its 5th value an angle (or -1).
+SENSOR_LIMITS: dict[SensorKind, float] = {
+    "accelerometer": 2000.0,  # m/s^2
+    "gyroscope": 200.0,  # rad/s
+    "magnetic_field": 1e4,  # uT
+    "rotation_vector": 1.01,  # rounding of float32 components
+}
+MAX_HEADING_ACCURACY_RAD = 2.0 * math.pi
+MAX_VALUES = 16  # no Android sensor sends more; a long array would only cost time to check
+MAX_JAVA_LONG = 2**63 - 1  # Android stamps and times are Java longs
+ALT_RANGE_M = (-1000.0, 20000.0)
+MAX_ACCURACY_M = 1e6  # cell-tower fixes report kilometres; beyond this (and its square) nothing is usable
+MAX_SPEED_MPS = 500.0
 
 
 class RejectReason(StrEnum):
@@ -188,6 +205,20 @@ def _opt_number(obj: dict[str, object], key: str) -> float | None:
     return _number(obj, key) if obj.get(key) is not None else None
 
 
+def _opt_ranged(obj: dict[str, object], key: str, lo: float, hi: float) -> float | None:
+    v = _opt_number(obj, key)
+    if v is not None and not lo <= v <= hi:
+        raise _Bad(RejectReason.OUT_OF_RANGE, f"{key} {v:.6g} outside [{lo:g}, {hi:g}]")
+    return v
+
+
+def _opt_long(obj: dict[str, object], key: str) -> int | None:
+    v = _opt_integer(obj, key)
+    if v is not None and not 0 <= v <= MAX_JAVA_LONG:
+        raise _Bad(RejectReason.OUT_OF_RANGE, f"{key} is not a non-negative Java long")
+    return v
+
+
 def _integer(obj: dict[str, object], key: str) -> int:
     v = obj[key]
     if isinstance(v, bool):
@@ -249,6 +280,8 @@ def _sensor(obj: dict[str, object], kind: SensorKind) -> SensorReading:
         raise _Bad(RejectReason.WRONG_TYPE, "values is not an array")
     if len(raw) < _MIN_VALUES[kind]:
         raise _Bad(RejectReason.BAD_LENGTH, f"{kind} needs {_MIN_VALUES[kind]} values, got {len(raw)}")
+    if len(raw) > MAX_VALUES:
+        raise _Bad(RejectReason.BAD_LENGTH, f"{len(raw)} values, at most {MAX_VALUES}")
     vals: list[float] = []
     for i, v in enumerate(raw):
         if isinstance(v, bool) or not isinstance(v, int | float):
@@ -259,9 +292,17 @@ def _sensor(obj: dict[str, object], kind: SensorKind) -> SensorReading:
         if not math.isfinite(f):
             raise _Bad(RejectReason.NON_FINITE, f"values[{i}]")
         vals.append(f)
+    limit = SENSOR_LIMITS[kind]
+    checked = vals[:4] if kind == "rotation_vector" else vals[:3]
+    if any(abs(v) > limit for v in checked):
+        raise _Bad(RejectReason.OUT_OF_RANGE, f"{kind} value beyond {limit:g}")
+    if kind == "rotation_vector" and len(vals) >= 5 and not -1.0 <= vals[4] <= MAX_HEADING_ACCURACY_RAD:
+        raise _Bad(RejectReason.OUT_OF_RANGE, f"heading accuracy {vals[4]:.6g}")
     ts = _integer(obj, "timestamp")
     if ts < 0:
         raise _Bad(RejectReason.OUT_OF_RANGE, "negative timestamp")
+    if ts > MAX_JAVA_LONG:
+        raise _Bad(RejectReason.OUT_OF_RANGE, "timestamp beyond a Java long")
     acc = _opt_integer(obj, "accuracy")
     if acc is not None and not -1 <= acc <= 3:
         raise _Bad(RejectReason.OUT_OF_RANGE, f"accuracy {acc}")
@@ -276,33 +317,28 @@ def _location(obj: dict[str, object]) -> LocationReading:
     lon = _number(obj, "longitude")
     if abs(lat) > 90.0 or abs(lon) > 180.0:
         raise _Bad(RejectReason.OUT_OF_RANGE, f"position {lat}, {lon}")
-    alt = _opt_number(obj, "altitude")
+    alt = _opt_ranged(obj, "altitude", *ALT_RANGE_M)
     provider = obj.get("provider")
     last = obj.get("lastKnowLocation", obj.get("lastKnownLocation", False))
     if provider is not None and not isinstance(provider, str):
         raise _Bad(RejectReason.WRONG_TYPE, "provider is not a string")
     if not isinstance(last, bool):
         raise _Bad(RejectReason.WRONG_TYPE, "lastKnowLocation is not a boolean")
-    accuracy = _opt_number(obj, "accuracy")
-    if accuracy is not None and accuracy < 0.0:
-        raise _Bad(RejectReason.OUT_OF_RANGE, "negative accuracy")
-    ern = _opt_integer(obj, "elapsedRealtimeNanos")
-    if ern is not None and ern < 0:
-        raise _Bad(RejectReason.OUT_OF_RANGE, "negative elapsedRealtimeNanos")
+    accuracy = _opt_ranged(obj, "accuracy", 0.0, MAX_ACCURACY_M)
     return LocationReading(
         latitude_deg=lat,
         longitude_deg=lon,
         altitude_m=alt if alt is not None else math.nan,
         accuracy_m=accuracy,
-        bearing_deg=_opt_number(obj, "bearing"),
-        speed_mps=_opt_number(obj, "speed"),
-        time_ms=_opt_integer(obj, "time"),
-        elapsed_realtime_ns=ern,
-        vertical_accuracy_m=_opt_number(obj, "verticalAccuracyMeters"),
-        speed_accuracy_mps=_opt_number(obj, "speedAccuracyMetersPerSecond"),
-        bearing_accuracy_deg=_opt_number(obj, "bearingAccuracyDegrees"),
-        elapsed_realtime_age_ms=_opt_integer(obj, "elapsedRealtimeAgeMillis"),
-        elapsed_realtime_uncertainty_ns=_opt_number(obj, "elapsedRealtimeUncertaintyNanos"),
+        bearing_deg=_opt_ranged(obj, "bearing", 0.0, 360.0),
+        speed_mps=_opt_ranged(obj, "speed", 0.0, MAX_SPEED_MPS),
+        time_ms=_opt_long(obj, "time"),
+        elapsed_realtime_ns=_opt_long(obj, "elapsedRealtimeNanos"),
+        vertical_accuracy_m=_opt_ranged(obj, "verticalAccuracyMeters", 0.0, MAX_ACCURACY_M),
+        speed_accuracy_mps=_opt_ranged(obj, "speedAccuracyMetersPerSecond", 0.0, MAX_SPEED_MPS),
+        bearing_accuracy_deg=_opt_ranged(obj, "bearingAccuracyDegrees", 0.0, 360.0),
+        elapsed_realtime_age_ms=_opt_long(obj, "elapsedRealtimeAgeMillis"),
+        elapsed_realtime_uncertainty_ns=_opt_ranged(obj, "elapsedRealtimeUncertaintyNanos", 0.0, 1e18),
         provider=provider,
         last_known=last,
     )
