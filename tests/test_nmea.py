@@ -133,6 +133,20 @@ BAD: list[tuple[str, bytes, NmeaReject | None]] = [
     ("garbled altitude", sentence(GGA.replace("545.4", "5x5.4")).encode(), NmeaReject.PARSE_ERROR),
     ("latitude 99 deg", sentence(GGA.replace("4807.038", "9907.038")).encode(), NmeaReject.OUT_OF_RANGE),
     ("too few fields", sentence("GPGGA,123519,4807.038").encode(), NmeaReject.BAD_FIELD),
+    ("latitude minutes 99", sentence(GGA.replace("4807.038", "2799.000")).encode(), NmeaReject.OUT_OF_RANGE),
+    ("longitude minutes 60", sentence(GGA.replace("01131.000", "01160.000")).encode(), NmeaReject.OUT_OF_RANGE),
+    ("longitude 181 deg", sentence(GGA.replace("01131.000", "18100.000")).encode(), NmeaReject.OUT_OF_RANGE),
+    ("time 999999", sentence(GGA.replace("123519", "999999")).encode(), NmeaReject.OUT_OF_RANGE),
+    ("time 24:00:00", sentence(GGA.replace("123519", "240000")).encode(), NmeaReject.OUT_OF_RANGE),
+    ("altitude 1e308", sentence(GGA.replace("545.4", "1e308")).encode(), NmeaReject.OUT_OF_RANGE),
+    ("altitude 20 km up", sentence(GGA.replace("545.4", "25000.0")).encode(), NmeaReject.OUT_OF_RANGE),
+    ("negative HDOP", sentence(GGA.replace(",0.9,", ",-0.9,")).encode(), NmeaReject.OUT_OF_RANGE),
+    ("HDOP 1e300", sentence(GGA.replace(",0.9,", ",1e300,")).encode(), NmeaReject.OUT_OF_RANGE),
+    ("RMC negative speed", sentence("GPRMC,123519,A,4807.038,N,01131.000,E,-22.4,084.4,230394,003.1,W").encode(),
+     NmeaReject.OUT_OF_RANGE),
+    ("RMC course 400", sentence("GPRMC,123519,A,4807.038,N,01131.000,E,22.4,400.0,230394,003.1,W").encode(),
+     NmeaReject.OUT_OF_RANGE),
+    ("GST sigma 1e300", sentence("GPGST,123519,1.0,1e300,1.0,0.0,1.0,1.0,2.0").encode(), NmeaReject.OUT_OF_RANGE),
     ("AIS, not NMEA position", b"!AIVDM,1,1,,A,13aEOK?P00PD2wVMdLDRhgvL289?,0*26", NmeaReject.NO_START),
     # well-formed sentences that say "no fix" are not errors, but must not make a fix either
     ("GGA quality 0", sentence("GPGGA,123519,,,,,0,00,,,M,,M,,").encode(), None),
@@ -269,3 +283,41 @@ def test_ignored_sentence_counter_is_bounded() -> None:
     for k in range(500):
         s.feed_line(sentence(f"PX{k:04d},1,2").encode(), 0.0)
     assert len(s.counters.ignored) <= 65 and sum(s.counters.ignored.values()) == 500
+
+
+def test_line_budget_keeps_the_newest_and_counts_the_rest() -> None:
+    lines = [sentence(GGA.replace("123519", f"1235{i:02d}")).encode() for i in range(40)]
+    s = NmeaStream()
+    fixes = s.feed(b"\r\n".join(lines) + b"\r\n", 0.0, max_lines=5)
+    assert len(fixes) == 5
+    assert s.counters.overrun == 35 and s.counters.lines == 5
+    assert s.feed_line(lines[-1], 0.0) is None and s.counters.merged == 1  # the newest epoch was the one parsed
+    d = NmeaStream()
+    assert len(d.feed_datagram(b"\n".join(lines), 0.0, max_lines=0)) == 0
+    assert d.counters.overrun == 40 and d.counters.lines == 0
+    # the budget counts lines, not bytes: blank lines cost nothing
+    assert len(NmeaStream().feed_datagram(b"\n\n\n" + lines[0], 0.0, max_lines=1)) == 1
+
+
+gga_field = st.one_of(
+    st.from_regex(r"[0-9]{4,6}(\.[0-9]{0,4})?", fullmatch=True),
+    st.floats(allow_nan=True, allow_infinity=True).map(str),
+    st.sampled_from(["", "N", "S", "E", "W", "M", "1", "4", "6", "0", "-1", "1e308"]),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(gga_field, min_size=14, max_size=14), st.sampled_from(["GPGGA", "GNGNS", "GNRMC", "GPGST"]))
+def test_checksummed_sentences_give_a_counted_rejection_or_a_range_checked_fix(fields: list[str], kind: str) -> None:
+    s = NmeaStream()
+    line = sentence(",".join([kind, *fields])).encode()
+    fix = s.feed_line(line, 0.0)
+    c = s.counters
+    assert c.lines == 1
+    if fix is None:
+        return
+    for f in (fix,):
+        assert -90.0 <= f.lat_deg <= 90.0 and -180.0 <= f.lon_deg <= 180.0
+        assert math.isnan(f.alt_m) or -1000.0 <= f.alt_m <= 20000.0
+        assert math.isfinite(f.accuracy_m) and f.accuracy_m >= 0.0 and all(map(math.isfinite, f.cov_enu_m2))
+        assert math.isnan(f.speed_mps) or 0.0 <= f.speed_mps

@@ -16,6 +16,8 @@ from roverd.core.clocksync import ClockSync
 from roverd.core.phone import (
     R68_PER_SIGMA_1D,
     R68_PER_SIGMA_2D,
+    FixGate,
+    FixGateConfig,
     GpsConfig,
     ImuConfig,
     ImuConverter,
@@ -25,9 +27,11 @@ from roverd.core.phone import (
     cov_from_gst,
     cov_from_hdop,
     gps_fix_from_location,
+    great_circle_m,
     mount_rotation,
     rotation_vector_to_quat,
 )
+from roverd.messages import GpsFix
 from roverd.protocol.sensorserver import LocationReading, SensorReading, decode
 
 FIXTURES = Path(__file__).parent / "fixtures" / "phone"
@@ -314,3 +318,40 @@ def test_unreliable_rotation_vector_status_widens_yaw() -> None:
     assert s.orientation_cov[0] == 3.0e-4  # roll and pitch come from gravity, still good
     (h,) = conv.on_rotation_vector(2.0, 2.0, android_rv(90.0, 0.0), None, status=3) + conv.flush()
     assert h.orientation_cov is not None and h.orientation_cov[8] == 0.03
+
+
+# --- fix plausibility ------------------------------------------------------------------------------------
+
+
+def gfix(t: float, lat: float, lon: float, acc: float = 5.0) -> GpsFix:
+    return GpsFix(t=t, lat_deg=lat, lon_deg=lon, alt_m=math.nan, accuracy_m=acc,
+                  cov_enu_m2=(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0), source="test")
+
+
+def test_great_circle() -> None:
+    # one degree of latitude is 111.2 km on the mean sphere; Munich -> Sydney about 16,300 km
+    assert great_circle_m(0.0, 0.0, 1.0, 0.0) == pytest.approx(111_195, rel=1e-4)
+    assert great_circle_m(48.1, 11.5, -33.9, 151.2) == pytest.approx(16.3e6, rel=0.01)
+
+
+def test_fix_gate_first_anywhere_then_speed_bounded() -> None:
+    gate = FixGate(FixGateConfig(max_speed_mps=50.0))
+    assert gate.accept(gfix(0.0, -33.9, 151.2))  # the first fix is accepted anywhere on Earth
+    assert gate.accept(gfix(1.0, -33.9001, 151.2))  # 11 m in a second
+    assert not gate.accept(gfix(2.0, 48.1, 11.5))  # 16,000 km in a second
+    assert not gate.accept(gfix(3.0, -33.9, 153.2))  # 185 km in two seconds
+    assert gate.accept(gfix(3600.0, -33.0, 151.2))  # 100 km in an hour is within 50 m/s
+    assert gate.rejected == 2
+    # a claimed accuracy of 1,000 km does not open the gate by thousands of km
+    assert not gate.accept(gfix(3601.0, 0.0, 100.0, acc=1e6))
+
+
+def test_fix_gate_reanchors_on_agreeing_fixes() -> None:
+    # the phone's cached position from its last session came first; the real fixes agree with each other
+    gate = FixGate(FixGateConfig(reanchor_fixes=5))
+    assert gate.accept(gfix(0.0, 52.5, 13.4))
+    verdicts = [gate.accept(gfix(1.0 + i, 48.1 + i * 1e-5, 11.5)) for i in range(6)]
+    assert verdicts == [False, False, False, False, True, True]
+    # scattered outliers never agree with each other: no re-anchoring
+    scattered = [gate.accept(gfix(10.0 + i, (-1) ** i * 40.0, i * 15.0)) for i in range(10)]
+    assert not any(scattered)

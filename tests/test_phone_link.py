@@ -9,14 +9,20 @@ import math
 import socket
 from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from aiohttp import web
 from aiohttp.test_utils import TestServer
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from roverd.bus import Bus
 from roverd.config import PhoneConfig
-from roverd.links.phone import PhoneLink, PhoneUrl, PhoneUrlError
+from roverd.links.phone import BATCH, UDP_QUEUE, DatagramQueue, PhoneLink, PhoneUrl, PhoneUrlError, RateBudget
+from roverd.messages import GpsFix
+from roverd.protocol.nmea import NmeaStream, sentence
+from roverd.protocol.sensorserver import LocationReading, SensorReading, encode_sensagram_event
 from roverd.topics import PHONE_GPS, PHONE_IMU
 
 FIXTURES = Path(__file__).parent / "fixtures" / "phone"
@@ -202,3 +208,213 @@ def test_bad_urls_are_refused_with_what_is_allowed(url: str) -> None:
 def test_good_urls() -> None:
     assert PhoneUrl.parse("ws://10.0.0.5") == PhoneUrl("ws", "10.0.0.5", 8080)
     assert PhoneUrl.parse("sensagram+udp://:8081") == PhoneUrl("sensagram+udp", "", 8081)
+
+
+# --- bounded work, binds and senders ------------------------------------------------------------------------
+
+
+def gga(i: int, lat: str = "4807.038") -> bytes:
+    """A valid GGA of a distinct epoch (i seconds after midnight)."""
+    h, rem = divmod(i % 86400, 3600)
+    return (sentence(f"GPGGA,{h:02d}{rem // 60:02d}{rem % 60:02d}.00,{lat},N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,")
+            + "\r\n").encode()
+
+
+async def flood(link: PhoneLink, url: str, datagrams: list[bytes]) -> tuple[int, list[int]]:
+    """Hand every datagram to the UDP protocol at once, then let the consumer run; returns the number of
+    datagrams decoded and the number decoded between successive loop iterations (seen by a probe task)."""
+    parsed = PhoneUrl.parse(url)
+    queue = DatagramQueue(parsed, link.stats)
+    for d in datagrams:
+        queue.datagram_received(d, ("127.0.0.1", 40000))
+    handled = [0]
+    handle = link.handle_datagram
+
+    def counting(*args: Any) -> None:
+        handled[0] += 1
+        handle(*args)
+
+    link.handle_datagram = counting  # type: ignore[method-assign]
+    consumer = asyncio.create_task(link.consume_datagrams(parsed, queue))
+    per_iteration = []
+    seen = 0
+    for _ in range(10_000):  # one loop iteration per sleep(0)
+        await asyncio.sleep(0)
+        per_iteration.append(handled[0] - seen)
+        seen = handled[0]
+        if not queue.items and consumer.done() is False and per_iteration[-1] == 0 and seen:
+            break
+    consumer.cancel()
+    await asyncio.gather(consumer, return_exceptions=True)
+    return handled[0], per_iteration
+
+
+async def test_udp_nmea_flood_work_per_wakeup_is_bounded_and_every_drop_counted() -> None:
+    bus = Bus()
+    gps = bus.get(PHONE_GPS).subscribe("t", policy="all", maxlen=20_000)
+    link = PhoneLink(bus, PhoneConfig(), ["nmea+udp://:10110"])
+    n = 10_000
+    handled, per_iteration = await flood(link, "nmea+udp://:10110", [gga(i) for i in range(n)])
+    assert handled == UDP_QUEUE  # the queue kept the newest; the older datagrams were dropped and counted
+    assert max(per_iteration) <= BATCH
+    s = link.stats
+    # each datagram is one fix-making line: published, rejected or dropped unread, nothing uncounted
+    assert s.gps_fixes + s.rejected + s.overrun == n
+    assert s.gps_fixes == len(gps.drain()) <= PhoneConfig().max_gps_fixes_per_s + 5
+    assert s.overrun >= n - UDP_QUEUE
+
+
+async def test_udp_sensagram_flood_work_per_wakeup_is_bounded_and_every_drop_counted() -> None:
+    bus = Bus()
+    link = PhoneLink(bus, PhoneConfig(max_sensor_messages_per_s=100.0), ["sensagram+udp://:8081"])
+    readings = [0]
+    on_reading = link.on_reading
+
+    def counting(*args: Any) -> None:
+        readings[0] += 1
+        on_reading(*args)
+
+    link.on_reading = counting  # type: ignore[method-assign]
+    n = 10_000
+    msgs = [encode_sensagram_event(SensorReading("accelerometer", (0.1, 0.2, 9.8), 10**9 + i * 5_000_000)).encode()
+            for i in range(n)]
+    handled, per_iteration = await flood(link, "sensagram+udp://:8081", msgs)
+    assert handled == UDP_QUEUE and max(per_iteration) <= BATCH
+    assert readings[0] <= 100 + 5  # the decoding budget: about one second's worth
+    assert readings[0] + link.stats.rejected + link.stats.overrun == n
+
+
+def test_udp_binds_loopback_unless_a_host_is_given() -> None:
+    assert PhoneUrl.parse("nmea+udp://:10110").bind_host == "127.0.0.1"
+    assert PhoneUrl.parse("sensagram+udp://:8081").bind_host == "127.0.0.1"
+    assert PhoneUrl.parse("nmea+udp://0.0.0.0:10110").bind_host == "0.0.0.0"
+    assert PhoneUrl.parse("nmea+udp://192.168.43.100:10110").bind_host == "192.168.43.100"
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+async def test_empty_host_listens_on_loopback_only() -> None:
+    port = free_udp_port()
+    link = PhoneLink(Bus(), FAST, [f"nmea+udp://:{port}"])
+    async for _ in run_link(link):
+        for _ in range(100):
+            await asyncio.sleep(0.01)
+            if link.out["connected"]:
+                break
+        assert link.out["connected"]
+        # Bound to 127.0.0.1 only, so another loopback address's port is still free (not with 0.0.0.0).
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other:
+            other.bind(("127.0.0.2", port))
+
+
+async def test_from_restricts_udp_senders_and_counts_the_others() -> None:
+    port = free_udp_port()
+    bus = Bus()
+    gps = bus.get(PHONE_GPS).subscribe("t", policy="all")
+    link = PhoneLink(bus, FAST, [f"nmea+udp://127.0.0.1:{port}?from=127.0.0.2,10.0.0.0/8"])
+    async for _ in run_link(link):
+        for _ in range(100):
+            await asyncio.sleep(0.01)
+            if link.out["connected"]:
+                break
+        for sender, i in (("127.0.0.1", 1), ("127.0.0.2", 2), ("127.0.0.3", 3)):
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+                tx.bind((sender, 0))
+                tx.sendto(gga(i), ("127.0.0.1", port))
+        for _ in range(100):
+            await asyncio.sleep(0.01)
+            if link.stats.refused_senders == 2 and link.stats.gps_fixes == 1:
+                break
+    assert link.stats.refused_senders == 2 and link.stats.gps_fixes == 1 and len(gps.drain()) == 1
+
+
+@pytest.mark.parametrize("url", ["nmea+udp://:10110?from=phone", "nmea+udp://:10110?to=1.2.3.4",
+                                 "sensagram+udp://:8081?from=300.1.1.1", "nmea+udp://:10110?from"])
+def test_bad_from_is_refused(url: str) -> None:
+    with pytest.raises(PhoneUrlError):
+        PhoneUrl.parse(url)
+
+
+def test_sender_allowed() -> None:
+    u = PhoneUrl.parse("sensagram+udp://0.0.0.0:8081?from=192.168.43.1&from=10.1.0.0/16,fe80::1")
+    assert u.sender_allowed("192.168.43.1") and u.sender_allowed("10.1.2.3") and u.sender_allowed("fe80::1%wlan0")
+    assert u.sender_allowed("::ffff:192.168.43.1")
+    assert not u.sender_allowed("192.168.43.2") and not u.sender_allowed("garbage")
+    assert PhoneUrl.parse("nmea+udp://:1").sender_allowed("8.8.8.8")
+
+
+def test_rate_budget() -> None:
+    b = RateBudget(10.0)
+    assert b.available(0.0) == 10 and b.take(0.0, 10) and not b.take(0.0)
+    assert b.available(0.35) == 3 and b.available(100.0) == 10  # refills at the rate, up to the burst
+    assert b.available(50.0) == 10  # a clock going backwards refills nothing
+
+
+async def test_fix_far_from_the_previous_ones_is_rejected_and_counted() -> None:
+    bus = Bus()
+    gps = bus.get(PHONE_GPS).subscribe("t", policy="all")
+    link = PhoneLink(bus, PhoneConfig(), [])
+    home = LocationReading(48.1, 11.5, 500.0, 5.0)
+    link.on_reading(home, 10.0)
+    link.on_reading(LocationReading(-33.9, 151.2, 20.0, 5.0), 11.0)  # Sydney one second later
+    link.on_reading(LocationReading(48.10001, 11.50001, 500.0, 5.0), 12.0)
+    assert [(f.lat_deg, f.lon_deg) for f in gps.drain()] == [(48.1, 11.5), (48.10001, 11.50001)]
+    assert link.stats.rejected == 1
+
+
+# --- any bytes into the UDP receive path ----------------------------------------------------------------------
+
+
+def valid_fix(f: GpsFix) -> bool:
+    return (-90.0 <= f.lat_deg <= 90.0 and -180.0 <= f.lon_deg <= 180.0
+            and (math.isnan(f.alt_m) or -1000.0 <= f.alt_m <= 20000.0)
+            and math.isfinite(f.accuracy_m) and f.accuracy_m >= 0.0 and all(map(math.isfinite, f.cov_enu_m2))
+            and (math.isnan(f.speed_mps) or 0.0 <= f.speed_mps <= 1000.0)
+            and (math.isnan(f.bearing_deg) or 0.0 <= f.bearing_deg <= 360.0))
+
+
+nmea_like = st.builds(
+    lambda fields: sentence(",".join(fields)).encode(),
+    st.lists(st.one_of(st.sampled_from(["GPGGA", "GNRMC", "GNGNS", "GPGST", "A", "N", "E", "W", "1", "M", ""]),
+                       st.from_regex(r"[0-9]{4,6}(\.[0-9]{0,3})?", fullmatch=True),
+                       st.floats(allow_nan=True).map(str)), min_size=1, max_size=16),
+)
+
+
+@settings(max_examples=150, deadline=None)
+@given(scheme=st.sampled_from(["nmea+udp", "sensagram+udp"]),
+       datagrams=st.lists(st.one_of(st.binary(max_size=200), nmea_like,
+                                    st.dictionaries(st.sampled_from(["type", "values", "timestamp", "latitude",
+                                                                     "longitude", "altitude", "accuracy"]),
+                                                    st.one_of(st.floats(), st.integers(), st.text(max_size=30),
+                                                              st.lists(st.floats(), max_size=4)))
+                                    .map(lambda d: json.dumps(d).encode())), max_size=30))
+def test_any_datagrams_are_counted_or_give_valid_messages(scheme: str, datagrams: list[bytes]) -> None:
+    bus = Bus()
+    gps = bus.get(PHONE_GPS).subscribe("t", policy="all", maxlen=1000)
+    imu = bus.get(PHONE_IMU).subscribe("t", policy="all", maxlen=1000)
+    link = PhoneLink(bus, PhoneConfig(), [])
+    url = PhoneUrl.parse(f"{scheme}://:9")
+    stream = NmeaStream()
+    budget = RateBudget(1000.0)
+    readings = [0]
+    on_reading = link.on_reading
+
+    def counting(*args: Any) -> None:
+        readings[0] += 1
+        on_reading(*args)
+
+    link.on_reading = counting  # type: ignore[method-assign]
+    for i, d in enumerate(datagrams):
+        link.handle_datagram(url, stream, budget, d, float(i))
+    link._publish_imu(link.converter.flush())
+    assert all(valid_fix(f) for f in gps.drain())
+    for s in imu.drain():
+        assert all(math.isfinite(v) for part in (s.orientation_xyzw, s.angular_velocity_rps, s.linear_accel_mps2)
+                   if part is not None for v in part)
+    if scheme == "sensagram+udp":
+        assert readings[0] + link.stats.rejected + link.stats.overrun == len(datagrams)

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from roverd.core.phone import GpsConfig, ImuConfig, ImuConverter
 from roverd.protocol.sensorserver import (
     MAX_MESSAGE_BYTES,
+    SENSOR_LIMITS,
     SENSOR_TYPES,
     LocationReading,
     Rejected,
@@ -250,6 +251,21 @@ BAD: list[tuple[str, bytes | str, RejectReason]] = [
     ("gps latitude 91", '{"type":"android.gps","latitude":91.0,"longitude":1.0}', RejectReason.OUT_OF_RANGE),
     ("gps latitude NaN", '{"type":"android.gps","latitude":"NaN","longitude":1.0}', RejectReason.NON_FINITE),
     ("gps negative accuracy", '{"latitude":1.0,"longitude":1.0,"accuracy":-1}', RejectReason.OUT_OF_RANGE),
+    ("gps altitude 1e308", '{"type":"android.gps","latitude":1.0,"longitude":1.0,"altitude":1e308}',
+     RejectReason.OUT_OF_RANGE),
+    ("gps altitude -5 km", '{"latitude":1.0,"longitude":1.0,"altitude":-5000.0}', RejectReason.OUT_OF_RANGE),
+    ("gps accuracy 1e300", '{"latitude":1.0,"longitude":1.0,"accuracy":1e300}', RejectReason.OUT_OF_RANGE),
+    ("gps negative speed", '{"latitude":1.0,"longitude":1.0,"speed":-3}', RejectReason.OUT_OF_RANGE),
+    ("gps bearing 720", '{"latitude":1.0,"longitude":1.0,"bearing":720}', RejectReason.OUT_OF_RANGE),
+    ("gps elapsedRealtimeNanos 1e30", '{"latitude":1.0,"longitude":1.0,"elapsedRealtimeNanos":' + str(10**30) + "}",
+     RejectReason.OUT_OF_RANGE),
+    ("timestamp 1e30", GOOD.replace("1000", str(10**30)), RejectReason.OUT_OF_RANGE),
+    ("timestamp 1e30 as a float", GOOD.replace("1000", "1e30"), RejectReason.OUT_OF_RANGE),
+    ("acceleration 1e30", GOOD.replace("0.2", "1e30"), RejectReason.OUT_OF_RANGE),
+    ("rotation vector 2", GOOD.replace("accelerometer", "rotation_vector").replace("9.8", "2.0"),
+     RejectReason.OUT_OF_RANGE),
+    ("thousands of values", GOOD.replace("[0.1,0.2,9.8]", "[" + ",".join(["1"] * 5000) + "]"),
+     RejectReason.BAD_LENGTH),
     ("deeply nested", "[" * 100000 + "]" * 100000, RejectReason.TOO_LARGE),
     ("nested under limit", '{"a":' + "[" * 30000 + "]" * 30000 + "}", RejectReason.BAD_JSON),
 ]
@@ -302,17 +318,25 @@ json_values = st.recursive(
 @settings(max_examples=300, deadline=None)
 @given(
     st.dictionaries(
-        st.sampled_from(["values", "timestamp", "accuracy", "type", "latitude", "longitude", "altitude"]),
-        json_values,
+        st.sampled_from(["values", "timestamp", "accuracy", "type", "latitude", "longitude", "altitude", "speed",
+                         "bearing", "elapsedRealtimeNanos", "verticalAccuracyMeters", "time"]),
+        json_values | st.sampled_from(["android.gps", "android.sensor.gyroscope", "android.sensor.rotation_vector"])
+        | st.lists(st.floats(), min_size=3, max_size=6),
     )
 )
 def test_decode_never_raises_on_structured_garbage(obj: dict[str, object]) -> None:
     text = json.dumps(obj)
-    r = decode(text)
-    if isinstance(r, SensorReading):
-        assert all(np.isfinite(r.values)) and r.timestamp_ns >= 0
-    elif isinstance(r, LocationReading):
-        assert abs(r.latitude_deg) <= 90 and abs(r.longitude_deg) <= 180
+    for r in (decode(text), decode(text, "android.gps"), decode_sensagram(text.encode())):
+        assert isinstance(r, Rejected | SensorReading | LocationReading)
+        if isinstance(r, SensorReading):
+            assert all(np.isfinite(r.values)) and 0 <= r.timestamp_ns < 2**63
+            assert all(abs(v) <= SENSOR_LIMITS[r.kind] for v in r.values[:3])
+        elif isinstance(r, LocationReading):
+            assert abs(r.latitude_deg) <= 90 and abs(r.longitude_deg) <= 180
+            assert np.isnan(r.altitude_m) or -1000.0 <= r.altitude_m <= 20000.0
+            assert r.accuracy_m is None or 0.0 <= r.accuracy_m <= 1e6
+            assert r.speed_mps is None or 0.0 <= r.speed_mps <= 500.0
+            assert r.elapsed_realtime_ns is None or 0 <= r.elapsed_realtime_ns < 2**63
 
 
 def test_fix_from_location_skips_last_known() -> None:
