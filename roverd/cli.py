@@ -120,8 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--serial", metavar="DEVICE", help="the Arduino's serial device (e.g. /dev/arduino)")
     run.add_argument("--hil", action="store_true", help="with --sim: run the real firmware in simavr")
     run.add_argument("--phone", metavar="URL", action="append", default=[],
-                     help="phone stream: ws://HOST:PORT, sensagram+udp://:PORT, nmea+udp://:PORT, "
-                          "nmea+tcp://HOST:PORT (repeatable)")
+                     help="phone stream: ws://HOST:PORT, sensagram+udp://[HOST]:PORT, nmea+udp://[HOST]:PORT "
+                          "(listens on HOST, default 127.0.0.1; 0.0.0.0 = every interface; ?from=ADDR[,CIDR] "
+                          "accepts only those senders), nmea+tcp://HOST:PORT (repeatable)")
     run.add_argument("--host", help="HTTP bind address (default 127.0.0.1)")
     run.add_argument("--port", type=int, help="HTTP port (default 8080; 0 picks a free one)")
     run.add_argument("--record", metavar="FILE.mcap", help="record every topic to an MCAP file")

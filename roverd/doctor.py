@@ -507,7 +507,7 @@ def check_phone_url(url: str, timeout_s: float, service_running: bool) -> Check:
         return Check(name, Status.FAIL, str(exc), 'phone.urls entries look like "ws://192.168.1.5:8080" or '
                      '"nmea+udp://:10110"')
     if parsed.scheme.endswith("udp"):
-        return _check_udp_port(name, parsed.host, parsed.port, service_running)
+        return _check_udp_port(name, parsed.bind_host, parsed.port, service_running)
     where = f"{parsed.host}:{parsed.port}"
     start = time.monotonic()
     try:
@@ -530,8 +530,7 @@ def check_phone_url(url: str, timeout_s: float, service_running: bool) -> Check:
     return Check(name, Status.OK, f"{where} accepts TCP connections ({(time.monotonic() - start) * 1000:.0f} ms)")
 
 
-def _check_udp_port(name: str, host: str, port: int, service_running: bool) -> Check:
-    bind_host = host or "0.0.0.0"
+def _check_udp_port(name: str, bind_host: str, port: int, service_running: bool) -> Check:
     try:
         with socket.socket(socket.AF_INET6 if ":" in bind_host else socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.bind((bind_host, port))
@@ -545,7 +544,12 @@ def _check_udp_port(name: str, host: str, port: int, service_running: bool) -> C
             return Check(name, Status.FAIL, f"udp port {port} needs privileges (below 1024)",
                          "use a port above 1024, e.g. nmea+udp://:10110, in the phone app and phone.urls")
         return Check(name, Status.FAIL, f"cannot listen on udp {bind_host}:{port}: {exc.strerror or exc}",
-                     "use an address of this machine (ip -br addr) or leave the host empty: nmea+udp://:PORT")
+                     "use an address of this machine (ip -br addr), or 0.0.0.0 for every interface: "
+                     "nmea+udp://0.0.0.0:PORT")
+    if bind_host.startswith("127.") or bind_host == "::1":
+        return Check(name, Status.OK, f"can listen on udp {bind_host}:{port}: this machine only (a phone on the "
+                     f"network needs this laptop's address or 0.0.0.0 in the URL, e.g. ?from=PHONE_IP to accept "
+                     f"only the phone)")
     return Check(name, Status.OK, f"can listen on udp {bind_host}:{port} (point the phone app at this laptop's "
                  f"address, port {port})")
 

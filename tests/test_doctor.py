@@ -319,7 +319,7 @@ def test_phone_streams(tmp_path: Path, fake: Machine) -> None:
     ws, tcp, udp, bad = (checks[f"phone {u}"] for u in urls)
     assert ws.status is Status.OK and "accepts TCP connections" in ws.detail
     assert tcp.failed and "refused the connection" in tcp.detail and tcp.fix is not None and "Start" in tcp.fix
-    assert udp.failed and f"udp 0.0.0.0:{udp_busy} is in use by another program" in udp.detail
+    assert udp.failed and f"udp 127.0.0.1:{udp_busy} is in use by another program" in udp.detail
     assert bad.failed and "scheme must be one of" in bad.detail
     ok_udp = doctor.check_phone_url(f"nmea+udp://:{free_tcp_port()}", 0.5, False)
     assert ok_udp.status is Status.OK and "can listen on udp" in ok_udp.detail
