@@ -166,7 +166,9 @@ async def test_nmea_over_tcp_from_a_real_receiver_log() -> None:
     port = server.sockets[0].getsockname()[1]
     bus = Bus()
     gps = bus.get(PHONE_GPS).subscribe("t", policy="all")
-    link = PhoneLink(bus, FAST, [f"nmea+tcp://127.0.0.1:{port}"])
+    # The log's 298 lines arrive within a few tenths of a second, far faster than the receiver sent them.
+    replay = FAST.model_copy(update={"max_nmea_lines_per_s": 10_000.0})
+    link = PhoneLink(bus, replay, [f"nmea+tcp://127.0.0.1:{port}"])
     async for _ in run_link(link):
         await asyncio.sleep(0.5)
         finished.set()
@@ -177,7 +179,32 @@ async def test_nmea_over_tcp_from_a_real_receiver_log() -> None:
     assert len(handlers) == 1
     assert len(fixes) == 23  # every fix of the log, as tests/test_nmea.py counts them
     assert all(f.source == "nmea" and math.isfinite(f.lat_deg) for f in fixes)
-    assert link.stats.rejected == 0
+    assert link.stats.rejected == 0 and link.stats.overrun == 0
+
+
+async def test_nmea_over_tcp_faster_than_the_line_budget_is_cut_and_counted() -> None:
+    lines = b"".join(gga(i) for i in range(2000))
+
+    async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        writer.write(lines)
+        await writer.drain()
+        await reader.read()  # until the link closes
+        writer.close()
+
+    server = await asyncio.start_server(serve, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    link = PhoneLink(Bus(), FAST, [f"nmea+tcp://127.0.0.1:{port}"])
+    async for _ in run_link(link):
+        for _ in range(200):
+            await asyncio.sleep(0.01)
+            s = link.stats
+            if s.gps_fixes + s.rejected + s.overrun >= 2000:
+                break
+    server.close()
+    await server.wait_closed()
+    s = link.stats
+    assert s.gps_fixes + s.rejected + s.overrun == 2000  # every line published or counted
+    assert s.overrun >= 2000 - 2 * PhoneConfig().max_nmea_lines_per_s
 
 
 async def test_nmea_over_udp_no_fix_log_gives_no_fix_at_the_origin() -> None:
