@@ -150,6 +150,13 @@ class MountingConfig(Section):
     yaw_rad: float = 0.0
 
 
+# When a sensor counts as silent, by kind. Wheel odometry: the firmware's watchdog (arduino.motor_timeout_ms,
+# 250 ms) neutralises the motors after the last MOTOR frame and the wheels spin down in about 0.1 s (the
+# simulator's motor time constant): after 0.35 s without wheel data the rover is at rest. IMU: a phone streams
+# at 50-100 Hz, but Wi-Fi stalls of a few hundred ms are common. GPS: one fix a second.
+SILENT_AFTER_S: dict[str, float] = {"odometry": 0.35, "imu": 1.0, "gps": 3.0}
+
+
 class FusionSensorConfig(Section):
     source: Literal["odom/wheel", "bag/odom", "phone/imu", "phone/gps"]
     kind: Literal["odometry", "imu", "gps"]
@@ -161,6 +168,13 @@ class FusionSensorConfig(Section):
     linear_acceleration_rejection_threshold: Positive | None = None
     remove_gravitational_acceleration: bool = True
     mounting: MountingConfig = MountingConfig()
+    # No message for this long: the sensor is silent (the state document lists it). None: by kind (SILENT_AFTER_S).
+    silent_after_s: Annotated[float, Field(gt=0, le=60)] | None = None
+
+    @property
+    def silence_s(self) -> float:
+        """How long (s) without a message makes this sensor silent."""
+        return SILENT_AFTER_S[self.kind] if self.silent_after_s is None else self.silent_after_s
 
     @model_validator(mode="after")
     def _kind_matches_source(self) -> FusionSensorConfig:
@@ -182,6 +196,10 @@ class FusionFilterConfig(Section):
     initial_estimate_covariance: list[float] | None = None
     dynamic_process_noise_covariance: bool = False
     rejection_threshold_kind: Literal["chi2", "sigma"] = "chi2"
+    # While every wheel-odometry sensor (odom/wheel) is silent, the motors are stopped (the firmware's watchdog,
+    # the drive node's zero without wheel speeds): fuse zero velocity and acceleration instead of driving the
+    # last velocity on. false: robot_localization's behaviour (predict with the last velocity).
+    stop_when_wheels_silent: bool = True
     sensors: dict[str, FusionSensorConfig]
 
     @model_validator(mode="after")
@@ -358,6 +376,18 @@ class Config(Section):
     sim: SimConfig = SimConfig()
     shutdown: ShutdownConfig = ShutdownConfig()
     log: LogConfig = LogConfig()
+
+    @model_validator(mode="after")
+    def _wheels_stop_after_the_watchdog(self) -> Config:
+        # Taking the rover to be at rest while the firmware may still drive its motors would be wrong.
+        watchdog_s = self.arduino.motor_timeout_ms / 1000.0
+        for name, fc in self.fusion.configs.items():
+            for sensor, sc in fc.sensors.items():
+                if fc.stop_when_wheels_silent and sc.source == "odom/wheel" and sc.silence_s < watchdog_s:
+                    raise ValueError(
+                        f"fusion.configs.{name}.sensors.{sensor}.silent_after_s = {sc.silence_s} is shorter than "
+                        f"arduino.motor_timeout_ms ({self.arduino.motor_timeout_ms} ms): the motors may still run")
+        return self
 
 
 class ConfigError(Exception):

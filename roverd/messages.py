@@ -191,6 +191,8 @@ class FusedState:
     pitch_rad: float = 0.0
     lat_deg: float | None = None
     lon_deg: float | None = None
+    stale: bool = False  # nothing measures the motion now: wheel odometry (or, without it, every sensor) silent
+    silent: tuple[str, ...] = ()  # the configuration's sensors that have sent nothing for their silent_after_s
 
 
 @dataclass(frozen=True, slots=True)

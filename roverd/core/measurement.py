@@ -239,6 +239,21 @@ def twist_measurement(
     return Measurement(t, vector, cov, tuple(mask), threshold, gate, source)
 
 
+# A rover whose motors are off, some time after they went off: every velocity and acceleration is zero.
+# Sigmas: 0.1 m/s and 0.3 rad/s (a wheel still spinning down, e.g. 0.3 m/s one 0.1 s motor time constant
+# after neutral is 0.11 m/s), 1 m/s^2 (that spin-down decelerates at about v / tau). Fused repeatedly while the
+# wheels stay silent, they pull the estimate to rest within a few steps without claiming more than that.
+STANDSTILL_VARIANCES: tuple[float, ...] = (0.01, 0.01, 0.01, 0.09, 0.09, 0.09, 1.0, 1.0, 1.0)
+_STANDSTILL_MASK = (False,) * 6 + (True,) * 9
+
+
+def standstill_measurement(t: float, source: str = "standstill") -> Measurement:
+    """Zero twist and acceleration at time t (s): the rover is at rest (STANDSTILL_VARIANCES)."""
+    cov = np.zeros((STATE_SIZE, STATE_SIZE))
+    cov[6:, 6:] = np.diag(STANDSTILL_VARIANCES)
+    return Measurement(t, np.zeros(STATE_SIZE), cov, _STANDSTILL_MASK, source=source)
+
+
 def position_measurement(
     t: float,
     position_m: ArrayLike,

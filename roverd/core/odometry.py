@@ -157,7 +157,7 @@ class WheelOdometry:
             if t < t0:
                 raise ValueError(f"time went backwards: {t} < {t0}")
             if self._rebase_pending:
-                dl, dr = self._rebase_delta(left_ticks, right_ticks)
+                dl, dr = self._rebase_delta(left_ticks, right_ticks, may_continue=True)
                 rebased = True
             else:
                 dl = (left_ticks - self._last_left + _HALF) % _WRAP - _HALF
@@ -165,7 +165,7 @@ class WheelOdometry:
                 limit = self._max_ticks_per_s * (t - t0) + self._jump_slack_ticks
                 if abs(dl) > limit or abs(dr) > limit:
                     # Faster than the motors can turn: the firmware reset and we missed the event.
-                    dl, dr = self._rebase_delta(left_ticks, right_ticks)
+                    dl, dr = self._rebase_delta(left_ticks, right_ticks, may_continue=False)
                     rebased = True
         self._rebase_pending = False
         self._last_t = t
@@ -239,11 +239,21 @@ class WheelOdometry:
         _set_rebased(r, rebased)
         return r
 
-    def _rebase_delta(self, left_ticks: int, right_ticks: int) -> tuple[int, int]:
-        # A reset firmware counts up from zero, so small counts are ticks since the reset and are kept;
-        # anything else (a spurious rebase) becomes the new baseline and moves nothing.
+    def _rebase_delta(self, left_ticks: int, right_ticks: int, may_continue: bool) -> tuple[int, int]:
+        # A reset firmware counts up from zero (small counts are ticks since the reset); a board that kept
+        # running through a reconnect continues from the last counts (may_continue: not when the counts just
+        # jumped faster than the motors turn). Across a lost link the rover hardly moves (the firmware's
+        # watchdog stops the motors), so the reading that means less motion is believed: taking continued
+        # counts as ticks since a reset would add the whole count as one jump. Beyond rebase_max_ticks either
+        # way, the counts become the new baseline and move nothing.
         m = self._params.rebase_max_ticks
-        if abs(left_ticks) <= m and abs(right_ticks) <= m:
+        since = max(abs(left_ticks), abs(right_ticks))
+        cont_l = (left_ticks - self._last_left + _HALF) % _WRAP - _HALF
+        cont_r = (right_ticks - self._last_right + _HALF) % _WRAP - _HALF
+        cont = max(abs(cont_l), abs(cont_r))
+        if may_continue and cont < since and cont <= m:
+            return cont_l, cont_r
+        if since <= m:
             return left_ticks, right_ticks
         return 0, 0
 

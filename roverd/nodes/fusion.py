@@ -43,12 +43,15 @@ from roverd.core.measurement import (
     Measurement,
     Mounting,
     position_measurement,
+    standstill_measurement,
     twist_measurement,
 )
 from roverd.core.navsat import NavSat, NavSatParams
 from roverd.messages import FusedState, GpsFix, ImuSample, WheelOdom
 from roverd.record.rosbag import BagOdometry
 from roverd.topics import FUSION_GLOBAL, FUSION_LOCAL, ODOM_WHEEL, PHONE_GPS, PHONE_IMU
+
+STANDSTILL = "standstill"  # the source named on the zero-velocity measurements of a rover whose wheels are silent
 
 log = logging.getLogger(__name__)
 
@@ -193,6 +196,16 @@ class FusionEngine:
         self._last_measurement_t: float | None = None
         self.accepted = 0
         self.rejected = 0
+        # Silence: when each sensor last sent something, and how long without makes it silent.
+        self._silence_s = [(n, sc.silence_s) for n, sc in self.sensors.items()]
+        self._last_seen: dict[str, float] = {}
+        # The wheels whose silence means stopped motors: our firmware's (its watchdog), not a bag's robot.
+        wheels = [n for n, sc in self.sensors.items() if sc.kind == "odometry" and sc.source == ODOM_WHEEL.name]
+        self._wheels = wheels if cfg.stop_when_wheels_silent else []
+        self._stop_after_s = min((self.sensors[n].silence_s for n in wheels), default=math.inf)
+        self._odometry = [n for n, sc in self.sensors.items() if sc.kind == "odometry"]
+        self._standstill_t: float | None = None  # time of the last zero-velocity measurement fused
+        self.standstills = 0  # zero-velocity measurements fused while the wheels were silent
 
     # -- input --
 
@@ -316,17 +329,20 @@ class FusionEngine:
 
     def step(self, now: float) -> FusedState | None:
         """Fuse everything queued up to `now` in time order; the estimate at `now` (None before any data)."""
+        last_seen = self._last_seen
         while self._queue and self._queue[0][0] <= now:
-            _, _, name, msg = heapq.heappop(self._queue)
+            t_msg, _, name, msg = heapq.heappop(self._queue)
+            if t_msg > last_seen.get(name, -math.inf):
+                last_seen[name] = t_msg
             for m in self._measurements(name, self.sensors[name], msg):
-                ok = self.history.process(m) if self.history is not None else self.filter.process(m)
+                ok = self._fuse(m)
                 if ok:
                     self.accepted += 1
                 else:
                     self.rejected += 1
-                self._last_measurement_t = m.t
         if not self.filter.initialized:
             return None
+        stopped = self._stop_if_wheels_silent(now)
         t = self.filter.last_time or now
         stale = self._last_measurement_t is None or now - self._last_measurement_t > self.cfg.sensor_timeout_s
         if (self.cfg.predict_to_current_time or stale) and now > t:
@@ -341,8 +357,46 @@ class FusionEngine:
             lat, lon, _ = self.navsat.map_to_geodetic((xs[S.X], xs[S.Y], 0.0))
         # positional: FusedState's field order (t, frame, config, x, y, z, yaw, vx, vy, vyaw, cov_xy, var_yaw,
         # roll, pitch, lat, lon); a third cheaper than keywords at 30 Hz per configuration
+        silent = tuple(n for n, after_s in self._silence_s if not now - last_seen.get(n, -math.inf) <= after_s)
+        if self._odometry:
+            stale = stopped or all(n in silent for n in self._odometry)
+        else:
+            stale = len(silent) == len(self._silence_s)
         return FusedState(t, self.frame, self.name, xs[S.X], xs[S.Y], xs[S.Z], xs[S.YAW], xs[S.VX], xs[S.VY],
-                          xs[S.VYAW], ((p00, p01), (p10, p11)), pyaw, xs[S.ROLL], xs[S.PITCH], lat, lon)
+                          xs[S.VYAW], ((p00, p01), (p10, p11)), pyaw, xs[S.ROLL], xs[S.PITCH], lat, lon, stale,
+                          silent)
+
+    def _fuse(self, m: Measurement) -> bool:
+        ok = self.history.process(m) if self.history is not None else self.filter.process(m)
+        self._last_measurement_t = m.t
+        return ok
+
+    def _stop_if_wheels_silent(self, now: float) -> bool:
+        """Hold the estimate at rest while every wheel sensor is silent at `now`; True while it does.
+
+        robot_localization keeps predicting with the last velocity, and nothing else measures it, so a silent
+        Arduino (a pulled cable) made the estimate drive on at 0.3 m/s (faster, with the acceleration state)
+        while the rover stood: the firmware's watchdog neutralises the motors motor_timeout_ms after the last
+        MOTOR frame, and the drive node commands zero without wheel speeds. After silent_after_s the rover is
+        at rest: zero velocity and acceleration are fused then, and at every step while the silence lasts,
+        so the estimate neither moves nor builds up the velocity variance (and the position's correlation with
+        it) whose correction made the estimate jump when the wheels came back.
+        """
+        if not self._wheels:
+            return False
+        seen = [self._last_seen[n] for n in self._wheels if n in self._last_seen]
+        if not seen:
+            return False  # never driven: nothing to stop
+        rest_t = max(seen) + self._stop_after_s
+        if not now > rest_t:
+            return False
+        # the first one at the moment the rover is known to stand (independent of the step phase), then now
+        first = self._standstill_t is None or self._standstill_t < rest_t
+        for t in (rest_t, now) if first else (now,):
+            self._fuse(standstill_measurement(t, STANDSTILL))
+            self.standstills += 1
+            self._standstill_t = t
+        return True
 
     @property
     def state_size(self) -> int:

@@ -26,7 +26,7 @@ from roverd import params
 from roverd.bus import Bus
 from roverd.config import Config
 from roverd.links.phone import PhoneLink
-from roverd.messages import CmdVel, EncoderTicks, SonarEcho
+from roverd.messages import ArduinoStatus, CmdVel, EncoderTicks, SonarEcho
 from roverd.nodes.drive import DriveNode
 from roverd.nodes.fusion import FusionNode
 from roverd.nodes.odometry import OdometryNode
@@ -39,7 +39,7 @@ from roverd.sim.phone import imu_event, location_of
 from roverd.sim.scenarios import SCENARIOS, Scenario
 from roverd.sim.sensors import EncoderReading, GpsReading, ImuReading, SonarReading
 from roverd.sim.service import build_rover, site_declination_deg
-from roverd.topics import ALL, ARDUINO_ENCODERS, ARDUINO_SONAR, CMD_VEL, MOTOR_CMD, SIM_TRUTH
+from roverd.topics import ALL, ARDUINO_ENCODERS, ARDUINO_SONAR, ARDUINO_STATUS, CMD_VEL, MOTOR_CMD, SIM_TRUTH
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +72,25 @@ class HeadlessRun:
         return math.hypot(self.truth_end[0] - self.truth_start[0], self.truth_end[1] - self.truth_start[1])
 
 
+@dataclass(frozen=True)
+class Silence:
+    """Devices that send nothing from start_s to end_s with their ports open (a pulled cable, a hung phone)."""
+
+    start_s: float
+    end_s: float
+    arduino: bool = True  # no frames either way: MOTOR frames are lost too, so the firmware's watchdog stops
+    phone: bool = True
+    reset: bool = False  # the board reboots at end_s (a USB-powered Uno on a replugged cable): counts restart at 0
+
+    def silent(self, device: str, t: float) -> bool:
+        """True while `device` ("arduino" or "phone") sends nothing at time t (s)."""
+        return getattr(self, device) and self.start_s <= t < self.end_s
+
+
+def _int32(n: int) -> int:
+    return (n + (1 << 31)) % (1 << 32) - (1 << 31)
+
+
 class _Schedule:
     """A periodic deadline on the virtual clock."""
 
@@ -96,11 +115,17 @@ def _writer_for(writer: McapLogWriter, topic: str) -> Callable[[Any], None]:
 
 
 def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = None,
-                 speed: float | None = None) -> HeadlessRun:
-    """Drive the scenario through the daemon's nodes on the simulator's clock; optionally record it."""
+                 speed: float | None = None, silence: Silence | None = None,
+                 observe: Callable[[Bus], None] | None = None) -> HeadlessRun:
+    """Drive the scenario through the daemon's nodes on the simulator's clock; optionally record it.
+
+    `silence` cuts devices off for a while; `observe` is given the bus before the run (to listen to topics).
+    """
     started = time.perf_counter()
     rover = build_rover(cfg.sim)
     bus = Bus()
+    if observe is not None:
+        observe(bus)
     safety = Safety(bus)
     odometry = OdometryNode(bus, params.odometry(cfg))
     drive = DriveNode(bus, cfg, safety)
@@ -128,8 +153,20 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     pings = bus.get(ARDUINO_SONAR)
     cmd_topic = bus.get(CMD_VEL)
     truth_topic = bus.get(SIM_TRUTH)
+    status = bus.get(ARDUINO_STATUS)
     motor = bus.get(MOTOR_CMD)
-    motor.listen("sim", lambda m: rover.set_motors(m.left, m.right))
+    last_motor_s = 0.0
+    motor_timeout_s = cfg.arduino.motor_timeout_ms / 1000.0
+
+    def on_motor(m: Any) -> None:
+        nonlocal last_motor_s
+        if silence is None or not silence.silent("arduino", rover.t_s):
+            rover.set_motors(m.left, m.right)
+            last_motor_s = rover.t_s
+
+    motor.listen("sim", on_motor)
+    link_down = False  # the Arduino link has reported the silence (as links.arduino does after stale_timeout_s)
+    count_offset = (0, 0)  # counts at the board's reboot, so that they restart at 0 after it
 
     seq = 0
     drive_s, fusion_s = _Schedule(cfg.drive.rate_hz), _Schedule(cfg.fusion.configs[cfg.fusion.local].frequency_hz)
@@ -143,9 +180,28 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
         t = rover.t_s
         yaw_ref += scenario.request(t_prev)[1] * (t - t_prev) if t_prev < scenario.duration_s else 0.0
         t_prev = t
+        if silence is not None:
+            if rover.motors != (0.0, 0.0) and t - last_motor_s >= motor_timeout_s - 1e-9:
+                rover.set_motors(0.0, 0.0)  # the firmware's watchdog: no MOTOR frame for motor_timeout_ms
+            quiet = silence.silent("arduino", t)
+            event: Any = None
+            if quiet and not link_down and t - silence.start_s >= cfg.arduino.stale_timeout_s:
+                link_down, event = True, "disconnected"
+            elif link_down and not quiet:
+                link_down, event = False, "hello"
+                if silence.reset:
+                    count_offset = rover.encoder_counts()
+            if event is not None:
+                st = ArduinoStatus(t=t, event=event, connected=not link_down)
+                status.publish(st)
+                odometry.on_status(st)
+            readings = [r for r in readings if not (
+                silence.silent("arduino", t) and isinstance(r, EncoderReading | SonarReading)
+                or silence.silent("phone", t) and isinstance(r, ImuReading | GpsReading))]
         for r in readings:
             if isinstance(r, EncoderReading):
-                frame = wire.Encoders(int(t * 1000) & 0xFFFFFFFF, r.left_ticks, r.right_ticks, 0)
+                left, right = _int32(r.left_ticks - count_offset[0]), _int32(r.right_ticks - count_offset[1])
+                frame = wire.Encoders(int(t * 1000) & 0xFFFFFFFF, left, right, 0)
                 for d in decoder.feed(wire.encode(frame, seq)):
                     assert isinstance(d.frame, wire.Encoders)
                     msg = EncoderTicks(t=t, device_ms=d.frame.device_ms, left_ticks=d.frame.left_ticks,
@@ -155,7 +211,8 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
                 seq = (seq + 1) & 0xFF
             elif isinstance(r, SonarReading):
                 ping = SonarEcho(t=t, device_ms=int(t * 1000), angle_deg=r.angle_deg, echo_us=r.echo_us,
-                                 left_ticks=r.left_ticks, right_ticks=r.right_ticks)
+                                 left_ticks=_int32(r.left_ticks - count_offset[0]),
+                                 right_ticks=_int32(r.right_ticks - count_offset[1]))
                 pings.publish(ping)
                 sonar.on_ping(ping)
             elif isinstance(r, ImuReading):
