@@ -143,6 +143,7 @@ async def test_websocket_streams_state_at_the_configured_rate(rig: Rig) -> None:
     assert 15 <= len(states) <= 24, len(states)  # 20 Hz by default
     doc = states[-1]
     assert doc["odom"]["x"] == 1.5 and doc["odom"]["cov_xy"] == [[0.01, 0.0], [0.0, 0.02]]
+    assert doc["odom"]["stale"] is False and doc["odom"]["silent"] == []
     for key in ("t", "mode", "odom", "map", "wheels", "sonar", "links", "gps", "safety"):
         assert key in doc
     assert doc["links"]["arduino"]["connected"] is False and doc["links"]["phone"]["imu_samples"] == 0

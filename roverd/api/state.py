@@ -13,6 +13,7 @@ from typing import Any
 
 from roverd.bus import Bus
 from roverd.messages import FusedState, WheelOdom
+from roverd.nodes.drive import ODOM_STALE_S
 from roverd.runtime import Runtime
 from roverd.topics import (
     FUSION_GLOBAL,
@@ -41,17 +42,20 @@ def _cov(m: tuple[tuple[float, float], tuple[float, float]]) -> list[list[float 
     return [[_num(m[0][0], 6), _num(m[0][1], 6)], [_num(m[1][0], 6), _num(m[1][1], 6)]]
 
 
-def _odom_block(fused: FusedState | None, wheel: WheelOdom | None) -> dict[str, Any]:
+def _odom_block(fused: FusedState | None, wheel: WheelOdom | None, now: float) -> dict[str, Any]:
     if fused is not None:
         return {"x": _num(fused.x_m), "y": _num(fused.y_m), "yaw": _num(fused.yaw_rad), "vx": _num(fused.vx_mps),
-                "vyaw": _num(fused.vyaw_rps), "cov_xy": _cov(fused.cov_xy), "var_yaw": _num(fused.var_yaw, 6)}
+                "vyaw": _num(fused.vyaw_rps), "cov_xy": _cov(fused.cov_xy), "var_yaw": _num(fused.var_yaw, 6),
+                "stale": fused.stale, "silent": list(fused.silent)}
     if wheel is not None:
         p = wheel.pose_cov
+        # raw wheel odometry: stale when the drive node would no longer trust it either
+        stale = now - wheel.t > ODOM_STALE_S
         return {"x": _num(wheel.x_m), "y": _num(wheel.y_m), "yaw": _num(wheel.yaw_rad), "vx": _num(wheel.vx_mps),
                 "vyaw": _num(wheel.vyaw_rps), "cov_xy": _cov(((p[0], p[1]), (p[3], p[4]))),
-                "var_yaw": _num(p[8], 6)}
+                "var_yaw": _num(p[8], 6), "stale": stale, "silent": []}
     return {"x": 0.0, "y": 0.0, "yaw": 0.0, "vx": 0.0, "vyaw": 0.0, "cov_xy": [[0.0, 0.0], [0.0, 0.0]],
-            "var_yaw": 0.0}
+            "var_yaw": 0.0, "stale": True, "silent": []}
 
 
 def build_state(bus: Bus, runtime: Runtime) -> dict[str, Any]:
@@ -69,10 +73,11 @@ def build_state(bus: Bus, runtime: Runtime) -> dict[str, Any]:
 
     estop = bool(safety and safety.estop)
     teleop = runtime.teleop_active()
+    now = time.monotonic()
     doc: dict[str, Any] = {
-        "t": round(time.monotonic(), 4),
+        "t": round(now, 4),
         "mode": "estop" if estop else ("teleop" if teleop else "idle"),
-        "odom": _odom_block(local, wheel),
+        "odom": _odom_block(local, wheel, now),
         "map": None,
         "wheels": {
             side: {
@@ -101,7 +106,8 @@ def build_state(bus: Bus, runtime: Runtime) -> dict[str, Any]:
     if glob is not None:
         doc["map"] = {"x": _num(glob.x_m), "y": _num(glob.y_m), "yaw": _num(glob.yaw_rad),
                       "lat": _num(glob.lat_deg, 8), "lon": _num(glob.lon_deg, 8),
-                      "cov_xy": _cov(glob.cov_xy), "var_yaw": _num(glob.var_yaw, 6)}
+                      "cov_xy": _cov(glob.cov_xy), "var_yaw": _num(glob.var_yaw, 6),
+                      "stale": glob.stale, "silent": list(glob.silent)}
     if gps is not None:
         doc["gps"] = {"lat": _num(gps.lat_deg, 8), "lon": _num(gps.lon_deg, 8), "alt": _num(gps.alt_m, 3),
                       "accuracy_m": _num(gps.accuracy_m, 2), "t": round(gps.t, 4)}

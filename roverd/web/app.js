@@ -448,8 +448,11 @@
     setText('r-speed', fmt(pick(s, 'odom', 'vx'), 2, 'm/s'));
     const vyaw = num(pick(s, 'odom', 'vyaw'));
     setText('r-turn', vyaw === null ? '—' : vyaw.toFixed(2) + ' rad/s (' + deg(vyaw).toFixed(0) + '°/s)');
+    // a stale estimate is held, not measured: say so, and which sensors are silent
+    const staleText = (p) => p.stale !== true ? ''
+      : ' · STALE' + (Array.isArray(p.silent) && p.silent.length ? ' (silent: ' + p.silent.join(', ') + ')' : '');
     const poseText = (p) => !obj(p) || num(p.x) === null ? '—'
-      : fmt(p.x, 2) + ', ' + fmt(p.y, 2) + ' m · ' + fmt(deg(p.yaw), 0, '°');
+      : fmt(p.x, 2) + ', ' + fmt(p.y, 2) + ' m · ' + fmt(deg(p.yaw), 0, '°') + staleText(p);
     setText('r-odom', poseText(pick(s, 'odom')));
     setText('r-map', poseText(pick(s, 'map')));
     const sonarRange = num(pick(s, 'sonar', 'range_m'));
