@@ -178,6 +178,34 @@ def test_bad_dt_and_gains_rejected() -> None:
         PidGains(output_limit=1.5)
 
 
+@pytest.mark.parametrize("field_name", ["kff", "kp", "ki", "kd", "derivative_tau_s", "deadband", "output_limit"])
+@pytest.mark.parametrize("value", [math.inf, math.nan])
+def test_non_finite_gains_are_refused(field_name: str, value: float) -> None:
+    with pytest.raises(ValueError, match="finite|output_limit"):
+        PidGains(**{field_name: value})
+
+
+@pytest.mark.parametrize(("target", "measured", "dt"), [
+    (0.1, math.nan, DT), (0.1, math.inf, DT), (0.1, -math.inf, DT), (math.nan, 0.1, DT), (math.inf, 0.0, DT),
+    (0.1, 0.1, math.nan), (0.1, 0.1, math.inf),
+])
+def test_a_non_finite_input_gives_zero_and_a_fresh_start(target: float, measured: float, dt: float) -> None:
+    pid = WheelPid(replace(PidGains(), deadband=0.03))
+    for _ in range(20):
+        pid.step(0.3, 0.2, DT)  # running, with an integral
+    assert pid.integral != 0.0
+    assert pid.step(target, measured, dt) == 0.0  # not -output_limit (the clamp passes NaN through as that)
+    assert pid.integral == 0.0 and pid.last.command == 0.0
+    fresh = WheelPid(replace(PidGains(), deadband=0.03))
+    assert pid.step(0.3, 0.2, DT) == fresh.step(0.3, 0.2, DT)  # the next finite sample starts afresh
+
+
+def test_an_overflowing_state_gives_zero_not_full_reverse() -> None:
+    pid = WheelPid(replace(PidGains(), kp=1e308, kff=1e308))
+    assert pid.step(1e300, -1e300, DT) == 0.0  # kp * error overflows to inf; inf - inf is NaN
+    assert pid.integral == 0.0
+
+
 # --- relay auto-tune (core/autotune) ---------------------------------------------------------------------
 
 

@@ -33,6 +33,11 @@ class PidGains:
     stop_speed_mps: float = 0.02  # |measured| below this with a zero target counts as stopped
 
     def __post_init__(self) -> None:
+        values = (self.kff, self.kp, self.ki, self.kd, self.derivative_tau_s, self.reference_tau_s,
+                  self.measurement_lag_s, self.measurement_window_s, self.output_limit, self.deadband,
+                  self.stop_speed_mps)
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError("PID gains and time constants must be finite")
         if not 0.0 < self.output_limit <= 1.0:
             raise ValueError("output_limit must be in (0, 1]")
         times = (self.derivative_tau_s, self.reference_tau_s, self.measurement_lag_s, self.measurement_window_s)
@@ -125,6 +130,10 @@ class WheelPid:
     def step(self, target_mps: float, measured_mps: float, dt_s: float) -> float:
         """One control period: wheel target and measured speed, m/s, period dt_s, s -> command in -1..1."""
         g = self.gains
+        if not (math.isfinite(target_mps) and math.isfinite(measured_mps) and math.isfinite(dt_s)):
+            # min/max clamping passes NaN through as -output_limit (full reverse); a non-finite input means
+            # the loop knows nothing, so it stops and starts afresh from the next finite sample.
+            return self._stop()
         if not dt_s > 0.0:
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
         self._update_derivative(measured_mps, dt_s)
@@ -160,10 +169,20 @@ class WheelPid:
             self._integral = candidate
         i = g.ki * self._integral
         u = ff + p + i + d
+        if not math.isfinite(u):
+            # Finite inputs can still overflow (a huge gain, an integral grown without bound): the state is
+            # no longer a valid one to continue from.
+            return self._stop()
         offset = self._offset(u)
         command = min(g.output_limit, max(-g.output_limit, u + offset))
         self.last = PidTerms(reference, ff, p, i, d, offset, command, command != u + offset)
         return command
+
+    def _stop(self) -> float:
+        """Output 0 and forget the state: what the loop does when its inputs or state are not finite."""
+        self.reset()
+        self.last = PidTerms(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False)
+        return 0.0
 
     def _offset(self, u: float) -> float:
         if u == 0.0:
