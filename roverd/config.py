@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import math
 import os
+import re
+import reprlib
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -21,9 +23,11 @@ NonNegative = Annotated[float, Field(ge=0)]
 
 
 class Section(BaseModel):
-    """Base of every config section: immutable, unknown keys rejected."""
+    """Base of every config section: immutable, unknown keys rejected, every float finite."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True)
+    # TOML spells inf and nan; no gain, limit or position means either (an infinite ki turns the PID's output
+    # into NaN). Subclasses' model_config merges with this one, and it reaches floats inside tuples and lists.
+    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True, allow_inf_nan=False)
 
 
 class ArduinoConfig(Section):
@@ -390,28 +394,76 @@ def _allowed_keys(loc: tuple[int | str, ...]) -> list[str]:
     return sorted(model.model_fields)
 
 
-def format_errors(err: ValidationError, data: dict[str, Any]) -> list[str]:
-    """One line per error: dotted key, the bad value and what is allowed."""
+# Values and keys in error lines are shown shortened and depth-limited: a file's value may be a 4,000-digit
+# number or an array nested hundreds deep (whose plain repr() itself overflows the stack).
+_SHOW = reprlib.Repr()
+_SHOW.maxlevel, _SHOW.maxstring, _SHOW.maxother, _SHOW.maxlong, _SHOW.maxlist = 2, 80, 80, 40, 6
+_MAX_KEY_CHARS = 120
+
+# Enough of TOML's key syntax to find the line that sets a key: [table] / [[array]] headers and `a.b = ...`.
+_KEY = r"""(?:[A-Za-z0-9_-]+|"(?:[^"\\\n]|\\.)*"|'[^'\n]*')"""
+_DOTTED = rf"{_KEY}(?:[ \t]*\.[ \t]*{_KEY})*"
+_HEADER = re.compile(rf"[ \t]*\[\[?[ \t]*({_DOTTED})[ \t]*\]\]?[ \t]*(?:#.*)?$")
+_ASSIGN = re.compile(rf"[ \t]*({_DOTTED})[ \t]*=")
+_KEY_PART = re.compile(_KEY)
+
+
+def _key_parts(dotted: str) -> tuple[str, ...]:
+    return tuple(k[1:-1] if k[0] in "\"'" else k for k in _KEY_PART.findall(dotted))
+
+
+def key_lines(text: str) -> dict[tuple[str, ...], int]:
+    """Where a TOML text first names each table and key: key path -> line number (1-based)."""
+    found: dict[tuple[str, ...], int] = {}
+    table: tuple[str, ...] = ()
+    for number, line in enumerate(text.split("\n"), 1):
+        if m := _HEADER.match(line):
+            table = _key_parts(m.group(1))
+            found.setdefault(table, number)
+        elif m := _ASSIGN.match(line):
+            found.setdefault(table + _key_parts(m.group(1)), number)
+    return found
+
+
+def _line_of(loc: tuple[int | str, ...], lines: dict[tuple[str, ...], int]) -> int | None:
+    """The line of the key at loc, else of the nearest enclosing table the text names (indices skipped)."""
+    path = tuple(p for p in loc if isinstance(p, str))
+    while path:
+        if path in lines:
+            return lines[path]
+        path = path[:-1]
+    return None
+
+
+def format_errors(err: ValidationError, data: dict[str, Any], text: str | None = None) -> list[str]:
+    """One line per error: dotted key, the bad value and what is allowed (and its line, given the text)."""
     lines = []
+    where = key_lines(text) if text is not None else {}
     for e in err.errors():
         loc = tuple(e["loc"])
         key = ".".join(str(p) for p in loc) or "(top level)"
+        if len(key) > _MAX_KEY_CHARS:
+            key = key[:_MAX_KEY_CHARS] + "..."
         value = e.get("input", _lookup(data, loc))
         if e["type"] == "extra_forbidden":
             allowed = ", ".join(_allowed_keys(loc))
-            lines.append(f"{key} = {value!r}: unknown key (allowed here: {allowed})")
+            line = f"{key} = {_SHOW.repr(value)}: unknown key (allowed here: {allowed})"
         else:
-            shown = "(section)" if isinstance(value, dict) else repr(value)
-            lines.append(f"{key} = {shown}: {e['msg']}")
+            shown = "(section)" if isinstance(value, dict) else _SHOW.repr(value)
+            line = f"{key} = {shown}: {e['msg']}"
+        number = _line_of(loc, where)
+        lines.append(line if number is None else f"{line} (line {number})")
     return lines
 
 
-def parse(data: dict[str, Any]) -> Config:
-    """Validate a config mapping; raises ConfigError listing every problem."""
+def parse(data: dict[str, Any], text: str | None = None) -> Config:
+    """Validate a config mapping (read from text, if given: errors then name lines); raises ConfigError."""
     try:
         return Config.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(format_errors(err, data)) from None
+        raise ConfigError(format_errors(err, data, text)) from None
+    except RecursionError:
+        raise ConfigError(["(top level): values nested too deeply"]) from None
 
 
 def _apply_overrides(data: dict[str, Any], overrides: dict[str, Any]) -> None:
@@ -426,6 +478,54 @@ def _apply_overrides(data: dict[str, Any], overrides: dict[str, Any]) -> None:
         node[leaf] = value
 
 
+# A config is a few KB. The cap bounds what a wrong path costs: /dev/zero or a multi-GB log is refused after
+# reading one MiB, where read_text() would read until memory ran out.
+MAX_FILE_BYTES = 1 << 20
+_BOM = b"\xef\xbb\xbf"
+
+
+def _read_capped(path: str | Path) -> bytes:
+    """At most MAX_FILE_BYTES of the file (regular or not); ConfigError if it cannot be read or is longer."""
+    try:
+        with open(path, "rb") as fp:
+            raw = fp.read(MAX_FILE_BYTES + 1)
+    except OSError as exc:
+        raise ConfigError([f"{path}: cannot read: {exc.strerror or exc}"]) from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ConfigError([f"{path}: longer than {MAX_FILE_BYTES} bytes: not a roverd config file"])
+    return raw
+
+
+def _decode(path: str | Path, raw: bytes) -> str:
+    """The file's text: UTF-8, as TOML requires, with an optional BOM (Windows editors write one)."""
+    if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
+        raise ConfigError([f"{path}: line 1: UTF-16 text; TOML is UTF-8 (save the file as UTF-8)"])
+    raw = raw.removeprefix(_BOM)
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw.count(b"\n", 0, exc.start) + 1
+        column = exc.start - (raw.rfind(b"\n", 0, exc.start) + 1) + 1
+        raise ConfigError(
+            [f"{path}: line {line}, column {column}: byte 0x{raw[exc.start]:02x} is not UTF-8 text (TOML is UTF-8)"]
+        ) from None
+
+
+def _parse_toml(path: str | Path, text: str) -> dict[str, Any]:
+    """The TOML document; every way tomllib can fail becomes a ConfigError."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:  # its message names the line and column
+        raise ConfigError([f"{path}: not valid TOML: {exc}"]) from None
+    except RecursionError:
+        raise ConfigError([f"{path}: not valid TOML: arrays or inline tables nested too deeply"]) from None
+    except ValueError as exc:
+        # Python refuses to convert integers of more than sys.get_int_max_str_digits() digits.
+        digits = re.search(r"[0-9_]{1000,}", text)
+        at = f" (line {text.count(chr(10), 0, digits.start()) + 1})" if digits else ""
+        raise ConfigError([f"{path}: not valid TOML{at}: {str(exc).split(';')[0]}"]) from None
+
+
 def load(
     path: str | Path | None,
     env: dict[str, str] | None = None,
@@ -434,18 +534,13 @@ def load(
     """Load a TOML file (None: the defaults), apply dotted-key overrides (command line) and ROVERD_TOKEN."""
     env = dict(os.environ) if env is None else env
     data: dict[str, Any] = {}
+    text: str | None = None
     if path is not None:
-        try:
-            text = Path(path).read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ConfigError([f"{path}: cannot read: {exc.strerror}"]) from None
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError([f"{path}: not valid TOML: {exc}"]) from None
+        text = _decode(path, _read_capped(path))
+        data = _parse_toml(path, text)
     if overrides:
         _apply_overrides(data, overrides)
-    config = parse(data)
+    config = parse(data, text)
     token = env.get("ROVERD_TOKEN")
     if token:
         config = config.model_copy(update={"api": config.api.model_copy(update={"token": token})})
