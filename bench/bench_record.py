@@ -107,6 +107,7 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
                 encode(msg)
 
         def write_all() -> None:
+            path.unlink(missing_ok=True)  # the writer never replaces an existing recording
             with McapLogWriter(path, topics=topics.ALL) as writer:
                 for topic, msg in stream:
                     writer.write(topic, msg)

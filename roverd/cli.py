@@ -7,6 +7,7 @@ import asyncio
 import logging
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 from roverd import __version__, logs
@@ -42,6 +43,18 @@ def _load_or_exit(path: str | None, overrides: dict[str, Any] | None = None) -> 
         raise SystemExit(EXIT_CONFIG) from None
 
 
+def _record_exists(command: str, path: str | None, rotates: bool) -> bool:
+    """True (after saying so) when --record names an existing file: recordings are never overwritten."""
+    from roverd.record.writer import numbered_path
+
+    first = None if path is None else (numbered_path(Path(path), 0) if rotates else Path(path))
+    if first is None or not (first.exists() or first.is_symlink()):
+        return False
+    print(f"roverd {command}: --record {first} exists (recordings are never overwritten): choose another name",
+          file=sys.stderr)
+    return True
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     """roverd run: the daemon (simulator unless --serial or a config file says otherwise)."""
     from roverd.app import Daemon, RunOptions
@@ -50,6 +63,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     logs.setup(cfg.log.level)
     if args.sim and args.serial:
         print("roverd run: --sim and --serial exclude each other", file=sys.stderr)
+        return EXIT_CONFIG
+    if _record_exists("run", args.record, cfg.record.rotate_mb is not None or cfg.record.rotate_s is not None):
         return EXIT_CONFIG
     # DESIGN.md: with no config file and no --serial, `roverd run` drives the built-in simulator.
     sim = args.sim or (args.config is None and args.serial is None)
@@ -86,6 +101,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
     logs.setup(cfg.log.level if args.log_level is None else args.log_level)
     if args.record:
         from roverd.sim.headless import record_scenario
+
+        if _record_exists("sim", args.record, rotates=False):
+            return EXIT_CONFIG
 
         return record_scenario(cfg, args.scenario or "field_loop", args.record, speed=args.speed)
     try:

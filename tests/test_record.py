@@ -26,6 +26,7 @@ from mcap.stream_reader import StreamReader
 
 from roverd import topics
 from roverd.bus import Bus
+from roverd.config import parse
 from roverd.messages import EncoderTicks, FusedState, ImuSample, SonarRange, SonarScan
 from roverd.record import schema
 from roverd.record.reader import ReadReport, log_files, read_log, read_metadata
@@ -396,21 +397,124 @@ async def test_recorder_stops_cleanly_when_the_disk_fails(tmp_path: Path) -> Non
     rec.close()
 
 
-@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
-def test_recorder_start_on_a_full_disk_raises_and_leaves_no_subscription() -> None:
-    bus = Bus()
-    rec = Recorder(bus, [topics.ARDUINO_ENCODERS])
-    with pytest.raises(OSError):
-        rec.start("/dev/full")  # every write fails with ENOSPC
-    assert not rec.recording and rec.status().error is not None
-    assert bus.get(topics.ARDUINO_ENCODERS).subscriber_stats() == []
+_FULL_DISK = r"""
+import dataclasses, json, resource, signal, sys
+from roverd import topics
+from roverd.bus import Bus
+from roverd.config import parse
+from roverd.messages import EncoderTicks
+from roverd.record.writer import Recorder, WriterSettings
+
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # past the limit a write then fails with EFBIG, as on a full disk
+bus = Bus()
+rec = Recorder(bus, [topics.ARDUINO_ENCODERS], WriterSettings(chunk_size_bytes=4096, compression="none"))
+rec.start(sys.argv[1])
+soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[2]), hard))
+enc = bus.get(topics.ARDUINO_ENCODERS)
+for i in range(20000):
+    enc.publish(EncoderTicks(t=1.0 + i * 0.01, device_ms=i, left_ticks=i, right_ticks=-i))
+    if i % 100 == 0:
+        rec.pump()
+    if not rec.recording:
+        break
+print(json.dumps(dataclasses.asdict(rec.status())))
+"""
+
+
+def test_after_the_disk_fills_the_status_reports_the_bytes_written(tmp_path: Path) -> None:
+    path, limit = tmp_path / "full.mcap", 60_000
+    proc = subprocess.run([sys.executable, "-c", _FULL_DISK, str(path), str(limit)],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    status = json.loads(proc.stdout)
+    assert not status["recording"] and status["error"] and "too large" in status["error"].lower()
+    assert status["files"] == [str(path)]
+    assert status["bytes"] == path.stat().st_size and status["bytes"] >= limit - 4096  # not 0
+    back = list(read_log(path))  # what reached the disk is a recoverable recording
+    assert 0 < len(back) <= status["messages"]
+
+
+def test_reusing_a_name_never_truncates_the_earlier_recording(tmp_path: Path) -> None:
+    path = tmp_path / "drive.mcap"
+    _write(path, _stream(50))
+    before = path.read_bytes()
+    with pytest.raises(FileExistsError):
+        McapLogWriter(path, topics=topics.ALL)
+    rec = Recorder(Bus(), [topics.ARDUINO_ENCODERS])
+    with pytest.raises(FileExistsError):
+        rec.start(path)
+    assert path.read_bytes() == before and "exists" in (rec.status().error or "")
+    # The daemon's default names (a timestamp) take a free variant instead.
+    assert rec.start(path, unique=True) == tmp_path / "drive-1.mcap"
+    rec.stop()
+    assert rec.start(path, unique=True) == tmp_path / "drive-2.mcap"
     rec.close()
+    assert path.read_bytes() == before and len(list(read_log(path))) == len(_stream(50))
+
+
+def test_a_symlink_planted_in_the_recording_directory_is_never_followed(tmp_path: Path) -> None:
+    outside, rec_dir = tmp_path / "outside", tmp_path / "recordings"
+    outside.mkdir()
+    rec_dir.mkdir()
+    victim = outside / "victim"
+    victim.write_bytes(b"precious")
+    (rec_dir / "drive.mcap").symlink_to(victim)
+    (rec_dir / "new.mcap").symlink_to(outside / "created")  # dangling: following it would create the file
+    for name in ("drive.mcap", "new.mcap"):
+        with pytest.raises(FileExistsError):
+            McapLogWriter(rec_dir / name, topics=topics.ALL)
+    # A link waiting for the next file of a rotated recording: the recording stops there.
+    (rec_dir / "rot_0001.mcap").symlink_to(outside / "rotated")
+    w = McapLogWriter(rec_dir / "rot.mcap", WriterSettings(rotate_mb=0.01, chunk_size_bytes=2048))
+    def write_all() -> None:
+        for topic, msg in _stream(2000):
+            w.write(topic, msg)
+
+    with pytest.raises(FileExistsError):
+        write_all()
+    w.close()
+    assert victim.read_bytes() == b"precious"
+    assert sorted(p.name for p in outside.iterdir()) == ["victim"]
+    assert w.paths == [rec_dir / "rot_0000.mcap"] and read_log(w.paths[0])
+
+
+async def test_the_api_refuses_a_used_name_with_409_and_never_reuses_a_default_one(tmp_path: Path) -> None:
+    from tests.helpers.api_rig import make_rig
+
+    token = "record-token"
+    auth = {"Authorization": f"Bearer {token}"}
+    existing = tmp_path / "drive1.mcap"
+    existing.write_bytes(b"an earlier recording")
+    cfg = parse({"api": {"token": token}, "record": {"directory": str(tmp_path)}})
+    async for rig in make_rig(token, cfg):
+        rig.runtime.recorder = Recorder(rig.bus, list(topics.ALL))
+        c = rig.client
+        resp = await c.post("/api/record", json={"recording": True, "name": "drive1.mcap"}, headers=auth)
+        assert resp.status == 409 and (await resp.json())["error"] == "recording_exists"
+        assert existing.read_bytes() == b"an earlier recording"
+        first = await (await c.post("/api/record", json={"recording": True}, headers=auth)).json()
+        second = await (await c.post("/api/record", json={"recording": True}, headers=auth)).json()
+        await c.post("/api/record", json={"recording": False}, headers=auth)
+        rig.runtime.recorder.close()
+    assert first["path"] != second["path"]
+    assert all(read_metadata(Path(doc["path"]))["roverd_version"] for doc in (first, second))
+
+
+def test_run_with_record_naming_an_existing_file_exits_2_and_keeps_it(tmp_path: Path) -> None:
+    existing = tmp_path / "drive.mcap"
+    existing.write_bytes(b"an earlier recording")
+    proc = subprocess.run([sys.executable, "-m", "roverd", "run", "--sim", "--port", "0", "--record", str(existing)],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert proc.returncode == 2 and "exists" in proc.stderr and "Traceback" not in proc.stderr
+    assert existing.read_bytes() == b"an earlier recording"
 
 
 _KILLED_WRITER = r"""
 import asyncio, sys, time
 from roverd import topics
 from roverd.bus import Bus
+from roverd.config import parse
 from roverd.messages import EncoderTicks, ImuSample
 from roverd.record.writer import Recorder
 

@@ -339,7 +339,12 @@ async def post_record(request: web.Request) -> web.Response:
         directory = Path(rt.config.record.directory)
         try:
             await asyncio.to_thread(directory.mkdir, parents=True, exist_ok=True)
-            path = rt.recorder.start(directory / name)  # on the loop: it subscribes to the bus
+            # On the loop: it subscribes to the bus. A chosen name never replaces a recording; the default
+            # (a timestamp, the same for two starts in one second) takes a free variant instead.
+            path = rt.recorder.start(directory / name, unique=body.name is None)
+        except FileExistsError:
+            return error_response(409, "recording_exists", f"{name} already exists in the record directory: "
+                                  "choose another name (recordings are never overwritten)")
         except OSError as exc:
             return error_response(507, "cannot_record", f"{directory / name}: {exc.strerror or exc}")
         log.info("event=recording_started path=%s", path)
@@ -541,8 +546,8 @@ def openapi_document() -> dict[str, Any]:
                 "get": {"summary": "the recorder's state", "security": auth, "responses": {"200": json_ok, "401": err}},
                 "post": {"summary": "start or stop recording to MCAP", "security": auth,
                          "requestBody": body("RecordBody"),
-                         "responses": {"200": json_ok, "401": err, "413": err, "422": err, "503": err,
-                                       "507": err}}},
+                         "responses": {"200": json_ok, "401": err, "409": err, "413": err, "422": err,
+                                       "503": err, "507": err}}},
             "/api/openapi.json": {"get": {"summary": "this document", "responses": {"200": json_ok}}},
             "/api/ws": {"get": {"summary": "WebSocket: state at up to 30 Hz; send cmd_vel and estop messages",
                                 "security": auth, "parameters": [{"name": "token", "in": "query",

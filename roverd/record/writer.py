@@ -62,6 +62,33 @@ def numbered_path(path: Path, index: int) -> Path:
     return path.with_name(f"{path.stem}_{index:04d}{path.suffix or '.mcap'}")
 
 
+def _create(path: Path) -> IO[bytes]:
+    """A new file at path, open for writing: never an existing recording (O_EXCL), never through a symlink."""
+    # O_CREAT | O_EXCL fails on any existing name, a symlink (even a dangling one) included, so a reused name
+    # cannot truncate a recording and a link planted in the directory cannot send the bytes elsewhere;
+    # O_NOFOLLOW says the same where O_EXCL alone is weaker (some network file systems).
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC
+    fd = os.open(path, flags, 0o644)
+    try:
+        return os.fdopen(fd, "wb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def _unique(path: Path, attempt: int) -> Path:
+    """The attempt-th alternative name for path: drive.mcap, drive-1.mcap, drive-2.mcap, ..."""
+    return path if attempt == 0 else path.with_name(f"{path.stem}-{attempt}{path.suffix}")
+
+
+def _size_on_disk(fp: IO[bytes]) -> int:
+    """Bytes of the open file that reached it (after a failed write, fewer than the writer's position)."""
+    try:
+        return os.fstat(fp.fileno()).st_size
+    except OSError:
+        return fp.tell()
+
+
 def log_time_ns(t: float) -> int:
     """MCAP log time (ns, uint64) for a message time t (s); negative and non-finite times give 0."""
     if not math.isfinite(t) or t <= 0.0:
@@ -76,7 +103,11 @@ class _Channel:
 
 
 class McapLogWriter:
-    """Writes bus messages to an MCAP file (or a rotated series of them); call `close()` at the end."""
+    """Writes bus messages to an MCAP file (or a rotated series of them); call `close()` at the end.
+
+    Files are always new: an existing name is FileExistsError, unless `unique`, which takes the first free
+    name of drive.mcap, drive-1.mcap, drive-2.mcap, ... instead.
+    """
 
     def __init__(
         self,
@@ -87,8 +118,10 @@ class McapLogWriter:
         config_toml: str = "",
         clock: Callable[[], float] = time.monotonic,
         wall_clock: Callable[[], float] = time.time,
+        unique: bool = False,
     ) -> None:
         self.base_path = Path(path)
+        self._unique = unique
         self.settings = settings or WriterSettings()
         if self.settings.chunk_size_bytes < 1 or not self.settings.flush_interval_s > 0.0:
             raise ValueError("chunk_size_bytes and flush_interval_s must be positive")
@@ -111,11 +144,27 @@ class McapLogWriter:
 
     # --- files ---
 
-    def _open_next(self) -> None:
+    def _path(self, index: int) -> Path:
+        return numbered_path(self.base_path, index) if self.settings.rotates else self.base_path
+
+    def _create_next(self) -> tuple[Path, IO[bytes]]:
         index = len(self.paths)
-        path = numbered_path(self.base_path, index) if self.settings.rotates else self.base_path
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fp = open(path, "wb")  # owned by this object until _close_file
+        self._path(index).parent.mkdir(parents=True, exist_ok=True)
+        if index > 0 or not self._unique:
+            return self._path(index), _create(self._path(index))
+        base = self.base_path
+        for attempt in range(1000):
+            self.base_path = _unique(base, attempt)
+            try:
+                return self._path(index), _create(self._path(index))
+            except FileExistsError:
+                continue
+        self.base_path = base
+        raise FileExistsError(f"{base} and 999 alternative names exist")
+
+    def _open_next(self) -> None:
+        path, fp = self._create_next()  # fp is owned by this object until _close_file
+        index = len(self.paths)
         try:
             writer = Writer(
                 fp,
@@ -161,8 +210,9 @@ class McapLogWriter:
             fp.flush()
             if self.settings.fsync:
                 os.fsync(fp.fileno())
-            self.bytes_closed += fp.tell()
         finally:
+            # What the file holds, also when finishing failed (a full disk): the status must not say 0.
+            self.bytes_closed += _size_on_disk(fp)
             fp.close()
 
     def _channel(self, topic: str, msg_type: type) -> _Channel:
@@ -309,8 +359,11 @@ class Recorder:
         """True between start() and stop()."""
         return self._writer is not None
 
-    def start(self, path: str | Path) -> Path:
-        """Begin recording to path (stopping a recording in progress first); returns the first file's path."""
+    def start(self, path: str | Path, *, unique: bool = False) -> Path:
+        """Begin recording to path, a new file (stopping a recording in progress first); returns the first file.
+
+        An existing path is FileExistsError (never truncated); with `unique`, a free variant of the name is taken.
+        """
         if self._closed:
             raise RuntimeError("recorder is closed")
         self.stop()
@@ -321,11 +374,14 @@ class Recorder:
             for spec in self._topics
         ]
         try:
-            self._writer = McapLogWriter(path, self.settings, topics=self._topics, config_toml=self._config_toml)
+            self._writer = McapLogWriter(path, self.settings, topics=self._topics, config_toml=self._config_toml,
+                                         unique=unique)
         except OSError as exc:
             self._unsubscribe()
-            self.error = f"cannot open {path}: {exc}"
-            log.error("event=record_open_failed path=%s error=%s", path, exc)
+            self.error = f"cannot open {path}: {exc.strerror or exc}"
+            # A name in use is a refused request, not a fault of the recorder.
+            level = logging.WARNING if isinstance(exc, FileExistsError) else logging.ERROR
+            log.log(level, "event=record_open_failed path=%s error=%s", path, exc)
             raise
         self._files, self._messages, self._bytes, self._dropped, self._encode_errors = [], 0, 0, 0, 0
         log.info("event=record_start path=%s topics=%d", self._writer.paths[0], len(self._subs))
@@ -341,14 +397,20 @@ class Recorder:
         finally:
             self._unsubscribe()
             self._writer = None
-            try:
-                writer.close()
-            except OSError as exc:
-                self.error = f"closing {writer.paths[-1]}: {exc}"
-                log.error("event=record_close_failed path=%s error=%s", writer.paths[-1], exc)
-            self._files, self._bytes = list(writer.paths), writer.bytes_written
+            self._finish(writer)
         log.info("event=record_stop files=%d messages=%d bytes=%d", len(self._files), self._messages, self._bytes)
         return self._files
+
+    def _finish(self, writer: McapLogWriter) -> None:
+        """Close writer, keeping its files and the bytes they hold for status(), even if closing fails."""
+        try:
+            writer.close()
+        except OSError as exc:
+            if self.error is None:
+                self.error = f"closing {writer.paths[-1]}: {exc}"
+            log.error("event=record_close_failed path=%s error=%s", writer.paths[-1], exc)
+        finally:
+            self._files, self._bytes = list(writer.paths), writer.bytes_written
 
     def _unsubscribe(self) -> None:
         self._backlog = []
@@ -392,11 +454,7 @@ class Recorder:
             log.error("event=record_write_failed path=%s error=%s", writer.paths[-1], exc)
             self._unsubscribe()
             self._writer = None
-            try:
-                writer.close()
-            except OSError:
-                log.exception("event=record_close_failed path=%s", writer.paths[-1])
-            self._files = list(writer.paths)
+            self._finish(writer)
         self._messages += written
         return written
 
