@@ -72,7 +72,8 @@ class ReplayResult:
     first_imu_yaw: float | None
     messages: int
     wall_s: float
-    recovered: bool = False
+    recovered: bool = False  # an MCAP file without its index (a killed writer's), read to its last whole record
+    damage: str | None = None  # what ended the read early, if anything: the messages before it were replayed
     navsat: dict[str, NavSat] = field(default_factory=dict)  # each map-frame configuration's datum
     jobs: int = 1  # processes the configurations ran in
 
@@ -367,12 +368,27 @@ def _replay(path: str, config: Config, names: list[str], progress: TextIO | None
     step_until(t_last)
     if progress is not None and time.perf_counter() - started > 1.0:
         progress.write("\n")
-    recovered = isinstance(report, ReadReport) and bool(report.recovered or report.truncated)
+    if isinstance(report, ReadReport):
+        recovered = bool(report.recovered)
+        damage = "; ".join(f"{p.name}: {why}" for p, why in report.truncated.items()) or None
+    else:
+        recovered, damage = False, report.damage
+    if count == 0:
+        # Nothing to fuse is a failed replay, not an empty success (a damaged file reads as zero messages).
+        if damage:
+            raise ValueError(f"no message could be read ({_shorten(damage)})")
+        raise ValueError(f"no message to replay (it needs some of {', '.join(RAW_TOPICS)})")
     return ReplayResult(
         log=str(path), duration_s=t_last - (t_first or t_last), tracks=tracks, fixes=fixes, truth=truth,
         first_imu_yaw=first_imu_yaw, messages=count, wall_s=time.perf_counter() - started, recovered=recovered,
-        navsat={n: e.navsat for n, e in engines.items() if e.navsat is not None},
+        damage=damage, navsat={n: e.navsat for n, e in engines.items() if e.navsat is not None},
     )
+
+
+def _shorten(text: str, limit: int = 300) -> str:
+    """text on one line, at most limit characters."""
+    line = " ".join(str(text).split())
+    return line if len(line) <= limit else line[: limit - 3] + "..."
 
 
 # --- outputs ------------------------------------------------------------------------------------------------
@@ -532,14 +548,23 @@ def main(args: Any, config: Config, out: TextIO = sys.stdout) -> int:
     try:
         result = replay(args.log, config, args.fusion or None, progress=sys.stderr if sys.stderr.isatty() else None)
     except KeyError as exc:
-        print(f"roverd replay: {exc.args[0]}", file=sys.stderr)
+        print(f"roverd replay: {_shorten(exc.args[0])}", file=sys.stderr)
         return 2
-    except ValueError as exc:
-        print(f"roverd replay: {args.log}: {exc}", file=sys.stderr)
+    except (ValueError, OSError) as exc:  # not a log, a damaged one, an empty folder, an unreadable file
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        print(f"roverd replay: {args.log}: {_shorten(reason)}", file=sys.stderr)
         return 2
     print(table(result), file=out)
-    if result.recovered:
-        print("note: the log had no index (the writer was killed); every complete message was recovered", file=out)
+    span = f"{result.duration_s:.1f} s ({result.messages} messages)"
+    if result.recovered and result.damage:
+        print(f"note: the log had no index (its writer was killed) and ends in a partial record "
+              f"({_shorten(result.damage, 160)}): the first {span} were recovered", file=out)
+    elif result.recovered:
+        print(f"note: the log had no index (its writer was killed): every complete message was recovered ({span})",
+              file=out)
+    elif result.damage:
+        print(f"note: the log is damaged ({_shorten(result.damage, 160)}): only the first {span} were replayed",
+              file=out)
     if args.json:
         Path(args.json).write_text(json.dumps(result.to_json(), indent=2) + "\n")
     if args.gpx:

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import argparse
+import io
 import json
 import math
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
-from roverd.config import load
+from roverd.config import Config, load
 from roverd.replay import replay
 from tests.daemon import ROOT
 
@@ -77,3 +80,108 @@ def test_a_file_that_is_not_a_recording_is_refused_clearly(tmp_path: Path, conte
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "not an MCAP recording or a ROS bag" in proc.stderr
     assert proc.stdout == ""  # no table of empty estimates
+
+
+# --- bad inputs: one line and exit 2; a damaged log replays what came before the damage, and says so ---------
+
+
+def _replay_main(log: Path, cfg: Any, monkeypatch: pytest.MonkeyPatch,
+                 capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    import gc
+
+    from roverd import replay as replay_mod
+
+    monkeypatch.setattr(gc, "freeze", lambda: None)  # main() freezes the collector for its own process only
+    args = argparse.Namespace(log=str(log), fusion=None, json=None, gpx=None, geojson=None, plot=None)
+    out = io.StringIO()
+    code = replay_mod.main(args, cfg, out=out)
+    return code, out.getvalue(), capsys.readouterr().err
+
+
+def _flipped(data: bytes, at: float, n: int = 50) -> bytes:
+    out = bytearray(data)
+    start = int(len(out) * at)
+    for i in range(start, start + n):
+        out[i] ^= 0xFF
+    return bytes(out)
+
+
+def _small_recording(path: Path) -> int:
+    from roverd import topics
+    from roverd.messages import EncoderTicks, ImuSample
+    from roverd.record.writer import McapLogWriter, WriterSettings
+
+    with McapLogWriter(path, WriterSettings(chunk_size_bytes=4096), topics=topics.ALL) as writer:
+        for i in range(3000):
+            writer.write("arduino/encoders", EncoderTicks(t=1.0 + i * 0.01, device_ms=i, left_ticks=5 * i,
+                                                          right_ticks=5 * i))
+            writer.write("phone/imu", ImuSample(t=1.0 + i * 0.01, angular_velocity_rps=(0.0, 0.0, 0.0)))
+    return 6000
+
+
+def _bad_input(kind: str, tmp_path: Path) -> Path:
+    if kind == "garbage bag":
+        (tmp_path / "x.bag").write_bytes(bytes(range(256)) * 40)
+        return tmp_path / "x.bag"
+    if kind == "truncated bag":  # a ROS1 bag's index is at its end
+        (tmp_path / "x.bag").write_bytes(BAG.read_bytes()[:100_000])
+        return tmp_path / "x.bag"
+    if kind == "bag damaged in its first chunk":
+        (tmp_path / "x.bag").write_bytes(_flipped(BAG.read_bytes(), 0.05))
+        return tmp_path / "x.bag"
+    if kind == "empty directory":
+        (tmp_path / "logs").mkdir()
+        return tmp_path / "logs"
+    if kind == "fake ROS 2 folder":
+        (tmp_path / "bag").mkdir()
+        (tmp_path / "bag" / "metadata.yaml").write_text("rosbag2_bagfile_information:\n  storage_identifier: x\n")
+        return tmp_path / "bag"
+    assert kind == "MCAP damaged after its header"
+    path = tmp_path / "x.mcap"
+    _small_recording(path)
+    data = path.read_bytes()
+    path.write_bytes(data[:8] + bytes(b ^ 0x5A for b in data[8:]))
+    return path
+
+
+@pytest.mark.parametrize("kind", ["garbage bag", "truncated bag", "bag damaged in its first chunk",
+                                  "empty directory", "fake ROS 2 folder", "MCAP damaged after its header"])
+def test_bad_inputs_are_one_line_and_exit_2(kind: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    log = _bad_input(kind, tmp_path)
+    cfg = load(JACKAL, env={}) if "bag" in kind else Config()
+    code, out, err = _replay_main(log, cfg, monkeypatch, capsys)
+    assert code == 2 and out == ""  # no table of empty estimates, no "every message was recovered"
+    [line] = [line for line in err.splitlines() if "event=" not in line]  # (the reader logs what it recovers)
+    assert line.startswith(f"roverd replay: {log}: ") and len(line) < 500
+
+
+def test_bad_inputs_on_the_command_line_give_no_traceback(tmp_path: Path) -> None:
+    log = _bad_input("fake ROS 2 folder", tmp_path)
+    proc = subprocess.run([sys.executable, "-m", "roverd", "replay", str(log)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and "not a readable ROS bag" in proc.stderr
+
+
+def test_a_damaged_mcap_replays_what_came_before_and_says_so(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "drive.mcap"
+    total = _small_recording(path)
+    path.write_bytes(_flipped(path.read_bytes(), 0.5))
+    code, out, _ = _replay_main(path, Config(), monkeypatch, capsys)
+    assert code == 0
+    note = out.strip().splitlines()[-1]
+    assert note.startswith("note: the log is damaged") and "every complete message" not in note
+    read = int(out.split(" messages,")[0].rsplit(" ", 1)[1])
+    assert 0 < read < total and f"({read} messages)" in note
+
+
+def test_a_bag_damaged_midway_replays_what_came_before_and_says_so(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "jackal.bag"
+    path.write_bytes(_flipped(BAG.read_bytes(), 0.6))
+    code, out, _ = _replay_main(path, load(JACKAL, env={}), monkeypatch, capsys)
+    assert code == 0
+    note = out.strip().splitlines()[-1]
+    assert note.startswith("note: the log is damaged (OSError") and "only the first" in note

@@ -19,6 +19,7 @@ import heapq
 import math
 from collections import Counter
 from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -69,12 +70,17 @@ class BagTopic:
     count: int
 
 
+class BagError(ValueError):
+    """The path is not a bag that can be read (not a bag at all, or its header or index is damaged)."""
+
+
 @dataclass
 class BagReport:
     """What reading a bag found."""
 
     messages: int = 0  # converted and yielded
     skipped: Counter[str] = field(default_factory=Counter)  # bag topic -> messages skipped (no fix, bad)
+    damage: str | None = None  # what ended the read early (a damaged chunk); None: read to the end
     start_t: float | None = None
     end_t: float | None = None
 
@@ -223,9 +229,27 @@ def is_rosbag(path: str | Path) -> bool:
     return p.suffix == ".mcap" and _mcap_profile(p) in ("ros1", "ros2")
 
 
-def _open(path: str | Path) -> AnyReader:
+def _describe(exc: BaseException) -> str:
+    """One line about a reading failure, at most 200 characters."""
+    text = " ".join(f"{type(exc).__name__}: {exc}".split())
+    return text if len(text) <= 200 else text[:197] + "..."
+
+
+@contextmanager
+def _open(path: str | Path) -> Iterator[AnyReader]:
+    """The bag, open; BagError when it is not one (or its header or index is damaged)."""
     # ROS1 bags carry their message definitions; ROS2 bags before Iron do not, so default to a ROS2 store.
-    return AnyReader(_bag_paths(path), default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+    paths = _bag_paths(path)
+    try:
+        reader = AnyReader(paths, default_typestore=get_typestore(Stores.ROS2_HUMBLE))  # reads ROS2 metadata
+        reader.open()  # reads a ROS1 bag's header and index
+    except Exception as exc:  # noqa: BLE001 - rosbags raises its own errors, but also UnicodeDecodeError,
+        # KeyError, struct.error ... on files that only look like bags; every one means "cannot read this bag".
+        raise BagError(f"not a readable ROS bag ({_describe(exc)})") from None
+    try:
+        yield reader
+    finally:
+        reader.close()
 
 
 def bag_topics(path: str | Path) -> list[BagTopic]:
@@ -278,7 +302,11 @@ def read_bag(
     gps: GpsConfig | None = None,
     reorder_window_s: float = 0.5,
 ) -> Iterator[tuple[str, Any]]:
-    """(roverd topic, message) from a ROS1/ROS2 bag, ordered by t; topic_map is bag topic -> roverd topic."""
+    """(roverd topic, message) from a ROS1/ROS2 bag, ordered by t; topic_map is bag topic -> roverd topic.
+
+    A bag that cannot be opened is BagError; one damaged further on yields what came before the damage and
+    says what stopped it in report.damage.
+    """
     rep = report if report is not None else BagReport()
     with _open(path) as reader:
         found = {c.topic: c.msgtype for c in reader.connections}
@@ -289,7 +317,7 @@ def read_bag(
         heap: list[tuple[float, int, str, Any]] = []
         newest = -math.inf
         seq = 0
-        for conn, bag_time_ns, raw in reader.messages(connections=connections):
+        for conn, bag_time_ns, raw in _until_damage(reader.messages(connections=connections), rep):
             try:
                 ros = reader.deserialize(raw, conn.msgtype)
                 t = stamp_s(ros, bag_time_ns)
@@ -312,6 +340,20 @@ def read_bag(
                 yield _emit(heapq.heappop(heap), rep)
         while heap:
             yield _emit(heapq.heappop(heap), rep)
+
+
+def _until_damage(records: Iterator[Any], rep: BagReport) -> Iterator[Any]:
+    """records until they end or reading one fails (the failure noted in rep.damage)."""
+    while True:
+        try:
+            record = next(records)
+        except StopIteration:
+            return
+        except Exception as exc:  # noqa: BLE001 - a damaged chunk fails in the decompressor (OSError, zlib,
+            # lz4), in struct or in rosbags itself; whichever it is, the bag ends there.
+            rep.damage = _describe(exc)
+            return
+        yield record
 
 
 def _emit(item: tuple[float, int, str, Any], rep: BagReport) -> tuple[str, Any]:
