@@ -511,8 +511,20 @@ def _decode(path: str | Path, raw: bytes) -> str:
         ) from None
 
 
+# tomllib's time grows with the square of a dotted key's length (it extends a tuple part by part): a 200 KB
+# `x.a.a.a... = 1` takes minutes and gigabytes, in a table header or an inline table alike. The deepest key
+# roverd has is fusion.configs.NAME.sensors.NAME.mounting.x_m (7 parts). The search is linear: a match
+# starts only where a key can start, and its parts never backtrack (atomic groups).
+MAX_KEY_PARTS = 32
+_ATOMIC_KEY = r"""(?>[A-Za-z0-9_-]+|"(?:[^"\\\n]|\\.)*+"|'[^'\n]*+')"""
+_LONG_KEY = re.compile(rf"""(?<![A-Za-z0-9_\-"'])(?:{_ATOMIC_KEY}[ \t]*+\.[ \t]*+){{{MAX_KEY_PARTS}}}""")
+
+
 def _parse_toml(path: str | Path, text: str) -> dict[str, Any]:
     """The TOML document; every way tomllib can fail becomes a ConfigError."""
+    if long_key := _LONG_KEY.search(text):
+        number = text.count("\n", 0, long_key.start()) + 1
+        raise ConfigError([f"{path}: line {number}: a dotted key of more than {MAX_KEY_PARTS} parts"])
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:  # its message names the line and column

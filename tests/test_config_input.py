@@ -161,6 +161,10 @@ def test_value_errors_carry_the_line_of_their_key(tmp_path: Path) -> None:
     (b"[api]\nallowed_origins = " + b"[" * 600 + b"]" * 600, "nested too deeply"),
     (b"x = " + b"{a = " * 3000 + b"1" + b"}" * 3000, "nested too deeply"),
     (b"[api]\nport = " + b"9" * 5000, "(line 2)"),
+    (b"[api]\n" + b"x" + b".a" * 200_000 + b" = 1\n", "line 2: a dotted key"),  # tomllib: O(n^2) memory
+    (b"[api]\n\n[x" + b".a" * 400_000 + b"]\n", "line 3: a dotted key"),  # ... and O(n^2) time
+    (b"y = {x" + b".a" * 400_000 + b" = 1}\n", "line 1: a dotted key"),
+    (b'x = "' + b"a" * 1_000_000 + b"\n", "not valid TOML"),  # no quadratic search for those keys either
     (bytes(range(256)) * 8, "not UTF-8"),
     ('[api]\nhost = "café"\n'.encode("latin-1"), "line 2, column 12"),
     ("[api]\nport = 9000\n".encode("utf-16"), "UTF-16"),
