@@ -4,6 +4,7 @@ fixtures, NMEA logs from real receivers over TCP and UDP, bad input, and a phone
 from __future__ import annotations
 
 import asyncio
+import logging
 import json
 import math
 import socket
@@ -357,6 +358,24 @@ async def test_from_restricts_udp_senders_and_counts_the_others() -> None:
             if link.stats.refused_senders == 2 and link.stats.gps_fixes == 1:
                 break
     assert link.stats.refused_senders == 2 and link.stats.gps_fixes == 1 and len(gps.drain()) == 1
+
+
+async def test_credentials_in_a_phone_url_never_reach_the_log_or_the_statistics(
+        caplog: pytest.LogCaptureFixture) -> None:
+    port = free_udp_port()
+    caplog.set_level(logging.DEBUG)
+    with pytest.raises(PhoneUrlError) as refused:
+        PhoneUrl.parse("ws://user:s3cret-pw@phone.local:99999")
+    assert "s3cret-pw" not in str(refused.value) and "phone.local" in str(refused.value)
+    link = PhoneLink(Bus(), FAST, [f"nmea+udp://user:s3cret-pw@127.0.0.1:{port}"])
+    async for _ in run_link(link):
+        for _ in range(100):
+            await asyncio.sleep(0.01)
+            if link.out["connected"]:
+                break
+    assert link.out["connected"] or "phone_listening" in caplog.text
+    assert "s3cret-pw" not in caplog.text and "s3cret-pw" not in repr(link.out)
+    assert f"nmea+udp://127.0.0.1:{port}" in caplog.text
 
 
 @pytest.mark.parametrize("url", ["nmea+udp://:10110?from=phone", "nmea+udp://:10110?to=1.2.3.4",

@@ -28,7 +28,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
-from urllib.parse import parse_qs, urlsplit
+from urllib.parse import parse_qs, urlsplit, urlunsplit
 
 import aiohttp
 
@@ -73,6 +73,7 @@ class PhoneUrl:
     def parse(cls, url: str) -> PhoneUrl:
         """Parse and check one URL (raises PhoneUrlError with what is allowed)."""
         parts = urlsplit(url)
+        url = without_credentials(url)  # as the errors show it
         if parts.scheme not in SCHEMES:
             raise PhoneUrlError(f"{url!r}: scheme must be one of {', '.join(s + '://' for s in SCHEMES)}")
         try:
@@ -107,6 +108,14 @@ class PhoneUrl:
         if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
             ip = ip.ipv4_mapped  # a dual-stack socket reports IPv4 senders as ::ffff:a.b.c.d
         return any(ip in net for net in self.allowed_from)
+
+
+def without_credentials(url: str) -> str:
+    """The URL with any user:password@ removed, for logs and link statistics."""
+    parts = urlsplit(url)
+    if "@" not in parts.netloc:
+        return url
+    return urlunsplit(parts._replace(netloc=parts.netloc.rsplit("@", 1)[1]))
 
 
 def _parse_from(url: str, query: str) -> tuple[Network, ...]:
@@ -205,7 +214,9 @@ class PhoneLink:
         self.config = config
         self.urls = [PhoneUrl.parse(u) for u in urls]
         self.out = stats if stats is not None else {}
-        self.stats = PhoneStats(streams={u: False for u in urls})
+        # URLs as logged and reported: credentials in a URL (ws://user:pass@phone) are never shown
+        self._url_text = [without_credentials(u) for u in urls]
+        self.stats = PhoneStats(streams={u: False for u in self._url_text})
         self.converter = ImuConverter(imu_config(config))
         self.gps_cfg = gps_config(config)
         self.clock = ClockSync()
@@ -213,7 +224,6 @@ class PhoneLink:
         self._fix_budget = RateBudget(config.max_gps_fixes_per_s)
         self._imu = bus.get(PHONE_IMU)
         self._gps = bus.get(PHONE_GPS)
-        self._url_text = list(urls)
         self._last_reading = -math.inf
         self._export()
 
