@@ -4,8 +4,8 @@ fixtures, NMEA logs from real receivers over TCP and UDP, bad input, and a phone
 from __future__ import annotations
 
 import asyncio
-import logging
 import json
+import logging
 import math
 import socket
 from collections.abc import AsyncIterator
