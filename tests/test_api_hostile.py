@@ -33,6 +33,7 @@ from tests.test_api_security import SilentPeer, wait_until
 
 TOKEN = "hostile-token-7Hq2xZ"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
+AUTH_RAW = [("Authorization", f"Bearer {TOKEN}".encode())]
 
 
 async def make_rig(config: Config | None = None) -> AsyncIterator[Rig]:
@@ -139,6 +140,16 @@ async def test_a_very_long_static_file_name_answers_404(rig: Rig, logs: pytest.L
         assert_json_error(status, doc, 404)
     resp = await rig.client.get("/app.js")  # the real files are still served
     assert resp.status == 200
+    assert_clean_log(logs)
+
+
+@pytest.mark.parametrize(("method", "path"), [("GET", "/api/cmd_vel"), ("POST", "/api/cmd_vel"), ("GET", "/nope")])
+async def test_an_unknown_expectation_answers_417_in_the_json_shape(
+        rig: Rig, logs: pytest.LogCaptureFixture, method: str, path: str) -> None:
+    # aiohttp answers Expect before any middleware runs, matched route or not.
+    status, doc, _ = await raw_request(rig, http(rig, f"{method} {path} HTTP/1.1", [("Expect", b"!"), *AUTH_RAW]))
+    assert_json_error(status, doc, 417)
+    assert rig.cmds.drain() == []
     assert_clean_log(logs)
 
 

@@ -227,9 +227,28 @@ class ApiServer(web.Server):
 
     def __init__(self, plain: web.Server, refusals: Refusals) -> None:
         # The same handler, request factory and protocol arguments aiohttp's AppRunner chose.
-        super().__init__(plain.request_handler, request_factory=plain.request_factory,
+        super().__init__(self._json_errors, request_factory=plain.request_factory,
                          handler_cancellation=plain.handler_cancellation, **plain._kwargs)
+        self._app_handler = plain.request_handler
         self.refusals = refusals
+
+    async def _json_errors(self, request: web.BaseRequest) -> web.StreamResponse:
+        """The app's answer; an HTTP error raised before its middlewares run, in the JSON error shape too.
+
+        aiohttp answers an `Expect` header before any middleware, and an unknown expectation (on any path,
+        matched or not) raises 417, which would otherwise go out with aiohttp's text body.
+        """
+        try:
+            return await self._app_handler(request)
+        except web.HTTPException as exc:
+            if exc.status < 400:
+                raise
+            self.refusals.count(HTTPStatus(exc.status).phrase.lower().replace(" ", "_"))
+            resp = _error_body(exc.status, None)
+            for name, value in exc.headers.items():
+                if name.lower() not in ("content-type", "content-length"):
+                    resp.headers[name] = value
+            return resp
 
     def __call__(self) -> ApiRequestHandler:
         """A protocol for one new connection."""
