@@ -280,12 +280,19 @@ class NavsatConfig(Section):
     # simulator's Gauss-Markov bias; stationary receivers' error autocorrelation bends near a minute and
     # keeps a tail of several.
     gps_error_correlation_s: Annotated[float, Field(ge=0, le=3600)] = 100.0
+    # GPS refused for this long in a row while the fixes of that time agree with one another on where the robot
+    # is: the map filter dead reckons on a wrong position it is sure of (a wrong datum, a drift while GPS was
+    # out), and its gate would refuse every fix forever. Its position is re-seeded from those fixes. 0: never.
+    reseed_after_s: Annotated[float, Field(ge=0, le=3600)] = 10.0
 
 
 class FusionConfig(Section):
     local: str = "wheel+imu"  # the configuration published on fusion/local (and the state document's odom)
     global_name: str = Field(default="wheel+imu+gps", alias="global")  # published on fusion/global
     gravitational_acceleration_mps2: Positive = 9.80665
+    # A sensor refused for longer than this in a row (from its last fused measurement to its last refused one)
+    # is reported once per streak: a warning in the log and a line in the state document.
+    rejected_warning_s: Annotated[float, Field(gt=0, le=3600)] = 10.0
     navsat: NavsatConfig = NavsatConfig()
     configs: dict[str, FusionFilterConfig] = Field(default_factory=_default_fusion_configs)
 

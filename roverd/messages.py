@@ -196,6 +196,25 @@ class FusedState:
 
 
 @dataclass(frozen=True, slots=True)
+class FusionStatus:
+    """`fusion/status`: per sensor of each live configuration, measurements fused and rejected.
+
+    One row per (configuration, sensor), as parallel tuples; rejected_streak_s is the time from the sensor's
+    last fused measurement to its last rejected one while it keeps being rejected (0 otherwise). warnings: a
+    line per sensor rejected for longer than fusion.rejected_warning_s in a row.
+    """
+
+    t: float
+    configs: tuple[str, ...]
+    sensors: tuple[str, ...]
+    fused: tuple[int, ...]
+    rejected: tuple[int, ...]
+    rejected_streak_s: tuple[float, ...]
+    warnings: tuple[str, ...] = ()
+    reseeds: int = 0  # times GPS re-seeded a map position that it had refused for long
+
+
+@dataclass(frozen=True, slots=True)
 class SafetyState:
     """`safety/state`: why the rover is (not) allowed to move."""
 

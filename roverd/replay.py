@@ -13,11 +13,13 @@ import gc
 import math
 import multiprocessing
 import os
+import statistics
 import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -39,11 +41,21 @@ RAW_TOPICS = ("arduino/encoders", "arduino/status", "phone/imu", "phone/gps", "s
 
 @dataclass
 class Track:
-    """One configuration's published estimates over the log."""
+    """One configuration's published estimates over the log, and what it did with each sensor's data."""
 
     name: str
     frame: str
     states: list[FusedState] = field(default_factory=list)
+    sensors: dict[str, tuple[int, int]] = field(default_factory=dict)  # sensor -> (fused, rejected)
+    fixes: list[tuple[float, float, float, bool]] = field(default_factory=list)  # (t, lat, lon, fused) per fix
+    reseeds: int = 0  # times GPS re-seeded its map position
+
+    def gps_counts(self) -> tuple[int, int] | None:
+        """(fused, rejected) fixes over its GPS sensors; None when it reads no GPS."""
+        if not self.fixes and self.frame != "map":
+            return None
+        fused = sum(1 for f in self.fixes if f[3])
+        return fused, len(self.fixes) - fused
 
     @property
     def final(self) -> FusedState:
@@ -76,6 +88,13 @@ class ReplayResult:
     damage: str | None = None  # what ended the read early, if anything: the messages before it were replayed
     navsat: dict[str, NavSat] = field(default_factory=dict)  # each map-frame configuration's datum
     jobs: int = 1  # processes the configurations ran in
+    utc_offset_s: float = 0.0  # UTC (Unix s) = t + this
+    utc_source: str = "none"  # where utc_offset_s comes from: "gps", "recording", "bag" or "none" (t as is)
+
+    def utc(self, t: float) -> str:
+        """ISO 8601 UTC of log time t, to the millisecond."""
+        when = datetime.fromtimestamp(t + self.utc_offset_s, UTC)
+        return when.isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
     def errors(self, name: str, every_s: float = 1.0) -> list[tuple[float, float, float, float]]:
         """(t, error x, error y, NEES) against the truth about every every_s seconds (empty without truth).
@@ -150,7 +169,10 @@ class ReplayResult:
                 "path_length_m": track.path_length_m(),
                 "loop_closure_m": math.hypot(lx, ly),
                 "loop_closure_xy_m": [lx, ly],
+                "sensors": {n: {"fused": f_, "rejected": r_} for n, (f_, r_) in track.sensors.items()},
             }
+            if track.frame == "map":
+                entry["gps_reseeds"] = track.reseeds
             true_err = self.true_final_error_m(name)
             if true_err is not None:
                 entry["true_final_error_m"] = true_err
@@ -217,7 +239,7 @@ def replay(path: str, config: Config, names: list[str] | None = None,
         proc.start()
         send.close()
         children.append((proc, receive))
-    parts: list[tuple[dict[str, tuple[str, _Rows]], dict[str, NavSat]] | BaseException] = []
+    parts: list[tuple[dict[str, tuple[str, _Rows, _Extra]], dict[str, NavSat]] | BaseException] = []
     try:
         result = _replay(path, config, groups[0], progress)  # this process takes the first share
         for _, receive in children:
@@ -236,8 +258,8 @@ def replay(path: str, config: Config, names: list[str] | None = None,
         if isinstance(part, BaseException):
             raise part
         tracks, navsat = part
-        for name, (frame, rows) in tracks.items():
-            result.tracks[name] = Track(name, frame, [FusedState(*row) for row in rows])
+        for name, (frame, rows, (sensors, fixes, reseeds)) in tracks.items():
+            result.tracks[name] = Track(name, frame, [FusedState(*row) for row in rows], sensors, fixes, reseeds)
         result.navsat.update(navsat)
     result.tracks = {n: result.tracks[n] for n in chosen}
     result.wall_s = time.perf_counter() - started
@@ -284,17 +306,18 @@ def _split(config: Config, names: list[str], jobs: int) -> list[list[str]]:
 
 
 _Rows = list[tuple[Any, ...]]
+_Extra = tuple[dict[str, tuple[int, int]], list[tuple[float, float, float, bool]], int]
 
 
 def _child(send: Any, path: str, config: Config, names: list[str]) -> None:
     """A worker process: replay its share and send the tracks (or the error) back."""
-    part: tuple[dict[str, tuple[str, _Rows]], dict[str, NavSat]] | BaseException
+    part: tuple[dict[str, tuple[str, _Rows, _Extra]], dict[str, NavSat]] | BaseException
     try:
         result = _replay(path, config, names, None)
         # estimates as plain tuples: a third of the pickling cost of the dataclasses, both ways
         fields = [f.name for f in dataclasses.fields(FusedState)]
-        tracks = {n: (t.frame, [tuple(getattr(s, f) for f in fields) for s in t.states])
-                  for n, t in result.tracks.items()}
+        tracks = {n: (t.frame, [tuple(getattr(s, f) for f in fields) for s in t.states],
+                      (t.sensors, t.fixes, t.reseeds)) for n, t in result.tracks.items()}
         part = (tracks, result.navsat)
     except BaseException as exc:  # noqa: BLE001 - whatever it is, the parent re-raises it
         part = exc
@@ -308,6 +331,9 @@ def _replay(path: str, config: Config, names: list[str], progress: TextIO | None
     started = time.perf_counter()
     engines: dict[str, FusionEngine] = build_engines(config, names)
     tracks = {n: Track(n, e.frame) for n, e in engines.items()}
+    for e in engines.values():
+        if e.navsat is not None:
+            e.fix_log = tracks[e.name].fixes  # each fix's fate, for the plot and the table
     periods = {n: 1.0 / e.cfg.frequency_hz for n, e in engines.items()}
     next_tick: dict[str, float] = {}
     odometry = WheelOdometry(params.odometry(config))
@@ -373,6 +399,10 @@ def _replay(path: str, config: Config, names: list[str], progress: TextIO | None
         damage = "; ".join(f"{p.name}: {why}" for p, why in report.truncated.items()) or None
     else:
         recovered, damage = False, report.damage
+    for name, e in engines.items():
+        tracks[name].sensors = {n: (t.fused, t.rejected) for n, t in e.rejections.tallies.items()}
+        tracks[name].reseeds = e.reseeds
+    utc_offset_s, utc_source = _utc_offset(fixes, report)
     if count == 0:
         # Nothing to fuse is a failed replay, not an empty success (a damaged file reads as zero messages).
         if damage:
@@ -382,7 +412,28 @@ def _replay(path: str, config: Config, names: list[str], progress: TextIO | None
         log=str(path), duration_s=t_last - (t_first or t_last), tracks=tracks, fixes=fixes, truth=truth,
         first_imu_yaw=first_imu_yaw, messages=count, wall_s=time.perf_counter() - started, recovered=recovered,
         damage=damage, navsat={n: e.navsat for n, e in engines.items() if e.navsat is not None},
+        utc_offset_s=utc_offset_s, utc_source=utc_source,
     )
+
+
+UNIX_2000_S = 946_684_800.0  # a clock reading past this is taken for Unix time, not time since boot
+
+
+def _utc_offset(fixes: list[GpsFix], report: ReadReport | BagReport) -> tuple[float, str]:
+    """(UTC - log time, where it came from): the fixes' own UTC, the recording's wall-clock anchor, a bag's
+    stamps (ROS time is Unix time unless the robot ran on simulated time), else none."""
+    gps = [f.utc_s - f.t for f in fixes if math.isfinite(f.utc_s)]
+    if gps:
+        return statistics.median(gps), "gps"  # the median: one fix with a stale or jumped clock does not move it
+    if isinstance(report, ReadReport):
+        for meta in report.metadata:
+            try:
+                return float(meta["wall_time_unix_s"]) - float(meta["monotonic_s"]), "recording"
+            except (KeyError, ValueError):
+                continue
+    elif report.start_t is not None and report.start_t > UNIX_2000_S:
+        return 0.0, "bag"
+    return 0.0, "none"
 
 
 def _shorten(text: str, limit: int = 300) -> str:
@@ -396,7 +447,8 @@ def _shorten(text: str, limit: int = 300) -> str:
 
 def table(result: ReplayResult) -> str:
     """A table like the thesis's Table 6.1."""
-    head = f"{'configuration':<18}{'loop x':>9}{'loop y':>9}{'|loop|':>9}{'sigma x':>9}{'sigma y':>9}{'path':>9}"
+    head = (f"{'configuration':<18}{'loop x':>9}{'loop y':>9}{'|loop|':>9}{'sigma x':>9}{'sigma y':>9}{'path':>9}"
+            f"{'GPS fused/rej':>15}")
     if result.truth:
         head += f"{'true err':>10}"
     lines = [f"{result.log}: {result.duration_s:.1f} s, {result.messages} messages, replayed in "
@@ -409,24 +461,37 @@ def table(result: ReplayResult) -> str:
         f = track.final
         row = (f"{name:<18}{lx:9.2f}{ly:9.2f}{math.hypot(lx, ly):9.2f}{math.sqrt(max(f.cov_xy[0][0], 0)):9.2f}"
                f"{math.sqrt(max(f.cov_xy[1][1], 0)):9.2f}{track.path_length_m():9.1f}")
+        gps = track.gps_counts()
+        row += f"{'-' if gps is None else f'{gps[0]}/{gps[1]}':>15}"
         err = result.true_final_error_m(name)
         if err is not None:
             row += f"{err:10.2f}"
         lines.append(row)
     lines.append("(metres: loop = final - first estimate; sigma = the filter's final standard deviation"
-                 + ("; true err = |estimate - simulator truth| at the end" if result.truth else "") + ")")
+                 + ("; true err = |estimate - simulator truth| at the end" if result.truth else "")
+                 + f"; GPS fused/rej = of the log's {len(result.fixes)} fixes, how many the configuration fused and "
+                 "rejected)")
+    reseeds = {n: t.reseeds for n, t in result.tracks.items() if t.reseeds}
+    if reseeds:
+        lines.append("GPS refused the map position for long and re-seeded it: "
+                     + ", ".join(f"{n} {k} time{'s' if k > 1 else ''}" for n, k in reseeds.items()))
     return "\n".join(lines)
 
 
 def geodetic_tracks(result: ReplayResult, config: Config) -> dict[str, list[tuple[float, float]]]:
     """(lat, lon) per configuration: the global estimate's own, or a local track anchored at the first fix."""
-    out: dict[str, list[tuple[float, float]]] = {}
+    return {n: [(lat, lon) for _, lat, lon in pts] for n, pts in timed_geodetic_tracks(result, config).items()}
+
+
+def timed_geodetic_tracks(result: ReplayResult, config: Config) -> dict[str, list[tuple[float, float, float]]]:
+    """(t, lat, lon) per configuration, as geodetic_tracks."""
+    out: dict[str, list[tuple[float, float, float]]] = {}
     datum = config.fusion.navsat.datum
     for name, track in result.tracks.items():
         if not track.states:
             continue
         if track.final.lat_deg is not None:  # the global chain knows its own lat/lon
-            out[name] = [(s.lat_deg, s.lon_deg) for s in track.states
+            out[name] = [(s.t, s.lat_deg, s.lon_deg) for s in track.states
                          if s.lat_deg is not None and s.lon_deg is not None]
             continue
         nav = NavSat(NavSatParams(use_local_cartesian=True))
@@ -439,23 +504,39 @@ def geodetic_tracks(result: ReplayResult, config: Config) -> dict[str, list[tupl
             nav.set_datum(datum[0], datum[1], datum[2])
         else:
             continue
-        out[name] = [nav.map_to_geodetic((s.x_m, s.y_m, 0.0))[:2] for s in track.states]
+        out[name] = [(s.t, *nav.map_to_geodetic((s.x_m, s.y_m, 0.0))[:2]) for s in track.states]
     return out
 
 
 def write_gpx(result: ReplayResult, config: Config, path: str) -> None:
-    """One GPX track per configuration (and the GPS fixes as waypoints... as their own track)."""
-    tracks = geodetic_tracks(result, config)
+    """GPX 1.1: a track per configuration named after it, and the GPS fixes as a track of their own.
+
+    Every point has its UTC time (ReplayResult.utc_source says where that comes from; `<metadata><desc>`
+    says it too). Names are escaped: a configuration may be called "a<b".
+    """
+    from xml.sax.saxutils import escape
+
+    def pt(t: float, lat: float, lon: float) -> str:
+        return f'<trkpt lat="{lat:.8f}" lon="{lon:.8f}"><time>{result.utc(t)}</time></trkpt>'
+
+    tracks = timed_geodetic_tracks(result, config)
+    start = min((pts[0][0] for pts in tracks.values() if pts), default=0.0)
     parts = ['<?xml version="1.0" encoding="UTF-8"?>',
-             '<gpx version="1.1" creator="roverd" xmlns="http://www.topografix.com/GPX/1/1">']
+             '<gpx version="1.1" creator="roverd" xmlns="http://www.topografix.com/GPX/1/1">',
+             f"<metadata><desc>{escape(Path(result.log).name)}: times from {_UTC_SOURCES[result.utc_source]}"
+             f"</desc><time>{result.utc(start)}</time></metadata>"]
     for name, pts in tracks.items():
-        seg = "".join(f'<trkpt lat="{lat:.8f}" lon="{lon:.8f}"/>' for lat, lon in pts[::5] + pts[-1:])
-        parts.append(f"<trk><name>{name}</name><trkseg>{seg}</trkseg></trk>")
+        seg = "".join(pt(*p) for p in pts[::5] + pts[-1:])
+        parts.append(f"<trk><name>{escape(name)}</name><trkseg>{seg}</trkseg></trk>")
     if result.fixes:
-        seg = "".join(f'<trkpt lat="{f.lat_deg:.8f}" lon="{f.lon_deg:.8f}"/>' for f in result.fixes)
+        seg = "".join(pt(f.t, f.lat_deg, f.lon_deg) for f in result.fixes)
         parts.append(f"<trk><name>gps fixes</name><trkseg>{seg}</trkseg></trk>")
     parts.append("</gpx>")
     Path(path).write_text("\n".join(parts) + "\n")
+
+
+_UTC_SOURCES = {"gps": "the GPS fixes' own UTC", "recording": "the recording's wall-clock anchor",
+                "bag": "the bag's stamps (ROS time)", "none": "the log's clock (no UTC known: seconds since 1970)"}
 
 
 def geojson(result: ReplayResult, config: Config) -> dict[str, Any]:
@@ -474,6 +555,17 @@ def geojson(result: ReplayResult, config: Config) -> dict[str, Any]:
 
 def plot(result: ReplayResult, config: Config, path: str) -> None:
     """Paths, GPS fixes, covariance ellipses along the path and, with truth, the error over time (PNG)."""
+    import matplotlib.pyplot as plt
+
+    fig = figure(result, config)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def figure(result: ReplayResult, config: Config) -> Any:
+    """The plot's matplotlib Figure (the caller closes it): each map-frame configuration's fixes are drawn
+    where its map puts them, those it fused as dots and those it rejected as crosses (gid "fixes fused NAME",
+    "fixes rejected NAME")."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -503,6 +595,18 @@ def plot(result: ReplayResult, config: Config, path: str) -> None:
             ang = np.linspace(0, 2 * np.pi, 40)
             ell = vecs @ np.vstack([vals[0] * np.cos(ang), vals[1] * np.sin(ang)])
             ax.plot(xs[i] + ell[0], ys[i] + ell[1], color=line.get_color(), lw=0.5, alpha=0.6)
+        nav = result.navsat.get(name)
+        if track.fixes and nav is not None and nav.ready:
+            # the fixes as this configuration's map has them (its datum), moved as its track was
+            pts = np.array([nav.geodetic_to_map(lat, lon, 0.0)[:2] for _, lat, lon, _ in track.fixes])
+            if has_truth:
+                pts = np.array([a(x, y) for x, y in pts])
+            fused = np.array([f[3] for f in track.fixes])
+            for mask, marker, what in ((fused, ".", "fused"), (~fused, "x", "rejected")):
+                if mask.any():
+                    ax.plot(pts[mask, 0], pts[mask, 1], marker, color=line.get_color(), ms=4 if what == "fused" else 6,
+                            alpha=0.5 if what == "fused" else 0.9, label=f"{name}: {int(mask.sum())} fixes {what}",
+                            gid=f"fixes {what} {name}")
     if has_truth:
         ax.plot([s.x_m for s in result.truth], [s.y_m for s in result.truth], "k--", lw=1, label="truth")
     ax.set_aspect("equal", adjustable="datalim")
@@ -530,8 +634,7 @@ def plot(result: ReplayResult, config: Config, path: str) -> None:
         ax2.legend(fontsize=8)
         ax2.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return fig
 
 
 def main(args: Any, config: Config, out: TextIO = sys.stdout) -> int:

@@ -10,6 +10,7 @@ from roverd.messages import (
     CmdVel,
     EncoderTicks,
     FusedState,
+    FusionStatus,
     GpsFix,
     ImuSample,
     MotorCmd,
@@ -46,6 +47,7 @@ SONAR_RANGE = TopicName("sonar/range", SonarRange)
 SONAR_SCAN = TopicName("sonar/scan", SonarScan)
 FUSION_LOCAL = TopicName("fusion/local", FusedState)
 FUSION_GLOBAL = TopicName("fusion/global", FusedState)
+FUSION_STATUS = TopicName("fusion/status", FusionStatus)
 SAFETY_STATE = TopicName("safety/state", SafetyState)
 SIM_TRUTH = TopicName("sim/truth", SimTruth)
 
@@ -63,6 +65,7 @@ ALL: tuple[TopicName[object], ...] = (
     SONAR_SCAN,
     FUSION_LOCAL,
     FUSION_GLOBAL,
+    FUSION_STATUS,
     SAFETY_STATE,
     SIM_TRUTH,
 )  # type: ignore[assignment]

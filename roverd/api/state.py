@@ -12,12 +12,13 @@ import time
 from typing import Any
 
 from roverd.bus import Bus
-from roverd.messages import FusedState, WheelOdom
+from roverd.messages import FusedState, FusionStatus, WheelOdom
 from roverd.nodes.drive import ODOM_STALE_S
 from roverd.runtime import Runtime
 from roverd.topics import (
     FUSION_GLOBAL,
     FUSION_LOCAL,
+    FUSION_STATUS,
     MOTOR_CMD,
     ODOM_WHEEL,
     PHONE_GPS,
@@ -63,6 +64,23 @@ def _odom_block(fused: FusedState | None, wheel: WheelOdom | None, now: float) -
                 "var_yaw": _num(p[8], 6), "stale": stale, "silent": []}
     return {"x": 0.0, "y": 0.0, "yaw": 0.0, "vx": 0.0, "vyaw": 0.0, "cov_xy": [[0.0, 0.0], [0.0, 0.0]],
             "var_yaw": 0.0, "stale": True, "silent": []}
+
+
+def _fusion_block(status: FusionStatus | None, glob: str, local: str) -> dict[str, Any]:
+    """Per sensor counts of the global configuration (the local one's without it), its local one's, warnings."""
+    per: dict[str, dict[str, dict[str, Any]]] = {}
+    if status is not None:
+        for config, sensor, fused, rejected, streak_s in zip(status.configs, status.sensors, status.fused,
+                                                             status.rejected, status.rejected_streak_s, strict=True):
+            per.setdefault(config, {})[sensor] = {"fused": fused, "rejected": rejected,
+                                                  "rejected_streak_s": _num(streak_s, 2)}
+    main = glob if glob in per else local
+    out: dict[str, Any] = {"config": main, "sensors": per.get(main, {}),
+                           "warnings": list(dict.fromkeys(status.warnings)) if status is not None else [],
+                           "reseeds": status.reseeds if status is not None else 0}
+    if main != local:
+        out["local"] = {"config": local, "sensors": per.get(local, {})}
+    return out
 
 
 def public_link(info: dict[str, Any]) -> dict[str, Any]:
@@ -119,6 +137,8 @@ def build_state(bus: Bus, runtime: Runtime) -> dict[str, Any]:
             "phone": {**PHONE_DEFAULTS, **runtime.links.get("phone", {})},
         },
         "gps": None,
+        "fusion": _fusion_block(bus.get(FUSION_STATUS).last, runtime.config.fusion.global_name,
+                                runtime.config.fusion.local),
         "safety": {
             "estop": estop,
             "deadman_expired": bool(safety.deadman_expired) if safety else True,

@@ -20,6 +20,7 @@ import itertools
 import logging
 import math
 import time
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -47,10 +48,12 @@ from roverd.core.measurement import (
     twist_measurement,
 )
 from roverd.core.navsat import NavSat, NavSatParams
-from roverd.messages import FusedState, GpsFix, ImuSample, WheelOdom
+from roverd.core.rejections import Rejections
+from roverd.messages import FusedState, FusionStatus, GpsFix, ImuSample, WheelOdom
 from roverd.record.rosbag import BagOdometry
-from roverd.topics import FUSION_GLOBAL, FUSION_LOCAL, ODOM_WHEEL, PHONE_GPS, PHONE_IMU
+from roverd.topics import FUSION_GLOBAL, FUSION_LOCAL, FUSION_STATUS, ODOM_WHEEL, PHONE_GPS, PHONE_IMU
 
+STATUS_PERIOD_S = 1.0  # fusion/status at most this often (and whenever its warnings change): counts for a person
 STANDSTILL = "standstill"  # the source named on the zero-velocity measurements of a rover whose wheels are silent
 
 log = logging.getLogger(__name__)
@@ -61,6 +64,7 @@ _ZERO3 = (0.0, 0.0, 0.0)
 _NO_STATE = np.zeros(STATE_SIZE)  # for conversions that do not read the filter state
 _NO_STATE.flags.writeable = False
 UNKNOWN_POSITION_VAR_M2 = 1e6  # map-frame position prior before the first fix: (1 km)^2, i.e. unknown
+RESEED_MIN_FIXES = 5  # refused fixes a re-seed needs at least: a median of fewer is one outlier away from wrong
 
 
 def mounting(m: MountingConfig) -> Mounting:
@@ -182,6 +186,7 @@ class FusionEngine:
         self._datum_window_s = 0.0 if nav.datum is not None else nav.datum_window_s
         self._datum_t0: float | None = None  # time of the fix that set the datum, while it is being refined
         self._datum_residuals: list[np.ndarray] = []
+        self._datum_fixes: list[GpsFix] = []
         if has_gps:
             self.navsat = NavSat(NavSatParams(
                 magnetic_declination_rad=nav.magnetic_declination_rad, yaw_offset_rad=nav.yaw_offset_rad,
@@ -196,6 +201,12 @@ class FusionEngine:
         self._last_measurement_t: float | None = None
         self.accepted = 0
         self.rejected = 0
+        self.rejections = Rejections({n: "fixes" if sc.kind == "gps" else "measurements"
+                                      for n, sc in self.sensors.items()}, config.fusion.rejected_warning_s)
+        self.fix_log: list[tuple[float, float, float, bool]] | None = None  # (t, lat, lon, fused) when a list
+        self._reseed_after_s = nav.reseed_after_s
+        self._refused_fixes: deque[tuple[float, np.ndarray, np.ndarray]] = deque()  # (t, fix - state, R) xy
+        self.reseeds = 0  # times the map position was re-seeded from refused fixes
         # Silence: when each sensor last sent something, and how long without makes it silent.
         self._silence_s = [(n, sc.silence_s) for n, sc in self.sensors.items()]
         self._last_seen: dict[str, float] = {}
@@ -288,22 +299,32 @@ class FusionEngine:
             # a short drive that dead reckoning is good to decimetres, so the median of these offsets is the
             # first fix's error with the white noise (and any outlier) averaged out; the map then moves by it.
             self._datum_residuals.append(pos - np.array([state[S.X], state[S.Y], pos[2]]))
+            self._datum_fixes.append(fix)
             if fix.t - self._datum_t0 < self._datum_window_s:
                 return []
             residuals = np.array(self._datum_residuals)
             offset = np.median(residuals, axis=0)
             self.navsat.shift_map(-offset)
             threshold = _threshold(s.pose_rejection_threshold)
+            outlier = np.zeros(len(residuals), dtype=bool)
             if threshold != math.inf:
                 # the window's outliers: far from the median by the gate on the fix's own covariance
                 c = np.asarray(fix.cov_enu_m2).reshape(3, 3)[:2, :2]
                 dev = residuals[:, :2] - offset[:2]
                 d2 = np.einsum("ij,ij->i", dev @ np.linalg.inv(c), dev)
-                self.rejected += int(np.count_nonzero(d2 >= gate_threshold_sq(self.gate, threshold, 2)))
+                outlier = d2 >= gate_threshold_sq(self.gate, threshold, 2)
+                self.rejected += int(np.count_nonzero(outlier))
+            # the window's other fixes made the datum: they count as fused
+            self.rejections.rejected(name, fix.t, int(np.count_nonzero(outlier)))
+            self.rejections.fused(name, fix.t, len(outlier) - int(np.count_nonzero(outlier)))
+            if self.fix_log is not None:
+                self.fix_log.extend((f.t, f.lat_deg, f.lon_deg, not bad)
+                                    for f, bad in zip(self._datum_fixes, outlier.tolist(), strict=True))
             log.info("event=navsat_datum_refined config=%s fixes=%d shift_x=%.2f shift_y=%.2f", self.name,
                      len(self._datum_residuals), -offset[0], -offset[1])
             self._datum_t0 = None
             self._datum_residuals = []
+            self._datum_fixes = []
             # The robot is now where dead reckoning has it in the refined map, as uncertain as a fix (the
             # median keeps the slowly varying part of the GPS error): fuse that, not this one fix, which
             # would put its own white error back into the map pose.
@@ -318,12 +339,80 @@ class FusionEngine:
             y = pos[d] - state[d]
             innov = self.filter.covariance[np.ix_(d, d)] + cov[np.ix_(d, d)]
             if float(y @ np.linalg.solve(innov, y)) >= gate_threshold_sq(self.gate, threshold, len(dims)):
-                self.rejected += 1
-                return []
+                if not self._reseeded(name, fix.t, pos, cov, state, gate_threshold_sq(self.gate, threshold, 2)):
+                    self._refuse(name, fix)
+                    return []
+        self._refused_fixes.clear()  # this fix is fused: the streak, if any, is over
         factor = correlated_variance_factor(
             None if self._last_fix_t is None else fix.t - self._last_fix_t, self.gps_correlation_s)
         self._last_fix_t = fix.t
+        if self.fix_log is not None:
+            self.fix_log.append((fix.t, fix.lat_deg, fix.lon_deg, True))
         return [position_measurement(fix.t, pos, cov * factor, s.config, gate=self.gate, source=name)]
+
+    def _refuse(self, name: str, fix: GpsFix) -> None:
+        """Count a fix the gate refused."""
+        self.rejected += 1
+        if self.fix_log is not None:
+            self.fix_log.append((fix.t, fix.lat_deg, fix.lon_deg, False))
+        self._count(name, fix.t, False)
+
+    def _count(self, name: str, t: float, fused: bool) -> None:
+        """Tally one measurement of sensor name; log when a long rejection streak starts and when it ends."""
+        if fused:
+            if self.rejections.fused(name, t):
+                log.info("event=fusion_rejecting_ended config=%s sensor=%s", self.name, name)
+        elif self.rejections.rejected(name, t):
+            tally = self.rejections.tallies[name]
+            log.warning("event=fusion_rejecting config=%s sensor=%s in_a_row=%d streak_s=%.1f: %s", self.name, name,
+                        tally.in_a_row, tally.streak_s, tally.line(name))
+
+    def _reseeded(self, name: str, t: float, pos: np.ndarray, cov: np.ndarray, state: np.ndarray,
+                  gate_sq: float) -> bool:
+        """Re-seed the map position from the fixes refused over the last reseed_after_s; True if it did.
+
+        Each refused fix is kept as its offset from the filter's position at its time, so the robot's motion
+        (which dead reckoning gets right over seconds) drops out. Outliers scatter; a filter that is off (a
+        wrong datum, a drift while GPS was out) makes every offset the same. So: when GPS has been refused for
+        reseed_after_s, at least RESEED_MIN_FIXES fixes of that time were refused, most of them lie within the
+        gate (on their own covariance) of their median offset, and the filter's own position covariance puts
+        that median outside the gate (it is sure of a position the fixes deny), the position moves by the
+        median and takes the last fix's covariance as its own.
+        """
+        if self._reseed_after_s <= 0.0:
+            return False
+        window = self._refused_fixes
+        window.append((t, pos[:2] - state[:2], cov[:2, :2]))
+        while window[0][0] < t - self._reseed_after_s:
+            window.popleft()
+        tally = self.rejections.tallies[name]
+        # this fix is not counted yet: a streak starts at the last fused fix, or here if none was
+        start = tally.streak_t0 if tally.in_a_row else tally.fused_t if math.isfinite(tally.fused_t) else t
+        if t - start < self._reseed_after_s or len(window) < RESEED_MIN_FIXES:
+            return False
+        offsets = np.array([w[1] for w in window])
+        median = np.median(offsets, axis=0)
+        dev = offsets - median
+        d2 = np.array([float(e @ np.linalg.solve(r, e)) for e, (_, _, r) in zip(dev, window, strict=True)])
+        p = self.filter.covariance
+        agree = np.count_nonzero(d2 < gate_sq) * 2 > len(window)
+        if not agree or float(median @ np.linalg.solve(p[:2, :2], median)) < gate_sq:
+            return False
+        x = self.filter.state
+        x[S.X] += median[0]
+        x[S.Y] += median[1]
+        p[[S.X, S.Y], :] = 0.0
+        p[:, [S.X, S.Y]] = 0.0
+        p[np.ix_([S.X, S.Y], [S.X, S.Y])] = cov[:2, :2]
+        self.filter.set_state(x, p, self.filter.last_time if self.filter.last_time is not None else t)
+        if self.history is not None:
+            self.history = FusionHistory(self.filter, self.cfg.history_length_s)  # no rewinding past the re-seed
+        self.reseeds += 1
+        window.clear()
+        log.warning("event=gps_reseed config=%s fixes=%d shift_x=%.2f shift_y=%.2f: the map position was refused "
+                    "by GPS for %.0f s; re-seeded from the fixes", self.name, len(offsets), median[0], median[1],
+                    t - start)
+        return True
 
     # -- integration --
 
@@ -340,6 +429,7 @@ class FusionEngine:
                     self.accepted += 1
                 else:
                     self.rejected += 1
+                self._count(name, m.t, ok)
         if not self.filter.initialized:
             return None
         stopped = self._stop_if_wheels_silent(now)
@@ -398,6 +488,10 @@ class FusionEngine:
             self._standstill_t = t
         return True
 
+    def status_rows(self) -> list[tuple[str, int, int, float]]:
+        """(sensor, fused, rejected, rejected_streak_s) per sensor, in configuration order."""
+        return [(n, t.fused, t.rejected, t.streak_s) for n, t in self.rejections.tallies.items()]
+
     @property
     def state_size(self) -> int:
         """15: the robot_localization state."""
@@ -425,6 +519,9 @@ class FusionNode:
         self.global_ = self.engines.get(f.global_name) if f.global_name else None
         self._out_local = bus.get(FUSION_LOCAL)
         self._out_global = bus.get(FUSION_GLOBAL)
+        self._out_status = bus.get(FUSION_STATUS)
+        self._status_t = -math.inf
+        self._warned: tuple[tuple[str, str], ...] = ()  # (configuration, sensor) of the streaks reported
         self._unlisten = [
             bus.get(ODOM_WHEEL).listen("fusion", lambda m: self._add(ODOM_WHEEL.name, m)),
             bus.get(PHONE_IMU).listen("fusion", lambda m: self._add(PHONE_IMU.name, m)),
@@ -445,6 +542,20 @@ class FusionNode:
             g = self.global_.step(now)
             if g is not None:
                 self._out_global.publish(g)
+        self._publish_status(now)
+
+    def _publish_status(self, now: float) -> None:
+        """fusion/status every STATUS_PERIOD_S, and at once when a sensor starts or stops being refused."""
+        warned = tuple((n, s) for n, e in self.engines.items() for s, t in e.rejections.tallies.items() if t.warned)
+        if now - self._status_t < STATUS_PERIOD_S and warned == self._warned:
+            return
+        self._status_t, self._warned = now, warned
+        warnings = tuple(w for e in self.engines.values() for w in e.rejections.warnings())
+        rows = [(name, *row) for name, e in self.engines.items() for row in e.status_rows()]
+        self._out_status.publish(FusionStatus(
+            now, tuple(r[0] for r in rows), tuple(r[1] for r in rows), tuple(r[2] for r in rows),
+            tuple(r[3] for r in rows), tuple(r[4] for r in rows), warnings,
+            sum(e.reseeds for e in self.engines.values())))
 
     async def run(self) -> None:
         """Step at the local configuration's frequency."""

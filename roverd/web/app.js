@@ -463,6 +463,14 @@
     setText('r-gps', gps && num(gps.lat) !== null
       ? num(gps.lat).toFixed(6) + ', ' + fmt(gps.lon, 6) + ' ± ' + fmt(gps.accuracy_m, 1, 'm')
       : 'no fix');
+    // a sensor the filter keeps refusing is the warning itself; otherwise what each sensor got fused
+    const fusion = obj(pick(s, 'fusion'));
+    const warnings = fusion && Array.isArray(fusion.warnings) ? fusion.warnings.filter((w) => typeof w === 'string') : [];
+    const counts = Object.entries((fusion && obj(fusion.sensors)) || {})
+      .map(([n, c]) => n + ' ' + fmt(pick(c, 'fused'), 0) + '/' + fmt(pick(c, 'rejected'), 0));
+    setText('r-fusion', warnings.length ? '⚠ ' + warnings.join(' · ')
+      : counts.length ? counts.join(' · ') + ' fused/rejected' : '—');
+    setAttr('r-fusion', 'data-warn', warnings.length ? 'true' : 'false');
     for (const [side, key] of [['l', 'left'], ['r', 'right']]) {
       const w = pick(s, 'wheels', key);
       setText('w-' + side + '-target', fmt(pick(w, 'target_mps'), 2));

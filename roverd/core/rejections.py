@@ -1,0 +1,70 @@
+"""Per-sensor tallies of fused and rejected measurements, and the rejection streaks worth a warning.
+
+A filter that refuses every measurement of a sensor still looks healthy: it dead reckons and its covariance
+stays small. Counting per sensor, and measuring how long a sensor has gone without being fused while it kept
+being refused, is what makes that visible. Times are the measurements' own (s), never a clock.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass(slots=True)
+class SensorTally:
+    """One sensor's counts and its current rejection streak."""
+
+    noun: str  # what one measurement of it is called in a warning ("fixes", "measurements")
+    fused: int = 0
+    rejected: int = 0
+    in_a_row: int = 0  # rejected since the last fused one
+    fused_t: float = math.nan  # time of the last fused measurement
+    streak_t0: float = math.nan  # where the streak starts: the last fused one, or the streak's first rejection
+    rejected_t: float = math.nan  # time of the last rejected one
+    warned: bool = False  # this streak has been reported
+
+    @property
+    def streak_s(self) -> float:
+        """Seconds from the last fused measurement to the last rejected one while rejecting, else 0."""
+        return self.rejected_t - self.streak_t0 if self.in_a_row else 0.0
+
+    def line(self, name: str) -> str:
+        """The warning line, e.g. "gps: 25 fixes rejected in a row"."""
+        return f"{name}: {self.in_a_row} {self.noun} rejected in a row"
+
+
+class Rejections:
+    """The tallies of one configuration's sensors; a streak longer than warn_after_s is reported once."""
+
+    def __init__(self, nouns: dict[str, str], warn_after_s: float) -> None:
+        self.tallies = {name: SensorTally(noun) for name, noun in nouns.items()}
+        self.warn_after_s = warn_after_s
+
+    def fused(self, name: str, t: float, n: int = 1) -> bool:
+        """Count n fused measurements of name at time t; True if that ended a reported streak."""
+        tally = self.tallies[name]
+        tally.fused += n
+        tally.fused_t = t
+        ended = tally.warned
+        if tally.in_a_row:
+            tally.in_a_row = 0
+            tally.warned = False
+        return ended
+
+    def rejected(self, name: str, t: float, n: int = 1) -> bool:
+        """Count n rejected measurements of name at time t; True the first time this streak is too long."""
+        tally = self.tallies[name]
+        tally.rejected += n
+        if not tally.in_a_row:
+            tally.streak_t0 = tally.fused_t if math.isfinite(tally.fused_t) else t
+        tally.in_a_row += n
+        tally.rejected_t = t
+        if tally.warned or not tally.streak_s > self.warn_after_s:
+            return False
+        tally.warned = True
+        return True
+
+    def warnings(self) -> tuple[str, ...]:
+        """A line per sensor whose current streak is longer than warn_after_s."""
+        return tuple(t.line(n) for n, t in self.tallies.items() if t.warned)
