@@ -11,8 +11,8 @@ import aiohttp
 import pytest
 
 from roverd.config import Config, parse
-from roverd.messages import FusedState, WheelOdom
-from roverd.topics import FUSION_LOCAL, ODOM_WHEEL
+from roverd.messages import FusedState, FusionStatus, WheelOdom
+from roverd.topics import FUSION_LOCAL, FUSION_STATUS, ODOM_WHEEL
 from tests.helpers import api_rig
 from tests.helpers.api_rig import Rig
 
@@ -216,6 +216,28 @@ async def test_state_falls_back_to_wheel_odometry(rig: Rig) -> None:
     doc = await (await rig.client.get("/api/state", headers=AUTH)).json()
     assert doc["odom"]["x"] == 2.0 and doc["odom"]["cov_xy"] == [[0.1, 0.0], [0.0, 0.2]]
     assert doc["wheels"]["left"]["measured_mps"] == 0.29
+
+
+async def test_state_has_the_fusion_counts_and_rejection_warnings(rig: Rig) -> None:
+    doc = await (await rig.client.get("/api/state", headers=AUTH)).json()
+    assert doc["fusion"]["sensors"] == {} and doc["fusion"]["warnings"] == []  # nothing fused yet
+    rig.bus.get(FUSION_STATUS).publish(FusionStatus(
+        t=time.monotonic(), configs=("wheel+imu", "wheel+imu", "wheel+imu+gps", "wheel+imu+gps", "wheel+imu+gps"),
+        sensors=("odom", "imu", "odom", "imu", "gps"), fused=(500, 480, 500, 480, 3),
+        rejected=(0, 1, 0, 1, 25), rejected_streak_s=(0.0, 0.0, 0.0, 0.0, 10.4),
+        warnings=("gps: 25 fixes rejected in a row",)))
+    await asyncio.sleep(0.1)  # the document is rebuilt at most at the push rate
+    doc = await (await rig.client.get("/api/state", headers=AUTH)).json()
+    fusion = doc["fusion"]
+    assert fusion["config"] == "wheel+imu+gps"
+    assert fusion["sensors"] == {"odom": {"fused": 500, "rejected": 0, "rejected_streak_s": 0.0},
+                                 "imu": {"fused": 480, "rejected": 1, "rejected_streak_s": 0.0},
+                                 "gps": {"fused": 3, "rejected": 25, "rejected_streak_s": 10.4}}
+    assert fusion["warnings"] == ["gps: 25 fixes rejected in a row"]
+    assert fusion["local"] == {"config": "wheel+imu", "sensors": {
+        "odom": {"fused": 500, "rejected": 0, "rejected_streak_s": 0.0},
+        "imu": {"fused": 480, "rejected": 1, "rejected_streak_s": 0.0}}}
+    assert "gps_model" not in fusion  # nothing learned to report yet
 
 
 async def test_record_toggle_starts_and_stops_a_recording(tmp_path) -> None:  # type: ignore[no-untyped-def]

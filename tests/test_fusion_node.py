@@ -13,7 +13,7 @@ from roverd.config import Config, load
 from roverd.core.navsat import NavSat, NavSatParams
 from roverd.messages import FusedState, GpsFix, ImuSample, WheelOdom
 from roverd.nodes.fusion import FusionEngine, FusionNode, SharedConversions, build_engines
-from roverd.topics import FUSION_GLOBAL, FUSION_LOCAL, ODOM_WHEEL, PHONE_GPS, PHONE_IMU
+from roverd.topics import FUSION_GLOBAL, FUSION_LOCAL, FUSION_STATUS, ODOM_WHEEL, PHONE_GPS, PHONE_IMU
 
 V, W = 0.5, 0.2  # m/s, rad/s: a circle of radius 2.5 m
 
@@ -225,3 +225,110 @@ def test_shared_conversions_are_bounded_and_keyed_by_the_message_object() -> Non
     assert all(cache.get(m, k) is None for m in msgs[:3])  # the oldest went first
     assert all(cache.get(m, k) == [] for m in msgs[4:]) and cache.get(msgs[6], other) is None
     assert cache.get(odom(4 * 0.02), k) is None  # an equal message is not the same message
+
+
+def _straight_with_fixes(engine: FusionEngine, ref: NavSat, seconds: float, every: int = 20,
+                         outlier_at: int | None = None) -> list[FusedState]:
+    """A straight drive east at V with fixes (2.5 Hz by default) where ref puts the truth; the estimates."""
+    out = []
+    for k in range(1, int(seconds * 50) + 1):
+        t = k * 0.02
+        engine.add("odom/wheel", odom(t, w=0.0))
+        engine.add("phone/imu", imu(t, 0.0, w=0.0))
+        if k % every == 0:
+            offset = 80.0 if k == outlier_at else 0.0
+            lat, lon, _ = ref.map_to_geodetic((V * t + offset, 0.0, 0.0))
+            engine.add("phone/gps", GpsFix(t=t, lat_deg=lat, lon_deg=lon, alt_m=0.0, accuracy_m=1.0,
+                                           cov_enu_m2=(1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0)))
+        est = engine.step(t)
+        if est is not None:
+            out.append(est)
+    return out
+
+
+def test_each_sensor_counts_what_it_fused_and_what_was_rejected() -> None:
+    engine = build_engines(Config(), ["wheel+imu+gps"])["wheel+imu+gps"]
+    ref = NavSat(NavSatParams(use_local_cartesian=True))
+    ref.set_datum(42.0, -71.0, 0.0)
+    _straight_with_fixes(engine, ref, 20.0, every=50, outlier_at=900)
+    counts = {n: (f, r) for n, f, r, _ in engine.status_rows()}
+    assert counts["odom"] == (1000, 0) and counts["imu"] == (1000, 0)
+    fused, rejected = counts["gps"]
+    assert rejected == 1 and fused + rejected == 20  # every fix: in the datum window, fused, or the outlier
+    assert [row[3] for row in engine.status_rows()] == [0.0, 0.0, 0.0]  # no streak: fused since
+
+
+def _wrong_datum(reseed_after_s: float) -> tuple[FusionEngine, NavSat]:
+    """The map filter with a configured datum 40 m north and 30 m east of where the robot starts."""
+    ref = NavSat(NavSatParams(use_local_cartesian=True))
+    ref.set_datum(42.0, -71.0, 0.0)
+    lat, lon, _ = ref.map_to_geodetic((30.0, 40.0, 0.0))
+    cfg = load(None, env={}, overrides={"fusion.navsat.datum": [lat, lon, 0.0],
+                                        "fusion.navsat.reseed_after_s": reseed_after_s})
+    return build_engines(cfg, ["wheel+imu+gps"])["wheel+imu+gps"], ref
+
+
+def test_a_wrong_map_position_is_refused_by_every_fix_and_warned_about_once(caplog: pytest.LogCaptureFixture) -> None:
+    engine, ref = _wrong_datum(reseed_after_s=0.0)
+    with caplog.at_level("INFO", logger="roverd.nodes.fusion"):
+        states = _straight_with_fixes(engine, ref, 30.0)
+    [fused, rejected] = [(f, r) for n, f, r, _ in engine.status_rows() if n == "gps"][0]
+    assert fused == 0 and rejected == 75
+    warnings = [r.getMessage() for r in caplog.records if "event=fusion_rejecting " in r.getMessage()]
+    assert len(warnings) == 1 and warnings[0].endswith("gps: 27 fixes rejected in a row")
+    assert engine.rejections.warnings() == ("gps: 75 fixes rejected in a row",)
+    assert math.hypot(states[-1].x_m - (V * 30.0 - 30.0), states[-1].y_m + 40.0) > 45.0  # dead reckoning, 50 m off
+    assert states[-1].cov_xy[0][0] < 1.0  # and sure of itself
+
+
+def test_gps_refused_for_long_re_seeds_the_map_position_from_the_fixes(caplog: pytest.LogCaptureFixture) -> None:
+    engine, ref = _wrong_datum(reseed_after_s=10.0)
+    with caplog.at_level("INFO", logger="roverd.nodes.fusion"):
+        states = _straight_with_fixes(engine, ref, 30.0)
+    assert engine.reseeds == 1
+    assert any("event=gps_reseed" in r.getMessage() for r in caplog.records)
+    # where the fixes put the robot in this (wrong) map: 30 m west and 40 m south of the truth
+    final = states[-1]
+    assert math.hypot(final.x_m - (V * 30.0 - 30.0), final.y_m + 40.0) < 1.0
+    [(fused, rejected, streak_s)] = [(f, r, s) for n, f, r, s in engine.status_rows() if n == "gps"]
+    assert rejected <= 26 and fused >= 75 - rejected - 1 and streak_s == 0.0
+    assert engine.rejections.warnings() == ()
+
+
+def test_scattered_outliers_never_re_seed() -> None:
+    # one fix in four 80 m off for 30 s: long streaks never form, and the outliers disagree with each other
+    engine = build_engines(Config(), ["wheel+imu+gps"])["wheel+imu+gps"]
+    ref = NavSat(NavSatParams(use_local_cartesian=True))
+    ref.set_datum(42.0, -71.0, 0.0)
+    rng = np.random.default_rng(1)
+    for k in range(1, 1501):
+        t = k * 0.02
+        engine.add("odom/wheel", odom(t, w=0.0))
+        engine.add("phone/imu", imu(t, 0.0, w=0.0))
+        if k % 20 == 0:
+            off = rng.normal(0.0, 50.0, 2) if k % 80 == 0 else rng.normal(0.0, 1.0, 2)
+            lat, lon, _ = ref.map_to_geodetic((V * t + off[0], off[1], 0.0))
+            engine.add("phone/gps", GpsFix(t=t, lat_deg=lat, lon_deg=lon, alt_m=0.0, accuracy_m=1.0,
+                                           cov_enu_m2=(1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0)))
+        engine.step(t)
+    assert engine.reseeds == 0 and engine.rejections.warnings() == ()
+
+
+def test_node_publishes_the_counts_on_fusion_status() -> None:
+    bus = Bus()
+    node = FusionNode(bus, Config())
+    status = bus.get(FUSION_STATUS).subscribe("t", policy="all")
+    for k in range(1, 151):
+        t = k * 0.02
+        bus.get(ODOM_WHEEL).publish(odom(t))
+        bus.get(PHONE_IMU).publish(imu(t, W * t))
+        node.step(t)
+    msgs = status.drain()
+    assert 2 <= len(msgs) <= 4  # about once a second, not at every step
+    last = msgs[-1]
+    rows = {(c, s): (f, r) for c, s, f, r in zip(last.configs, last.sensors, last.fused, last.rejected, strict=True)}
+    assert set(rows) == {("wheel+imu", "odom"), ("wheel+imu", "imu"), ("wheel+imu+gps", "odom"),
+                         ("wheel+imu+gps", "imu"), ("wheel+imu+gps", "gps")}
+    assert rows[("wheel+imu", "odom")][0] > 90 and rows[("wheel+imu+gps", "gps")] == (0, 0)
+    assert last.warnings == () and last.reseeds == 0
+    node.close()

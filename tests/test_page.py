@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -483,3 +483,24 @@ def test_record_button_toggles_the_daemons_recorder(page: Any, server: FixtureSe
     button.click()
     page.wait_for_function("() => document.querySelector('#record').dataset.recording === 'false'", timeout=3000)
     assert not server.recording
+
+
+def test_fusion_counts_and_a_rejection_warning_are_shown(page: Any, server: FixtureServer) -> None:
+    page.goto(f"{server.base_url}/#token={server.token}")
+    page.wait_for_function("() => roverdPage.state() !== null", timeout=5000)
+    counts = {"odom": {"fused": 500, "rejected": 0, "rejected_streak_s": 0.0},
+              "gps": {"fused": 40, "rejected": 2, "rejected_streak_s": 0.0}}
+
+    def fusion(warnings: list[str]) -> Callable[[dict[str, Any]], dict[str, Any]]:
+        return lambda doc: {**doc, "fusion": {"config": "wheel+imu+gps", "sensors": counts, "warnings": warnings}}
+
+    server.state_filter = fusion([])
+    page.wait_for_function("() => roverdPage.state().fusion !== undefined", timeout=2000)
+    page.wait_for_timeout(300)
+    assert page.inner_text("#r-fusion") == "odom 500/0 · gps 40/2 fused/rejected"
+    assert page.get_attribute("#r-fusion", "data-warn") == "false"
+    server.state_filter = fusion(["gps: 25 fixes rejected in a row"])
+    page.wait_for_function("() => roverdPage.state().fusion.warnings.length === 1", timeout=2000)
+    page.wait_for_timeout(300)
+    assert page.inner_text("#r-fusion") == "⚠ gps: 25 fixes rejected in a row"
+    assert page.get_attribute("#r-fusion", "data-warn") == "true"

@@ -39,6 +39,11 @@ def test_jackal_json_follows_the_contract(jackal_json: dict) -> None:  # type: i
         assert set(entry["final"]) >= {"x", "y", "z", "yaw"}
         assert len(entry["final_cov_xy"]) == 2 and all(len(r) == 2 for r in entry["final_cov_xy"])
         assert entry["path_length_m"] > 0 and entry["loop_closure_m"] >= 0
+        # robot_localization's names for the sensors; the bag's 3,060 odometry messages, one twist each
+        assert entry["sensors"]["odom0"] == {"fused": 3060, "rejected": 0}
+    for name in ("odom+imu", "odom+imu 2d"):
+        imu = jackal_json["fusion"][name]["sensors"]["imu0"]
+        assert set(imu) == {"fused", "rejected"} and imu["fused"] + imu["rejected"] >= 3000
 
 
 def test_jackal_imu_fixes_the_skid_steer_heading(jackal_json: dict) -> None:  # type: ignore[type-arg]
@@ -54,6 +59,29 @@ def test_jackal_imu_fixes_the_skid_steer_heading(jackal_json: dict) -> None:  # 
     assert odom["loop_closure_m"] > 5 * fused["loop_closure_m"]
     full = jackal_json["fusion"]["odom+imu"]
     assert math.hypot(full["final"]["x"] - fused["final"]["x"], full["final"]["y"] - fused["final"]["y"]) < 0.5
+
+
+def test_jackal_gpx_has_a_time_on_every_point_even_without_utc(tmp_path: Path) -> None:
+    # No GPS in this bag: a datum places its tracks. It was recorded on simulated time (stamps and record
+    # times start at 47.58 s, not at a Unix time), so no UTC is known: the times are the stamps as they are.
+    import xml.etree.ElementTree as ET
+    from datetime import datetime
+
+    from roverd.replay import write_gpx
+
+    cfg = load(JACKAL, env={}, overrides={"fusion.navsat.datum": [42.2936, -71.2630, 0.0]})
+    result = replay(str(BAG), cfg, ["odom+imu 2d"], jobs=1)
+    assert result.utc_source == "none"
+    out = tmp_path / "jackal.gpx"
+    write_gpx(result, cfg, str(out))
+    ns = {"g": "http://www.topografix.com/GPX/1/1"}
+    [trk] = ET.parse(out).getroot().findall("g:trk", ns)
+    assert trk.findtext("g:name", namespaces=ns) == "odom+imu 2d"
+    times = [p.findtext("g:time", namespaces=ns) or "" for p in trk.findall("g:trkseg/g:trkpt", ns)]
+    assert times and all(t.endswith("Z") for t in times) and times[0].startswith("1970-01-01T00:00:47.")
+    first = datetime.fromisoformat(times[0].replace("Z", "+00:00")).timestamp()
+    assert first == pytest.approx(result.tracks["odom+imu 2d"].states[0].t, abs=1e-3)
+    assert datetime.fromisoformat(times[-1].replace("Z", "+00:00")).timestamp() - first == pytest.approx(61.2, abs=0.2)
 
 
 def test_replay_is_deterministic() -> None:

@@ -314,12 +314,13 @@ class FusionEngine:
                 d2 = np.einsum("ij,ij->i", dev @ np.linalg.inv(c), dev)
                 outlier = d2 >= gate_threshold_sq(self.gate, threshold, 2)
                 self.rejected += int(np.count_nonzero(outlier))
-            # the window's other fixes made the datum: they count as fused
-            self.rejections.rejected(name, fix.t, int(np.count_nonzero(outlier)))
-            self.rejections.fused(name, fix.t, len(outlier) - int(np.count_nonzero(outlier)))
+            # the window's other fixes made the datum: they count as fused (this last one is counted below)
+            earlier = outlier[:-1]
+            self.rejections.rejected(name, fix.t, int(np.count_nonzero(earlier)))
+            self.rejections.fused(name, fix.t, len(earlier) - int(np.count_nonzero(earlier)))
             if self.fix_log is not None:
                 self.fix_log.extend((f.t, f.lat_deg, f.lon_deg, not bad)
-                                    for f, bad in zip(self._datum_fixes, outlier.tolist(), strict=True))
+                                    for f, bad in zip(self._datum_fixes[:-1], earlier.tolist(), strict=True))
             log.info("event=navsat_datum_refined config=%s fixes=%d shift_x=%.2f shift_y=%.2f", self.name,
                      len(self._datum_residuals), -offset[0], -offset[1])
             self._datum_t0 = None
