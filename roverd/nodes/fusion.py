@@ -420,17 +420,23 @@ class FusionEngine:
     def step(self, now: float) -> FusedState | None:
         """Fuse everything queued up to `now` in time order; the estimate at `now` (None before any data)."""
         last_seen = self._last_seen
+        tallies = self.rejections.tallies
         while self._queue and self._queue[0][0] <= now:
             t_msg, _, name, msg = heapq.heappop(self._queue)
             if t_msg > last_seen.get(name, -math.inf):
                 last_seen[name] = t_msg
+            tally = tallies[name]
             for m in self._measurements(name, self.sensors[name], msg):
                 ok = self._fuse(m)
                 if ok:
                     self.accepted += 1
                 else:
                     self.rejected += 1
-                self._count(name, m.t, ok)
+                if ok and not tally.in_a_row:  # the common case, inline: the step runs at every message
+                    tally.fused += 1
+                    tally.fused_t = m.t
+                else:
+                    self._count(name, m.t, ok)
         if not self.filter.initialized:
             return None
         stopped = self._stop_if_wheels_silent(now)
