@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
-from roverd.core.rejections import Rejections
+from roverd.core.rejections import RESEED_MIN_FIXES, Rejections, reseed_offset
 
 
 def test_counts_and_the_streak_runs_from_the_last_fused_one_to_the_last_rejected_one() -> None:
@@ -44,3 +45,27 @@ def test_batches_count_as_many() -> None:
     r.fused("gps", 5.0, 20)
     r.rejected("gps", 5.0, 3)
     assert (r.tallies["gps"].fused, r.tallies["gps"].rejected, r.tallies["gps"].in_a_row) == (20, 3, 3)
+
+
+GATE_SQ = 13.8  # the 0.999 chi-square gate on 2 dimensions
+
+
+def _fixes(offsets: np.ndarray, sigma_m: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+    return offsets, np.tile(np.eye(2) * sigma_m**2, (len(offsets), 1, 1))
+
+
+def test_fixes_agreeing_on_a_shift_a_sure_filter_denies_give_that_shift() -> None:
+    rng = np.random.default_rng(4)
+    offsets, covs = _fixes(np.array([30.0, -40.0]) + rng.normal(0.0, 1.5, (25, 2)))
+    offsets[3] = (200.0, 5.0)  # an outlier among them changes nothing
+    got = reseed_offset(offsets, covs, np.eye(2) * 0.5, GATE_SQ)
+    assert got is not None and np.hypot(*(got - (30.0, -40.0))) < 1.0
+
+
+def test_scattered_outliers_a_filter_unsure_of_itself_or_too_few_fixes_give_nothing() -> None:
+    rng = np.random.default_rng(5)
+    assert reseed_offset(*_fixes(rng.normal(0.0, 50.0, (25, 2))), np.eye(2) * 0.5, GATE_SQ) is None
+    shifted = _fixes(np.array([30.0, -40.0]) + rng.normal(0.0, 1.5, (25, 2)))
+    assert reseed_offset(*shifted, np.eye(2) * 1e4, GATE_SQ) is None  # 100 m sigma: it would have fused them
+    few = _fixes(np.array([30.0, -40.0]) + rng.normal(0.0, 1.5, (RESEED_MIN_FIXES - 1, 2)))
+    assert reseed_offset(*few, np.eye(2) * 0.5, GATE_SQ) is None

@@ -10,6 +10,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+from numpy.typing import NDArray
+
 
 @dataclass(slots=True)
 class SensorTally:
@@ -68,3 +71,30 @@ class Rejections:
     def warnings(self) -> tuple[str, ...]:
         """A line per sensor whose current streak is longer than warn_after_s."""
         return tuple(t.line(n) for n, t in self.tallies.items() if t.warned)
+
+
+RESEED_MIN_FIXES = 5  # refused fixes a re-seed needs at least: a median of fewer is one outlier away from wrong
+
+
+def reseed_offset(offsets_m: NDArray[np.float64], covariances_m2: NDArray[np.float64],
+                  position_cov_m2: NDArray[np.float64], gate_sq: float) -> NDArray[np.float64] | None:
+    """Where refused fixes put a filter that is sure of a wrong position: their median offset (m), or None.
+
+    offsets_m (n x 2): each refused fix minus the filter's position at its time, so the robot's motion drops
+    out; covariances_m2 (n x 2 x 2): the fixes' own; position_cov_m2 (2 x 2): the filter's. Outliers scatter, a
+    shifted filter makes every offset the same: the median is returned when there are RESEED_MIN_FIXES
+    offsets or more, most of them are within the gate (gate_sq, squared Mahalanobis) of the median on their
+    own covariance, and the filter's covariance puts the median outside the gate.
+    """
+    if len(offsets_m) < RESEED_MIN_FIXES:
+        return None
+    median: NDArray[np.float64] = np.median(offsets_m, axis=0)
+    dev = offsets_m - median
+    # e' R^-1 e per fix: are they agreed on one offset?
+    d2 = np.einsum("ij,ij->i", dev, np.linalg.solve(covariances_m2, dev[:, :, None])[:, :, 0])
+    if np.count_nonzero(d2 < gate_sq) * 2 <= len(offsets_m):
+        return None
+    # m' P^-1 m: does the filter deny it?
+    if float(median @ np.linalg.solve(position_cov_m2, median)) < gate_sq:
+        return None
+    return median

@@ -48,7 +48,7 @@ from roverd.core.measurement import (
     twist_measurement,
 )
 from roverd.core.navsat import NavSat, NavSatParams
-from roverd.core.rejections import Rejections
+from roverd.core.rejections import Rejections, reseed_offset
 from roverd.messages import FusedState, FusionStatus, GpsFix, ImuSample, WheelOdom
 from roverd.record.rosbag import BagOdometry
 from roverd.topics import FUSION_GLOBAL, FUSION_LOCAL, FUSION_STATUS, ODOM_WHEEL, PHONE_GPS, PHONE_IMU
@@ -64,7 +64,6 @@ _ZERO3 = (0.0, 0.0, 0.0)
 _NO_STATE = np.zeros(STATE_SIZE)  # for conversions that do not read the filter state
 _NO_STATE.flags.writeable = False
 UNKNOWN_POSITION_VAR_M2 = 1e6  # map-frame position prior before the first fix: (1 km)^2, i.e. unknown
-RESEED_MIN_FIXES = 5  # refused fixes a re-seed needs at least: a median of fewer is one outlier away from wrong
 
 
 def mounting(m: MountingConfig) -> Mounting:
@@ -372,13 +371,8 @@ class FusionEngine:
                   gate_sq: float) -> bool:
         """Re-seed the map position from the fixes refused over the last reseed_after_s; True if it did.
 
-        Each refused fix is kept as its offset from the filter's position at its time, so the robot's motion
-        (which dead reckoning gets right over seconds) drops out. Outliers scatter; a filter that is off (a
-        wrong datum, a drift while GPS was out) makes every offset the same. So: when GPS has been refused for
-        reseed_after_s, at least RESEED_MIN_FIXES fixes of that time were refused, most of them lie within the
-        gate (on their own covariance) of their median offset, and the filter's own position covariance puts
-        that median outside the gate (it is sure of a position the fixes deny), the position moves by the
-        median and takes the last fix's covariance as its own.
+        GPS refused for reseed_after_s in a row, and those fixes agreed on where a filter sure of itself is
+        wrong (`reseed_offset`): the position moves by their median offset and takes the last fix's covariance.
         """
         if self._reseed_after_s <= 0.0:
             return False
@@ -389,16 +383,14 @@ class FusionEngine:
         tally = self.rejections.tallies[name]
         # this fix is not counted yet: a streak starts at the last fused fix, or here if none was
         start = tally.streak_t0 if tally.in_a_row else tally.fused_t if math.isfinite(tally.fused_t) else t
-        if t - start < self._reseed_after_s or len(window) < RESEED_MIN_FIXES:
+        if t - start < self._reseed_after_s:
             return False
-        offsets = np.array([w[1] for w in window])
-        median = np.median(offsets, axis=0)
-        dev = offsets - median
-        d2 = np.array([float(e @ np.linalg.solve(r, e)) for e, (_, _, r) in zip(dev, window, strict=True)])
         p = self.filter.covariance
-        agree = np.count_nonzero(d2 < gate_sq) * 2 > len(window)
-        if not agree or float(median @ np.linalg.solve(p[:2, :2], median)) < gate_sq:
+        median = reseed_offset(np.array([w[1] for w in window]), np.array([w[2] for w in window]), p[:2, :2],
+                               gate_sq)
+        if median is None:
             return False
+        n = len(window)
         x = self.filter.state
         x[S.X] += median[0]
         x[S.Y] += median[1]
@@ -411,7 +403,7 @@ class FusionEngine:
         self.reseeds += 1
         window.clear()
         log.warning("event=gps_reseed config=%s fixes=%d shift_x=%.2f shift_y=%.2f: the map position was refused "
-                    "by GPS for %.0f s; re-seeded from the fixes", self.name, len(offsets), median[0], median[1],
+                    "by GPS for %.0f s; re-seeded from the fixes", self.name, n, median[0], median[1],
                     t - start)
         return True
 
