@@ -315,8 +315,10 @@ class FusionEngine:
                 self.rejected += int(np.count_nonzero(outlier))
             # the window's other fixes made the datum: they count as fused (this last one is counted below)
             earlier = outlier[:-1]
-            self.rejections.rejected(name, fix.t, int(np.count_nonzero(earlier)))
-            self.rejections.fused(name, fix.t, len(earlier) - int(np.count_nonzero(earlier)))
+            refused = int(np.count_nonzero(earlier))
+            if refused:
+                self.rejections.rejected(name, fix.t, refused)
+            self.rejections.fused(name, fix.t, len(earlier) - refused)
             if self.fix_log is not None:
                 self.fix_log.extend((f.t, f.lat_deg, f.lon_deg, not bad)
                                     for f, bad in zip(self._datum_fixes[:-1], earlier.tolist(), strict=True))
