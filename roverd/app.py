@@ -18,7 +18,6 @@ import asyncio
 import contextlib
 import gc
 import logging
-import secrets
 import signal
 import time
 from collections.abc import Awaitable, Callable
@@ -26,7 +25,7 @@ from dataclasses import dataclass, field
 
 from aiohttp import web
 
-from roverd import wiring
+from roverd import apitoken, qr, wiring
 from roverd.api.http import make_runner
 from roverd.api.server import create_app
 from roverd.bus import Bus
@@ -77,7 +76,7 @@ class Daemon:
         self.options = options or RunOptions()
         self.bus = bus or Bus()
         self.runtime = Runtime(config=config, bus=self.bus)
-        self.runtime.token = config.api.token or secrets.token_urlsafe(18)
+        self.runtime.token = apitoken.resolve(config)
         self.notifier = Notifier()
         self.services: list[Service] = []
         self.hooks: dict[str, list[tuple[str, Hook]]] = {stage: [] for stage in STAGES}
@@ -142,8 +141,10 @@ class Daemon:
         await site.start()
         host, port = self._runner.addresses[0][:2]
         self.url = f"http://{host}:{port}/"
-        # The only place the token is ever logged: the link a user opens to drive.
+        # The only place the token is ever logged: the link a user opens to drive. The QR code of the same link
+        # goes to a terminal only, never to a journal.
         log.info("event=serving url=%s#token=%s", self.url, self.runtime.token)
+        qr.print_if_terminal(host, port, self.runtime.token)
         self.add_hook("close_websockets", "http_shutdown", self._runner.shutdown)
         self.add_hook("close_ports", "http_cleanup", self._runner.cleanup)
 

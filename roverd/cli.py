@@ -1,4 +1,4 @@
-"""The `roverd` command line (contract in DESIGN.md): run, sim, config, replay, calibrate, doctor."""
+"""The `roverd` command line (contract in DESIGN.md): run, sim, config, replay, calibrate, doctor, token."""
 
 from __future__ import annotations
 
@@ -121,6 +121,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return replay.main(args, cfg)
 
 
+def cmd_token(args: argparse.Namespace) -> int:
+    """roverd token [--rotate]: print the API token the daemon uses (or replace the persisted one)."""
+    from roverd import apitoken
+
+    return apitoken.cmd_token(_load_or_exit(args.config), args.rotate)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
     p = argparse.ArgumentParser(
@@ -183,6 +190,15 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--plot", metavar="OUT.png", help="plot paths, fixes, covariance ellipses and errors")
     rep.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default="warning")
     rep.set_defaults(func=cmd_replay)
+
+    tok = sub.add_parser("token", help="print the API token (the page link's #token=...)",
+                         description="Print the API token: api.token or ROVERD_TOKEN when set, else the one "
+                         "kept across restarts in api.token_file (default: the state directory, "
+                         "~/.local/state/roverd/token or /var/lib/roverd/token under systemd), made on first use.")
+    tok.add_argument("--config", metavar="FILE", help="TOML config (api.token, api.token_file)")
+    tok.add_argument("--rotate", action="store_true",
+                     help="replace the kept token with a new one (old page links stop working after a restart)")
+    tok.set_defaults(func=cmd_token)
 
     add_calibrate_parser(sub)
     add_doctor_parser(sub)

@@ -325,6 +325,7 @@ class ApiConfig(Section):
     host: str = "127.0.0.1"
     port: Annotated[int, Field(ge=0, le=65535)] = 8080
     token: str | None = None
+    token_file: str | None = None  # None: roverd.apitoken.state_directory() / "token"
     allowed_origins: list[str] = Field(default_factory=list)
     state_rate_hz: Annotated[float, Field(gt=0, le=30)] = 20.0
     max_body_bytes: Annotated[int, Field(ge=64, le=1 << 20)] = 4096

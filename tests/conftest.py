@@ -112,6 +112,14 @@ def _took_s(message: str) -> float:
 
 
 @pytest.fixture(autouse=True)
+def _own_state_directory(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The daemon keeps its API token in the state directory: tests (and the daemons they start, which inherit
+    # the environment) must not read or write the user's own.
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path_factory.mktemp("state")))
+    monkeypatch.delenv("STATE_DIRECTORY", raising=False)
+
+
+@pytest.fixture(autouse=True)
 def _fail_on_leaked_threads() -> Iterator[None]:
     before = {t.ident for t in threading.enumerate()}
     yield
