@@ -12,6 +12,8 @@ import os
 import re
 import reprlib
 import tomllib
+import types
+import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -22,12 +24,32 @@ Positive = Annotated[float, Field(gt=0)]
 NonNegative = Annotated[float, Field(ge=0)]
 
 
+def _takes_tuple(annotation: Any) -> bool:
+    """True for a tuple[...] field, optional or not."""
+    if typing.get_origin(annotation) is tuple:
+        return True
+    return typing.get_origin(annotation) in (typing.Union, types.UnionType) and any(
+        _takes_tuple(arg) for arg in typing.get_args(annotation))
+
+
 class Section(BaseModel):
-    """Base of every config section: immutable, unknown keys rejected, every float finite."""
+    """Base of every config section: immutable, strictly typed, unknown keys rejected, every float finite."""
 
     # TOML spells inf and nan; no gain, limit or position means either (an infinite ki turns the PID's output
-    # into NaN). Subclasses' model_config merges with this one, and it reaches floats inside tuples and lists.
-    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True, allow_inf_nan=False)
+    # into NaN). Strict: `port = "8080"` is a mistake to report, not a number to guess at; an integer where a
+    # float is expected (`gain = 1`) still is a float, and TOML's booleans are not numbers. Subclasses'
+    # model_config merges with this one, and it reaches values inside tuples, lists and dicts.
+    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True, allow_inf_nan=False, strict=True)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _arrays_for_tuples(cls, data: Any) -> Any:
+        # TOML has arrays only, which arrive as lists; strict mode takes a tuple field from a tuple alone.
+        if not isinstance(data, dict):
+            return data
+        fields = cls.model_fields
+        return {k: tuple(v) if isinstance(v, list) and k in fields and _takes_tuple(fields[k].annotation) else v
+                for k, v in data.items()}
 
 
 class ArduinoConfig(Section):
@@ -454,21 +476,39 @@ def _key_parts(dotted: str) -> tuple[str, ...]:
 
 
 def key_lines(text: str) -> dict[tuple[str, ...], int]:
-    """Where a TOML text first names each table and key: key path -> line number (1-based)."""
+    """Where a TOML text first names each table and key: key path -> line number (1-based).
+
+    A dotted key (`arduino.port = ...`, `[fusion.configs.wheel]`) also names each table on its way.
+    """
     found: dict[tuple[str, ...], int] = {}
     table: tuple[str, ...] = ()
     for number, line in enumerate(text.split("\n"), 1):
         if m := _HEADER.match(line):
             table = _key_parts(m.group(1))
-            found.setdefault(table, number)
+            path = table
         elif m := _ASSIGN.match(line):
-            found.setdefault(table + _key_parts(m.group(1)), number)
+            path = table + _key_parts(m.group(1))
+        else:
+            continue
+        for end in range(1, len(path) + 1):
+            found.setdefault(path[:end], number)
     return found
 
 
-def _line_of(loc: tuple[int | str, ...], lines: dict[tuple[str, ...], int]) -> int | None:
-    """The line of the key at loc, else of the nearest enclosing table the text names (indices skipped)."""
+_WORD = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z0-9_]+)*")
+
+
+def _line_of(loc: tuple[int | str, ...], lines: dict[tuple[str, ...], int], msg: str = "",
+             check: bool = False) -> int | None:
+    """The line of the key at loc (for a check: of a key its message names), else of the nearest table."""
     path = tuple(p for p in loc if isinstance(p, str))
+    # A check across keys fails at the section (or the whole config) that holds them; its message names the
+    # key to blame ("sweep_min_deg (100) must be <= ..."), relative to that section or from the top.
+    for word in _WORD.findall(msg) if check else ():
+        parts = tuple(word.split("."))
+        for candidate in (path + parts, parts):
+            if candidate in lines:
+                return lines[candidate]
     while path:
         if path in lines:
             return lines[path]
@@ -492,7 +532,7 @@ def format_errors(err: ValidationError, data: dict[str, Any], text: str | None =
         else:
             shown = "(section)" if isinstance(value, dict) else _SHOW.repr(value)
             line = f"{key} = {shown}: {e['msg']}"
-        number = _line_of(loc, where)
+        number = _line_of(loc, where, e["msg"], check=e["type"] == "value_error")
         lines.append(line if number is None else f"{line} (line {number})")
     return lines
 
