@@ -66,6 +66,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         return EXIT_CONFIG
     if _record_exists("run", args.record, cfg.record.rotate_mb is not None or cfg.record.rotate_s is not None):
         return EXIT_CONFIG
+    if args.hil:
+        from roverd.sim.hil_bridge import unavailable
+
+        if problem := unavailable():
+            print(f"roverd run: {problem}", file=sys.stderr)
+            return EXIT_CONFIG
     # DESIGN.md: with no config file and no --serial, `roverd run` drives the built-in simulator.
     sim = args.sim or (args.config is None and args.serial is None)
     options = RunOptions(

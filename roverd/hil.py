@@ -92,8 +92,11 @@ class HilHarness:
     ) -> None:
         """Start the harness on `elf` (MCU held until go()); realtime paces simulated time to wall time."""
         args = [str(harness), *(["--realtime"] if realtime else []), str(elf)]
+        # Its own session: a Ctrl-C in the terminal signals the whole foreground process group, and a harness
+        # that died with it would close the Arduino's port before the daemon's staged stop has commanded zero
+        # speed. It ends when its controller does (quit, or EOF on its stdin).
         self._proc = subprocess.Popen(  # noqa: S603 - fixed binary, our own arguments
-            args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL
+            args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, start_new_session=True
         )
         self._timeout_s = reply_timeout_s
         self._buf = b""

@@ -9,8 +9,10 @@ the wall clock (the harness paces simavr, RealTimeRunner the physics), so HIL ru
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
+from pathlib import Path
 
 from roverd import hil
 from roverd.protocol import wire
@@ -27,13 +29,23 @@ class HilError(RuntimeError):
     """The HIL harness cannot run here."""
 
 
-def start_harness() -> hil.HilHarness:
-    """Start the harness on the built firmware (realtime); raises HilError saying what is missing."""
+def unavailable() -> str | None:
+    """Why the harness cannot start here (a missing tool, an unbuilt firmware), in one line; None if it can."""
     missing = hil.missing_tools()
     if missing:
-        raise HilError(f"--hil needs {', '.join(missing)} (installed by `make test` when run as root)")
+        return f"--hil needs {', '.join(missing)} (installed by `make test` when run as root)"
     if not hil.DEFAULT_ELF.exists() or not hil.DEFAULT_HARNESS.exists():
-        raise HilError(f"--hil needs the firmware and harness built: run `make -C {hil.FIRMWARE_DIR} all hil`")
+        where = hil.FIRMWARE_DIR
+        with contextlib.suppress(ValueError):
+            where = where.relative_to(Path.cwd())  # `make -C firmware` from the checkout, as the docs say
+        return f"--hil needs the firmware and its simavr harness built: run `make -C {where} all hil`"
+    return None
+
+
+def start_harness() -> hil.HilHarness:
+    """Start the harness on the built firmware (realtime); raises HilError saying what is missing."""
+    if problem := unavailable():
+        raise HilError(problem)
     return hil.HilHarness(realtime=True)
 
 
