@@ -234,16 +234,23 @@ def _is_tty_path(path: Path) -> bool:
 
 
 def check_udev_link(port: str, rules_dirs: Sequence[Path]) -> Check:
-    """When the device is a symlink (udev's /dev/arduino), it points at a tty character device."""
+    """ok only for a symlink (udev's /dev/arduino) to a tty character device; a file in its place fails."""
     name = "udev link"
     p = Path(port)
     if not p.is_symlink():
         if not p.exists():
             return Check(name, Status.SKIP, f"{port} does not exist (see serial device)")
+        if not stat.S_ISCHR(p.stat().st_mode):
+            # Typically a program wrote to /dev/arduino while no board was plugged in and made a plain file,
+            # which then stops udev from creating the link.
+            kind = "a directory" if p.is_dir() else "a plain file"
+            fix = (f"sudo rm {port} && sudo udevadm trigger   # udev then makes the link (etc/99-roverd.rules)"
+                   if p.parent == Path("/dev") else "set arduino.port to the Arduino's device (ls /dev/serial/by-id/)")
+            return Check(name, Status.FAIL, f"{port} is {kind}, not a link to a tty device", fix)
         if _is_tty_path(p):
-            return Check(name, Status.OK, f"{port} is a kernel name, not a udev link: it may become another "
+            return Check(name, Status.SKIP, f"{port} is a kernel name, not a udev link: it may become another "
                          "number after a replug; /dev/arduino (etc/99-roverd.rules) does not")
-        return Check(name, Status.OK, f"{port} is not a link")
+        return Check(name, Status.SKIP, f"{port} is a device, not a link")
     target = p.resolve()
     rule = _rule_installed(rules_dirs)
     by = f" (rule {rule})" if rule else ""
@@ -555,8 +562,8 @@ def _check_udp_port(name: str, bind_host: str, port: int, service_running: bool)
 
 
 def check_http_port(host: str, port: int, service_running: bool,
-                    health: Callable[[], dict[str, Any] | None]) -> Check:
-    """The API's host:port can be bound (or is served by the running roverd itself)."""
+                    health: Callable[[], dict[str, Any] | None], service_installed: bool = False) -> Check:
+    """The API's host:port can be bound (or is served by a roverd: the service, or one run by hand)."""
     name = "http port"
     where = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
     if port == 0:
@@ -574,8 +581,16 @@ def check_http_port(host: str, port: int, service_running: bool,
             s.bind(addr)
     except OSError as exc:
         if exc.errno == errno.EADDRINUSE:
-            if service_running and health() is not None:
+            answer = health()
+            if service_running and answer is not None:
                 return Check(name, Status.OK, f"{where} is served by the running roverd")
+            if answer is not None:
+                detail = f"{where} is served by a roverd that is not {SERVICE} (a `roverd run` in a terminal?)"
+                if service_installed:
+                    return Check(name, Status.FAIL, detail + f": {SERVICE} cannot start on it",
+                                 "stop that roverd (Ctrl-C in its terminal) before starting the service, or run "
+                                 "it on another port: roverd run --port 8081")
+                return Check(name, Status.OK, detail)
             if service_running:
                 return Check(name, Status.FAIL, f"{where} is in use, and the running roverd.service does not "
                              "answer /api/health there (still starting, or another program has the port)",
@@ -664,7 +679,7 @@ def run_checks(config_path: str | None, machine: Machine | None = None) -> list[
         checks += [check_phone_url(u, m.connect_timeout_s, state.running) for u in cfg.phone.urls]
     else:
         checks.append(Check("phone", Status.SKIP, "no phone stream configured (phone.urls = []): no IMU or GPS"))
-    checks.append(check_http_port(cfg.api.host, cfg.api.port, state.running, health))
+    checks.append(check_http_port(cfg.api.host, cfg.api.port, state.running, health, service_installed=state.loaded))
     return checks
 
 

@@ -236,6 +236,25 @@ def test_a_link_to_something_else_than_a_tty(tmp_path: Path) -> None:
     assert device.failed and "not a character device" in device.detail
 
 
+def test_udev_link_is_ok_only_for_a_link_to_a_tty(tmp_path: Path) -> None:
+    plain = tmp_path / "arduino"
+    plain.write_text("written by a program while no board was plugged in")
+    check = doctor.check_udev_link(str(plain), ())
+    assert check.failed and check.detail == f"{plain} is a plain file, not a link to a tty device"
+    leader, follower = os.openpty()
+    try:
+        tty = Path(os.ttyname(follower))
+        kernel = doctor.check_udev_link(str(tty), ())
+        assert kernel.status is Status.SKIP and "kernel name" in kernel.detail
+        plain.unlink()
+        plain.symlink_to(tty)
+        linked = doctor.check_udev_link(str(plain), ())
+        assert linked.status is Status.OK and linked.detail == f"{plain} -> {tty}"
+    finally:
+        os.close(leader)
+        os.close(follower)
+
+
 # --- permissions ------------------------------------------------------------------------------------------
 
 
@@ -295,6 +314,12 @@ def test_http_port_in_use(tmp_path: Path, fake: Machine) -> None:
         assert served.status is Status.OK and "served by the running roverd" in served.detail
         silent = doctor.check_http_port("127.0.0.1", port, True, lambda: None)
         assert silent.failed and "does not answer /api/health" in silent.detail
+        # Held by a roverd run by hand: not "another program"; but the installed service could not start.
+        by_hand = doctor.check_http_port("127.0.0.1", port, False, lambda: {"links": {}})
+        assert by_hand.status is Status.OK and "served by a roverd that is not roverd.service" in by_hand.detail
+        blocks = doctor.check_http_port("127.0.0.1", port, False, lambda: {"links": {}}, service_installed=True)
+        assert blocks.failed and "cannot start on it" in blocks.detail
+        assert blocks.fix is not None and "Ctrl-C" in blocks.fix
     free = doctor.check_http_port("127.0.0.1", port, False, lambda: None)
     assert free.status is Status.OK and free.detail == f"127.0.0.1:{port} is free"
 
