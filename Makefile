@@ -28,6 +28,7 @@ apt:
 	else echo "apt: not root, skipping Debian packages ($(APT_PACKAGES))"; fi
 
 run: venv
+	@echo "make run: roverd from $(VENV) (to call roverd from your shell: . $(VENV)/bin/activate)"
 	$(BIN)/roverd run
 
 lint: venv
