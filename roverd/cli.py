@@ -104,14 +104,17 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from roverd.sim.service import run_standalone
 
     cfg = _load_or_exit(args.config)
-    logs.setup(cfg.log.level if args.log_level is None else args.log_level)
+    level = cfg.log.level if args.log_level is None else args.log_level
+    logs.setup(level)
     if args.record:
+        from roverd.progress import shown_at
         from roverd.sim.headless import record_scenario
 
         if _record_exists("sim", args.record, rotates=False):
             return EXIT_CONFIG
 
-        return record_scenario(cfg, args.scenario or "field_loop", args.record, speed=args.speed)
+        return record_scenario(cfg, args.scenario or "field_loop", args.record, speed=args.speed,
+                               show_progress=shown_at(level))
     try:
         return asyncio.run(run_standalone(cfg.sim, args.scenario, args.speed, print_fn=lambda s: print(s, flush=True)))
     except KeyboardInterrupt:
@@ -123,7 +126,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from roverd import replay
 
     cfg = _load_or_exit(args.config)
-    logs.setup(cfg.log.level if args.log_level is None else args.log_level)
+    # The fusion nodes' info lines would bury the table: replay logs warnings and up unless asked.
+    logs.setup(args.log_level or "warning")
     return replay.main(args, cfg)
 
 
@@ -194,7 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--gpx", metavar="OUT.gpx", help="write one GPX track per configuration")
     rep.add_argument("--geojson", metavar="OUT.geojson", help="write the tracks as GeoJSON")
     rep.add_argument("--plot", metavar="OUT.png", help="plot paths, fixes, covariance ellipses and errors")
-    rep.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default="warning")
+    rep.add_argument("--log-level", choices=["debug", "info", "warning", "error"],
+                     help="log lines from this level up (default warning); warning and up also hide the progress")
     rep.set_defaults(func=cmd_replay)
 
     tok = sub.add_parser("token", help="print the API token (the page link's #token=...)",

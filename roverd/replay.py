@@ -31,7 +31,8 @@ from roverd.core.odometry import WheelOdometry
 from roverd.messages import ArduinoStatus, EncoderTicks, FusedState, GpsFix, ImuSample, SimTruth
 from roverd.nodes.fusion import FusionEngine, build_engines
 from roverd.nodes.odometry import to_message
-from roverd.record.reader import ReadReport, log_files, read_log
+from roverd.progress import Progress, shown_at
+from roverd.record.reader import ReadReport, log_files, log_span_s, read_log
 from roverd.record.rosbag import BAG_TOPIC_TYPES, BagOdometry, BagReport, is_rosbag, read_bag
 
 RAW_TOPICS = ("arduino/encoders", "arduino/status", "phone/imu", "phone/gps", "sim/truth", "bag/odom")
@@ -318,6 +319,8 @@ def _replay(path: str, config: Config, names: list[str], progress: TextIO | None
     t_first: float | None = None
     t_last = 0.0
     count = 0
+    span_s = None if progress is None or is_rosbag(path) else log_span_s(path)
+    bar = Progress("replay", span_s or 1.0, unit=" s of log", out=progress, enabled=bool(span_s))
     last_progress = time.perf_counter()
 
     def step_until(t: float) -> None:
@@ -359,14 +362,18 @@ def _replay(path: str, config: Config, names: list[str], progress: TextIO | None
                 first_imu_yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
             if isinstance(msg, ImuSample | GpsFix | BagOdometry):
                 feed(topic, msg)
-        if progress is not None and time.perf_counter() - last_progress > 1.0:
+        if bar.enabled:
+            bar.update(t - (t_first or t))
+        elif progress is not None and time.perf_counter() - last_progress > 1.0:
+            # A bag, or a log without statistics: no total to take a percentage of.
             last_progress = time.perf_counter()
             done = t - (t_first or t)
             rate = done / max(last_progress - started, 1e-9)
             progress.write(f"\rreplay: {done:8.1f} s of log, {rate:6.0f}x real time")
             progress.flush()
     step_until(t_last)
-    if progress is not None and time.perf_counter() - started > 1.0:
+    bar.close()
+    if progress is not None and not bar.enabled and time.perf_counter() - started > 1.0:
         progress.write("\n")
     if isinstance(report, ReadReport):
         recovered = bool(report.recovered)
@@ -546,7 +553,8 @@ def main(args: Any, config: Config, out: TextIO = sys.stdout) -> int:
     gc.collect()
     gc.freeze()
     try:
-        result = replay(args.log, config, args.fusion or None, progress=sys.stderr if sys.stderr.isatty() else None)
+        progress = sys.stderr if shown_at(getattr(args, "log_level", None)) else None
+        result = replay(args.log, config, args.fusion or None, progress=progress)
     except KeyError as exc:
         print(f"roverd replay: {_shorten(exc.args[0])}", file=sys.stderr)
         return 2

@@ -120,6 +120,18 @@ def _own_state_directory(tmp_path_factory: pytest.TempPathFactory, monkeypatch: 
 
 
 @pytest.fixture(autouse=True)
+def _restore_logging() -> Iterator[None]:
+    # A command run in-process (cli.main) installs roverd's log handler on the stream of that moment (capsys's,
+    # a test's pty): it must not outlive the test.
+    root = logging.getLogger()
+    level = root.level
+    yield
+    for handler in [h for h in root.handlers if getattr(h, "_roverd", False)]:
+        root.removeHandler(handler)
+    root.setLevel(level)
+
+
+@pytest.fixture(autouse=True)
 def _fail_on_leaked_threads() -> Iterator[None]:
     before = {t.ident for t in threading.enumerate()}
     yield

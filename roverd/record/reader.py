@@ -223,6 +223,24 @@ def _chunk_start_times(fp: Any) -> list[int] | None:
     return [ci.message_start_time for ci in sorted(summary.chunk_indexes, key=lambda ci: ci.chunk_start_offset)]
 
 
+def log_span_s(path: str | Path) -> float | None:
+    """Seconds from a log's first to last message (over its rotated files) from the summaries; None without one."""
+    start: int | None = None
+    end: int | None = None
+    for file in log_files(path):
+        try:
+            with open(file, "rb") as fp:
+                stats = SeekingReader(fp).get_summary()
+        except Exception:  # damage at the end: no usable summary (the reader recovers such files itself)
+            return None
+        if stats is None or stats.statistics is None or not stats.statistics.message_count:
+            return None
+        s, e = stats.statistics.message_start_time, stats.statistics.message_end_time
+        start = s if start is None else min(start, s)
+        end = e if end is None else max(end, e)
+    return None if start is None or end is None else (end - start) / 1e9
+
+
 def _fast_chunk_start_times(fp: Any) -> list[int] | None:
     """What _chunk_start_times gets from the mcap SeekingReader, read with struct; raises _Unsure when unsure."""
     with mmap.mmap(fp.fileno(), 0, access=mmap.ACCESS_READ) as mm:

@@ -32,6 +32,7 @@ from roverd.nodes.fusion import FusionNode
 from roverd.nodes.odometry import OdometryNode
 from roverd.nodes.safety import Safety
 from roverd.nodes.sonar import SonarNode
+from roverd.progress import Progress
 from roverd.protocol import sensorserver, wire
 from roverd.protocol.sensorserver import SensorKind
 from roverd.record.writer import McapLogWriter, WriterSettings
@@ -87,6 +88,9 @@ class Silence:
         return getattr(self, device) and self.start_s <= t < self.end_s
 
 
+END_HOLD_S = 3.0  # a scenario ends with a few seconds standing still, so the filters settle
+
+
 def _int32(n: int) -> int:
     return (n + (1 << 31)) % (1 << 32) - (1 << 31)
 
@@ -116,11 +120,13 @@ def _writer_for(writer: McapLogWriter, topic: str) -> Callable[[Any], None]:
 
 def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = None,
                  speed: float | None = None, silence: Silence | None = None,
-                 watch: Callable[[Bus], None] | None = None) -> HeadlessRun:
+                 watch: Callable[[Bus], None] | None = None,
+                 progress: Callable[[float], None] | None = None) -> HeadlessRun:
     """Drive the scenario through the daemon's nodes on the simulator's clock; optionally record it.
 
     `silence` cuts devices off for a while; `watch` is called with the bus before the first step, so a caller
-    can listen to any topic (sim/truth too).
+    can listen to any topic (sim/truth too); `progress` gets the simulated time (s) after each step, of
+    scenario.duration_s + END_HOLD_S.
     """
     started = time.perf_counter()
     rover = build_rover(cfg.sim)
@@ -175,9 +181,11 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     tr0 = rover.truth()
     yaw_ref = tr0.yaw_rad
     t_prev = rover.t_s
-    end = scenario.duration_s + 3.0  # a few seconds standing still at the end
+    end = scenario.duration_s + END_HOLD_S
     while rover.t_s < end:
         readings = rover.step()
+        if progress is not None:
+            progress(rover.t_s)
         t = rover.t_s
         yaw_ref += scenario.request(t_prev)[1] * (t - t_prev) if t_prev < scenario.duration_s else 0.0
         t_prev = t
@@ -254,12 +262,19 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     )
 
 
-def record_scenario(cfg: Config, name: str, path: str, speed: float | None = None, out: Any = print) -> int:
-    """`roverd sim --scenario NAME --record FILE`: run headless, record, print a summary."""
+def record_scenario(cfg: Config, name: str, path: str, speed: float | None = None, out: Any = print,
+                    show_progress: bool = True) -> int:
+    """`roverd sim --scenario NAME --record FILE`: run headless, record (progress on stderr), print a summary."""
     if name not in SCENARIOS:
         out(f"unknown scenario {name!r}; scenarios: {', '.join(SCENARIOS)}")
         return 2
-    run = run_headless(cfg, SCENARIOS[name](), record=path, speed=speed)
+    scenario = SCENARIOS[name]()
+    bar = Progress(f"recording {name}", scenario.duration_s + END_HOLD_S, unit=" s simulated",
+                   enabled=show_progress)
+    try:
+        run = run_headless(cfg, scenario, record=path, speed=speed, progress=bar.update)
+    finally:
+        bar.close()
     out(f"scenario {run.scenario}: {run.duration_s:.1f} s simulated in {run.wall_s:.1f} s "
         f"({run.real_time_factor:.0f}x real time), {run.messages} messages")
     out(f"truth: start ({run.truth_start[0]:.2f}, {run.truth_start[1]:.2f}) m, end ({run.truth_end[0]:.2f}, "
