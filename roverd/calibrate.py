@@ -39,6 +39,7 @@ from roverd.core.pid import PidGains
 from roverd.messages import ArduinoStatus, CmdVel, EncoderTicks, GpsFix, ImuSample, MotorCmd, SimTruth, WheelOdom
 from roverd.nodes.drive import DriveNode
 from roverd.nodes.safety import Safety
+from roverd.progress import Progress, shown_at
 from roverd.topics import (
     ARDUINO_ENCODERS,
     ARDUINO_STATUS,
@@ -467,8 +468,12 @@ async def drive_straight(
     speed_mps: float = 0.4,
     source: Literal["sim", "gps", "given"] = "given",
     gps_average_s: float = 30.0,
+    progress: Progress | None = None,
 ) -> StraightRun:
-    """Drive straight about distance_m, m, at speed_mps, m/s (cmd/vel auto) and stop; what was measured."""
+    """Drive straight about distance_m, m, at speed_mps, m/s (cmd/vel auto) and stop; what was measured.
+
+    progress, if given, follows the metres driven (of distance_m) and is closed when the rover stops.
+    """
     bus, cfg = daemon.bus, daemon.config
     await stop_and_settle(bus, probe)
     start: tuple[float, float] | None = None
@@ -484,10 +489,15 @@ async def drive_straight(
     braking_m = speed_mps**2 / (2.0 * cfg.drive.max_linear_accel_mps2) + 0.1 * speed_mps
 
     def far_enough() -> bool:
-        return 0.5 * (probe.left_ticks - l0 + probe.right_ticks - r0) / nominal >= distance_m - braking_m
+        driven_m = 0.5 * (probe.left_ticks - l0 + probe.right_ticks - r0) / nominal
+        if progress is not None:
+            progress.update(driven_m)
+        return driven_m >= distance_m - braking_m
 
     await drive_until(bus, speed_mps, 0.0, far_enough, timeout_s=5.0 * distance_m / speed_mps + 10.0)
     await stop_and_settle(bus, probe)
+    if progress is not None:
+        progress.close()
     await asyncio.sleep(0.25)  # the truth is published at 10 Hz: let it catch up with the stop
     yaw1 = probe.phone_yaw()
     dyaw = 0.0 if yaw0 is None or yaw1 is None else yaw1 - yaw0
@@ -721,8 +731,10 @@ def cmd_ticks(args: argparse.Namespace) -> int:
     source: Literal["sim", "gps", "given"] = "gps" if args.gps else ("sim" if opts.sim and args.measured_m is None
                                                                         else "given")
 
+    bar = Progress("calibrate ticks: driving", args.distance_m, unit=" m", enabled=shown_at(args.log_level))
+
     async def proc(d: CalibrationDaemon, p: Probe) -> StraightRun:
-        return await drive_straight(d, p, args.distance_m, args.speed_mps, source, args.gps_average_s)
+        return await drive_straight(d, p, args.distance_m, args.speed_mps, source, args.gps_average_s, bar)
 
     run = asyncio.run(run_in_daemon(cfg, opts, proc))
     left, right, dyaw, chord = run.left_ticks, run.right_ticks, run.dyaw_rad, run.chord_m

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import io
 import math
 
 import pytest
@@ -34,6 +35,7 @@ from roverd.calibrate import (
     with_ticks,
 )
 from roverd.config import Config
+from roverd.progress import Progress
 
 SIM = RunOptions(sim=True)
 CAL_SPEED_MPS = 0.4  # the command's default: 25 s of driving averages the simulated wheel slip (1 %, 3 s)
@@ -136,11 +138,15 @@ async def test_ticks_then_odometry_and_track_with_the_calibration() -> None:
     cfg = sim_config()
     true_l, true_r = true_ticks_per_m(cfg)
 
+    shown = io.StringIO()
+
     async def ticks(d: CalibrationDaemon, p: Probe) -> StraightRun:
-        return await drive_straight(d, p, 10.0, CAL_SPEED_MPS, "sim")
+        return await drive_straight(d, p, 10.0, CAL_SPEED_MPS, "sim", progress=Progress("ticks", 10.0, out=shown))
 
     run = await run_in_daemon(cfg, SIM, ticks)
     assert run.chord_m is not None
+    # Not a terminal: a line every 10 % of the distance, the last one when the rover has stopped.
+    assert shown.getvalue().splitlines() == [f"ticks: {p}%" for p in range(0, 101, 10)]
     cal = ticks_result(cfg, run.left_ticks, run.right_ticks, run.dyaw_rad, run.chord_m)
     uncalibrated_error = abs(run.odom_chord_m / run.chord_m - 1.0)
     print(f"ticks: left {cal.left_ticks_per_m:.2f} (true {true_l:.2f}), right {cal.right_ticks_per_m:.2f} "
