@@ -12,7 +12,7 @@ import segno
 
 # Explicit black on white: the code scans the same on dark and light terminal themes. Each character holds two
 # rows of modules (upper half block, lower half block, full block or space), so the code stays square.
-_ON = "\x1b[30;47m"
+ANSI_ON = "\x1b[30;47m"
 _OFF = "\x1b[0m"
 _GLYPH = {(False, False): " ", (True, False): "\u2580", (False, True): "\u2584", (True, True): "\u2588"}
 QUIET_ZONE = 2  # modules; scanners want some light border, the standard's 4 makes the code needlessly big
@@ -26,7 +26,7 @@ def render(text: str) -> str:
         rows.append([False] * len(rows[0]))
     lines = []
     for top, bottom in zip(rows[0::2], rows[1::2], strict=True):
-        lines.append(_ON + "".join(_GLYPH[t, b] for t, b in zip(top, bottom, strict=True)) + _OFF)
+        lines.append(ANSI_ON + "".join(_GLYPH[t, b] for t, b in zip(top, bottom, strict=True)) + _OFF)
     return "\n".join(lines)
 
 

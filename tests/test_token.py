@@ -3,8 +3,15 @@
 from __future__ import annotations
 
 import io
+import os
+import pty
 import re
+import select
+import signal
 import stat
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -152,3 +159,42 @@ def test_a_wildcard_bind_is_named_by_an_address_a_phone_can_open(monkeypatch: py
     monkeypatch.setattr(qr, "lan_address", lambda: "192.168.43.100")
     assert qr.phone_url("0.0.0.0", 8080, "t") == "http://192.168.43.100:8080/#token=t"
     assert qr.phone_url("::1", 8080, "t") == "http://[::1]:8080/#token=t"
+
+
+def _run_on_a_terminal(until: bytes, timeout_s: float = 60.0) -> str:
+    """Start `roverd run` with a pty as its terminal, read until `until` appears, stop it; what it printed."""
+    leader, follower = pty.openpty()
+    proc = subprocess.Popen([sys.executable, "-m", "roverd", "run", "--port", "0"], stdin=follower,
+                            stdout=follower, stderr=follower, env={**os.environ, "ROVERD_TOKEN": ""})
+    os.close(follower)
+    out = b""
+    try:
+        deadline = time.monotonic() + timeout_s
+        while until not in out and time.monotonic() < deadline and proc.poll() is None:
+            ready, _, _ = select.select([leader], [], [], 0.5)
+            if ready:
+                try:
+                    out += os.read(leader, 65536)
+                except OSError:  # EIO: the daemon closed the terminal
+                    break
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        os.close(leader)
+    return out.decode(errors="replace")
+
+
+def test_on_a_terminal_the_start_prints_a_qr_code_of_the_logged_link() -> None:
+    text = _run_on_a_terminal(b"scan to open")
+    logged = re.search(r"event=serving url=(\S+)", text)
+    assert logged, text
+    lines = text.replace("\r\n", "\n").split("\n")
+    code = [line for line in lines if line.startswith(qr.ANSI_ON)]
+    assert code, text
+    assert _decode(_modules("\n".join(code))) == [logged.group(1)]
+    assert f"scan to open {logged.group(1)}" in text
+    assert apitoken.load_or_create(apitoken.state_directory() / "token") in logged.group(1)
