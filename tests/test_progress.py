@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import logging
 import os
 import re
 import threading
@@ -111,3 +112,21 @@ def test_replay_prints_percent_lines_and_is_quiet_at_warning(
     assert pcts == list(range(0, 101, 10)), err
     assert cli.main(["replay", str(log), "--fusion", "wheel", "--log-level", "warning"]) == 0
     assert "replay:" not in capsys.readouterr().err
+
+
+def test_a_log_line_during_the_bar_takes_its_place_and_the_bar_comes_back() -> None:
+    out = _Tty()
+    handler = logging.StreamHandler(out)
+    root = logging.getLogger()
+    root.addHandler(handler)
+    try:
+        bar = Progress("job", 10.0, out=out)
+        bar.update(5.0)
+        logging.getLogger("roverd.test").warning("event=something")
+        bar.close()
+        assert handler.stream is out
+    finally:
+        root.removeHandler(handler)
+    text = out.getvalue()
+    assert "\r\x1b[Kevent=something\n\rjob [" + "#" * 15 + "-" * 15 + "]  50%" in text
+    assert text.endswith("] 100%\n")
