@@ -6,9 +6,10 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 APT_STAMP := .venv/.apt-installed
-# Debian packages the tests need: avr toolchain and simavr for the firmware, chromium for the page.
+# Debian packages the tests need: avr toolchain and simavr for the firmware, chromium for the page, curl for
+# the README's shell session (tests/test_docs_commands.py).
 APT_PACKAGES := gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libsimavrparts1 libelf-dev pkg-config \
-                chromium make gcc
+                chromium make gcc curl
 
 .PHONY: run test lint typecheck pytest bench venv apt firmware clean
 

@@ -8,7 +8,6 @@ import json
 import os
 import re
 import shlex
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -16,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from roverd import cli
+from tests.conftest import require_tool
 from tests.daemon import DaemonProcess
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -134,8 +134,7 @@ def _bash(script: str, env: dict[str, str], cwd: Path, timeout_s: float = 60.0) 
 
 
 def test_the_readme_shell_session_against_a_live_daemon(tmp_path: Path) -> None:
-    if shutil.which("curl") is None:
-        pytest.skip("curl is not installed")
+    require_tool("curl")
     env = _shell_env(tmp_path)
     assert Path(sys.executable).with_name("roverd").exists(), "the venv has no roverd script: pip install -e ."
     # The README's POST /api/record starts a recording: it goes to this test's directory, not the checkout.
