@@ -50,9 +50,12 @@ def phone_url(host: str, port: int, token: str) -> str:
 
 
 def print_if_terminal(host: str, port: int, token: str, out: IO[str] | None = None) -> bool:
-    """Print the page link's QR code when out (default stderr) is a terminal; True if printed."""
-    stream = sys.stderr if out is None else out
-    if not stream.isatty():
+    """Print the page link's QR code when out (default: stderr, else stdout) is a terminal; True if printed."""
+    if out is not None:
+        stream = out
+    else:
+        stream = next((s for s in (sys.stderr, sys.stdout) if s is not None and s.isatty()), sys.stderr)
+    if stream is None or not stream.isatty():
         return False  # a journal or a pipe: the event=serving line already carries the link
     url = phone_url(host, port, token)
     note = ""

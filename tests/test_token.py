@@ -198,3 +198,11 @@ def test_on_a_terminal_the_start_prints_a_qr_code_of_the_logged_link() -> None:
     assert _decode(_modules("\n".join(code))) == [logged.group(1)]
     assert f"scan to open {logged.group(1)}" in text
     assert apitoken.load_or_create(apitoken.state_directory() / "token") in logged.group(1)
+
+
+def test_the_qr_code_goes_to_stdout_when_only_stdout_is_a_terminal(monkeypatch: pytest.MonkeyPatch) -> None:
+    log, terminal = io.StringIO(), _Tty()
+    monkeypatch.setattr(sys, "stderr", log)
+    monkeypatch.setattr(sys, "stdout", terminal)
+    assert qr.print_if_terminal("127.0.0.1", 8080, "t")
+    assert log.getvalue() == "" and "scan to open" in terminal.getvalue()
