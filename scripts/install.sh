@@ -93,9 +93,13 @@ fi
 if [ "$NO_PIP" = 1 ]; then
     say "$VENV: roverd not installed into it (--no-venv / ROVERD_INSTALL_NO_PIP=1)"
 else
-    say "$VENV: installing roverd from $SRC (pip)"
-    # pip reinstalls a local source tree every time, so a re-run after `git pull` is the update.
-    "$DVENV/bin/python" -m pip install --quiet --disable-pip-version-check "$SRC" \
+    say "$VENV: installing roverd from $SRC (pip; the first time downloads numpy, scipy, numba: minutes)"
+    # pip reinstalls a local source tree every time, so a re-run after `git pull` is the update. On a terminal
+    # pip shows what it downloads and builds, with its progress bars; in a log it stays quiet.
+    quiet=--quiet
+    if [ -t 1 ]; then quiet=; fi
+    # shellcheck disable=SC2086 # $quiet is empty or one word
+    "$DVENV/bin/python" -m pip install $quiet --disable-pip-version-check "$SRC" \
         || die "pip could not install roverd into $VENV (network? see the messages above)"
 fi
 if [ -n "$DESTDIR" ]; then
