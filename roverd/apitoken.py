@@ -109,7 +109,22 @@ def resolve(config: Config, env: dict[str, str] | None = None) -> str:
         return secrets.token_urlsafe(18)
 
 
-def cmd_token(config: Config, rotate_it: bool, out: IO[str] | None = None) -> int:
+ENV_FILE = "roverd.env"
+
+
+def env_file_token(config_path: str | Path) -> str | None:
+    """ROVERD_TOKEN from roverd.env beside a config file (the installed unit's EnvironmentFile), if set there."""
+    try:
+        text = Path(config_path).with_name(ENV_FILE).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return None
+    for line in text.splitlines():
+        if line.startswith("ROVERD_TOKEN="):
+            return line.split("=", 1)[1].strip() or None
+    return None
+
+
+def cmd_token(config: Config, rotate_it: bool, out: IO[str] | None = None, config_path: str | None = None) -> int:
     """roverd token [--rotate]: print the daemon's API token (or replace the persisted one) to out (stdout)."""
     out = sys.stdout if out is None else out
     if config.api.token:
@@ -118,6 +133,22 @@ def cmd_token(config: Config, rotate_it: bool, out: IO[str] | None = None) -> in
             return 2
         print(config.api.token, file=out)
         return 0
+    if config_path is not None:
+        # The service reads its ROVERD_TOKEN from /etc/roverd/roverd.env, beside /etc/roverd/roverd.toml.
+        env_file = Path(config_path).with_name(ENV_FILE)
+        try:
+            service_token = env_file_token(config_path)
+        except OSError as exc:
+            print(f"roverd token: {env_file}: {exc.strerror or exc} (sudo roverd token --config {config_path})",
+                  file=sys.stderr)
+            return 1
+        if service_token is not None:
+            if rotate_it:
+                print(f"roverd token: the token is set in {env_file}; edit it there and restart the service",
+                      file=sys.stderr)
+                return 2
+            print(service_token, file=out)
+            return 0
     path = token_path(config)
     try:
         token = rotate(path) if rotate_it else load_or_create(path)

@@ -135,7 +135,7 @@ def cmd_token(args: argparse.Namespace) -> int:
     """roverd token [--rotate]: print the API token the daemon uses (or replace the persisted one)."""
     from roverd import apitoken
 
-    return apitoken.cmd_token(_load_or_exit(args.config), args.rotate)
+    return apitoken.cmd_token(_load_or_exit(args.config), args.rotate, config_path=args.config)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -204,7 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     tok = sub.add_parser("token", help="print the API token (the page link's #token=...)",
                          description="Print the API token: api.token or ROVERD_TOKEN when set, else the one "
-                         "kept across restarts in api.token_file (default: the state directory, "
+                         "in roverd.env beside the --config file (the installed service's), else the one kept "
+                         "across restarts in api.token_file (default: the state directory, "
                          "~/.local/state/roverd/token or /var/lib/roverd/token under systemd), made on first use.")
     tok.add_argument("--config", metavar="FILE", help="TOML config (api.token, api.token_file)")
     tok.add_argument("--rotate", action="store_true",

@@ -60,7 +60,7 @@ KNOWN: dict[str, str] = {
     "sudo systemctl stop roverd": NOT_HERE,
     "make -C firmware flash PORT=/dev/arduino": NOT_HERE,
     "sudo systemctl start roverd": NOT_HERE,
-    "TOKEN=$(sudo sed -n 's/^ROVERD_TOKEN=//p' /etc/roverd/roverd.env)": NOT_HERE,
+    "TOKEN=$(sudo roverd token --config /etc/roverd/roverd.toml)": NOT_HERE,
     "curl http://HOST:8080/api/health": NOT_HERE + " (as the README's, on the rover's address)",
     'curl -H "Authorization: Bearer $TOKEN" http://HOST:8080/api/state': NOT_HERE,
     "while sleep 0.2; do curl -s -H \"Authorization: Bearer $TOKEN\" -H 'Content-Type: application/json' "

@@ -206,3 +206,18 @@ def test_the_qr_code_goes_to_stdout_when_only_stdout_is_a_terminal(monkeypatch: 
     monkeypatch.setattr(sys, "stdout", terminal)
     assert qr.print_if_terminal("127.0.0.1", 8080, "t")
     assert log.getvalue() == "" and "scan to open" in terminal.getvalue()
+
+
+def test_the_installed_services_token_comes_from_roverd_env_beside_the_config(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    conf = tmp_path / "roverd.toml"
+    conf.write_text("")
+    env_file = tmp_path / "roverd.env"
+    env_file.write_text("# Environment of roverd.service.\nROVERD_TOKEN=service-token\n")
+    assert _token_cli(monkeypatch, capsys, "--config", str(conf)) == (0, "service-token", "")
+    code, _, err = _token_cli(monkeypatch, capsys, "--config", str(conf), "--rotate")
+    assert code == 2 and f"set in {env_file}" in err
+    env_file.write_text("# no token here\n")
+    code, kept, _ = _token_cli(monkeypatch, capsys, "--config", str(conf))
+    assert code == 0 and kept == apitoken.load_or_create(apitoken.state_directory() / "token")
