@@ -1,4 +1,4 @@
-"""The `roverd` command line (contract in DESIGN.md): run, sim, config, replay, calibrate, doctor."""
+"""The `roverd` command line (contract in DESIGN.md): run, sim, config, replay, calibrate, doctor, token."""
 
 from __future__ import annotations
 
@@ -66,6 +66,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         return EXIT_CONFIG
     if _record_exists("run", args.record, cfg.record.rotate_mb is not None or cfg.record.rotate_s is not None):
         return EXIT_CONFIG
+    if args.hil:
+        from roverd.sim.hil_bridge import unavailable
+
+        if problem := unavailable():
+            print(f"roverd run: {problem}", file=sys.stderr)
+            return EXIT_CONFIG
     # DESIGN.md: with no config file and no --serial, `roverd run` drives the built-in simulator.
     sim = args.sim or (args.config is None and args.serial is None)
     options = RunOptions(
@@ -98,14 +104,17 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from roverd.sim.service import run_standalone
 
     cfg = _load_or_exit(args.config)
-    logs.setup(cfg.log.level if args.log_level is None else args.log_level)
+    level = cfg.log.level if args.log_level is None else args.log_level
+    logs.setup(level)
     if args.record:
+        from roverd.progress import shown_at
         from roverd.sim.headless import record_scenario
 
         if _record_exists("sim", args.record, rotates=False):
             return EXIT_CONFIG
 
-        return record_scenario(cfg, args.scenario or "field_loop", args.record, speed=args.speed)
+        return record_scenario(cfg, args.scenario or "field_loop", args.record, speed=args.speed,
+                               show_progress=shown_at(level))
     try:
         return asyncio.run(run_standalone(cfg.sim, args.scenario, args.speed, print_fn=lambda s: print(s, flush=True)))
     except KeyboardInterrupt:
@@ -117,8 +126,16 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from roverd import replay
 
     cfg = _load_or_exit(args.config)
-    logs.setup(cfg.log.level if args.log_level is None else args.log_level)
+    # The fusion nodes' info lines would bury the table: replay logs warnings and up unless asked.
+    logs.setup(args.log_level or "warning")
     return replay.main(args, cfg)
+
+
+def cmd_token(args: argparse.Namespace) -> int:
+    """roverd token [--rotate]: print the API token the daemon uses (or replace the persisted one)."""
+    from roverd import apitoken
+
+    return apitoken.cmd_token(_load_or_exit(args.config), args.rotate, config_path=args.config)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -181,8 +198,19 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--gpx", metavar="OUT.gpx", help="write one GPX track per configuration")
     rep.add_argument("--geojson", metavar="OUT.geojson", help="write the tracks as GeoJSON")
     rep.add_argument("--plot", metavar="OUT.png", help="plot paths, fixes, covariance ellipses and errors")
-    rep.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default="warning")
+    rep.add_argument("--log-level", choices=["debug", "info", "warning", "error"],
+                     help="log lines from this level up (default warning); warning and up also hide the progress")
     rep.set_defaults(func=cmd_replay)
+
+    tok = sub.add_parser("token", help="print the API token (the page link's #token=...)",
+                         description="Print the API token: api.token or ROVERD_TOKEN when set, else the one "
+                         "in roverd.env beside the --config file (the installed service's), else the one kept "
+                         "across restarts in api.token_file (default: the state directory, "
+                         "~/.local/state/roverd/token or /var/lib/roverd/token under systemd), made on first use.")
+    tok.add_argument("--config", metavar="FILE", help="TOML config (api.token, api.token_file)")
+    tok.add_argument("--rotate", action="store_true",
+                     help="replace the kept token with a new one (old page links stop working after a restart)")
+    tok.set_defaults(func=cmd_token)
 
     add_calibrate_parser(sub)
     add_doctor_parser(sub)

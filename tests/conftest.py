@@ -112,6 +112,26 @@ def _took_s(message: str) -> float:
 
 
 @pytest.fixture(autouse=True)
+def _own_state_directory(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The daemon keeps its API token in the state directory: tests (and the daemons they start, which inherit
+    # the environment) must not read or write the user's own.
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path_factory.mktemp("state")))
+    monkeypatch.delenv("STATE_DIRECTORY", raising=False)
+
+
+@pytest.fixture(autouse=True)
+def _restore_logging() -> Iterator[None]:
+    # A command run in-process (cli.main) installs roverd's log handler on the stream of that moment (capsys's,
+    # a test's pty): it must not outlive the test.
+    root = logging.getLogger()
+    level = root.level
+    yield
+    for handler in [h for h in root.handlers if getattr(h, "_roverd", False)]:
+        root.removeHandler(handler)
+    root.setLevel(level)
+
+
+@pytest.fixture(autouse=True)
 def _fail_on_leaked_threads() -> Iterator[None]:
     before = {t.ident for t in threading.enumerate()}
     yield
