@@ -16,8 +16,8 @@ import sys
 import time
 
 from roverd import config as config_mod
-from roverd.app import RunOptions
 from roverd.calibrate import CalibrationDaemon, Probe, run_in_daemon
+from roverd.host import RunOptions
 
 LOAD_SCRIPT = r"""
 import asyncio, sys, aiohttp

@@ -116,8 +116,8 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
     steppers = {
         "ekf15": _roverd_stepper(Ekf(EkfParams()), first),
         "ekf15_two_d": _roverd_stepper(Ekf(planar), first),
-        "ekf2d": _roverd_stepper(Ekf2d(planar), first),  # compiled (numba) where available
-        "ekf2d_numpy": _roverd_stepper(Ekf2d(planar, compiled=False), first),
+        "ekf2d": _roverd_stepper(Ekf2d(planar, compiled=True), first),  # compiled (numba) where available
+        "ekf2d_numpy": _roverd_stepper(Ekf2d(planar), first),
         "filterpy": _filterpy_stepper(first, with_model=True, numpy_inv=False),
         "filterpy_fixed_f": _filterpy_stepper(first, with_model=False, numpy_inv=False),
         "filterpy_numpy_inv": _filterpy_stepper(first, with_model=True, numpy_inv=True),
@@ -132,7 +132,7 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         "ekf15_us_per_measurement": round(med["ekf15"], 2),
         "ekf15_two_d_us_per_measurement": round(med["ekf15_two_d"], 2),
         "ekf2d_us_per_measurement": round(med["ekf2d"], 2),
-        "ekf2d_compiled": int(Ekf2d(planar).compiled),
+        "ekf2d_compiled": int(Ekf2d(planar, compiled=True).compiled),
         "ekf2d_numpy_us_per_measurement": round(med["ekf2d_numpy"], 2),
         "ratio_ekf2d_numpy_to_compiled": round(med["ekf2d_numpy"] / med["ekf2d"], 2),
         "filterpy_ekf_us_per_measurement": round(med["filterpy"], 2),

@@ -31,28 +31,17 @@ from roverd.api.http import make_runner
 from roverd.api.server import create_app
 from roverd.bus import Bus
 from roverd.config import Config
+from roverd.host import Hook, RunOptions
 from roverd.notify import Notifier
 from roverd.runtime import Runtime
 
 log = logging.getLogger(__name__)
 
-Hook = Callable[[], Awaitable[None]]
 STAGES = ("refuse", "stop_motors", "close_websockets", "cancel", "close_ports")
 
 
 class FatalError(Exception):
     """A node failed too often; the daemon stops the motors and exits non-zero so systemd restarts it."""
-
-
-@dataclass(frozen=True)
-class RunOptions:
-    """How `roverd run` was asked to connect: the built-in simulator or a serial device, phones, recording."""
-
-    sim: bool = True
-    serial: str | None = None
-    phone_urls: tuple[str, ...] = ()
-    record: str | None = None
-    hil: bool = False
 
 
 @dataclass
@@ -112,7 +101,7 @@ class Daemon:
         """Run until stopped; returns the process exit code."""
         self._install_signals()
         try:
-            wiring.build(self)
+            wiring.build(self, self.bus, self.config, self.runtime, self.options)
             async with asyncio.TaskGroup() as tg:
                 for service in self.services:
                     self._tasks.append(tg.create_task(self._supervise(service), name=service.name))

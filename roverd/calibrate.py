@@ -29,13 +29,14 @@ from typing import Any, Literal, TypeVar
 
 from roverd import config as config_mod
 from roverd import logs
-from roverd.app import Daemon, RunOptions
+from roverd.app import Daemon
 from roverd.bus import Bus
 from roverd.config import Config
 from roverd.core.autotune import RelayExperiment, RelayParams, RelayResult, tune_from_relay
 from roverd.core.kinematics import sinc_half
 from roverd.core.odometry import OdometryParams, WheelOdometry
 from roverd.core.pid import PidGains
+from roverd.host import RunOptions
 from roverd.messages import ArduinoStatus, CmdVel, EncoderTicks, GpsFix, ImuSample, MotorCmd, SimTruth, WheelOdom
 from roverd.nodes.drive import DriveNode
 from roverd.nodes.safety import Safety
@@ -772,42 +773,3 @@ def cmd_pid(args: argparse.Namespace) -> int:
         print("warning: the verification step misses the 0.5 s / 10 % spec", file=sys.stderr)
     print(pid_snippet(r.gains), end="")
     return 0 if not r.step or r.meets_step_spec else 1
-
-
-def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", metavar="FILE", help="TOML config (default: built-in defaults, simulator)")
-    src = p.add_mutually_exclusive_group()
-    src.add_argument("--sim", action="store_true", help="calibrate the built-in simulator")
-    src.add_argument("--serial", metavar="DEVICE", help="the Arduino's serial device (stop `roverd run` first)")
-    p.add_argument("--phone", metavar="URL", action="append", default=[], help="phone stream (repeatable)")
-    p.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
-
-
-def add_calibrate_parser(sub: Any) -> None:
-    """Add `calibrate ticks|track|pid` to the roverd subparsers."""
-    cal = sub.add_parser("calibrate", help="calibrate ticks per metre, the skid multiplier or the wheel PID",
-                         description="Run the daemon with one calibration procedure and print a config snippet.")
-    cal_sub = cal.add_subparsers(dest="calibrate_command", required=True, metavar="WHAT")
-
-    t = cal_sub.add_parser("ticks", help="drive straight a measured distance: ticks per metre per wheel")
-    _common(t)
-    t.add_argument("--distance-m", type=float, default=10.0, help="how far to drive (default 10)")
-    t.add_argument("--speed-mps", type=float, default=0.4, help="driving speed (default 0.4)")
-    how = t.add_mutually_exclusive_group()
-    how.add_argument("--measured-m", type=float, help="the measured straight-line distance (else asked on stdin, "
-                     "or with --sim the simulator's truth)")
-    how.add_argument("--gps", action="store_true", help="measure the distance with GPS fixes averaged at both ends")
-    t.add_argument("--gps-average-s", type=float, default=30.0, help="GPS averaging at each end (default 30)")
-    t.set_defaults(func=cmd_ticks)
-
-    k = cal_sub.add_parser("track", help="spin in place: the skid multiplier from the phone's yaw")
-    _common(k)
-    k.add_argument("--turns", type=float, default=3.0, help="turns to spin (default 3)")
-    k.add_argument("--rate-rps", type=float, default=1.0, help="commanded turn rate (default 1.0 rad/s)")
-    k.set_defaults(func=cmd_track)
-
-    p = cal_sub.add_parser("pid", help="relay auto-tune of the wheel-speed loops (drives ~8 m)")
-    _common(p)
-    p.add_argument("--wheel", choices=["both", "left", "right"], default="both")
-    p.add_argument("--no-verify", action="store_true", help="skip the verification step")
-    p.set_defaults(func=cmd_pid)

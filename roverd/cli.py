@@ -3,17 +3,18 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
 import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from roverd import __version__, logs
-from roverd import config as config_mod
-from roverd.calibrate import add_calibrate_parser
+from roverd.calibrate_cli import add_calibrate_parser
 from roverd.doctor import add_doctor_parser
+
+if TYPE_CHECKING:
+    from roverd import config as config_mod
 
 EXIT_CONFIG = 2
 log = logging.getLogger("roverd")
@@ -35,6 +36,8 @@ def _overrides_from_run_args(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _load_or_exit(path: str | None, overrides: dict[str, Any] | None = None) -> config_mod.Config:
+    from roverd import config as config_mod  # pydantic's model build: only for commands that read a config
+
     try:
         return config_mod.load(path, overrides=overrides)
     except config_mod.ConfigError as err:
@@ -57,7 +60,10 @@ def _record_exists(command: str, path: str | None, rotates: bool) -> bool:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """roverd run: the daemon (simulator unless --serial or a config file says otherwise)."""
-    from roverd.app import Daemon, RunOptions
+    import asyncio
+
+    from roverd.app import Daemon
+    from roverd.host import RunOptions
 
     cfg = _load_or_exit(args.config, _overrides_from_run_args(args))
     logs.setup(cfg.log.level)
@@ -89,12 +95,16 @@ def cmd_config_check(args: argparse.Namespace) -> int:
 def cmd_config_show(args: argparse.Namespace) -> int:
     """roverd config show [FILE]: the effective configuration as TOML."""
     cfg = _load_or_exit(args.file)
+    from roverd import config as config_mod
+
     sys.stdout.write(config_mod.to_toml(cfg))
     return 0
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
     """roverd sim: the simulator as its own process (prints the pty path and the phone URL)."""
+    import asyncio
+
     from roverd.sim.service import run_standalone
 
     cfg = _load_or_exit(args.config)

@@ -22,7 +22,6 @@ import stat
 import subprocess
 import sys
 import time
-import urllib.request
 from binascii import crc_hqx
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -30,7 +29,6 @@ from enum import StrEnum
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
-from roverd import config as config_mod
 from roverd.protocol import wire
 from roverd.protocol.cobs import CobsDecodeError, cobs_decode
 
@@ -88,6 +86,8 @@ def format_check(check: Check) -> str:
 
 def check_config(path: Path | None, env: Mapping[str, str]) -> tuple[Check, Config]:
     """Load and validate the config; on errors the defaults are returned so the other checks still run."""
+    from roverd import config as config_mod  # pydantic: not for `roverd --help`
+
     name = "config"
     if path is None:
         detail = f"no config file ({DEFAULT_CONFIG} does not exist): checking the built-in defaults"
@@ -468,6 +468,8 @@ def _local_host(host: str) -> str:
 
 
 def _fetch_health(host: str, port: int, timeout_s: float) -> dict[str, Any] | None:
+    import urllib.request  # here, not at the top: `roverd --help` does not pay for it
+
     h = _local_host(host)
     url = f"http://[{h}]:{port}/api/health" if ":" in h else f"http://{h}:{port}/api/health"
     try:

@@ -13,6 +13,7 @@ from typing import Literal
 
 Vec3 = tuple[float, float, float]
 Mat3 = tuple[float, float, float, float, float, float, float, float, float]
+Quat = tuple[float, float, float, float]
 Mat2 = tuple[tuple[float, float], tuple[float, float]]
 
 CmdSource = Literal["estop", "safety", "api", "ws", "sim", "auto"]
@@ -219,3 +220,18 @@ class SimTruth:
     lon_deg: float | None = None
     battery_v: float = math.nan
     extra: tuple[tuple[str, float], ...] = field(default_factory=tuple)
+
+
+@dataclass(frozen=True, slots=True)
+class BagOdometry:
+    """`bag/odom`: nav_msgs/Odometry from a bag: pose of child_frame_id in frame_id, twist in child_frame_id."""
+
+    t: float
+    frame_id: str
+    child_frame_id: str
+    position_m: Vec3
+    orientation_xyzw: Quat
+    pose_cov: tuple[float, ...]  # 6x6 row-major over x, y, z, roll, pitch, yaw (m^2, rad^2)
+    linear_mps: Vec3
+    angular_rps: Vec3
+    twist_cov: tuple[float, ...]  # 6x6 row-major over vx, vy, vz, wx, wy, wz

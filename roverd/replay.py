@@ -28,11 +28,11 @@ from roverd import params
 from roverd.config import Config
 from roverd.core.navsat import NavSat, NavSatParams
 from roverd.core.odometry import WheelOdometry
-from roverd.messages import ArduinoStatus, EncoderTicks, FusedState, GpsFix, ImuSample, SimTruth
+from roverd.messages import ArduinoStatus, BagOdometry, EncoderTicks, FusedState, GpsFix, ImuSample, SimTruth
 from roverd.nodes.fusion import FusionEngine, build_engines
 from roverd.nodes.odometry import to_message
 from roverd.record.reader import ReadReport, log_files, read_log
-from roverd.record.rosbag import BAG_TOPIC_TYPES, BagOdometry, BagReport, is_rosbag, read_bag
+from roverd.record.rosbag import BAG_TOPIC_TYPES, BagReport, is_rosbag, read_bag
 
 RAW_TOPICS = ("arduino/encoders", "arduino/status", "phone/imu", "phone/gps", "sim/truth", "bag/odom")
 
@@ -306,7 +306,7 @@ def _child(send: Any, path: str, config: Config, names: list[str]) -> None:
 
 def _replay(path: str, config: Config, names: list[str], progress: TextIO | None) -> ReplayResult:
     started = time.perf_counter()
-    engines: dict[str, FusionEngine] = build_engines(config, names)
+    engines: dict[str, FusionEngine] = build_engines(config, names, compiled=True)
     tracks = {n: Track(n, e.frame) for n, e in engines.items()}
     periods = {n: 1.0 / e.cfg.frequency_hz for n, e in engines.items()}
     next_tick: dict[str, float] = {}

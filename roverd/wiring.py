@@ -24,26 +24,27 @@ from roverd.record.writer import Recorder, WriterSettings
 from roverd.sim.service import site_declination_deg, start_simulator
 
 if TYPE_CHECKING:
-    from roverd.app import Daemon
+    from roverd.bus import Bus
+    from roverd.host import RunOptions, ServiceHost
+    from roverd.runtime import Runtime
 
 log = logging.getLogger(__name__)
 
 
-def build(daemon: Daemon) -> None:
-    """Add the services and stop hooks of every component the daemon's options ask for."""
-    opts, cfg, bus, rt = daemon.options, daemon.config, daemon.bus, daemon.runtime
+def build(host: ServiceHost, bus: Bus, cfg: Config, rt: Runtime, opts: RunOptions) -> None:
+    """Add to host the services and stop hooks of every component the options ask for."""
     source = "hil" if opts.hil else ("sim" if opts.sim else f"serial:{opts.serial or cfg.arduino.port}")
     log.info("event=build source=%s phones=%d", source, len(opts.phone_urls))
 
     safety = Safety(bus)
     rt.safety = safety
-    daemon.add_service("safety", safety.run)
+    host.add_service("safety", safety.run)
 
     port = opts.serial or cfg.arduino.port
     phone_urls = list(opts.phone_urls)
     phone_cfg = cfg.phone
     if opts.sim or opts.hil:
-        sim = start_simulator(daemon, hil=opts.hil)
+        sim = start_simulator(host, bus, cfg.sim, hil=opts.hil)
         port = sim.serial_path
         if not phone_urls:
             phone_urls = [sim.phone_url]
@@ -52,28 +53,28 @@ def build(daemon: Daemon) -> None:
 
     rt.links["arduino"] = {}
     link = ArduinoLink(bus, cfg.arduino, stats=rt.links["arduino"], port=port)
-    daemon.add_service("arduino_link", link.run)
-    daemon.add_hook("stop_motors", "arduino_zero_ack", link.stop_motors)
-    daemon.add_hook("close_ports", "arduino_port", link.close)
+    host.add_service("arduino_link", link.run)
+    host.add_hook("stop_motors", "arduino_zero_ack", link.stop_motors)
+    host.add_hook("close_ports", "arduino_port", link.close)
 
     if phone_urls:
         rt.links["phone"] = {}
         phone = PhoneLink(bus, phone_cfg, phone_urls, stats=rt.links["phone"])
-        daemon.add_service("phone_link", phone.run)
+        host.add_service("phone_link", phone.run)
 
     odometry = OdometryNode(bus, params.odometry(cfg))
-    daemon.add_service("odometry", odometry.run)
+    host.add_service("odometry", odometry.run)
     drive = DriveNode(bus, cfg, safety, rt)
-    daemon.add_service("drive", drive.run)
+    host.add_service("drive", drive.run)
     sonar = SonarNode(bus, cfg, safety, set_sweep=link.set_sweep)
-    daemon.add_service("sonar", sonar.run)
+    host.add_service("sonar", sonar.run)
     fusion = FusionNode(bus, cfg)
-    daemon.add_service("fusion", fusion.run)
+    host.add_service("fusion", fusion.run)
 
     recorder = Recorder(bus, list(topics.ALL), recorder_settings(cfg), config_toml=config_mod.to_toml(cfg))
     rt.recorder = recorder
-    daemon.add_service("recorder", recorder.run)
-    daemon.add_hook("close_ports", "recorder", _closer(recorder))
+    host.add_service("recorder", recorder.run)
+    host.add_hook("close_ports", "recorder", _closer(recorder))
     if opts.record:
         log.info("event=recording path=%s", recorder.start(opts.record))
 

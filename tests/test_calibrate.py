@@ -10,7 +10,6 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from roverd import config as config_mod
-from roverd.app import RunOptions
 from roverd.calibrate import (
     STEP_OVERSHOOT_MAX,
     STEP_SETTLE_MAX_S,
@@ -20,7 +19,6 @@ from roverd.calibrate import (
     Probe,
     StraightRun,
     YawUnwrapper,
-    add_calibrate_parser,
     calibrate_pid,
     calibrate_track,
     drive_straight,
@@ -33,7 +31,9 @@ from roverd.calibrate import (
     wheel_distances_from_chord,
     with_ticks,
 )
+from roverd.calibrate_cli import add_calibrate_parser
 from roverd.config import Config
+from roverd.host import RunOptions
 
 SIM = RunOptions(sim=True)
 CAL_SPEED_MPS = 0.4  # the command's default: 25 s of driving averages the simulated wheel slip (1 %, 3 s)

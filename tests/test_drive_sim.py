@@ -14,7 +14,6 @@ import time
 import pytest
 
 from roverd import config as config_mod
-from roverd.app import RunOptions
 from roverd.calibrate import (
     STEP_OVERSHOOT_MAX,
     STEP_SETTLE_MAX_S,
@@ -29,6 +28,7 @@ from roverd.calibrate import (
 )
 from roverd.config import Config
 from roverd.core.odometry import WheelOdometry
+from roverd.host import RunOptions
 from roverd.messages import ArduinoStatus, CmdVel, EncoderTicks, MotorCmd
 from roverd.params import odometry
 from roverd.sim.sensors import SensorReading

@@ -48,7 +48,7 @@ def test_compiled_planar_filter_equals_the_numpy_path(seed: int, dynamic: bool) 
     rng = np.random.default_rng(seed)
     params = EkfParams(two_d_mode=True, dynamic_process_noise_covariance=dynamic,
                        initial_estimate_covariance=tuple(10 ** rng.uniform(-3, 0, STATE_SIZE)))
-    fast, ref = Ekf2d(params), Ekf2d(params, compiled=False)
+    fast, ref = Ekf2d(params, compiled=True), Ekf2d(params)
     assert fast.compiled and not ref.compiled
     accepted = 0
     for m in _measurements(rng, 300):
@@ -72,10 +72,10 @@ def test_compiled_planar_filter_equals_the_numpy_path(seed: int, dynamic: bool) 
 
 
 def test_compiled_filter_equals_the_15_state_model_on_a_drive() -> None:
-    # the path the daemon runs (compiled Ekf2d) against the full model in two_d_mode
+    # the path replay runs (compiled Ekf2d) against the full model in two_d_mode
     rng = np.random.default_rng(7)
     params = EkfParams(two_d_mode=True)
-    full, fast = Ekf(params), Ekf2d(params)
+    full, fast = Ekf(params), Ekf2d(params, compiled=True)
     for m in _measurements(rng, 400):
         assert full.process(m) == fast.process(m)
     planar = np.ix_(list(PLANAR_MEMBERS), list(PLANAR_MEMBERS))
@@ -89,7 +89,7 @@ def test_a_covariance_that_lost_definiteness_takes_the_numpy_fallbacks() -> None
     params = EkfParams(two_d_mode=True)
     cov = np.eye(STATE_SIZE) * 0.5
     cov[S.X, S.X] = -2.0
-    fast, ref = Ekf2d(params), Ekf2d(params, compiled=False)
+    fast, ref = Ekf2d(params, compiled=True), Ekf2d(params)
     for f in (fast, ref):
         f.set_state(np.zeros(STATE_SIZE), cov, 0.0)
     z = np.zeros(STATE_SIZE)
@@ -105,7 +105,7 @@ def test_a_covariance_that_lost_definiteness_takes_the_numpy_fallbacks() -> None
 
 def test_gated_measurement_changes_nothing_on_either_path() -> None:
     params = EkfParams(two_d_mode=True)
-    fast = Ekf2d(params)
+    fast = Ekf2d(params, compiled=True)
     fast.set_state(np.zeros(STATE_SIZE), np.eye(STATE_SIZE) * 0.01, 0.0)
     before = (fast.planar_state, fast.covariance)
     z = np.zeros(STATE_SIZE)

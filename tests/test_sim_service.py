@@ -11,8 +11,9 @@ from pathlib import Path
 import aiohttp
 import pytest
 
-from roverd.app import Daemon, RunOptions
+from roverd.app import Daemon
 from roverd.config import Config, SimConfig
+from roverd.host import RunOptions
 from roverd.messages import SimTruth
 from roverd.protocol import sensorserver, wire
 from roverd.protocol.sensorserver import LocationReading
@@ -89,7 +90,7 @@ def test_unknown_worlds_and_hil_are_refused() -> None:
 async def test_start_simulator_wires_a_daemon_that_publishes_truth() -> None:
     daemon = Daemon(Config(sim=QUIET), RunOptions(sim=True))
     truth = daemon.bus.get(SIM_TRUTH).subscribe("t", policy="all")
-    sim = start_simulator(daemon)
+    sim = start_simulator(daemon, daemon.bus, daemon.config.sim)
     (service,) = [s for s in daemon.services if s.name == "simulator"]
     assert [name for name, _ in daemon.hooks["close_ports"]] == ["simulator"]
     task: asyncio.Task[None] = asyncio.ensure_future(service.factory())

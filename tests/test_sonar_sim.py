@@ -20,8 +20,9 @@ import pytest
 import tomli_w
 
 from roverd import config
-from roverd.app import Daemon, RunOptions
+from roverd.app import Daemon
 from roverd.bus import Bus
+from roverd.host import RunOptions
 from roverd.messages import CmdVel, SimTruth
 from roverd.sim.headless import run_headless
 from roverd.sim.physics import PhysicsParams

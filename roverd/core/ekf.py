@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import lapack
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 if TYPE_CHECKING:
     from roverd.core.measurement import Measurement
@@ -91,7 +91,9 @@ def chi2_threshold(probability: float, dim: int) -> float:
         return math.inf
     if not probability > 0.0:
         raise ValueError(f"gate probability must be in (0, 1], got {probability}")
-    return float(chi2.ppf(probability, dim))
+    # chi2.ppf(p, k) is 2 gammaincinv(k/2, p) (scipy.stats' own formula, bit for bit) without importing
+    # scipy.stats (~40 MB of resident memory the daemon has no other use for)
+    return float(2.0 * gammaincinv(dim / 2.0, probability))
 
 
 def gate_threshold_sq(gate: Gate, threshold: float, dim: int) -> float:

@@ -15,7 +15,6 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from roverd.core import planar_jit
 from roverd.core.ekf import (
     STATE_SIZE,
     TWO_D_FORCED,
@@ -32,6 +31,8 @@ from roverd.core.ekf import (
 )
 
 if TYPE_CHECKING:
+    from types import ModuleType
+
     from roverd.core.measurement import Measurement
 
 # Full-state index of each 2D state entry.
@@ -100,11 +101,18 @@ def planar_motion_model(x: FloatArray, dt: float) -> tuple[FloatArray, FloatArra
 class Ekf2d(Rewindable):
     """Same API and results as Ekf(params) with params.two_d_mode, on the eight planar variables only."""
 
-    def __init__(self, params: EkfParams, compiled: bool = True) -> None:
-        """compiled=False forces the numpy path (the reference the compiled kernels are tested against)."""
+    def __init__(self, params: EkfParams, compiled: bool = False) -> None:
+        """compiled=True runs the numba kernels (planar_jit) where numba is installed; else the numpy path."""
         if not params.two_d_mode:
             raise ValueError("Ekf2d needs params.two_d_mode = True")
-        self.compiled = compiled and planar_jit.AVAILABLE
+        # planar_jit is imported only when asked for: numba and its kernels hold ~110 MB, which a replay earns
+        # back in speed and a live daemon (100 measurements a second) does not.
+        self._jit: ModuleType | None = None
+        if compiled:
+            from roverd.core import planar_jit
+
+            self._jit = planar_jit if planar_jit.AVAILABLE else None
+        self.compiled = self._jit is not None
         self._params = params
         self._q = _planar_block(params.process_noise_matrix(), "process_noise_covariance")
         self._p = _planar_block(params.initial_covariance_matrix(), "initial_estimate_covariance")
@@ -137,9 +145,9 @@ class Ekf2d(Rewindable):
         """As Ekf.estimate, from the planar state directly (this runs for every published estimate)."""
         x, p = self._x, self._p
         if t is not None and self._t is not None and t > self._t:
-            if self.compiled:
+            if self._jit is not None:
                 x, p = x.copy(), p.copy()
-                planar_jit.predict(x, p, self._q, t - self._t, self._params.dynamic_process_noise_covariance)
+                self._jit.predict(x, p, self._q, t - self._t, self._params.dynamic_process_noise_covariance)
             else:
                 snap = self.snapshot()
                 self.predict(t)
@@ -171,8 +179,8 @@ class Ekf2d(Rewindable):
         dt = t - self._t
         if dt <= 0.0:
             return
-        if self.compiled:
-            planar_jit.predict(self._x, self._p, self._q, dt, self._params.dynamic_process_noise_covariance)
+        if self._jit is not None:
+            self._jit.predict(self._x, self._p, self._q, dt, self._params.dynamic_process_noise_covariance)
             self._t = t
             return
         q = self._q
@@ -218,10 +226,10 @@ class Ekf2d(Rewindable):
         if not self._initialized:
             self._initialize(m)
             return True
-        if self.compiled and self._t is not None:
+        if self._jit is not None and self._t is not None:
             # predict and correct in one compiled call (the common path: half the call overhead)
             dt = m.t - self._t
-            code = self._kernel(planar_jit.process, m, (self._q, dt, self._params.dynamic_process_noise_covariance))
+            code = self._kernel(self._jit.process, m, (self._q, dt, self._params.dynamic_process_noise_covariance))
             if dt > 0.0:
                 self._t = m.t
             if code is not None:
@@ -242,19 +250,21 @@ class Ekf2d(Rewindable):
             code = fn(self._x, self._p, *predict_args, keep, full,
                       np.ascontiguousarray(m.vector, dtype=np.float64),
                       np.ascontiguousarray(m.covariance, dtype=np.float64), floor, gate)
-        if code == planar_jit.ACCEPTED:
+        jit = self._jit
+        assert jit is not None  # only the compiled paths call this
+        if code == jit.ACCEPTED:
             return True
-        if code == planar_jit.GATED:
+        if code == jit.GATED:
             return False
-        if code == planar_jit.REPAIR:
+        if code == jit.REPAIR:
             self._p = ensure_psd(self._p, self._params.variance_floor)
             return True
         return None  # S was not positive definite: nothing changed; numpy inverts by LU as Ekf does
 
     def correct(self, m: Measurement) -> bool:
         """Fuse the planar part of a measurement; True if fused (as Ekf in two_d_mode), False if gated out."""
-        if self.compiled:
-            code = self._kernel(planar_jit.correct, m, ())
+        if self._jit is not None:
+            code = self._kernel(self._jit.correct, m, ())
             if code is not None:
                 return code
         return self._correct_numpy(m)

@@ -47,8 +47,7 @@ from roverd.core.measurement import (
     twist_measurement,
 )
 from roverd.core.navsat import NavSat, NavSatParams
-from roverd.messages import FusedState, GpsFix, ImuSample, WheelOdom
-from roverd.record.rosbag import BagOdometry
+from roverd.messages import BagOdometry, FusedState, GpsFix, ImuSample, WheelOdom
 from roverd.topics import FUSION_GLOBAL, FUSION_LOCAL, ODOM_WHEEL, PHONE_GPS, PHONE_IMU
 
 STANDSTILL = "standstill"  # the source named on the zero-velocity measurements of a rover whose wheels are silent
@@ -128,7 +127,8 @@ class FusionEngine:
     """One named fusion configuration: its filter, its sensors and (for the map frame) its navsat."""
 
     def __init__(self, name: str, cfg: FusionFilterConfig, config: Config,
-                 shared: SharedConversions | None = None) -> None:
+                 shared: SharedConversions | None = None, compiled: bool = False) -> None:
+        """compiled: the planar filter through numba (replay's choice), else numpy (the live daemon's)."""
         self.name = name
         self._shared = shared if shared is not None else SharedConversions()
         self.cfg = cfg
@@ -149,7 +149,7 @@ class FusionEngine:
             p0[S.X] = p0[S.Y] = UNKNOWN_POSITION_VAR_M2
             kwargs["initial_estimate_covariance"] = tuple(p0)
         params = EkfParams(**kwargs)
-        self.filter: Ekf | Ekf2d = Ekf2d(params) if cfg.two_d_mode else Ekf(params)
+        self.filter: Ekf | Ekf2d = Ekf2d(params, compiled) if cfg.two_d_mode else Ekf(params)
         self.history = FusionHistory(self.filter, cfg.history_length_s) if cfg.smooth_lagged_data else None
         self.sensors: dict[str, FusionSensorConfig] = dict(cfg.sensors)
         self._mountings = {n: mounting(sc.mounting) for n, sc in self.sensors.items()}
@@ -404,23 +404,25 @@ class FusionEngine:
         return STATE_SIZE
 
 
-def build_engines(config: Config, names: list[str] | None = None) -> dict[str, FusionEngine]:
-    """An engine per named configuration (all of them by default)."""
+def build_engines(config: Config, names: list[str] | None = None,
+                  compiled: bool = False) -> dict[str, FusionEngine]:
+    """An engine per named configuration (all of them by default); compiled as FusionEngine's."""
     chosen = names or list(config.fusion.configs)
     unknown = [n for n in chosen if n not in config.fusion.configs]
     if unknown:
         raise KeyError(f"unknown fusion configuration(s) {unknown}; have {sorted(config.fusion.configs)}")
     shared = SharedConversions()
-    return {n: FusionEngine(n, config.fusion.configs[n], config, shared) for n in chosen}
+    return {n: FusionEngine(n, config.fusion.configs[n], config, shared, compiled) for n in chosen}
 
 
 class FusionNode:
     """The live fusion: the local and the global configuration, stepped at their frequency."""
 
-    def __init__(self, bus: Bus, config: Config) -> None:
+    def __init__(self, bus: Bus, config: Config, compiled: bool = False) -> None:
+        """compiled as FusionEngine's: the daemon runs numpy, a headless scenario asks for numba."""
         f = config.fusion
         names = [f.local] + ([f.global_name] if f.global_name and f.global_name != f.local else [])
-        self.engines = build_engines(config, names)
+        self.engines = build_engines(config, names, compiled)
         self.local = self.engines[f.local]
         self.global_ = self.engines.get(f.global_name) if f.global_name else None
         self._out_local = bus.get(FUSION_LOCAL)

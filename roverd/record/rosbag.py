@@ -29,27 +29,9 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 from roverd.core.phone import GpsConfig, accuracy_from_cov, cov_from_accuracy, valid_position
-from roverd.messages import GpsFix, ImuSample, Mat3, Vec3
+from roverd.messages import BagOdometry, GpsFix, ImuSample, Mat3, Quat, Vec3
 from roverd.record.schema import TOPIC_TYPES
 from roverd.topics import PHONE_GPS, PHONE_IMU, TopicName
-
-Quat = tuple[float, float, float, float]
-
-
-@dataclass(frozen=True, slots=True)
-class BagOdometry:
-    """`bag/odom`: nav_msgs/Odometry from a bag: pose of child_frame_id in frame_id, twist in child_frame_id."""
-
-    t: float
-    frame_id: str
-    child_frame_id: str
-    position_m: Vec3
-    orientation_xyzw: Quat
-    pose_cov: tuple[float, ...]  # 6x6 row-major over x, y, z, roll, pitch, yaw (m^2, rad^2)
-    linear_mps: Vec3
-    angular_rps: Vec3
-    twist_cov: tuple[float, ...]  # 6x6 row-major over vx, vy, vz, wx, wy, wz
-
 
 BAG_ODOM = TopicName("bag/odom", BagOdometry)
 

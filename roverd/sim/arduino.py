@@ -188,6 +188,13 @@ class SimArduino:
         self._next_enc_s = rover.t_s
         self._poll_encoders(rover.t_s)
 
+    def preset_counts(self, counts: int) -> None:
+        """Make both encoder counters read `counts` now, as if the board had been counting for weeks."""
+        # The counters are the rover's counts minus the counts at boot: moving that baseline shifts both
+        # without a step in the wheel angles.
+        left, right = self.rover.encoder_counts()
+        self._enc_offset = (left - counts, right - counts)
+
     def _counts(self) -> tuple[int, int]:
         left, right = self.rover.encoder_counts()
         return wrap_int32(left - self._enc_offset[0]), wrap_int32(right - self._enc_offset[1])

@@ -131,7 +131,7 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     sonar = SonarNode(bus, cfg, safety,
                       set_sweep=lambda lo, hi, step: rover.configure_sweep(
                           lo, hi, step, cfg.arduino.sweep_step_delay_ms / 1000.0))
-    fusion = FusionNode(bus, cfg)
+    fusion = FusionNode(bus, cfg, compiled=True)  # as fast as the CPU allows, as replay
     # The nodes are called directly on the virtual clock below, not through their queues.
     odometry.close()
     sonar.close()

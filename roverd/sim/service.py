@@ -31,7 +31,8 @@ from roverd.sim.sensors import SensorParams, SensorReading
 from roverd.sim.world import WORLDS_DIR, Datum, World, load_world
 
 if TYPE_CHECKING:
-    from roverd.app import Daemon
+    from roverd.bus import Bus
+    from roverd.host import ServiceHost
 
 log = logging.getLogger(__name__)
 
@@ -141,7 +142,7 @@ class Simulator:
                 self.arduino = SimArduino(runner)
                 self.arduino.open(self._pty)
                 if self.cfg.encoder_start_counts:
-                    preset_counts(self.arduino, self.cfg.encoder_start_counts)
+                    self.arduino.preset_counts(self.cfg.encoder_start_counts)
             self.phone = SimPhone(runner, sock=self._sock)
             await self.phone.start()
             if self.on_truth is not None:
@@ -196,14 +197,6 @@ class Simulator:
         return hook
 
 
-def preset_counts(arduino: SimArduino, counts: int) -> None:
-    """Make the board's encoder counters read `counts` now, as if it had been counting for weeks."""
-    # The firmware's counters are rover counts minus the counts at its boot; moving that baseline (SimArduino
-    # has no public setter) shifts both counters without a step in the wheel angles.
-    left, right = arduino.rover.encoder_counts()
-    arduino._enc_offset = (left - counts, right - counts)
-
-
 def site_declination_deg(cfg: SimConfig) -> float:
     """The simulated site's magnetic declination, deg: the config's, else the world file's."""
     if cfg.magnetic_declination_deg is not None:
@@ -211,17 +204,17 @@ def site_declination_deg(cfg: SimConfig) -> float:
     return math.degrees(load_world(world_path(cfg.world)).datum.declination_rad)
 
 
-def start_simulator(daemon: Daemon, hil: bool = False) -> Simulator:
-    """Add the simulator to a daemon: its service, `sim/truth` publishing and closing at close_ports.
+def start_simulator(host: ServiceHost, bus: Bus, cfg: SimConfig, hil: bool = False) -> Simulator:
+    """Add the simulator to a host: its service, `sim/truth` publishing on bus and closing at close_ports.
 
     hil=True puts the real firmware in simavr between the physics and the serial link (HilBridge).
     """
     from roverd.topics import SIM_TRUTH
 
-    truth = daemon.bus.get(SIM_TRUTH)
-    sim = Simulator(daemon.config.sim, on_truth=truth.publish, hil=hil)
-    daemon.add_service("simulator", sim.run, restart=False)
-    daemon.add_hook("close_ports", "simulator", sim.aclose)
+    truth = bus.get(SIM_TRUTH)
+    sim = Simulator(cfg, on_truth=truth.publish, hil=hil)
+    host.add_service("simulator", sim.run, restart=False)
+    host.add_hook("close_ports", "simulator", sim.aclose)
     return sim
 
 

@@ -10,7 +10,8 @@ import sys
 import time
 
 from roverd import config, logs
-from roverd.app import Daemon, RunOptions
+from roverd.app import Daemon
+from roverd.host import RunOptions
 
 
 async def main(modes: list[str]) -> int:
