@@ -1,0 +1,266 @@
+"""What the live daemon costs on a small computer: RSS and CPU against a bare aiohttp server, start-up times.
+
+- `roverd run --serial PTY --phone URL` against `roverd sim` in its own process (the thesis rates: 50 Hz
+  encoders, 50 Hz IMU, 1 Hz GPS; 30 Hz fusion of the local and the global configuration), with 2 WebSocket
+  clients taking the state document, for 60 s (10 s with --quick) after a warm-up: the daemon's RSS at the end
+  and its CPU over the window, medians of 3 (1 with --quick);
+- side by side, a bare `import asyncio, aiohttp` process (BASELINE below) holding the same 2 WebSocket
+  connections and sending each a JSON text of the size and at the rate the daemon's clients received: the
+  ratio is what the rover's code costs above the web stack it stands on;
+- start to READY: from spawning `roverd run` to its `event=serving` line (the HTTP server starts last);
+- `roverd --help` and `roverd config check etc/roverd.toml`: wall time of the whole process, as from a shell;
+- `roverd replay` of the 333 s field loop: wall time of the whole process (imports and all) as from a shell;
+- the live fusion's CPU: the local and the global configuration fed the messages of a headless field loop and
+  stepped at their 30 Hz, on the numpy planar filter (the daemon's) and the compiled one (replay's), as
+  percent of one core.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import aiohttp
+
+from tests.daemon import ROOT, DaemonProcess
+
+CLIENTS = 2
+WARMUP_S = 3.0  # the Arduino link connects, the phone streams, fusion initialises
+GOALS = {"rss_mb": 90.0, "cpu_pct_of_core": 3.0, "ready_s": 1.5, "help_s": 0.3, "config_check_s": 0.3,
+         "replay_x_real_time": 200.0}
+
+# The baseline: nothing but asyncio and aiohttp, one ticker sending the same text to every WebSocket.
+BASELINE = """
+import asyncio, socket, sys
+from aiohttp import web
+
+size, rate_hz = int(sys.argv[1]), float(sys.argv[2])
+text = '{"type":"state","pad":"' + "x" * max(0, size - 26) + '"}'
+sockets = set()
+
+async def ws(request):
+    sock = web.WebSocketResponse(heartbeat=10.0)
+    await sock.prepare(request)
+    sockets.add(sock)
+    try:
+        async for _ in sock:
+            pass
+    finally:
+        sockets.discard(sock)
+    return sock
+
+async def tick(app):
+    async def run():
+        while True:
+            await asyncio.sleep(1.0 / rate_hz)
+            for sock in list(sockets):
+                if not sock.closed:
+                    await sock.send_str(text)
+    task = asyncio.create_task(run())
+    yield
+    task.cancel()
+
+async def main():
+    app = web.Application()
+    app.router.add_get("/ws", ws)
+    app.cleanup_ctx.append(tick)
+    runner = web.AppRunner(app)
+    await runner.setup()
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    await web.SockSite(runner, sock).start()
+    print(f"event=serving url=http://127.0.0.1:{sock.getsockname()[1]}/", flush=True)
+    await asyncio.Event().wait()
+
+asyncio.run(main())
+"""
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds a process has used (from /proc/PID/stat)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def rss_mb(pid: int) -> float:
+    """Resident set size of a process, MB (VmRSS from /proc/PID/status)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    raise ValueError(f"no VmRSS for {pid}")
+
+
+async def _hold(ws_url: str, seconds: float, pid: int) -> dict[str, float]:
+    """CLIENTS WebSockets reading for WARMUP_S + seconds; the server's CPU and RSS over the last `seconds`."""
+    received = [0] * CLIENTS
+    sizes: list[int] = []
+    window = [False]
+
+    async def read(ws: aiohttp.ClientWebSocketResponse, i: int) -> None:
+        async for msg in ws:
+            if msg.type == aiohttp.WSMsgType.TEXT and window[0]:
+                received[i] += 1
+                if len(sizes) < 2000:
+                    sizes.append(len(msg.data))
+
+    async with aiohttp.ClientSession() as http:
+        sockets = [await http.ws_connect(ws_url, max_msg_size=0) for _ in range(CLIENTS)]
+        readers = [asyncio.create_task(read(ws, i)) for i, ws in enumerate(sockets)]
+        await asyncio.sleep(WARMUP_S)
+        window[0] = True
+        cpu0, t0 = cpu_s(pid), time.monotonic()
+        await asyncio.sleep(seconds)
+        cpu1, wall = cpu_s(pid), time.monotonic() - t0
+        memory = rss_mb(pid)
+        window[0] = False
+        for ws in sockets:
+            await ws.close()
+        for task in readers:
+            task.cancel()
+        await asyncio.gather(*readers, return_exceptions=True)
+    return {"cpu_pct": 100.0 * (cpu1 - cpu0) / wall, "rss_mb": memory,
+            "msg_hz": sum(received) / CLIENTS / wall, "msg_bytes": statistics.median(sizes) if sizes else 0.0}
+
+
+def _daemon_once(seconds: float) -> dict[str, float]:
+    sim = DaemonProcess(["-m", "roverd", "sim"])
+    daemon: DaemonProcess | None = None
+    try:
+        serial = sim.wait_for(r"^serial (\S+)", 30.0).group(1)
+        phone = sim.wait_for(r"^phone (\S+)", 30.0).group(1)
+        started = time.monotonic()
+        daemon = DaemonProcess(["-m", "roverd", "run", "--port", "0", "--serial", serial, "--phone", phone])
+        hit = daemon.wait_for(r"event=serving url=(\S+?)#token=(\S+)", 30.0)
+        ready_s = time.monotonic() - started
+        url, token = hit.group(1), hit.group(2)
+        ws_url = f"{url.replace('http', 'ws', 1)}api/ws?token={token}"
+        out = asyncio.run(_hold(ws_url, seconds, daemon.proc.pid))
+        out["ready_s"] = ready_s
+        return out
+    finally:
+        if daemon is not None:
+            daemon.stop()
+        sim.stop()
+
+
+def _baseline_once(seconds: float, size: int, rate_hz: float) -> dict[str, float]:
+    with DaemonProcess(["-c", BASELINE, str(size), str(rate_hz)]) as base:
+        url = base.wait_for(r"event=serving url=(\S+)", 30.0).group(1)
+        return asyncio.run(_hold(url.replace("http", "ws", 1) + "ws", seconds, base.proc.pid))
+
+
+def _wall_s(argv: list[str], repeats: int) -> float:
+    """Median wall time of `python ARGV` as from a shell (interpreter start-up included)."""
+    walls = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, *argv], cwd=ROOT, check=True, capture_output=True, timeout=300)
+        walls.append(time.perf_counter() - t0)
+    return statistics.median(walls)
+
+
+def _record_loop(path: Path, quick: bool) -> Any:
+    from roverd import config as config_mod
+    from roverd.bus import Bus
+    from roverd.sim.headless import run_headless
+    from roverd.sim.scenarios import field_loop
+    from roverd.topics import ODOM_WHEEL, PHONE_GPS, PHONE_IMU
+
+    scenario = field_loop(long_leg_m=12.0, short_leg_m=7.0, duration_s=60.0) if quick else field_loop()
+    fed: list[tuple[str, Any]] = []
+
+    def watch(bus: Bus) -> None:
+        for spec in (ODOM_WHEEL, PHONE_IMU, PHONE_GPS):
+            bus.get(spec).listen("bench", lambda m, name=spec.name: fed.append((name, m)))
+
+    run = run_headless(config_mod.Config(), scenario, record=path, watch=watch)
+    return run, fed
+
+
+def _fusion_cpu_pct(fed: list[tuple[str, Any]], duration_s: float, compiled: bool, repeats: int) -> float:
+    """CPU of the live fusion node's work (local + global configuration, 30 Hz steps), % of one core."""
+    from roverd import config as config_mod
+    from roverd.nodes.fusion import build_engines
+
+    cfg = config_mod.Config()
+    names = [cfg.fusion.local, cfg.fusion.global_name]
+    costs = []
+    for _ in range(repeats):
+        engines = build_engines(cfg, names, compiled=compiled)
+        periods = {n: 1.0 / e.cfg.frequency_hz for n, e in engines.items()}
+        ticks: dict[str, float] = {}
+        t0 = time.process_time()
+        for topic, msg in fed:
+            for name, engine in engines.items():
+                tick = ticks.setdefault(name, msg.t)
+                while tick < msg.t:
+                    engine.step(tick)
+                    tick += periods[name]
+                ticks[name] = tick
+                if topic in engine.sources():
+                    engine.add(topic, msg)
+        costs.append(time.process_time() - t0)
+    return 100.0 * statistics.median(costs) / duration_s
+
+
+def run(quick: bool = False) -> dict[str, float | int | str]:
+    """The daemon against the baseline (medians), start-up times, replay from the shell, fusion CPU."""
+    seconds, repeats = (10.0, 1) if quick else (60.0, 3)
+    daemon_runs, base_runs = [], []
+    for _ in range(repeats):
+        d = _daemon_once(seconds)
+        daemon_runs.append(d)
+        # the baseline serves what the daemon's clients received, in size and rate, in the same minute
+        base_runs.append(_baseline_once(seconds, int(d["msg_bytes"]), max(d["msg_hz"], 1.0)))
+
+    def med(runs: list[dict[str, float]], key: str) -> float:
+        return statistics.median(r[key] for r in runs)
+
+    out: dict[str, float | int | str] = {
+        "window_s": seconds,
+        "repeats": repeats,
+        "daemon_rss_mb": round(med(daemon_runs, "rss_mb"), 1),
+        "baseline_rss_mb": round(med(base_runs, "rss_mb"), 1),
+        "ratio_rss_daemon_to_baseline": round(med(daemon_runs, "rss_mb") / med(base_runs, "rss_mb"), 2),
+        "daemon_cpu_pct_of_core": round(med(daemon_runs, "cpu_pct"), 2),
+        "baseline_cpu_pct_of_core": round(med(base_runs, "cpu_pct"), 2),
+        "ratio_cpu_daemon_to_baseline": round(med(daemon_runs, "cpu_pct") / max(med(base_runs, "cpu_pct"), 1e-3),
+                                              1),
+        "state_msg_hz_per_client": round(med(daemon_runs, "msg_hz"), 1),
+        "state_msg_bytes": int(med(daemon_runs, "msg_bytes")),
+        "ready_s": round(med(daemon_runs, "ready_s"), 3),
+        "help_s": round(_wall_s(["-m", "roverd", "--help"], 3 if quick else 5), 3),
+        "config_check_s": round(_wall_s(["-m", "roverd", "config", "check", "etc/roverd.toml"], 3 if quick else 5),
+                                3),
+    }
+    with tempfile.TemporaryDirectory(prefix="bench_daemon_") as tmp:
+        path = Path(tmp) / "loop.mcap"
+        rec, fed = _record_loop(path, quick)
+        replay_s = _wall_s(["-m", "roverd", "replay", str(path)], 1 if quick else 3)
+    out["replay_loop_s"] = round(rec.duration_s, 1)
+    out["replay_shell_wall_s"] = round(replay_s, 3)
+    out["replay_x_real_time"] = round(rec.duration_s / replay_s, 1)
+    numpy_pct = _fusion_cpu_pct(fed, rec.duration_s, compiled=False, repeats=1 if quick else 3)
+    compiled_pct = _fusion_cpu_pct(fed, rec.duration_s, compiled=True, repeats=1 if quick else 3)
+    out["fusion_2_configs_30hz_numpy_pct_of_core"] = round(numpy_pct, 2)
+    out["fusion_2_configs_30hz_compiled_pct_of_core"] = round(compiled_pct, 2)
+    out["ratio_fusion_numpy_to_compiled"] = round(numpy_pct / compiled_pct, 1)
+    checks = {"rss_mb": out["daemon_rss_mb"], "cpu_pct_of_core": out["daemon_cpu_pct_of_core"],
+              "ready_s": out["ready_s"], "help_s": out["help_s"], "config_check_s": out["config_check_s"]}
+    for key, value in checks.items():
+        out[f"goal_{key}"] = f"<= {GOALS[key]:g}: {'met' if float(value) <= GOALS[key] else 'missed'}"
+    replay_met = float(out["replay_x_real_time"]) >= GOALS["replay_x_real_time"]
+    out["goal_replay_x_real_time"] = f">= {GOALS['replay_x_real_time']:g}: {'met' if replay_met else 'missed'}"
+    return out
+
+
+if __name__ == "__main__":
+    for k, v in run().items():
+        print(f"{k:48s} {v}")
