@@ -44,7 +44,8 @@ def _percentile(values: list[float], q: float) -> float:
 
 
 async def _measure(daemon: CalibrationDaemon, probe: Probe, phase_s: float, clients: int) -> dict[str, list[float]]:
-    drive = daemon.owners["drive"]
+    assert daemon.components is not None  # the procedure runs as a service of what build made
+    drive = daemon.components.drive
     await asyncio.sleep(1.0)  # the link and the phone connect, the fusion starts
     out: dict[str, list[float]] = {}
     for phase in ("idle", "busy"):

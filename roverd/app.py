@@ -76,6 +76,7 @@ class Daemon:
         self._runner: web.AppRunner | None = None
         self._tasks: list[asyncio.Task[None]] = []
         self._signals_installed: list[int] = []
+        self.components: wiring.Components | None = None  # what run() built
 
     # -- building --
 
@@ -101,7 +102,7 @@ class Daemon:
         """Run until stopped; returns the process exit code."""
         self._install_signals()
         try:
-            wiring.build(self, self.bus, self.config, self.runtime, self.options)
+            self.components = wiring.build(self, self.bus, self.config, self.runtime, self.options)
             async with asyncio.TaskGroup() as tg:
                 for service in self.services:
                     self._tasks.append(tg.create_task(self._supervise(service), name=service.name))

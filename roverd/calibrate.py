@@ -327,16 +327,14 @@ class CalibrationDaemon(Daemon):
     def __init__(self, config: Config, options: RunOptions, disabled: Sequence[str] = ()) -> None:
         super().__init__(config, options)
         self.disabled = frozenset(disabled)
-        self.owners: dict[str, Any] = {}  # service name -> the object whose method it runs (drive: DriveNode)
 
     @property
     def simulator(self) -> Any:
         """The roverd.sim.service.Simulator behind the pty (with --sim), else None."""
-        return self.owners.get("simulator")
+        return None if self.components is None else self.components.simulator
 
     def add_service(self, name: str, factory: Callable[[], Awaitable[None]], restart: bool = True) -> None:
         """As Daemon.add_service, except that disabled services are not started."""
-        self.owners[name] = getattr(factory, "__self__", None)
         if name in self.disabled:
             log.info("event=calibrate_service_disabled service=%s", name)
             return

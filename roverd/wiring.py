@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from roverd import config as config_mod
@@ -21,7 +22,7 @@ from roverd.nodes.odometry import OdometryNode
 from roverd.nodes.safety import Safety
 from roverd.nodes.sonar import SonarNode
 from roverd.record.writer import Recorder, WriterSettings
-from roverd.sim.service import site_declination_deg, start_simulator
+from roverd.sim.service import Simulator, site_declination_deg, start_simulator
 
 if TYPE_CHECKING:
     from roverd.bus import Bus
@@ -31,8 +32,23 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 
-def build(host: ServiceHost, bus: Bus, cfg: Config, rt: Runtime, opts: RunOptions) -> None:
-    """Add to host the services and stop hooks of every component the options ask for."""
+@dataclass(frozen=True)
+class Components:
+    """What build made, for the tools and benches that drive or inspect a component."""
+
+    safety: Safety
+    arduino: ArduinoLink
+    phone: PhoneLink | None
+    odometry: OdometryNode
+    drive: DriveNode
+    sonar: SonarNode
+    fusion: FusionNode
+    recorder: Recorder
+    simulator: Simulator | None
+
+
+def build(host: ServiceHost, bus: Bus, cfg: Config, rt: Runtime, opts: RunOptions) -> Components:
+    """Add to host the services and stop hooks of every component the options ask for; returns them."""
     source = "hil" if opts.hil else ("sim" if opts.sim else f"serial:{opts.serial or cfg.arduino.port}")
     log.info("event=build source=%s phones=%d", source, len(opts.phone_urls))
 
@@ -41,6 +57,8 @@ def build(host: ServiceHost, bus: Bus, cfg: Config, rt: Runtime, opts: RunOption
     host.add_service("safety", safety.run)
 
     port = opts.serial or cfg.arduino.port
+    sim: Simulator | None = None
+    phone: PhoneLink | None = None
     phone_urls = list(opts.phone_urls)
     phone_cfg = cfg.phone
     if opts.sim or opts.hil:
@@ -77,6 +95,8 @@ def build(host: ServiceHost, bus: Bus, cfg: Config, rt: Runtime, opts: RunOption
     host.add_hook("close_ports", "recorder", _closer(recorder))
     if opts.record:
         log.info("event=recording path=%s", recorder.start(opts.record))
+    return Components(safety=safety, arduino=link, phone=phone, odometry=odometry, drive=drive, sonar=sonar,
+                      fusion=fusion, recorder=recorder, simulator=sim)
 
 
 def recorder_settings(cfg: Config) -> WriterSettings:

@@ -249,13 +249,10 @@ def test_the_analysis_sees_the_imports_it_must() -> None:
     edges = {(e.importer, e.imported) for e in _edges()}
     assert ("roverd.app", "roverd.wiring") in edges
     assert ("roverd.core.ekf2d", "roverd.core.ekf") in edges
-    assert ("roverd.core.ekf2d", "roverd.core.measurement") in edges  # under TYPE_CHECKING
+    assert ("roverd.core.ekf", "roverd.core.measurement") in edges  # under TYPE_CHECKING
     assert _path_through({"a": {"b"}, "b": {"c"}, "c": {"a"}}, ["a", "b", "c"]) == ["a", "b", "c", "a"]
 
 
-@pytest.mark.xfail(strict=True, reason="core/measurement imports Gate, STATE_SIZE and FloatArray from core/ekf, "
-                   "which takes Measurement back (under TYPE_CHECKING): both belong in a leaf "
-                   "core/filter_common.py (state indices, Gate, Measurement)")
 def test_no_import_cycle() -> None:
     cycles = _cycles()
     assert not cycles, "import cycles:\n" + "\n".join(" -> ".join(c) for c in cycles)
@@ -284,9 +281,9 @@ def test_nodes_import_nothing_of_record() -> None:
 
 
 @pytest.mark.parametrize("tool", ["roverd.sim.service", "roverd.sim.headless", "roverd.replay", pytest.param(
-    "roverd.calibrate", marks=pytest.mark.xfail(strict=True, reason="CalibrationDaemon subclasses app.Daemon and "
-                                                "overrides add_service: calibrate needs wiring.build(host, ...) "
-                                                "with a ServiceHost of its own"))])
+    "roverd.calibrate", marks=pytest.mark.xfail(strict=True, reason="CalibrationDaemon subclasses app.Daemon to "
+                                                "leave services out: calibrate should run wiring.build(host, ...) "
+                                                "on a ServiceHost of its own (or Daemon take the disabled set)"))])
 def test_sim_and_tools_never_import_app(tool: str) -> None:
     chain = _reaches(tool, "roverd.app")
     assert chain is None, " -> ".join(chain or [])
@@ -297,9 +294,9 @@ def test_every_sim_module_stays_clear_of_app() -> None:
     assert not chains, "\n".join(" -> ".join(c) for c in chains)
 
 
-@pytest.mark.xfail(strict=True, reason="calibrate.py recovers components through factory.__self__ (wiring.build "
-                   "should return what it built); api/http.py's ApiServer reads aiohttp's web.Server._kwargs and "
-                   "._loop (aiohttp has no parameter for the protocol class)")
+@pytest.mark.xfail(strict=True, reason="api/http.py's ApiServer reads aiohttp's web.Server._kwargs and ._loop "
+                   "(aiohttp has no parameter for the protocol class: ask upstream for one, or build the "
+                   "RequestHandler arguments ourselves)")
 def test_no_module_reads_another_modules_private_names() -> None:
     found = _private_reads()
     assert not found, "\n".join(found)
@@ -307,6 +304,6 @@ def test_no_module_reads_another_modules_private_names() -> None:
 
 def test_no_private_reads_but_the_known_ones() -> None:
     # what holds today (the xfail above names what remains), so that no new one slips in meanwhile
-    known = ("roverd/calibrate.py:", "roverd/api/http.py:")
+    known = ("roverd/api/http.py:",)
     new = [f for f in _private_reads() if not f.startswith(known)]
     assert not new, "\n".join(new)

@@ -13,7 +13,6 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import Enum, IntEnum
 from functools import lru_cache
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -22,33 +21,15 @@ from numpy.typing import NDArray
 from scipy.linalg import lapack
 from scipy.special import gammaincinv
 
+# Re-exported: the filter's callers name these from here; measurement.py takes them from the leaf directly.
+from roverd.core.filter_common import STATE_SIZE as STATE_SIZE
+from roverd.core.filter_common import FloatArray as FloatArray
+from roverd.core.filter_common import Gate as Gate
+from roverd.core.filter_common import StateMember as StateMember
+
 if TYPE_CHECKING:
     from roverd.core.measurement import Measurement
 
-FloatArray = NDArray[np.float64]
-
-
-class StateMember(IntEnum):
-    """Index of each state variable (robot_localization's StateMemberX ... StateMemberAz)."""
-
-    X = 0
-    Y = 1
-    Z = 2
-    ROLL = 3
-    PITCH = 4
-    YAW = 5
-    VX = 6
-    VY = 7
-    VZ = 8
-    VROLL = 9
-    VPITCH = 10
-    VYAW = 11
-    AX = 12
-    AY = 13
-    AZ = 14
-
-
-STATE_SIZE = 15
 ANGLE_INDICES = (StateMember.ROLL, StateMember.PITCH, StateMember.YAW)
 # Variables robot_localization pins to zero in two_d_mode (its forceTwoD), and the variance it gives them.
 TWO_D_FORCED = (
@@ -73,15 +54,6 @@ RL_DEFAULT_PROCESS_NOISE: tuple[float, ...] = (
     0.05, 0.05, 0.06, 0.03, 0.03, 0.06, 0.025, 0.025, 0.04, 0.01, 0.01, 0.02, 0.01, 0.01, 0.015,
 )
 RL_DEFAULT_INITIAL_COVARIANCE: tuple[float, ...] = (1e-9,) * STATE_SIZE
-
-
-class Gate(Enum):
-    """How a measurement's mahalanobis_threshold is read."""
-
-    # threshold is a probability p in (0, 1]: reject when d^2 >= chi2.ppf(p, dim); p = 1 (or inf) never rejects
-    CHI2 = "chi2"
-    # robot_localization parity (its issue #630): reject when d^2 >= threshold^2 whatever the dimension
-    SIGMA = "sigma"
 
 
 @lru_cache(maxsize=1024)

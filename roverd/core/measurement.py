@@ -18,7 +18,7 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from roverd.core.ekf import STATE_SIZE, FloatArray, Gate
+from roverd.core.filter_common import STATE_SIZE, FloatArray, Gate
 
 _MASK_EPS = 1e-6  # a rotated mask row longer than this marks the variable as measured (ros_filter.cpp)
 _VEC_SHAPE = (STATE_SIZE,)
