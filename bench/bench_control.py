@@ -16,8 +16,8 @@ import sys
 import time
 
 from roverd import config as config_mod
-from roverd.app import RunOptions
 from roverd.calibrate import CalibrationDaemon, Probe, run_in_daemon
+from roverd.host import RunOptions
 
 LOAD_SCRIPT = r"""
 import asyncio, sys, aiohttp
@@ -44,7 +44,8 @@ def _percentile(values: list[float], q: float) -> float:
 
 
 async def _measure(daemon: CalibrationDaemon, probe: Probe, phase_s: float, clients: int) -> dict[str, list[float]]:
-    drive = daemon.owners["drive"]
+    assert daemon.components is not None  # the procedure runs as a service of what build made
+    drive = daemon.components.drive
     await asyncio.sleep(1.0)  # the link and the phone connect, the fusion starts
     out: dict[str, list[float]] = {}
     for phase in ("idle", "busy"):

@@ -11,7 +11,6 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from roverd import config as config_mod
-from roverd.app import RunOptions
 from roverd.calibrate import (
     STEP_OVERSHOOT_MAX,
     STEP_SETTLE_MAX_S,
@@ -21,7 +20,6 @@ from roverd.calibrate import (
     Probe,
     StraightRun,
     YawUnwrapper,
-    add_calibrate_parser,
     calibrate_pid,
     calibrate_track,
     drive_straight,
@@ -34,7 +32,9 @@ from roverd.calibrate import (
     wheel_distances_from_chord,
     with_ticks,
 )
+from roverd.calibrate_cli import add_calibrate_parser
 from roverd.config import Config
+from roverd.host import RunOptions
 from roverd.progress import Progress
 
 SIM = RunOptions(sim=True)
