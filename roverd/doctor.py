@@ -493,6 +493,24 @@ def check_firmware_via_service(port: str, health: dict[str, Any] | None) -> Chec
                  "to probe the board directly: sudo systemctl stop roverd && roverd doctor")
 
 
+def check_phone_app(health: dict[str, Any] | None) -> Check:
+    """With the service running, its /api/health says what the phone app refused or lacks (links.phone.problem)."""
+    name = "phone app"
+    if health is None:
+        return Check(name, Status.SKIP, "the running roverd did not answer /api/health")
+    link = health.get("links", {}).get("phone", {})
+    problem = link.get("problem")
+    if not isinstance(problem, str):
+        if link.get("connected"):
+            return Check(name, Status.OK, "the running roverd streams from the phone app; it refused nothing")
+        return Check(name, Status.SKIP, "the running roverd is not connected to the phone (see the check above)")
+    if problem.startswith("phone has no "):
+        # The phone's hardware: nothing to fix, and roverd already streams what there is.
+        return Check(name, Status.OK, problem)
+    return Check(name, Status.FAIL, problem, "docs/operations.md, 'Phone problems', says what each message means "
+                 "and what to change on the phone")
+
+
 # --- network ----------------------------------------------------------------------------------------------
 
 
@@ -662,6 +680,8 @@ def run_checks(config_path: str | None, machine: Machine | None = None) -> list[
         checks.append(check_firmware(port, cfg.arduino.baud, m.probe_timeout_s, holders, m.prober))
     if cfg.phone.urls:
         checks += [check_phone_url(u, m.connect_timeout_s, state.running) for u in cfg.phone.urls]
+        if state.running:
+            checks.append(check_phone_app(health()))
     else:
         checks.append(Check("phone", Status.SKIP, "no phone stream configured (phone.urls = []): no IMU or GPS"))
     checks.append(check_http_port(cfg.api.host, cfg.api.port, state.running, health))

@@ -418,3 +418,15 @@ def test_cli_parser() -> None:
     with contextlib.redirect_stdout(io.StringIO()), pytest.raises(SystemExit):
         parser.parse_args(["doctor", "--help"])
 
+
+
+def test_phone_problem_of_the_running_service_is_shown() -> None:
+    problem = ("location permission missing on the phone (allow Location for SensorServer in Android's app "
+               "settings): no GPS from the phone, the IMU goes on; asking again every 5 s")
+    c = doctor.check_phone_app({"links": {"phone": {"connected": True, "problem": problem}}})
+    assert c.failed and c.detail == problem and c.fix is not None and "operations.md" in c.fix
+    lacks = "phone has no gyroscope: using accelerometer and rotation vector only (no yaw rate from the phone)"
+    c = doctor.check_phone_app({"links": {"phone": {"connected": True, "problem": lacks}}})
+    assert c.status is Status.OK and c.detail == lacks  # hardware: nothing to fix, roverd copes
+    assert doctor.check_phone_app({"links": {"phone": {"connected": True, "problem": None}}}).status is Status.OK
+    assert doctor.check_phone_app(None).status is Status.SKIP

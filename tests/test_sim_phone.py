@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import math
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
+from typing import Any
 
 import aiohttp
 import pytest
@@ -15,9 +17,10 @@ from scipy.spatial.transform import Rotation
 from roverd.bus import Bus
 from roverd.config import PhoneConfig
 from roverd.links.phone import PhoneLink
+from roverd.messages import ImuSample
 from roverd.protocol import sensorserver
 from roverd.protocol.sensorserver import LocationReading, SensorReading
-from roverd.sim.phone import SimPhone
+from roverd.sim.phone import SimPhone, SimPhoneParams
 from roverd.sim.realtime import RealTimeRunner
 from roverd.sim.rover import RoverParams, SimRover, heading_from_rotation
 from roverd.topics import PHONE_GPS, PHONE_IMU
@@ -99,16 +102,66 @@ async def test_sensors_socket_streams_the_imu_in_the_phone_frame(rig: Rig) -> No
     assert math.hypot(*mag) == pytest.approx(math.hypot(25.0, 38.0), abs=2.0)
 
 
+async def closed_with(session: aiohttp.ClientSession, url: str) -> tuple[int | None, str]:
+    """Open a socket as the app accepts every handshake, then return the close code and reason it sends."""
+    async with session.ws_connect(url) as ws:
+        async with asyncio.timeout(TIMEOUT_S):
+            msg = await ws.receive()
+    assert msg.type == aiohttp.WSMsgType.CLOSE, msg
+    return msg.data, msg.extra
+
+
 async def test_single_sensor_socket_has_no_type_field_and_bad_types_are_refused(rig: Rig) -> None:
     async with rig.session.ws_connect(rig.phone.url + "/sensor/connect?type=android.sensor.gyroscope") as ws:
         texts = await receive(ws, 5)
     assert all("type" not in json.loads(t) for t in texts)
     gyro = sensorserver.decode(texts[-1], "android.sensor.gyroscope")
     assert isinstance(gyro, SensorReading) and gyro.kind == "gyroscope"
-    with pytest.raises(aiohttp.WSServerHandshakeError):
-        await rig.session.ws_connect(rig.phone.url + "/sensor/connect?type=android.sensor.light")
-    with pytest.raises(aiohttp.WSServerHandshakeError):
-        await rig.session.ws_connect(rig.phone.url + "/sensors/connect?types=oops")
+    url = rig.phone.url
+    assert await closed_with(rig.session, url + "/sensor/connect?type=android.sensor.light") == (
+        4001, "Sensor of type android.sensor.light not found")
+    assert await closed_with(rig.session, url + "/sensors/connect?types=oops") == (
+        4006, "Syntax error : oops is not valid JSON array")
+
+
+# The app's refusals, from SensorWebSocketServer.kt (v6.4.0): the handshake completes, then a close with its code.
+@pytest.mark.parametrize(("path", "code"), [
+    ("/nothing", 4002),
+    ("/sensor/connect", 4003),
+    ("/sensor/connect?type=", 4008),
+    ("/sensors/connect", 4003),
+    ('/sensors/connect?types=["android.sensor.gyroscope"]', 4007),
+    ("/sensors/connect?types=[]", 4008),
+    ('/sensors/connect?types=["android.sensor.gyroscope","android.sensor.light"]', 4001),
+])
+async def test_bad_requests_are_closed_after_the_handshake_with_the_apps_codes(
+        rig: Rig, path: str, code: int) -> None:
+    got, _ = await closed_with(rig.session, rig.phone.url + path)
+    assert got == code
+
+
+async def test_paths_and_types_are_matched_without_case_as_the_app_does(rig: Rig) -> None:
+    path = '/SENSORS/Connect?types=["ANDROID.SENSOR.Gyroscope","android.sensor.ACCELEROMETER"]'
+    async with rig.session.ws_connect(rig.phone.url + path) as ws:
+        texts = await receive(ws, 4)
+    assert {json.loads(t)["type"] for t in texts} <= set(TYPES)
+
+
+async def test_missing_sensors_permission_and_stop_close_as_the_app_does(rig: Rig) -> None:
+    rig.phone.params = dataclasses.replace(rig.phone.params, missing_sensors=frozenset({"gyroscope"}),
+                                           location_permission=False)
+    url = rig.phone.url
+    code, reason = await closed_with(rig.session, url + "/sensors/connect?types=" + json.dumps(TYPES[:3]))
+    assert (code, reason) == (4001, "sensor of type android.sensor.gyroscope not found")
+    assert sensorserver.missing_sensor(reason) == "gyroscope"
+    assert (await closed_with(rig.session, url + "/gps"))[0] == 4009
+    async with rig.session.ws_connect(url + "/sensors/connect?types=" + json.dumps(TYPES[::2])) as ws:
+        await receive(ws, 2)
+        await rig.phone.close()
+        async with asyncio.timeout(TIMEOUT_S):
+            while (msg := await ws.receive()).type == aiohttp.WSMsgType.TEXT:
+                pass
+    assert (msg.type, msg.data, msg.extra) == (aiohttp.WSMsgType.CLOSE, 4004, "Server stopped")
 
 
 async def test_gps_socket_sends_fixes_and_answers_last_known_location(rig: Rig) -> None:
@@ -156,3 +209,57 @@ async def test_the_daemons_phone_link_accepts_the_simulated_phone(rig: Rig) -> N
     finally:
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
+
+
+async def _link_against(rover: SimRover, params: SimPhoneParams, seconds: float,
+                        config: PhoneConfig) -> tuple[dict[str, Any], SimPhone, list[ImuSample]]:
+    """Run the daemon's phone link for `seconds` (wall, the simulator at real speed) against a phone so made."""
+    runner = RealTimeRunner(rover, speed=1.0)
+    phone = SimPhone(runner, params)
+    await phone.start()
+    bus = Bus()
+    imu = bus.get(PHONE_IMU).subscribe("t", policy="all", maxlen=100_000)
+    link = PhoneLink(bus, config, [phone.url])
+    tasks = [asyncio.create_task(runner.run(), name="sim_runner"), asyncio.create_task(link.run(), name="link")]
+    try:
+        await asyncio.sleep(seconds)
+        out = dict(link.out)  # the state while it runs
+    finally:
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        await phone.close()
+    return out, phone, imu.drain()
+
+
+FAST_RETRY = PhoneConfig(reconnect_min_s=0.05, reconnect_max_s=0.2)
+
+
+@pytest.mark.allow_blocking  # the link's connection setup, as above
+async def test_a_gps_socket_closed_for_the_permission_leaves_the_imu_at_its_full_rate(rover: SimRover) -> None:
+    link, phone, samples = await _link_against(rover, SimPhoneParams(location_permission=False), 3.0, FAST_RETRY)
+    full = [s for s in samples if s.orientation_xyzw and s.angular_velocity_rps and s.linear_accel_mps2]
+    # 3 s at the simulated phone's 50 Hz is 150 samples; with both sockets tied to one another each 4009
+    # would drop the IMU socket too, and reconnecting it over and over leaves a handful.
+    assert len(full) >= 120, len(full)
+    assert phone.refused.get(4009, 0) >= 2  # the GPS socket was asked again, on its own
+    assert link["connected"] is True
+    assert link["problem"] is not None and link["problem"].startswith("location permission missing")
+
+
+@pytest.mark.allow_blocking
+async def test_a_phone_without_a_gyroscope_streams_the_rest_and_says_so(rover: SimRover) -> None:
+    params = SimPhoneParams(missing_sensors=frozenset({"gyroscope"}))
+    link, phone, samples = await _link_against(rover, params, 1.5, FAST_RETRY)
+    assert phone.refused == {4001: 1}  # asked once, then without the gyroscope
+    with_heading = [s for s in samples if s.orientation_xyzw and s.linear_accel_mps2]
+    assert len(with_heading) >= 40 and all(s.angular_velocity_rps is None for s in samples)
+    assert link["problem"] == ("phone has no gyroscope: using accelerometer and rotation vector only "
+                                   "(no yaw rate from the phone)")
+
+
+@pytest.mark.allow_blocking
+async def test_an_app_before_5_gives_the_gps_on_location(rover: SimRover) -> None:
+    link, phone, _ = await _link_against(rover, SimPhoneParams(serves_gps=False), 2.5, FAST_RETRY)
+    assert phone.refused == {4002: 1} and link["gps_fixes"] >= 1
+    assert link["problem"] == "the phone app serves no /gps (SensorServer before 5): using /location for the GPS"

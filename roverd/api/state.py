@@ -28,7 +28,7 @@ from roverd.topics import (
 )
 
 ARDUINO_DEFAULTS = {"connected": False, "frames": 0, "crc_errors": 0}
-PHONE_DEFAULTS = {"connected": False, "imu_samples": 0, "gps_fixes": 0, "rejected": 0}
+PHONE_DEFAULTS = {"connected": False, "imu_samples": 0, "gps_fixes": 0, "rejected": 0, "problem": None}
 
 # What anyone may learn about a link without the token (GET /api/health, /metrics): whether it is up, and
 # counters of its health. Device paths, URLs (which may carry credentials), versions and the last motor command
@@ -71,6 +71,10 @@ def public_link(info: dict[str, Any]) -> dict[str, Any]:
     out.update({k: info[k] for k in PUBLIC_LINK_COUNTERS
                 if isinstance(info.get(k), int) and not isinstance(info.get(k), bool)})
     out.setdefault("connected", False)
+    # The phone's problem line names what the app refused or lacks, never an address: a monitor and
+    # `roverd doctor` read it without the token.
+    if isinstance(info.get("problem"), str):
+        out["problem"] = info["problem"]
     return out
 
 

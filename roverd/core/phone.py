@@ -151,6 +151,7 @@ class ImuConverter:
         self._accel_cov = _rotate_cov(self._r_bp_m, (a, a, a))
         self._open: list[_Group] = []  # incomplete samples, oldest first
         self._newest_key = -math.inf
+        self.expected_parts = config.expected_parts
 
     # --- pure conversions --------------------------------------------------------------------------------
 
@@ -239,7 +240,7 @@ class ImuConverter:
         return g
 
     def _emit_ready(self) -> list[ImuSample]:
-        expected = self._cfg.expected_parts
+        expected = self.expected_parts
         horizon = self._newest_key - self._cfg.hold_s
         ready = [g for g in self._open if expected <= g.parts or g.key < horizon]
         if len(self._open) - len(ready) > _MAX_OPEN_GROUPS:

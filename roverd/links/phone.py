@@ -27,7 +27,7 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 from urllib.parse import parse_qs, urlsplit, urlunsplit
 
 import aiohttp
@@ -39,13 +39,18 @@ from roverd.core.phone import FixGate, FixGateConfig, GpsConfig, ImuConfig, ImuC
 from roverd.messages import GpsFix, ImuSample
 from roverd.protocol import nmea, sensorserver
 from roverd.protocol.sensorserver import LocationReading, SensorReading
-from roverd.tasks import until_first_exits
 from roverd.topics import PHONE_GPS, PHONE_IMU
 
 log = logging.getLogger(__name__)
 
 IMU_KINDS: tuple[sensorserver.SensorKind, ...] = ("accelerometer", "gyroscope", "rotation_vector")
-SCHEMES = ("ws", "wss", "sensagram+udp", "nmea+udp", "nmea+tcp")
+PART_OF_KIND: dict[sensorserver.SensorKind, str] = {
+    "accelerometer": "linear_accel", "gyroscope": "angular_velocity", "rotation_vector": "orientation"}
+# SensorServer 5 and later serve /gps; 3.x-4.0 serve /location (and answer /gps with 4002).
+GPS_PATHS = ("/gps", "/location?provider=gps")
+ACCEPTED_AFTER_S = 1.0  # a socket open this long without a close was accepted by the app
+Role = Literal["imu", "gps"]
+SCHEMES = ("ws", "sensagram+udp", "nmea+udp", "nmea+tcp")
 FLUSH_PERIOD_S = 0.05  # release IMU samples whose other parts never came
 YIELD_EVERY = 16  # messages handled between two yields to the event loop
 BATCH = YIELD_EVERY  # datagrams handled per wake-up of a UDP consumer
@@ -74,6 +79,8 @@ class PhoneUrl:
         """Parse and check one URL (raises PhoneUrlError with what is allowed)."""
         parts = urlsplit(url)
         url = without_credentials(url)  # as the errors show it
+        if parts.scheme == "wss":
+            raise PhoneUrlError(f"{url!r}: SensorServer serves plain WebSocket only: use ws://")
         if parts.scheme not in SCHEMES:
             raise PhoneUrlError(f"{url!r}: scheme must be one of {', '.join(s + '://' for s in SCHEMES)}")
         try:
@@ -81,11 +88,11 @@ class PhoneUrl:
         except ValueError as exc:
             raise PhoneUrlError(f"{url!r}: {exc}") from None
         if port is None:
-            port = 8080 if parts.scheme in ("ws", "wss") else None
+            port = 8080 if parts.scheme == "ws" else None
         if port is None:
             raise PhoneUrlError(f"{url!r}: a port is required")
         host = parts.hostname or ""
-        if parts.scheme in ("ws", "wss", "nmea+tcp") and not host:
+        if parts.scheme in ("ws", "nmea+tcp") and not host:
             raise PhoneUrlError(f"{url!r}: a host is required")
         allowed: tuple[Network, ...] = ()
         if parts.scheme.endswith("+udp"):
@@ -225,12 +232,18 @@ class PhoneLink:
         self._imu = bus.get(PHONE_IMU)
         self._gps = bus.get(PHONE_GPS)
         self._last_reading = -math.inf
+        self._ws_up: dict[str, set[Role]] = {t: set() for t in self._url_text}
+        self._app_refusal: dict[Role, str | None] = {}
+        self._imu_kinds: list[sensorserver.SensorKind] = list(IMU_KINDS)
+        self._missing: list[sensorserver.SensorKind] = []
+        self._gps_path = GPS_PATHS[0]
         self._export()
 
     # -- shared conversion --
 
     def _export(self) -> None:
         self.stats.export(self.out, self.clock)
+        self.out["problem"] = self.problem
 
     def _publish_imu(self, samples: list[ImuSample]) -> None:
         for s in samples:
@@ -295,7 +308,7 @@ class PhoneLink:
         while True:
             started = time.monotonic()
             try:
-                if url.scheme in ("ws", "wss"):
+                if url.scheme == "ws":
                     await self._run_sensorserver(url, text)
                 elif url.scheme == "nmea+tcp":
                     await self._run_nmea_tcp(url, text)
@@ -323,40 +336,153 @@ class PhoneLink:
         self._export()
 
     async def _run_sensorserver(self, url: PhoneUrl, text: str) -> None:
-        scheme = "wss" if url.scheme == "wss" else "ws"
-        base = f"{scheme}://{url.host}:{url.port}"
+        # The app serves each socket on its own and refuses each on its own (a GPS socket without the
+        # location permission, a sensor the phone lacks): one socket's close must not end the other.
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(self._supervise_ws(url, text, "imu"), name=f"phone_imu {text}")
+            tg.create_task(self._supervise_ws(url, text, "gps"), name=f"phone_gps {text}")
+        raise ConnectionError("phone sockets ended")  # not reached: both supervisors run until cancelled
+
+    async def _supervise_ws(self, url: PhoneUrl, text: str, role: Role) -> None:
+        delay = self.config.reconnect_min_s
+        while True:
+            started = time.monotonic()
+            close: tuple[int, str] | None = None
+            try:
+                close = await self._run_ws(url, text, role)
+            except (OSError, aiohttp.ClientError, TimeoutError, ConnectionError) as exc:
+                log.log(logging.WARNING if role in self._ws_up[text] else logging.DEBUG,
+                        "event=phone_disconnected url=%s socket=%s reason=%r", text, role, exc)
+                self._app_refusal[role] = None  # a lost network says nothing about the app
+            finally:
+                self._socket_down(text, role)
+            before = self._app_refusal.get(role)
+            retry_now = close is not None and self._on_close(role, *close)
+            if close is not None:
+                # A refusal repeats at every retry: warn when it changes, not every time it comes back.
+                level = logging.WARNING if self._app_refusal.get(role) != before else logging.DEBUG
+                log.log(level, "event=phone_closed url=%s socket=%s code=%d reason=%r", text, role, *close)
+            self._export()
+            if time.monotonic() - started > 10.0 or retry_now:
+                delay = self.config.reconnect_min_s
+            self.stats.reconnects += 1
+            await asyncio.sleep(0.0 if retry_now else delay)
+            if not retry_now:
+                delay = min(delay * 2, self.config.reconnect_max_s)
+
+    def _socket_down(self, text: str, role: Role) -> None:
+        up = self._ws_up[text]
+        if role not in up:
+            return
+        up.discard(role)
+        if role == "imu":
+            self._publish_imu(self.converter.flush())
+            self.clock.reset()  # the phone app may have restarted: its clock offset is no longer known
+        self.stats.streams[text] = bool(up)
+        self._export()
+
+    def _ws_path(self, role: Role) -> str:
+        if role == "gps":
+            return self._gps_path
+        return sensorserver.connect_path(self._imu_kinds)
+
+    async def _run_ws(self, url: PhoneUrl, text: str, role: Role) -> tuple[int, str] | None:
+        """One socket until it closes: (code, reason) of the app's close, None if the network dropped it."""
+        if role == "imu" and not self._imu_kinds:
+            await asyncio.sleep(self.config.reconnect_max_s)  # nothing left to ask for; look again later
+            self._imu_kinds = list(IMU_KINDS)
+            self._update_expected_parts()
+        base = f"ws://{url.host}:{url.port}"
         timeout = aiohttp.ClientWSTimeout(ws_receive=5.0)
         async with aiohttp.ClientSession(timeout=aiohttp.ClientTimeout(connect=3.0)) as session:
             # max_msg_size above our own limit: an oversized message is then counted, not a dropped socket.
-            kw: dict[str, Any] = {"heartbeat": 2.0, "max_msg_size": 4 * self.config.max_message_bytes,
-                                  "timeout": timeout}
-            async with session.ws_connect(base + sensorserver.connect_path(IMU_KINDS), **kw) as imu_ws, \
-                    session.ws_connect(base + "/gps", **kw) as gps_ws:
-                self._connected(text)
-                await until_first_exits(
-                    self._read_ws(imu_ws, sensorserver.SensorServerDecoder(), self._json_budget()),
-                    self._read_ws(gps_ws, sensorserver.SensorServerDecoder("android.gps"), self._json_budget()),
-                    names=("phone_imu_ws", "phone_gps_ws"),
-                )
+            async with session.ws_connect(base + self._ws_path(role), heartbeat=2.0,
+                                          max_msg_size=4 * self.config.max_message_bytes, timeout=timeout) as ws:
+                if role == "gps":
+                    decoder = sensorserver.SensorServerDecoder("android.gps")
+                else:
+                    decoder = sensorserver.SensorServerDecoder()
+                # The app refuses a request by completing the handshake and closing at once; a socket still
+                # open after ACCEPTED_AFTER_S was accepted, and the refusal it replaced is over.
+                handle = asyncio.get_running_loop().call_later(
+                    ACCEPTED_AFTER_S, self._accepted, text, role)
+                try:
+                    return await self._read_ws(ws, decoder, self._json_budget(), text, role)
+                finally:
+                    handle.cancel()
+
+    def _accepted(self, text: str, role: Role) -> None:
+        if role not in self._ws_up[text]:
+            self._ws_up[text].add(role)
+            # What the link does instead (a sensor left out, another GPS path) stays reported while it lasts.
+            if role == "imu":
+                self._app_refusal[role] = _missing_problem(self._missing, self._imu_kinds) if self._missing else None
+            elif self._gps_path == GPS_PATHS[0]:
+                self._app_refusal[role] = None
+            self._connected(text)
+
+    def _on_close(self, role: Role, code: int, reason: str) -> bool:
+        """Decode the app's close into `problem`; True when roverd changed its request and retries at once."""
+        C = sensorserver.CloseCode
+        if role == "imu" and code == C.SENSOR_NOT_FOUND:
+            kind = sensorserver.missing_sensor(reason)
+            if kind is not None and kind in self._imu_kinds:
+                self._imu_kinds.remove(kind)
+                self._missing.append(kind)
+                self._update_expected_parts()
+                self._app_refusal[role] = _missing_problem(self._missing, self._imu_kinds)
+                return True
+            self._app_refusal[role] = f"the phone app has no sensor it was asked for ({reason[:80]}): retrying"
+            return False
+        if role == "gps" and code == C.UNSUPPORTED_REQUEST:
+            if self._gps_path == GPS_PATHS[0]:
+                self._gps_path = GPS_PATHS[1]
+                self._app_refusal[role] = ("the phone app serves no /gps (SensorServer before 5): "
+                                           "using /location for the GPS")
+                return True
+            self._gps_path = GPS_PATHS[0]
+            self._app_refusal[role] = "the phone app serves neither /gps nor /location: no GPS from it, IMU only"
+            return False
+        self._app_refusal[role] = _close_problem(role, code, reason, self.config.reconnect_max_s)
+        if code == C.SERVER_STOPPED:
+            # The app may come back on another phone, or with its sensors: ask for everything again.
+            self._imu_kinds, self._missing = list(IMU_KINDS), []
+            self._update_expected_parts()
+        return False
+
+    def _update_expected_parts(self) -> None:
+        self.converter.expected_parts = frozenset(PART_OF_KIND[k] for k in self._imu_kinds)
+
+    @property
+    def problem(self) -> str | None:
+        """What the phone app refused or lacks and what roverd does instead, in one line; None when nothing."""
+        parts = [p for p in (self._app_refusal.get("imu"), self._app_refusal.get("gps")) if p]
+        return "; ".join(parts) or None
 
     async def _read_ws(self, ws: aiohttp.ClientWebSocketResponse, decoder: sensorserver.SensorServerDecoder,
-                       budget: RateBudget) -> None:
+                       budget: RateBudget, text: str, role: Role) -> tuple[int, str] | None:
         handled = 0
-        async for msg in ws:
+        while True:
+            msg = await ws.receive()
             now = time.monotonic()
             if msg.type in (aiohttp.WSMsgType.TEXT, aiohttp.WSMsgType.BINARY):
+                self._accepted(text, role)  # data flows: the request was accepted
                 if budget.take(now, _json_cost(msg.data)):
                     self._feed(decoder, msg.data, now)
                 else:
                     self.stats.overrun += 1
-            elif msg.type == aiohttp.WSMsgType.ERROR:
-                break
+            elif msg.type == aiohttp.WSMsgType.CLOSE:
+                code = int(msg.data) if isinstance(msg.data, int) else int(ws.close_code or 0)
+                if code >= 4000:
+                    return code, str(msg.extra or "")
+                raise ConnectionError(f"phone WebSocket closed (code {code})")
+            elif msg.type in (aiohttp.WSMsgType.CLOSING, aiohttp.WSMsgType.CLOSED, aiohttp.WSMsgType.ERROR):
+                raise ConnectionError(f"phone WebSocket closed (code {ws.close_code})")
             handled += 1
             if handled % YIELD_EVERY == 0:
                 # Buffered messages are returned without suspending: after a network stall a burst of
                 # hundreds would otherwise be converted in one go and hold the loop (and the PID) for tens of ms.
                 await asyncio.sleep(0)
-        raise ConnectionError(f"phone WebSocket closed (code {ws.close_code})")
 
     def _feed(self, decoder: sensorserver.SensorServerDecoder, data: str | bytes, now: float) -> None:
         if len(data) > self.config.max_message_bytes:
@@ -449,6 +575,38 @@ class PhoneLink:
                 log.debug("event=phone_rejected reason=%s", r.reason)
             else:
                 self.on_reading(r, now)
+
+
+def _names(kinds: list[sensorserver.SensorKind]) -> str:
+    words = [k.replace("_", " ") for k in kinds]
+    return words[0] if len(words) == 1 else ", ".join(words[:-1]) + " and " + words[-1]
+
+
+def _missing_problem(missing: list[sensorserver.SensorKind], left: list[sensorserver.SensorKind]) -> str:
+    """The problem line for sensors the phone lacks, saying what the link streams instead."""
+    if not left:
+        return f"phone has no {_names(missing)}: no IMU from it (asking again later)"
+    lost = {"gyroscope": "no yaw rate from the phone", "rotation_vector": "no orientation from the phone",
+            "accelerometer": "no acceleration from the phone"}
+    without = ", ".join(lost[k] for k in missing if k in lost)
+    return f"phone has no {_names(missing)}: using {_names(left)} only ({without})"
+
+
+def _close_problem(role: str, code: int, reason: str, retry_s: float) -> str | None:
+    """The problem line for an app close that roverd cannot work around by changing its request."""
+    C = sensorserver.CloseCode
+    if code == C.PERMISSION_DENIED:
+        return ("location permission missing on the phone (allow Location for SensorServer in Android's app "
+                f"settings): no GPS from the phone, the IMU goes on; asking again every {retry_s:g} s")
+    if code == C.SERVER_STOPPED:
+        return "the phone app's server was stopped (Stop pressed or the app closed): reconnecting when it runs"
+    if code == C.CLOSED_BY_APP_USER:
+        return f"the {role} connection was closed from the phone app: reconnecting"
+    if code == C.UNSUPPORTED_REQUEST:
+        return f"the phone app does not serve the {role} path (an unknown app version): retrying"
+    if code in (C.PARAMETER_MISSING, C.INVALID_JSON_ARRAY, C.TOO_FEW_SENSORS, C.NO_SENSOR_SPECIFIED):
+        return f"the phone app refused roverd's {role} request (code {code}: {reason[:80]}): retrying"
+    return f"the phone app closed the {role} socket (code {code}: {reason[:80]}): retrying"
 
 
 def _json_cost(data: str | bytes) -> int:

@@ -23,7 +23,7 @@ import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import StrEnum
+from enum import IntEnum, StrEnum
 from typing import Literal
 
 import numpy as np
@@ -174,6 +174,33 @@ def connect_path(kinds: Sequence[SensorKind]) -> str:
     if len(types) == 1:
         return f"/sensor/connect?type={types[0]}"
     return "/sensors/connect?types=" + json.dumps(types, separators=(",", ":"))
+
+
+# --- close codes: SensorServer (v6.4.0) completes the WebSocket handshake, then closes with one of these ----
+
+
+class CloseCode(IntEnum):
+    """The app's own close codes (SensorWebSocketServer's CLOSE_CODE_*)."""
+
+    SENSOR_NOT_FOUND = 4001  # a requested type is not on this phone (the reason names it)
+    UNSUPPORTED_REQUEST = 4002  # a path this app version does not serve
+    PARAMETER_MISSING = 4003  # no type= / types= in the query
+    SERVER_STOPPED = 4004  # Stop pressed in the app, or the app closed
+    CLOSED_BY_APP_USER = 4005  # the user closed this connection from the app
+    INVALID_JSON_ARRAY = 4006  # types= is not a JSON array
+    TOO_FEW_SENSORS = 4007  # types= names a single sensor (use /sensor/connect?type= for one)
+    NO_SENSOR_SPECIFIED = 4008  # an empty type= or types=[]
+    PERMISSION_DENIED = 4009  # /gps without the location permission
+
+
+def missing_sensor(reason: str) -> SensorKind | None:
+    """The sensor a 4001 close names ("sensor of type android.sensor.gyroscope not found"), if roverd knows it."""
+    words = reason.lower().split()
+    for w in words:
+        kind = SENSOR_TYPES.get(w.strip(".,:;\"'"))
+        if kind is not None:
+            return kind
+    return None
 
 
 class _Bad(Exception):

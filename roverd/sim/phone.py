@@ -3,6 +3,11 @@
 Paths as the SensorServer app serves them: `/sensor/connect?type=android.sensor.X` (one sensor, messages
 without "type"), `/sensors/connect?types=["android.sensor.X",...]` (several, with "type"), and `/gps`
 (location fixes; the text "getLastKnownLocation" is answered with the last fix marked lastKnowLocation).
+Like the app (SensorServer v6.4.0), it completes every WebSocket handshake and then closes a request it cannot
+serve with the app's code and reason (`CloseCode`: 4001 a sensor this phone lacks, 4002 an unknown path,
+4003/4006/4007/4008 a malformed query, 4009 /gps without the location permission), matches paths and types
+case-insensitively, and closes everything with 4004 "Server stopped" when it stops. `SimPhoneParams` makes it a
+phone without some sensors, without the location permission, or an app before 5 (/location instead of /gps).
 The JSON is produced by roverd.protocol.sensorserver's encoders, timestamps on the phone's boot clock
 (elapsedRealtimeNanos, with its own offset), values in the phone frame (sensors.py explains the frame).
 """
@@ -19,10 +24,10 @@ import socket
 from dataclasses import dataclass, field
 
 import numpy as np
-from aiohttp import WSCloseCode, WSMsgType, web
+from aiohttp import WSMsgType, web
 
 from roverd.protocol import sensorserver
-from roverd.protocol.sensorserver import LocationReading, SensorKind
+from roverd.protocol.sensorserver import CloseCode, LocationReading, SensorKind
 from roverd.protocol.sensorserver import SensorReading as PhoneEvent
 from roverd.sim.physics import NormalBuffer
 from roverd.sim.realtime import RealTimeRunner
@@ -42,6 +47,9 @@ class SimPhoneParams:
     mag_up_ut: float = -38.0  # vertical component, up positive (it points down in the north)
     mag_noise_ut: float = 0.5
     queue_size: int = 512  # per client; beyond it the oldest messages are dropped (a slow reader)
+    location_permission: bool = True  # False: /gps is closed with 4009, as the app does without the permission
+    missing_sensors: frozenset[str] = frozenset()  # SensorKind values this phone lacks (requests get 4001)
+    serves_gps: bool = True  # False: an app before 5, which answers /gps with 4002
 
 
 @dataclass(eq=False)
@@ -90,6 +98,7 @@ class SimPhone:
         self._mag_noise = NormalBuffer(np.random.default_rng([runner.rover.seed or 0, 0x4D4147]))
         self._remove_hook = runner.add_hook(self._on_step)
         self.messages_sent = 0
+        self.refused: dict[int, int] = {}  # close code -> requests refused with it
 
     def bind(self) -> str:
         """Bind the listening socket now (no await needed) so the URL is known before serving starts."""
@@ -107,19 +116,17 @@ class SimPhone:
         self.bind()
         assert self._sock is not None
         app = web.Application()
-        app.router.add_get("/sensor/connect", self._sensor)
-        app.router.add_get("/sensors/connect", self._sensors)
-        app.router.add_get("/gps", self._gps)
+        app.router.add_get("/{path:.*}", self._route)
         self._runner = web.AppRunner(app, handle_signals=False, access_log=None)
         await self._runner.setup()
         await web.SockSite(self._runner, self._sock).start()
         return self.url
 
     async def close(self) -> None:
-        """Close every WebSocket (GOING_AWAY) and stop serving; safe to call twice."""
+        """Close every WebSocket as the app's Stop does (4004 "Server stopped") and stop serving; safe twice."""
         for ws in list(self._sockets):
             with contextlib.suppress(Exception):
-                await ws.close(code=WSCloseCode.GOING_AWAY, message=b"phone app stopped")
+                await ws.close(code=CloseCode.SERVER_STOPPED, message=b"Server stopped")
         if self._runner is not None:
             await self._runner.cleanup()
             self._runner = None
@@ -135,26 +142,68 @@ class SimPhone:
 
     # --- handlers ----------------------------------------------------------------------------------------
 
+    async def _route(self, request: web.Request) -> web.StreamResponse:
+        # As the app: every path and query completes the handshake; a request it cannot serve is then closed
+        # with its own code and reason. Paths and sensor types are matched case-insensitively.
+        path = request.path.lower()
+        if path == "/sensor/connect":
+            return await self._sensor(request)
+        if path == "/sensors/connect":
+            return await self._sensors(request)
+        if path == ("/gps" if self.params.serves_gps else "/location"):
+            return await self._gps(request)
+        return await self._refuse(request, CloseCode.UNSUPPORTED_REQUEST, "unsupported request")
+
+    def _find(self, name: str) -> SensorKind | None:
+        kind = sensorserver.SENSOR_TYPES.get(name.lower())
+        return None if kind is None or kind in self.params.missing_sensors else kind
+
     async def _sensor(self, request: web.Request) -> web.StreamResponse:
-        kind = sensorserver.SENSOR_TYPES.get(request.query.get("type", ""))
+        name = request.query.get("type")
+        if name is None:
+            return await self._refuse(request, CloseCode.PARAMETER_MISSING, "<type> param required")
+        if not name:
+            return await self._refuse(request, CloseCode.NO_SENSOR_SPECIFIED, "No sensor specified")
+        kind = self._find(name)
         if kind is None:
-            return web.Response(status=400, text=f"unsupported sensor type {request.query.get('type')!r}")
+            return await self._refuse(request, CloseCode.SENSOR_NOT_FOUND, f"Sensor of type {name} not found")
         return await self._serve(request, _Client(frozenset({kind}), multi=False))
 
     async def _sensors(self, request: web.Request) -> web.StreamResponse:
+        raw = request.query.get("types")
+        if raw is None:
+            return await self._refuse(request, CloseCode.PARAMETER_MISSING, "<Types> parameter required")
         try:
-            types = json.loads(request.query.get("types", ""))
+            types = json.loads(raw)
         except ValueError:
             types = None
-        if not isinstance(types, list) or not types:
-            return web.Response(status=400, text="types must be a JSON list of android.sensor.* names")
-        kinds = [sensorserver.SENSOR_TYPES.get(t) if isinstance(t, str) else None for t in types]
-        if any(k is None for k in kinds):
-            return web.Response(status=400, text=f"unsupported sensor types in {types!r}")
-        return await self._serve(request, _Client(frozenset(k for k in kinds if k is not None), multi=True))
+        if not isinstance(types, list) or not all(isinstance(t, str) for t in types):
+            return await self._refuse(request, CloseCode.INVALID_JSON_ARRAY,
+                                      f"Syntax error : {raw} is not valid JSON array")
+        if len(types) == 1:
+            return await self._refuse(request, CloseCode.TOO_FEW_SENSORS, "At least two sensor types must be specified")
+        if not types:
+            return await self._refuse(request, CloseCode.NO_SENSOR_SPECIFIED, " No sensor specified")
+        kinds: list[SensorKind] = []
+        for t in types:
+            kind = self._find(t)
+            if kind is None:
+                return await self._refuse(request, CloseCode.SENSOR_NOT_FOUND, f"sensor of type {t} not found")
+            kinds.append(kind)
+        return await self._serve(request, _Client(frozenset(kinds), multi=True))
 
     async def _gps(self, request: web.Request) -> web.StreamResponse:
+        if not self.params.location_permission:
+            return await self._refuse(request, CloseCode.PERMISSION_DENIED,
+                                      "Location permission required. Please enable it in your device's App Settings.")
         return await self._serve(request, _Client(frozenset({"gps"}), multi=False))
+
+    async def _refuse(self, request: web.Request, code: int, reason: str) -> web.StreamResponse:
+        ws = web.WebSocketResponse()
+        await ws.prepare(request)
+        self.refused[code] = self.refused.get(code, 0) + 1
+        await ws.close(code=code, message=reason.encode())
+        return ws
 
     async def _serve(self, request: web.Request, client: _Client) -> web.StreamResponse:
         client.queue = asyncio.Queue(maxsize=self.params.queue_size)
@@ -167,7 +216,7 @@ class SimPhone:
                 sender = tg.create_task(self._send_loop(ws, client), name="sim_phone_send")
                 async for msg in ws:
                     if msg.type == WSMsgType.TEXT and "gps" in client.kinds and self._last_fix is not None:
-                        if msg.data.strip() in ("getLastKnownLocation", "getLastKnowLocation"):
+                        if msg.data.lower() == "getlastknownlocation":
                             old = dataclasses.replace(self._last_fix, last_known=True)
                             self._put(client, sensorserver.encode_location(old, self.params.api_level))
                 sender.cancel()

@@ -471,7 +471,9 @@
     }
     const ard = pick(s, 'links', 'arduino'), phone = pick(s, 'links', 'phone');
     setText('l-arduino', linkText(ard, [['frames', 'frames'], ['crc_errors', 'CRC errors']]));
-    setText('l-phone', linkText(phone, [['imu_samples', 'IMU'], ['gps_fixes', 'fixes'], ['rejected', 'rejected']]));
+    const phoneProblem = pick(phone, 'problem');  // what the phone app refused or lacks, one line
+    setText('l-phone', linkText(phone, [['imu_samples', 'IMU'], ['gps_fixes', 'fixes'], ['rejected', 'rejected']]) +
+      (typeof phoneProblem === 'string' ? ' · ' + phoneProblem : ''));
     setDot('l-arduino-dot', pick(ard, 'connected'));
     setDot('l-phone-dot', pick(phone, 'connected'));
     for (const [id, key] of [['s-estop', 'estop'], ['s-deadman', 'deadman_expired'], ['s-obstacle', 'obstacle_hold']]) {
