@@ -360,6 +360,9 @@ class SimConfig(Section):
     air_temperature_c: Annotated[float, Field(ge=-40, le=60)] = 20.0
     battery_run_time_s: Positive = 3600.0
     noise: bool = True
+    # The simulated phone app's sampling rate, as set in the app. Each sensor keeps its own phase and jitter
+    # at that rate (roverd.sim.phone.PhoneTiming); SensorServer's own default is 5 Hz.
+    phone_rate_hz: Annotated[float, Field(gt=0, le=200)] = 50.0
 
 
 class ShutdownConfig(Section):

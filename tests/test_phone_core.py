@@ -31,7 +31,7 @@ from roverd.core.phone import (
     mount_rotation,
     rotation_vector_to_quat,
 )
-from roverd.messages import GpsFix
+from roverd.messages import GpsFix, ImuSample
 from roverd.protocol.sensorserver import LocationReading, SensorReading, decode
 
 FIXTURES = Path(__file__).parent / "fixtures" / "phone"
@@ -158,7 +158,7 @@ def test_readings_of_one_moment_make_one_sample() -> None:
     out += conv.on_rotation_vector(5.0004, 1.0004, android_rv(90.0, 0.0))
     assert len(out) == 1
     s = out[0]
-    assert s.t == 5.0 and s.device_t_s == 1.0
+    assert s.t == 5.0004 and s.device_t_s == 1.0004  # the orientation's own time
     assert s.orientation_xyzw is not None and s.angular_velocity_rps is not None
     assert s.linear_accel_mps2 == pytest.approx((0.0, 0.0, 9.8))
     assert s.angular_velocity_cov == pytest.approx((1e-4, 0, 0, 0, 1e-4, 0, 0, 0, 1e-4), abs=1e-15)
@@ -304,11 +304,62 @@ def test_late_part_on_another_socket_still_joins_its_moment() -> None:
     out += conv.on_gyroscope(5.000, 1.000, [0.0, 0.0, 0.1])
     out += conv.on_accelerometer(5.020, 1.020, [0.0, 0.0, 9.8])  # next moment overtakes ...
     out += conv.on_rotation_vector(5.001, 1.0003, android_rv(90.0, 0.0))  # ... the late rotation vector
-    assert len(out) == 1 and out[0].device_t_s == 1.000 and out[0].orientation_xyzw is not None
-    # An incomplete moment is released once readings 40 ms newer arrive.
-    out = conv.on_gyroscope(5.061, 1.061, [0.0, 0.0, 0.1])
+    assert len(out) == 1 and out[0].device_t_s == 1.0003 and out[0].orientation_xyzw is not None
+    # An incomplete moment is released once readings hold_s (40 ms, more than the sensors' periods) newer arrive.
+    out = conv.on_accelerometer(5.065, 1.065, [0.0, 0.0, 9.8])
     assert [s.device_t_s for s in out] == [1.020]
     assert out[0].angular_velocity_rps is None and out[0].orientation_xyzw is None
+
+
+def _stream(rate_hz: float, offsets_s: dict[str, float], seconds: float, jitter_s: float = 0.002,
+            seed: int = 0) -> list[tuple[float, str]]:
+    """Device times of each sensor as Android delivers them: its own period, its own phase, some jitter."""
+    rng = np.random.default_rng(seed)
+    period = 1.0 / rate_hz
+    out = [(100.0 + off + k * period + float(rng.uniform(-jitter_s, jitter_s)), part)
+           for part, off in offsets_s.items() for k in range(int(seconds * rate_hz))]
+    return sorted(out)
+
+
+def _feed(conv: ImuConverter, events: list[tuple[float, str]]) -> list[tuple[float, ImuSample]]:
+    """Feed the events in time order; each sample with the device time of the reading that released it."""
+    out: list[tuple[float, ImuSample]] = []
+    for d, part in events:
+        t = d + 7.0  # laptop time: any fixed offset
+        if part == "linear_accel":
+            got = conv.on_accelerometer(t, d, [0.0, 0.0, 9.8])
+        elif part == "angular_velocity":
+            got = conv.on_gyroscope(t, d, [0.0, 0.0, 0.1])
+        else:
+            got = conv.on_rotation_vector(t, d, android_rv(90.0, 0.0))
+        out += [(d, s) for s in got]
+    return out
+
+
+@pytest.mark.parametrize("offsets_ms", [(37, 113), (150, 75), (113, 0), (0, 150), (149, 148)])
+def test_at_5_hz_with_per_sensor_offsets_every_orientation_gets_a_complete_sample_within_a_period(
+        offsets_ms: tuple[int, int]) -> None:
+    gyro_ms, rv_ms = offsets_ms
+    events = _stream(5.0, {"linear_accel": 0.0, "angular_velocity": gyro_ms / 1e3, "orientation": rv_ms / 1e3}, 60.0)
+    out = _feed(ImuConverter(ImuConfig()), events)
+    rvs = [d for d, p in events if p == "orientation"]
+    complete = [(d, s) for d, s in out if s.orientation_xyzw and s.angular_velocity_rps and s.linear_accel_mps2]
+    in_time = [1 for d, s in complete if d - s.device_t_s <= 0.2]
+    assert len(in_time) >= 0.95 * len(rvs), (len(in_time), len(rvs))
+    # stamped at the orientation's own time, and no reading is used twice
+    assert {s.device_t_s for _, s in complete} <= set(rvs)
+    assert len(out) <= len(rvs) + 2
+
+
+def test_a_slow_rotation_vector_pairs_with_the_nearest_fast_reading() -> None:
+    fast = _stream(50.0, {"linear_accel": 0.0, "angular_velocity": 0.003}, 10.0, jitter_s=0.0005)
+    slow = _stream(5.0, {"orientation": 0.113}, 10.0, jitter_s=0.0005)
+    out = _feed(ImuConverter(ImuConfig()), sorted(fast + slow))
+    with_q = [s for _, s in out if s.orientation_xyzw is not None]
+    assert len(with_q) >= 48
+    assert all(s.angular_velocity_rps is not None and s.linear_accel_mps2 is not None for s in with_q[2:])
+    fast_only = [s for _, s in out if s.orientation_xyzw is None]
+    assert len(fast_only) >= 440  # the other fast readings still reach fusion, each once
 
 
 def test_unreliable_rotation_vector_status_widens_yaw() -> None:

@@ -20,7 +20,7 @@ from roverd.links.phone import PhoneLink
 from roverd.messages import ImuSample
 from roverd.protocol import sensorserver
 from roverd.protocol.sensorserver import LocationReading, SensorReading
-from roverd.sim.phone import SimPhone, SimPhoneParams
+from roverd.sim.phone import PhoneTiming, SimPhone, SimPhoneParams
 from roverd.sim.realtime import RealTimeRunner
 from roverd.sim.rover import RoverParams, SimRover, heading_from_rotation
 from roverd.topics import PHONE_GPS, PHONE_IMU
@@ -83,12 +83,14 @@ async def test_sensors_socket_streams_the_imu_in_the_phone_frame(rig: Rig) -> No
     acc = by_kind["accelerometer"]
     # Standing still, noiseless: specific force is gravity along phone +z (float32 on the wire).
     assert acc[-1].values == pytest.approx((0.0, 0.0, 9.80665), abs=1e-5)
-    # 50 Hz on the phone's boot clock, which has its own large offset.
+    # The app's default 5 Hz on the phone's boot clock (which has its own large offset), each sensor at its
+    # own phase with a little jitter, as Android stamps sensor events.
     stamps = [r.timestamp_ns for r in acc]
-    assert {b - a for a, b in zip(stamps, stamps[1:], strict=False)} == {20_000_000}
-    offset_ns = rig.rover.params.sensors.clock.boot_offset_s * 1e9
-    assert stamps[0] - offset_ns == pytest.approx(round(stamps[0] - offset_ns, -7), abs=1e6)
-    assert stamps[0] > offset_ns
+    assert all(abs(b - a - 200_000_000) < 5_000_000 for a, b in zip(stamps, stamps[1:], strict=False))
+    assert stamps[0] > rig.rover.params.sensors.clock.boot_offset_s * 1e9
+    gyro = [r.timestamp_ns for r in by_kind["gyroscope"]]
+    phase = [(g - a) % 200_000_000 for a, g in zip(stamps, gyro, strict=False)]
+    assert all(abs(p - 37_000_000) < 5_000_000 for p in phase), phase
     rot = by_kind["rotation_vector"][-1]
     assert len(rot.values) == 5 and rot.values[3] >= 0.0
     # Facing west in truth; the quaternion is referenced to magnetic north (declination -5.6 deg).
@@ -212,9 +214,9 @@ async def test_the_daemons_phone_link_accepts_the_simulated_phone(rig: Rig) -> N
 
 
 async def _link_against(rover: SimRover, params: SimPhoneParams, seconds: float,
-                        config: PhoneConfig) -> tuple[dict[str, Any], SimPhone, list[ImuSample]]:
-    """Run the daemon's phone link for `seconds` (wall, the simulator at real speed) against a phone so made."""
-    runner = RealTimeRunner(rover, speed=1.0)
+                        config: PhoneConfig, speed: float = 1.0) -> tuple[dict[str, Any], SimPhone, list[ImuSample]]:
+    """Run the daemon's phone link for `seconds` (wall) against a phone so made."""
+    runner = RealTimeRunner(rover, speed=speed)
     phone = SimPhone(runner, params)
     await phone.start()
     bus = Bus()
@@ -233,11 +235,13 @@ async def _link_against(rover: SimRover, params: SimPhoneParams, seconds: float,
 
 
 FAST_RETRY = PhoneConfig(reconnect_min_s=0.05, reconnect_max_s=0.2)
+AT_50_HZ = PhoneTiming(rate_hz=50.0)  # the app set to 20000 us, each sensor at its own phase
 
 
 @pytest.mark.allow_blocking  # the link's connection setup, as above
 async def test_a_gps_socket_closed_for_the_permission_leaves_the_imu_at_its_full_rate(rover: SimRover) -> None:
-    link, phone, samples = await _link_against(rover, SimPhoneParams(location_permission=False), 3.0, FAST_RETRY)
+    params = SimPhoneParams(location_permission=False, timing=AT_50_HZ)
+    link, phone, samples = await _link_against(rover, params, 3.0, FAST_RETRY)
     full = [s for s in samples if s.orientation_xyzw and s.angular_velocity_rps and s.linear_accel_mps2]
     # 3 s at the simulated phone's 50 Hz is 150 samples; with both sockets tied to one another each 4009
     # would drop the IMU socket too, and reconnecting it over and over leaves a handful.
@@ -249,7 +253,7 @@ async def test_a_gps_socket_closed_for_the_permission_leaves_the_imu_at_its_full
 
 @pytest.mark.allow_blocking
 async def test_a_phone_without_a_gyroscope_streams_the_rest_and_says_so(rover: SimRover) -> None:
-    params = SimPhoneParams(missing_sensors=frozenset({"gyroscope"}))
+    params = SimPhoneParams(missing_sensors=frozenset({"gyroscope"}), timing=AT_50_HZ)
     link, phone, samples = await _link_against(rover, params, 1.5, FAST_RETRY)
     assert phone.refused == {4001: 1}  # asked once, then without the gyroscope
     with_heading = [s for s in samples if s.orientation_xyzw and s.linear_accel_mps2]
@@ -260,6 +264,18 @@ async def test_a_phone_without_a_gyroscope_streams_the_rest_and_says_so(rover: S
 
 @pytest.mark.allow_blocking
 async def test_an_app_before_5_gives_the_gps_on_location(rover: SimRover) -> None:
-    link, phone, _ = await _link_against(rover, SimPhoneParams(serves_gps=False), 2.5, FAST_RETRY)
+    link, phone, _ = await _link_against(rover, SimPhoneParams(serves_gps=False, timing=AT_50_HZ), 2.5, FAST_RETRY)
     assert phone.refused == {4002: 1} and link["gps_fixes"] >= 1
     assert link["problem"] == "the phone app serves no /gps (SensorServer before 5): using /location for the GPS"
+
+
+@pytest.mark.allow_blocking
+async def test_at_the_apps_default_5_hz_the_link_pairs_each_sensor_by_its_own_time(rover: SimRover) -> None:
+    # gyroscope 150 ms and rotation vector 140 ms after the accelerometer: nothing within ms of anything else
+    timing = PhoneTiming(rate_hz=5.0, offsets_s=(("accelerometer", 0.0), ("gyroscope", 0.150),
+                                                 ("rotation_vector", 0.140), ("magnetic_field", 0.075)))
+    _, _, samples = await _link_against(rover, SimPhoneParams(timing=timing), 3.0, FAST_RETRY, speed=4.0)
+    with_q = [s for s in samples if s.orientation_xyzw is not None]
+    complete = [s for s in with_q if s.angular_velocity_rps is not None and s.linear_accel_mps2 is not None]
+    assert len(with_q) >= 40  # 12 s simulated at 5 Hz, less the connection's start
+    assert len(complete) >= 0.95 * len(with_q) - 1, (len(complete), len(with_q))

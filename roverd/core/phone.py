@@ -63,11 +63,15 @@ class ImuConfig:
     # Yaw variance when Android flags the rotation vector unreliable (status 0: magnetometer uncalibrated).
     unreliable_yaw_var_rad2: float = 1.0
     # Readings whose device times are this close belong to one IMU sample (phones sample accel and gyro
-    # from one FIFO, a few hundred microseconds apart).
+    # from one FIFO, a few hundred microseconds apart). Once a sensor's own period is known from its stamps,
+    # readings pair within that period instead: Android runs each sensor on its own clock, and at a slow rate
+    # (SensorServer's default is 5 Hz) the gyroscope and the rotation vector come tens of ms after the
+    # accelerometer, never within a few ms of it.
     group_window_s: float = 0.002
     # An incomplete sample is held this long (device time) for its other parts, which may come later on
-    # another socket, then emitted as it is.
+    # another socket, then emitted as it is; at least the slowest sensor's period, at most max_pair_s.
     hold_s: float = 0.04
+    max_pair_s: float = 0.5  # no pairing across more than this, whatever the periods (a 2 Hz phone)
     expected_parts: frozenset[str] = ALL_IMU_PARTS
 
 
@@ -152,6 +156,8 @@ class ImuConverter:
         self._open: list[_Group] = []  # incomplete samples, oldest first
         self._newest_key = -math.inf
         self.expected_parts = config.expected_parts
+        self._period: dict[str, float] = {}  # part -> its sampling period (device s), from its own stamps
+        self._last_key: dict[str, float] = {}
 
     # --- pure conversions --------------------------------------------------------------------------------
 
@@ -227,21 +233,59 @@ class ImuConverter:
         self._open = []
         return out
 
+    def period_s(self, part: str) -> float | None:
+        """The sampling period (s) of one part, estimated from its own device stamps; None until known."""
+        return self._period.get(part)
+
+    def hold_now_s(self) -> float:
+        """How long (device s) an incomplete sample now waits for its other parts."""
+        periods = [self._period[p] for p in self.expected_parts if p in self._period]
+        return min(self._cfg.max_pair_s, max([self._cfg.hold_s, *periods]))
+
+    def _learn_period(self, part: str, key: float) -> None:
+        last = self._last_key.get(part)
+        self._last_key[part] = key
+        if last is None:
+            return
+        dt = key - last
+        if not 0.0 < dt <= self._cfg.max_pair_s:
+            return  # a repeat, a gap or a clock jump: says nothing about the rate
+        old = self._period.get(part)
+        # Smoothed, so that one lost reading (a doubled interval) does not double the pairing window.
+        self._period[part] = dt if old is None else old + 0.2 * (dt - old)
+
+    def _window(self, part: str, g: _Group) -> float:
+        # Pair within the shortest period among the readings involved: a reading joins the moment of a
+        # faster sensor only if it is that sensor's nearest reading.
+        periods = [self._period.get(p) for p in (part, *g.parts)]
+        known = [p for p in periods if p is not None]
+        if len(known) < len(periods):
+            return self._cfg.group_window_s
+        return min(self._cfg.max_pair_s, max(self._cfg.group_window_s, 0.999 * min(known)))
+
     def _group(self, t: float, device_t_s: float, part: str) -> _Group:
         key = device_t_s if math.isfinite(device_t_s) else t
+        self._learn_period(part, key)
+        self._newest_key = max(self._newest_key, key)
+        best: _Group | None = None
         for g in self._open:
-            if part not in g.parts and abs(g.key - key) <= self._cfg.group_window_s:
-                g.parts.add(part)
-                return g
+            if part in g.parts or abs(g.key - key) > self._window(part, g):
+                continue
+            if best is None or abs(g.key - key) < abs(best.key - key):
+                best = g
+        if best is not None:
+            best.parts.add(part)
+            if part == "orientation":
+                best.t, best.device_t_s = t, device_t_s  # a sample is stamped at its orientation's own time
+            return best
         g = _Group(key=key, t=t, device_t_s=device_t_s, parts={part})
         self._open.append(g)
         self._open.sort(key=lambda x: x.key)
-        self._newest_key = max(self._newest_key, key)
         return g
 
     def _emit_ready(self) -> list[ImuSample]:
         expected = self.expected_parts
-        horizon = self._newest_key - self._cfg.hold_s
+        horizon = self._newest_key - self.hold_now_s()
         ready = [g for g in self._open if expected <= g.parts or g.key < horizon]
         if len(self._open) - len(ready) > _MAX_OPEN_GROUPS:
             ready = self._open[: len(self._open) - _MAX_OPEN_GROUPS]

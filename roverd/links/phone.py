@@ -298,8 +298,9 @@ class PhoneLink:
     async def _run_flush(self) -> None:
         while True:
             await asyncio.sleep(FLUSH_PERIOD_S)
-            # A sample still waiting for parts after the readings stopped is released as it is.
-            if time.monotonic() - self._last_reading > FLUSH_PERIOD_S:
+            # A sample still waiting for parts after the readings stopped is released as it is; at a slow
+            # rate (5 Hz) the next reading is normal a whole period away, so wait that long first.
+            if time.monotonic() - self._last_reading > max(FLUSH_PERIOD_S, self.converter.hold_now_s()):
                 self._publish_imu(self.converter.flush())
             self._export()
 

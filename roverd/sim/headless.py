@@ -21,6 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from roverd import config as config_mod
 from roverd import params
 from roverd.bus import Bus
@@ -35,7 +37,7 @@ from roverd.nodes.sonar import SonarNode
 from roverd.protocol import sensorserver, wire
 from roverd.protocol.sensorserver import SensorKind
 from roverd.record.writer import McapLogWriter, WriterSettings
-from roverd.sim.phone import imu_event, location_of
+from roverd.sim.phone import PhoneTiming, SensorTimeline, imu_event, location_of
 from roverd.sim.scenarios import SCENARIOS, Scenario
 from roverd.sim.sensors import EncoderReading, GpsReading, ImuReading, SonarReading
 from roverd.sim.service import build_rover, site_declination_deg
@@ -116,11 +118,13 @@ def _writer_for(writer: McapLogWriter, topic: str) -> Callable[[Any], None]:
 
 def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = None,
                  speed: float | None = None, silence: Silence | None = None,
-                 watch: Callable[[Bus], None] | None = None) -> HeadlessRun:
+                 watch: Callable[[Bus], None] | None = None,
+                 phone_timing: PhoneTiming | None = None) -> HeadlessRun:
     """Drive the scenario through the daemon's nodes on the simulator's clock; optionally record it.
 
     `silence` cuts devices off for a while; `watch` is called with the bus before the first step, so a caller
-    can listen to any topic (sim/truth too).
+    can listen to any topic (sim/truth too). `phone_timing`: when the phone delivers each sensor (default:
+    `sim.phone_rate_hz` with the simulated phone's phases and jitter).
     """
     started = time.perf_counter()
     rover = build_rover(cfg.sim)
@@ -139,6 +143,8 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     phone = PhoneLink(bus, phone_cfg, [])  # no sockets: its conversion and clock, fed directly below
     decoder = wire.FrameDecoder(accept=wire.DEVICE_TO_HOST)
     imu_decoder = sensorserver.SensorServerDecoder()
+    timeline = SensorTimeline(phone_timing or PhoneTiming(rate_hz=cfg.sim.phone_rate_hz),
+                              np.random.default_rng([cfg.sim.seed, 0x54494D45]))
     gps_decoder = sensorserver.SensorServerDecoder("android.gps")
 
     writer: McapLogWriter | None = None
@@ -217,8 +223,10 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
                 pings.publish(ping)
                 sonar.on_ping(ping)
             elif isinstance(r, ImuReading):
-                for kind in IMU_KINDS:
-                    text = sensorserver.encode_sensor_event(imu_event(kind, r), multi=True)
+                for kind, ev in timeline.events(r):
+                    if kind not in IMU_KINDS:
+                        continue
+                    text = sensorserver.encode_sensor_event(imu_event(kind, ev), multi=True)
                     reading = imu_decoder.feed(text)
                     if reading is not None:
                         phone.on_reading(reading, t)

@@ -38,6 +38,94 @@ log = logging.getLogger(__name__)
 SENSOR_STATUS_ACCURACY_HIGH = 3
 
 
+APP_DEFAULT_RATE_HZ = 5.0  # SensorServer's samplingRate default: 200000 us, one global setting in the app
+
+
+@dataclass(frozen=True, slots=True)
+class PhoneTiming:
+    """When the simulated app delivers each sensor: Android runs every sensor on its own schedule and stamps
+    each event with its own sensorEvent.timestamp, so at one rate the sensors still come at different times."""
+
+    rate_hz: float = APP_DEFAULT_RATE_HZ
+    # Each sensor's phase after the accelerometer (s): a phone's gyroscope and its fused rotation vector
+    # come tens of ms after the accelerometer at SENSOR_DELAY_NORMAL.
+    offsets_s: tuple[tuple[SensorKind, float], ...] = (
+        ("accelerometer", 0.0), ("gyroscope", 0.037), ("rotation_vector", 0.113), ("magnetic_field", 0.071))
+    jitter_s: float = 0.001  # standard deviation of each event's time about its schedule
+
+    @classmethod
+    def shared(cls, rate_hz: float) -> PhoneTiming:
+        """Every sensor at the same instant, without jitter (the simplest phone, for comparisons)."""
+        return cls(rate_hz, tuple((k, 0.0) for k, _ in cls().offsets_s), 0.0)
+
+
+class SensorTimeline:
+    """Turns the simulator's IMU readings into each sensor's own events: at its rate and phase, the values
+    interpolated to its own time between the two readings around it, stamped with that time."""
+
+    def __init__(self, timing: PhoneTiming, rng: np.random.Generator) -> None:
+        """Nothing scheduled until the first reading."""
+        self.timing = timing
+        self._rng = rng
+        self._period = 1.0 / timing.rate_hz
+        self._due: dict[SensorKind, float] = {}
+        self._n: dict[SensorKind, int] = {}
+        self._base = 0.0
+        self._prev: ImuReading | None = None
+
+    def _schedule(self, kind: SensorKind, offset_s: float) -> None:
+        n = self._n[kind]
+        j = self.timing.jitter_s
+        e = float(np.clip(self._rng.normal(0.0, j), -self._period / 4, self._period / 4)) if j > 0 else 0.0
+        self._due[kind] = self._base + offset_s + n * self._period + e
+
+    def events(self, r: ImuReading) -> list[tuple[SensorKind, ImuReading]]:
+        """The sensor events that fall up to this reading, in time order."""
+        prev = self._prev
+        if prev is None:
+            self._base = r.t_s
+            for kind, off in self.timing.offsets_s:
+                self._n[kind] = 0
+                self._schedule(kind, off)
+            prev = r
+        out: list[tuple[float, SensorKind, ImuReading]] = []
+        for kind, off in self.timing.offsets_s:
+            while self._due[kind] <= r.t_s + 1e-9:
+                t = self._due[kind]
+                if t >= prev.t_s - 1e-9:
+                    out.append((t, kind, _interpolate(prev, r, t)))
+                self._n[kind] += 1
+                self._schedule(kind, off)
+        self._prev = r
+        out.sort(key=lambda e: e[0])
+        return [(k, v) for _, k, v in out]
+
+
+def _interpolate(a: ImuReading, b: ImuReading, t_s: float) -> ImuReading:
+    """The reading at t_s between a and b (linear; the quaternion normalised after)."""
+    if abs(b.t_s - t_s) < 1e-6 or b.t_s <= a.t_s:
+        return b
+    if abs(a.t_s - t_s) < 1e-6:
+        return a
+    f = (t_s - a.t_s) / (b.t_s - a.t_s)
+
+    def lerp3(u: tuple[float, float, float], v: tuple[float, float, float]) -> tuple[float, float, float]:
+        return (u[0] + f * (v[0] - u[0]), u[1] + f * (v[1] - u[1]), u[2] + f * (v[2] - u[2]))
+
+    qa, qb = a.rotation_xyzw, b.rotation_xyzw
+    sign = -1.0 if sum(x * y for x, y in zip(qa, qb, strict=True)) < 0 else 1.0
+    q = [x + f * (sign * y - x) for x, y in zip(qa, qb, strict=True)]
+    n = math.sqrt(sum(c * c for c in q))
+    return ImuReading(
+        t_s=t_s,
+        boot_ns=round(a.boot_ns + f * (b.boot_ns - a.boot_ns)),
+        accel_mps2=lerp3(a.accel_mps2, b.accel_mps2),
+        gyro_rps=lerp3(a.gyro_rps, b.gyro_rps),
+        rotation_xyzw=(q[0] / n, q[1] / n, q[2] / n, q[3] / n),
+        heading_accuracy_rad=a.heading_accuracy_rad + f * (b.heading_accuracy_rad - a.heading_accuracy_rad),
+    )
+
+
 @dataclass(frozen=True, slots=True)
 class SimPhoneParams:
     """What the simulated phone app reports beyond the IMU/GPS models in sensors.py."""
@@ -50,6 +138,7 @@ class SimPhoneParams:
     location_permission: bool = True  # False: /gps is closed with 4009, as the app does without the permission
     missing_sensors: frozenset[str] = frozenset()  # SensorKind values this phone lacks (requests get 4001)
     serves_gps: bool = True  # False: an app before 5, which answers /gps with 4002
+    timing: PhoneTiming = field(default_factory=PhoneTiming)  # the app's rate, each sensor's phase and jitter
 
 
 @dataclass(eq=False)
@@ -96,6 +185,8 @@ class SimPhone:
         self._sockets: set[web.WebSocketResponse] = set()
         # Its own stream, derived from the rover's seed, so the magnetometer does not reshuffle the IMU's noise.
         self._mag_noise = NormalBuffer(np.random.default_rng([runner.rover.seed or 0, 0x4D4147]))
+        self._timeline = SensorTimeline(self.params.timing,
+                                        np.random.default_rng([runner.rover.seed or 0, 0x54494D45]))
         self._remove_hook = runner.add_hook(self._on_step)
         self.messages_sent = 0
         self.refused: dict[int, int] = {}  # close code -> requests refused with it
@@ -244,8 +335,10 @@ class SimPhone:
     def _on_step(self, t_s: float, readings: list[SensorReading]) -> None:
         for r in readings:
             if isinstance(r, ImuReading):
-                if self._clients:
-                    self._publish_imu(r)
+                # The timeline runs with no client too: each sensor keeps its phase, as on a phone.
+                for kind, ev in self._timeline.events(r):
+                    if self._clients:
+                        self._publish_event(kind, ev)
             elif isinstance(r, GpsReading):
                 loc = self._location(r)
                 self._last_fix = loc
@@ -253,17 +346,13 @@ class SimPhone:
                     if "gps" in c.kinds:
                         self._put(c, sensorserver.encode_location(loc, self.params.api_level))
 
-    def _publish_imu(self, r: ImuReading) -> None:
-        events: dict[SensorKind, PhoneEvent] = {}
+    def _publish_event(self, kind: SensorKind, r: ImuReading) -> None:
+        text: dict[bool, str] = {}
         for c in self._clients:
-            for kind in c.kinds:
-                if kind == "gps":
-                    continue
-                k: SensorKind = kind  # type: ignore[assignment]
-                ev = events.get(k)
-                if ev is None:
-                    ev = events[k] = self._event(k, r)
-                self._put(c, sensorserver.encode_sensor_event(ev, multi=c.multi))
+            if kind in c.kinds:
+                if c.multi not in text:
+                    text[c.multi] = sensorserver.encode_sensor_event(self._event(kind, r), multi=c.multi)
+                self._put(c, text[c.multi])
 
     def _event(self, kind: SensorKind, r: ImuReading) -> PhoneEvent:
         if kind != "magnetic_field":

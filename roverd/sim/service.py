@@ -22,7 +22,7 @@ from roverd.hil import HarnessError, HilHarness
 from roverd.messages import SimTruth
 from roverd.sim.arduino import PtyPair, SimArduino, close_pty, open_pty
 from roverd.sim.hil_bridge import HilBridge, HilError, start_harness
-from roverd.sim.phone import SimPhone, bind_socket
+from roverd.sim.phone import PhoneTiming, SimPhone, SimPhoneParams, bind_socket
 from roverd.sim.physics import PhysicsParams
 from roverd.sim.realtime import RealTimeRunner
 from roverd.sim.rover import RoverParams, SimRover
@@ -142,7 +142,8 @@ class Simulator:
                 self.arduino.open(self._pty)
                 if self.cfg.encoder_start_counts:
                     preset_counts(self.arduino, self.cfg.encoder_start_counts)
-            self.phone = SimPhone(runner, sock=self._sock)
+            self.phone = SimPhone(runner, SimPhoneParams(timing=PhoneTiming(rate_hz=self.cfg.phone_rate_hz)),
+                                  sock=self._sock)
             await self.phone.start()
             if self.on_truth is not None:
                 runner.add_hook(self._truth_hook(self.rover, self.on_truth))
