@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -356,3 +357,40 @@ def test_connect_paths() -> None:
     )
     with pytest.raises(ValueError, match="no sensor"):
         connect_path([])
+
+
+# Location.toJson() as SensorServer v6.4.0 writes it (field order and Jackson's number format), Android 14.
+def _app_location(alt: str, bearing: str, speed: str, v_acc: str, b_acc: str, s_acc: str) -> str:
+    return ('{"longitude":-82.5572104,"latitude":27.3858331,"altitude":' + alt + ',"bearing":' + bearing +
+            ',"accuracy":3.9,"speed":' + speed + ',"time":1765900000000,"lastKnowLocation":false,'
+            '"speedAccuracyMetersPerSecond":' + s_acc + ',"bearingAccuracyDegrees":' + b_acc +
+            ',"elapsedRealtimeNanos":273611250000000,"verticalAccuracyMeters":' + v_acc +
+            ',"elapsedRealtimeAgeMillis":0,"elapsedRealtimeUncertaintyNanos":0.0}')
+
+
+def test_zeros_android_writes_for_values_it_has_not_are_unknown() -> None:
+    r = decode(_app_location("0.0", "0.0", "0.0", "0.0", "0.0", "0.0"), "android.gps")
+    assert isinstance(r, LocationReading)
+    assert math.isnan(r.altitude_m) and r.bearing_deg is None and r.speed_mps is None
+    assert r.vertical_accuracy_m is None and r.bearing_accuracy_deg is None
+    fix = fix_from_location(r, 1.0, GpsConfig())
+    assert fix is not None and math.isnan(fix.alt_m) and math.isnan(fix.bearing_deg) and math.isnan(fix.speed_mps)
+
+
+def test_measured_zeros_with_their_accuracies_are_kept() -> None:
+    r = decode(_app_location("0.0", "0.0", "1.25", "3.0", "7.5", "0.2"), "android.gps")
+    assert isinstance(r, LocationReading)
+    assert r.altitude_m == 0.0 and r.bearing_deg == 0.0 and r.speed_mps == 1.25  # at sea level, due north
+    r = decode(_app_location("12.5", "271.5", "0.0", "3.0", "7.5", "0.2"), "android.gps")
+    assert isinstance(r, LocationReading)
+    assert r.altitude_m == 12.5 and r.speed_mps == 0.0 and r.bearing_deg is None  # standing still: no course
+
+
+def test_before_android_8_an_exact_zero_is_unknown() -> None:
+    text = ('{"longitude":-82.5572104,"latitude":27.3858331,"altitude":0.0,"bearing":0.0,"accuracy":3.9,'
+            '"speed":0.0,"time":1765900000000,"lastKnowLocation":false}')
+    r = decode(text, "android.gps")
+    assert isinstance(r, LocationReading)
+    assert math.isnan(r.altitude_m) and r.bearing_deg is None and r.speed_mps is None
+    r = decode(text.replace('"altitude":0.0', '"altitude":8.25'), "android.gps")
+    assert isinstance(r, LocationReading) and r.altitude_m == 8.25

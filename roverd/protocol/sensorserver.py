@@ -10,7 +10,8 @@ Shapes, as the apps' sources write them (Jackson, no spaces, insertion order):
 - SensaGram datagrams: {"timestamp":ns,"values":[...],"type":"android.sensor.*"} (no accuracy), and GPS as
   {"type":"android.gps", ...same location keys without lastKnowLocation}.
 `timestamp` and `elapsedRealtimeNanos` are on the phone's elapsedRealtimeNanos clock. Extra keys are ignored.
-Jackson writes a NaN float as the string "NaN", which is rejected as non-finite.
+Jackson writes a NaN float as the string "NaN", which is rejected as non-finite. Android reports altitude, bearing
+and speed as 0.0 when it has none (and their accuracies as 0.0): those decode as unknown (NaN / None).
 Values are range-checked here, so nothing downstream sees what no phone can measure: sensor values beyond
 `SENSOR_LIMITS`, device times outside a Java long, altitudes outside `ALT_RANGE_M`, negative or absurd
 accuracies, speeds and bearings are rejected as out_of_range.
@@ -352,23 +353,42 @@ def _location(obj: dict[str, object]) -> LocationReading:
     if not isinstance(last, bool):
         raise _Bad(RejectReason.WRONG_TYPE, "lastKnowLocation is not a boolean")
     accuracy = _opt_ranged(obj, "accuracy", 0.0, MAX_ACCURACY_M)
+    v_acc = _opt_ranged(obj, "verticalAccuracyMeters", 0.0, MAX_ACCURACY_M)
+    s_acc = _opt_ranged(obj, "speedAccuracyMetersPerSecond", 0.0, MAX_SPEED_MPS)
+    b_acc = _opt_ranged(obj, "bearingAccuracyDegrees", 0.0, 360.0)
+    speed = _unknown_if_zero(_opt_ranged(obj, "speed", 0.0, MAX_SPEED_MPS), s_acc)
+    bearing = _unknown_if_zero(_opt_ranged(obj, "bearing", 0.0, 360.0), b_acc)
+    if speed == 0.0:
+        bearing = None  # standing still: a course means nothing, whatever the chipset wrote
+    alt = _unknown_if_zero(alt, v_acc)
     return LocationReading(
         latitude_deg=lat,
         longitude_deg=lon,
         altitude_m=alt if alt is not None else math.nan,
         accuracy_m=accuracy,
-        bearing_deg=_opt_ranged(obj, "bearing", 0.0, 360.0),
-        speed_mps=_opt_ranged(obj, "speed", 0.0, MAX_SPEED_MPS),
+        bearing_deg=bearing,
+        speed_mps=speed,
         time_ms=_opt_long(obj, "time"),
         elapsed_realtime_ns=_opt_long(obj, "elapsedRealtimeNanos"),
-        vertical_accuracy_m=_opt_ranged(obj, "verticalAccuracyMeters", 0.0, MAX_ACCURACY_M),
-        speed_accuracy_mps=_opt_ranged(obj, "speedAccuracyMetersPerSecond", 0.0, MAX_SPEED_MPS),
-        bearing_accuracy_deg=_opt_ranged(obj, "bearingAccuracyDegrees", 0.0, 360.0),
+        vertical_accuracy_m=v_acc or None,
+        speed_accuracy_mps=s_acc or None,
+        bearing_accuracy_deg=b_acc or None,
         elapsed_realtime_age_ms=_opt_long(obj, "elapsedRealtimeAgeMillis"),
         elapsed_realtime_uncertainty_ns=_opt_ranged(obj, "elapsedRealtimeUncertaintyNanos", 0.0, 1e18),
         provider=provider,
         last_known=last,
     )
+
+
+def _unknown_if_zero(value: float | None, accuracy: float | None) -> float | None:
+    """None for a value Android did not have. The apps write Location's getters unconditionally, and those
+    return exactly 0.0 without hasAltitude()/hasBearing()/hasSpeed(); a measured value comes with its own
+    accuracy on Android 8+ (0.0 again when there is none). A measured value of exactly 0.0 without an
+    accuracy cannot be told from "none", so it is taken as unknown: an unknown value must never pass as a
+    real altitude of 0 m, a course due north or a standstill."""
+    if value == 0.0 and not accuracy:
+        return None
+    return value
 
 
 def decode(data: bytes | str, sensor_type: str | None = None) -> Reading | Rejected:
