@@ -3,10 +3,11 @@
 Shapes, as the apps' sources write them (Jackson, no spaces, insertion order):
 - SensorServer `/sensor/connect?type=T`: {"values":[...],"timestamp":ns,"accuracy":0..3}
 - SensorServer `/sensors/connect?types=[...]`: the same plus "type":"android.sensor.*"
-- SensorServer `/gps` (v6+) and `/location?provider=gps` (v5, adds "provider"): longitude, latitude, altitude
-  (WGS84 ellipsoid), bearing, accuracy (68 % radius), speed, time (UTC ms), lastKnowLocation [sic], and on
-  Android 8+ speedAccuracyMetersPerSecond, bearingAccuracyDegrees, elapsedRealtimeNanos,
-  verticalAccuracyMeters (13+: elapsedRealtimeAgeMillis; 10+: elapsedRealtimeUncertaintyNanos).
+- SensorServer `/gps` (5 and later) and `/location` (3.x-4.0, which answer `/gps` with 4002; may add
+  "provider"): longitude, latitude, altitude (WGS84 ellipsoid), bearing, accuracy (68 % radius), speed, time
+  (UTC ms), lastKnowLocation [sic], and on Android 8+ speedAccuracyMetersPerSecond, bearingAccuracyDegrees,
+  elapsedRealtimeNanos, verticalAccuracyMeters (13+: elapsedRealtimeAgeMillis; 10+:
+  elapsedRealtimeUncertaintyNanos).
 - SensaGram datagrams: {"timestamp":ns,"values":[...],"type":"android.sensor.*"} (no accuracy), and GPS as
   {"type":"android.gps", ...same location keys without lastKnowLocation}.
 `timestamp` and `elapsedRealtimeNanos` are on the phone's elapsedRealtimeNanos clock. Extra keys are ignored.
