@@ -22,6 +22,7 @@ from roverd.core.phone import (
     ImuConfig,
     ImuConverter,
     PhoneMount,
+    accel_mag_quat,
     accuracy_from_cov,
     cov_from_accuracy,
     cov_from_gst,
@@ -406,3 +407,34 @@ def test_fix_gate_reanchors_on_agreeing_fixes() -> None:
     # scattered outliers never agree with each other: no re-anchoring
     scattered = [gate.accept(gfix(10.0 + i, (-1) ** i * 40.0, i * 15.0)) for i in range(10)]
     assert not any(scattered)
+
+
+@given(heading=st.floats(0.0, 359.0), roll=st.floats(-40.0, 40.0), pitch=st.floats(-40.0, 40.0))
+def test_accelerometer_and_magnetometer_give_the_rotation_vectors_orientation(
+        heading: float, roll: float, pitch: float) -> None:
+    # A phone at any tilt and heading: what it measures of gravity ("up" at rest) and of Earth's field
+    # (north and down), in its own frame, rebuilt into the orientation its rotation vector would report.
+    r_world_phone = Rotation.from_euler("zyx", [-heading, pitch, roll], degrees=True)
+    accel = r_world_phone.inv().apply([0.0, 0.0, 9.80665])
+    mag = r_world_phone.inv().apply([0.0, 25.0, -38.0])
+    q = accel_mag_quat(accel, mag)
+    assert q is not None
+    assert (Rotation.from_quat(q) * r_world_phone.inv()).magnitude() < 1e-6
+
+
+def test_no_compass_in_free_fall_or_at_the_magnetic_pole() -> None:
+    assert accel_mag_quat([0.0, 0.0, 0.05], [0.0, 25.0, -38.0]) is None
+    assert accel_mag_quat([0.0, 0.0, 9.8], [0.0, 0.0, -50.0]) is None
+
+
+def test_accel_and_magnetometer_stand_in_for_a_missing_rotation_vector() -> None:
+    conv = ImuConverter(ImuConfig())
+    conv.expected_parts = frozenset({"linear_accel", "magnetic"})
+    # flat, top edge toward magnetic east: its right edge faces south, so north is along -x; the field dips
+    out = conv.on_accelerometer(1.0, 1.0, [0.0, 0.0, 9.8]) + conv.on_magnetometer(1.0, 1.0001, [-25.0, 0.0, -38.0])
+    (s,) = out
+    assert s.orientation_xyzw is not None and s.orientation_cov is not None
+    expected = ImuConverter(ImuConfig()).orientation_enu(android_rv(90.0, 0.0))
+    assert math.degrees(abs(math.remainder(yaw_of(s.orientation_xyzw) - yaw_of(expected), math.tau))) < 1e-6
+    assert s.orientation_cov[0] == pytest.approx(math.radians(5.0) ** 2)  # tilt from a moving rover
+    assert s.orientation_cov[8] == pytest.approx(max(math.radians(5.0) ** 2, 3e-2))

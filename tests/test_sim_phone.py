@@ -258,8 +258,9 @@ async def test_a_phone_without_a_gyroscope_streams_the_rest_and_says_so(rover: S
     assert phone.refused == {4001: 1}  # asked once, then without the gyroscope
     with_heading = [s for s in samples if s.orientation_xyzw and s.linear_accel_mps2]
     assert len(with_heading) >= 40 and all(s.angular_velocity_rps is None for s in samples)
-    assert link["problem"] == ("phone has no gyroscope: using accelerometer and rotation vector only "
-                                   "(no yaw rate from the phone)")
+    assert link["problem"] == ("phone has no gyroscope: using accelerometer and rotation vector "
+                               "(no yaw rate from the phone)")
+    assert link["orientation_source"] == "rotation_vector"
 
 
 @pytest.mark.allow_blocking
@@ -279,3 +280,34 @@ async def test_at_the_apps_default_5_hz_the_link_pairs_each_sensor_by_its_own_ti
     complete = [s for s in with_q if s.angular_velocity_rps is not None and s.linear_accel_mps2 is not None]
     assert len(with_q) >= 40  # 12 s simulated at 5 Hz, less the connection's start
     assert len(complete) >= 0.95 * len(with_q) - 1, (len(complete), len(with_q))
+
+
+def _yaw(q: tuple[float, float, float, float]) -> float:
+    return float(Rotation.from_quat(q).as_euler("xyz")[2])
+
+
+# A phone without a gyroscope has no rotation vector either (AOSP fuses it from the gyroscope); the app
+# refuses the first missing type it meets with 4001, and the link falls back step by step.
+@pytest.mark.allow_blocking
+@pytest.mark.parametrize(("missing", "source", "problem"), [
+    ({"gyroscope", "rotation_vector"}, "geomagnetic_rotation_vector",
+     "phone has no gyroscope and rotation vector: using accelerometer and geomagnetic rotation vector "
+     "(no yaw rate from the phone; heading from the geomagnetic rotation vector)"),
+    ({"gyroscope", "rotation_vector", "geomagnetic_rotation_vector"}, "accelerometer+magnetometer",
+     "phone has no gyroscope, rotation vector and geomagnetic rotation vector: using accelerometer and "
+     "magnetic field (no yaw rate from the phone; heading from the accelerometer and magnetometer)"),
+])
+async def test_a_phone_without_a_gyroscope_still_gives_fusion_a_heading(
+        rover: SimRover, missing: set[str], source: str, problem: str) -> None:
+    decl_deg = math.degrees(rover.world.datum.declination_rad)
+    config = PhoneConfig(magnetic_declination_deg=decl_deg, reconnect_min_s=0.05, reconnect_max_s=0.2)
+    params = SimPhoneParams(missing_sensors=frozenset(missing), timing=AT_50_HZ)
+    link, phone, samples = await _link_against(rover, params, 2.0, config)
+    assert phone.refused == {4001: len(missing)}  # one missing type at a time, as the app names them
+    headed = [s for s in samples if s.orientation_xyzw is not None]
+    assert len(headed) >= 40 and all(s.angular_velocity_rps is None for s in samples)
+    # facing west in truth, through the world's declination: the true heading, within the compass noise
+    # (0.5 uT on a 25 uT horizontal field: 1.1 deg sigma)
+    assert all(abs(math.remainder(_yaw(s.orientation_xyzw) - math.pi, math.tau)) < math.radians(5.0)
+               for s in headed if s.orientation_xyzw is not None)
+    assert (link["orientation_source"], link["problem"]) == (source, problem)

@@ -30,6 +30,7 @@ R68_PER_SIGMA_2D = math.sqrt(-2.0 * math.log(1.0 - 0.68))
 R68_PER_SIGMA_1D = 0.994457883209753
 
 ALL_IMU_PARTS: frozenset[str] = frozenset({"orientation", "angular_velocity", "linear_accel"})
+# "magnetic" is a fourth part, expected only when it stands in for a missing rotation vector.
 
 
 def _diag(a: float, b: float, c: float) -> Mat3:
@@ -72,6 +73,9 @@ class ImuConfig:
     # another socket, then emitted as it is; at least the slowest sensor's period, at most max_pair_s.
     hold_s: float = 0.04
     max_pair_s: float = 0.5  # no pairing across more than this, whatever the periods (a 2 Hz phone)
+    # Orientation variance per axis (rad^2) of the accelerometer + magnetometer compass: the rover's own
+    # accelerations tilt its idea of "down", and with it the heading, by a few degrees.
+    accel_mag_var_rad2: float = math.radians(5.0) ** 2
     expected_parts: frozenset[str] = ALL_IMU_PARTS
 
 
@@ -110,6 +114,24 @@ def rotation_vector_to_quat(values: Sequence[float]) -> tuple[float, float, floa
     if not math.isfinite(n) or n < 1e-6:
         raise ValueError("rotation vector has no direction")
     return (x / n, y / n, z / n, w / n)
+
+
+def accel_mag_quat(accel: Sequence[float], mag: Sequence[float]) -> tuple[float, float, float, float] | None:
+    """R_mag_phone as a quaternion (x, y, z, w) from the accelerometer (m/s^2, "up" at rest) and the magnetic
+    field (uT), both in the phone frame, as SensorManager.getRotationMatrix builds it: rows east = B x A,
+    north = A x east, up = A. None when the two are (nearly) parallel or in free fall."""
+    ax, ay, az = (float(v) for v in accel[:3])
+    bx, by, bz = (float(v) for v in mag[:3])
+    na = math.sqrt(ax * ax + ay * ay + az * az)
+    hx, hy, hz = by * az - bz * ay, bz * ax - bx * az, bx * ay - by * ax
+    nh = math.sqrt(hx * hx + hy * hy + hz * hz)
+    if na < 0.1 * 9.80665 or nh < 0.1:  # free fall, or the field along gravity (at a magnetic pole)
+        return None
+    ax, ay, az = ax / na, ay / na, az / na
+    hx, hy, hz = hx / nh, hy / nh, hz / nh
+    mx, my, mz = ay * hz - az * hy, az * hx - ax * hz, ax * hy - ay * hx
+    r = np.array([[hx, hy, hz], [mx, my, mz], [ax, ay, az]])
+    return _quat(Rotation.from_matrix(r))
 
 
 def _quat(r: Rotation) -> tuple[float, float, float, float]:
@@ -174,7 +196,12 @@ class ImuConverter:
     def orientation_enu(self, rv_values: Sequence[float]) -> tuple[float, float, float, float]:
         """Android rotation vector -> base_link orientation in true-north ENU, quaternion (x, y, z, w)."""
         # q_enu_base = q_enu_mag * q_mag_phone * q_phone_base; plain arithmetic, as this runs per message.
-        q = _qmul(_qmul(self._q_em, rotation_vector_to_quat(rv_values)), self._q_pb)
+        return self._enu_from_mag_phone(rotation_vector_to_quat(rv_values))
+
+    def _enu_from_mag_phone(self, q_mag_phone: tuple[float, float, float, float]) -> tuple[
+        float, float, float, float
+    ]:
+        q = _qmul(_qmul(self._q_em, q_mag_phone), self._q_pb)
         n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
         sign = -1.0 if q[3] < 0.0 else 1.0  # one canonical sign keeps recorded logs diffable
         f = sign / n
@@ -201,12 +228,20 @@ class ImuConverter:
         """Accelerometer (m/s^2, gravity included) at laptop time t -> samples completed by it."""
         g = self._group(t, device_t_s, "linear_accel")
         g.accel = self.vector_to_base(xyz)
+        g.accel_phone = (float(xyz[0]), float(xyz[1]), float(xyz[2]))
         return self._emit_ready()
 
     def on_gyroscope(self, t: float, device_t_s: float, xyz: Sequence[float]) -> list[ImuSample]:
         """Gyroscope (rad/s) at laptop time t -> samples completed by it."""
         g = self._group(t, device_t_s, "angular_velocity")
         g.gyro = self.vector_to_base(xyz)
+        return self._emit_ready()
+
+    def on_magnetometer(self, t: float, device_t_s: float, xyz: Sequence[float]) -> list[ImuSample]:
+        """Magnetic field (uT, phone frame) at laptop time t -> samples completed by it. Used for the heading
+        only on a phone with no rotation vector: paired with the accelerometer, a tilt-compensated compass."""
+        g = self._group(t, device_t_s, "magnetic")
+        g.mag_phone = (float(xyz[0]), float(xyz[1]), float(xyz[2]))
         return self._emit_ready()
 
     def on_rotation_vector(
@@ -295,6 +330,12 @@ class ImuConverter:
         return [self._sample(g) for g in ready]
 
     def _sample(self, g: _Group) -> ImuSample:
+        if g.q is None and g.accel_phone is not None and g.mag_phone is not None:
+            q = accel_mag_quat(g.accel_phone, g.mag_phone)
+            if q is not None:
+                g.q = self._enu_from_mag_phone(q)
+                a = self._cfg.accel_mag_var_rad2
+                g.q_cov = _diag(a, a, max(a, self._cfg.orientation_var_rad2[2]))
         return ImuSample(
             t=g.t,
             orientation_xyzw=g.q,
@@ -322,6 +363,8 @@ class _Group:
     q_cov: Mat3 | None = None
     gyro: Vec3 | None = None
     accel: Vec3 | None = None
+    accel_phone: Vec3 | None = None
+    mag_phone: Vec3 | None = None
 
 
 # --- GPS ---------------------------------------------------------------------------------------------------

@@ -45,7 +45,16 @@ log = logging.getLogger(__name__)
 
 IMU_KINDS: tuple[sensorserver.SensorKind, ...] = ("accelerometer", "gyroscope", "rotation_vector")
 PART_OF_KIND: dict[sensorserver.SensorKind, str] = {
-    "accelerometer": "linear_accel", "gyroscope": "angular_velocity", "rotation_vector": "orientation"}
+    "accelerometer": "linear_accel", "gyroscope": "angular_velocity", "rotation_vector": "orientation",
+    "geomagnetic_rotation_vector": "orientation", "magnetic_field": "magnetic"}
+# What stands in for a sensor the phone lacks, best first. AOSP fuses the rotation vector from the gyroscope,
+# accelerometer and magnetometer, so a phone without a gyroscope has none; it offers the geomagnetic rotation
+# vector (accelerometer + magnetometer) instead, and failing that roverd builds the same compass itself.
+FALLBACK: dict[sensorserver.SensorKind, sensorserver.SensorKind] = {
+    "rotation_vector": "geomagnetic_rotation_vector", "geomagnetic_rotation_vector": "magnetic_field"}
+HEADING_SOURCE: tuple[tuple[sensorserver.SensorKind, str], ...] = (
+    ("rotation_vector", "rotation_vector"), ("geomagnetic_rotation_vector", "geomagnetic_rotation_vector"),
+    ("magnetic_field", "accelerometer+magnetometer"))
 # SensorServer 5 and later serve /gps; 3.x-4.0 serve /location (and answer /gps with 4002).
 GPS_PATHS = ("/gps", "/location?provider=gps")
 ACCEPTED_AFTER_S = 1.0  # a socket open this long without a close was accepted by the app
@@ -237,6 +246,7 @@ class PhoneLink:
         self._imu_kinds: list[sensorserver.SensorKind] = list(IMU_KINDS)
         self._missing: list[sensorserver.SensorKind] = []
         self._gps_path = GPS_PATHS[0]
+        self.out["orientation_source"] = self.orientation_source
         self._export()
 
     # -- shared conversion --
@@ -281,10 +291,12 @@ class PhoneLink:
             self._publish_imu(self.converter.on_accelerometer(t, dev_t, reading.xyz))
         elif reading.kind == "gyroscope":
             self._publish_imu(self.converter.on_gyroscope(t, dev_t, reading.xyz))
-        elif reading.kind == "rotation_vector":
+        elif reading.kind in sensorserver.ROTATION_VECTORS:
             self._publish_imu(self.converter.on_rotation_vector(
                 t, dev_t, reading.values, reading.heading_accuracy_rad, reading.accuracy))
-        # magnetic_field is decoded and counted but not fused: the rotation vector already uses it.
+        elif reading.kind == "magnetic_field" and "magnetic" in self.converter.expected_parts:
+            self._publish_imu(self.converter.on_magnetometer(t, dev_t, reading.xyz))
+        # Otherwise magnetic_field is decoded and counted but not fused: the rotation vector already uses it.
 
     # -- running --
 
@@ -401,6 +413,8 @@ class PhoneLink:
                                           max_msg_size=4 * self.config.max_message_bytes, timeout=timeout) as ws:
                 if role == "gps":
                     decoder = sensorserver.SensorServerDecoder("android.gps")
+                elif len(self._imu_kinds) == 1:  # /sensor/connect?type=T: its messages do not name T
+                    decoder = sensorserver.SensorServerDecoder(sensorserver.TYPE_OF_KIND[self._imu_kinds[0]])
                 else:
                     decoder = sensorserver.SensorServerDecoder()
                 # The app refuses a request by completing the handshake and closing at once; a socket still
@@ -428,8 +442,13 @@ class PhoneLink:
         if role == "imu" and code == C.SENSOR_NOT_FOUND:
             kind = sensorserver.missing_sensor(reason)
             if kind is not None and kind in self._imu_kinds:
+                i = self._imu_kinds.index(kind)
                 self._imu_kinds.remove(kind)
                 self._missing.append(kind)
+                stand_in = FALLBACK.get(kind)
+                if stand_in is not None and stand_in not in self._missing and stand_in not in self._imu_kinds:
+                    if stand_in != "magnetic_field" or "accelerometer" in self._imu_kinds:
+                        self._imu_kinds.insert(i, stand_in)
                 self._update_expected_parts()
                 self._app_refusal[role] = _missing_problem(self._missing, self._imu_kinds)
                 return True
@@ -453,6 +472,13 @@ class PhoneLink:
 
     def _update_expected_parts(self) -> None:
         self.converter.expected_parts = frozenset(PART_OF_KIND[k] for k in self._imu_kinds)
+        self.out["orientation_source"] = self.orientation_source
+
+    @property
+    def orientation_source(self) -> str | None:
+        """Where the phone's heading comes from now: "rotation_vector", "geomagnetic_rotation_vector",
+        "accelerometer+magnetometer", or None (the phone gives none)."""
+        return next((name for kind, name in HEADING_SOURCE if kind in self._imu_kinds), None)
 
     @property
     def problem(self) -> str | None:
@@ -587,10 +613,19 @@ def _missing_problem(missing: list[sensorserver.SensorKind], left: list[sensorse
     """The problem line for sensors the phone lacks, saying what the link streams instead."""
     if not left:
         return f"phone has no {_names(missing)}: no IMU from it (asking again later)"
-    lost = {"gyroscope": "no yaw rate from the phone", "rotation_vector": "no orientation from the phone",
-            "accelerometer": "no acceleration from the phone"}
-    without = ", ".join(lost[k] for k in missing if k in lost)
-    return f"phone has no {_names(missing)}: using {_names(left)} only ({without})"
+    effects: list[str] = []
+    if "gyroscope" in missing:
+        effects.append("no yaw rate from the phone")
+    if "accelerometer" in missing:
+        effects.append("no acceleration from the phone")
+    if "rotation_vector" in missing:
+        source = next((name for kind, name in HEADING_SOURCE if kind in left), None)
+        if source is None:
+            effects.append("no heading from the phone")
+        else:
+            effects.append("heading from the " + ("accelerometer and magnetometer" if source.startswith("acc")
+                                                  else source.replace("_", " ")))
+    return f"phone has no {_names(missing)}: using {_names(left)} ({'; '.join(effects)})"
 
 
 def _close_problem(role: str, code: int, reason: str, retry_s: float) -> str | None:

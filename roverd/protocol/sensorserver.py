@@ -35,12 +35,17 @@ from roverd.messages import GpsFix
 
 MAX_MESSAGE_BYTES = 64 * 1024
 
-SensorKind = Literal["accelerometer", "gyroscope", "rotation_vector", "magnetic_field"]
+SensorKind = Literal["accelerometer", "gyroscope", "rotation_vector", "magnetic_field",
+                     "geomagnetic_rotation_vector"]
+# Android's rotation vectors: the fused one (gyroscope, accelerometer, magnetometer) and the one AOSP offers on
+# phones without a gyroscope (accelerometer and magnetometer); both in the same frame, heading accuracy 5th.
+ROTATION_VECTORS: frozenset[str] = frozenset({"rotation_vector", "geomagnetic_rotation_vector"})
 
 SENSOR_TYPES: dict[str, SensorKind] = {
     "android.sensor.accelerometer": "accelerometer",
     "android.sensor.gyroscope": "gyroscope",
     "android.sensor.rotation_vector": "rotation_vector",
+    "android.sensor.geomagnetic_rotation_vector": "geomagnetic_rotation_vector",
     "android.sensor.magnetic_field": "magnetic_field",
 }
 TYPE_OF_KIND: dict[SensorKind, str] = {v: k for k, v in SENSOR_TYPES.items()}
@@ -50,6 +55,7 @@ _MIN_VALUES: dict[SensorKind, int] = {
     "gyroscope": 3,
     "magnetic_field": 3,
     "rotation_vector": 3,  # API < 18 sends x, y, z only
+    "geomagnetic_rotation_vector": 3,
 }
 _NON_FINITE_STRINGS = frozenset({"NaN", "Infinity", "-Infinity", "+Infinity"})
 # |value| limits per sensor, well above any phone's full scale (accelerometers: 16-32 g, gyroscopes: 2000-4000
@@ -59,6 +65,7 @@ SENSOR_LIMITS: dict[SensorKind, float] = {
     "gyroscope": 200.0,  # rad/s
     "magnetic_field": 1e4,  # uT
     "rotation_vector": 1.01,  # rounding of float32 components
+    "geomagnetic_rotation_vector": 1.01,
 }
 MAX_HEADING_ACCURACY_RAD = 2.0 * math.pi
 MAX_VALUES = 16  # no Android sensor sends more; a long array would only cost time to check
@@ -113,7 +120,7 @@ class SensorReading:
     @property
     def heading_accuracy_rad(self) -> float | None:
         """Rotation vector's estimated heading accuracy (rad), None when absent or unavailable (-1)."""
-        if self.kind != "rotation_vector" or len(self.values) < 5 or self.values[4] < 0.0:
+        if self.kind not in ROTATION_VECTORS or len(self.values) < 5 or self.values[4] < 0.0:
             return None
         return self.values[4]
 
@@ -322,10 +329,10 @@ def _sensor(obj: dict[str, object], kind: SensorKind) -> SensorReading:
             raise _Bad(RejectReason.NON_FINITE, f"values[{i}]")
         vals.append(f)
     limit = SENSOR_LIMITS[kind]
-    checked = vals[:4] if kind == "rotation_vector" else vals[:3]
+    checked = vals[:4] if kind in ROTATION_VECTORS else vals[:3]
     if any(abs(v) > limit for v in checked):
         raise _Bad(RejectReason.OUT_OF_RANGE, f"{kind} value beyond {limit:g}")
-    if kind == "rotation_vector" and len(vals) >= 5 and not -1.0 <= vals[4] <= MAX_HEADING_ACCURACY_RAD:
+    if kind in ROTATION_VECTORS and len(vals) >= 5 and not -1.0 <= vals[4] <= MAX_HEADING_ACCURACY_RAD:
         raise _Bad(RejectReason.OUT_OF_RANGE, f"heading accuracy {vals[4]:.6g}")
     ts = _integer(obj, "timestamp")
     if ts < 0:

@@ -50,7 +50,8 @@ class PhoneTiming:
     # Each sensor's phase after the accelerometer (s): a phone's gyroscope and its fused rotation vector
     # come tens of ms after the accelerometer at SENSOR_DELAY_NORMAL.
     offsets_s: tuple[tuple[SensorKind, float], ...] = (
-        ("accelerometer", 0.0), ("gyroscope", 0.037), ("rotation_vector", 0.113), ("magnetic_field", 0.071))
+        ("accelerometer", 0.0), ("gyroscope", 0.037), ("rotation_vector", 0.113), ("magnetic_field", 0.071),
+        ("geomagnetic_rotation_vector", 0.089))
     jitter_s: float = 0.001  # standard deviation of each event's time about its schedule
 
     @classmethod
@@ -374,7 +375,8 @@ def imu_event(kind: SensorKind, r: ImuReading) -> PhoneEvent:
         values: tuple[float, ...] = r.accel_mps2
     elif kind == "gyroscope":
         values = r.gyro_rps
-    elif kind == "rotation_vector":
+    elif kind in sensorserver.ROTATION_VECTORS:
+        # The geomagnetic one (a phone without a gyroscope) is given the same noisy orientation.
         values = (*r.rotation_xyzw, r.heading_accuracy_rad)
     else:
         raise ValueError(f"imu_event does not make {kind} events")
