@@ -311,3 +311,29 @@ async def test_a_phone_without_a_gyroscope_still_gives_fusion_a_heading(
     assert all(abs(math.remainder(_yaw(s.orientation_xyzw) - math.pi, math.tau)) < math.radians(5.0)
                for s in headed if s.orientation_xyzw is not None)
     assert (link["orientation_source"], link["problem"]) == (source, problem)
+
+
+@pytest.mark.allow_blocking
+async def test_the_app_stopping_is_one_problem_line(rover: SimRover) -> None:
+    runner = RealTimeRunner(rover, speed=1.0)
+    phone = SimPhone(runner, SimPhoneParams(timing=AT_50_HZ))
+    await phone.start()
+    link = PhoneLink(Bus(), FAST_RETRY, [phone.url])
+    tasks = [asyncio.create_task(runner.run(), name="sim_runner"), asyncio.create_task(link.run(), name="link")]
+    try:
+        for _ in range(100):
+            await asyncio.sleep(0.05)
+            if link.out.get("connected"):
+                break
+        await phone.close()  # Stop in the app: every socket closed with 4004
+        for _ in range(100):
+            await asyncio.sleep(0.05)
+            if link.out.get("problem") is not None:
+                break
+        await asyncio.sleep(0.5)  # the retries find nothing listening: the app's last word stays
+    finally:
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+    assert link.out["problem"] == ("the phone app's server was stopped (Stop pressed or the app closed): "
+                                   "reconnecting when it runs")

@@ -366,7 +366,7 @@ class PhoneLink:
             except (OSError, aiohttp.ClientError, TimeoutError, ConnectionError) as exc:
                 log.log(logging.WARNING if role in self._ws_up[text] else logging.DEBUG,
                         "event=phone_disconnected url=%s socket=%s reason=%r", text, role, exc)
-                self._app_refusal[role] = None  # a lost network says nothing about the app
+                # The app's last word stays (a stopped app is then unreachable too) until a socket is accepted.
             finally:
                 self._socket_down(text, role)
             before = self._app_refusal.get(role)
@@ -483,7 +483,8 @@ class PhoneLink:
     @property
     def problem(self) -> str | None:
         """What the phone app refused or lacks and what roverd does instead, in one line; None when nothing."""
-        parts = [p for p in (self._app_refusal.get("imu"), self._app_refusal.get("gps")) if p]
+        # Both sockets report an app that stopped: one line says it once.
+        parts = dict.fromkeys(p for p in (self._app_refusal.get("imu"), self._app_refusal.get("gps")) if p)
         return "; ".join(parts) or None
 
     async def _read_ws(self, ws: aiohttp.ClientWebSocketResponse, decoder: sensorserver.SensorServerDecoder,
