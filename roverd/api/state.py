@@ -28,7 +28,8 @@ from roverd.topics import (
 )
 
 ARDUINO_DEFAULTS = {"connected": False, "frames": 0, "crc_errors": 0}
-PHONE_DEFAULTS = {"connected": False, "imu_samples": 0, "gps_fixes": 0, "rejected": 0, "problem": None}
+PHONE_DEFAULTS = {"connected": False, "imu_samples": 0, "gps_fixes": 0, "rejected": 0, "problem": None,
+                  "orientation_source": None}
 
 # What anyone may learn about a link without the token (GET /api/health, /metrics): whether it is up, and
 # counters of its health. Device paths, URLs (which may carry credentials), versions and the last motor command
