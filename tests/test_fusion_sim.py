@@ -16,6 +16,7 @@ from scipy.stats import chi2
 from roverd import config as config_mod
 from roverd.replay import ReplayResult, nearest_truth, replay, table
 from roverd.sim.headless import HeadlessRun, run_headless
+from roverd.sim.phone import PhoneTiming
 from roverd.sim.scenarios import field_loop
 
 GPS = "wheel+imu+gps"
@@ -135,3 +136,18 @@ def test_gps_fusion_over_six_seeds_beats_gps_alone_and_dead_reckoning_on_average
                    "neither source closes to 0.5 m; see docs/fusion.md")
 def test_gps_loop_closure_goal_half_a_metre_on_every_seed(six_seeds: dict[int, ReplayResult]) -> None:
     assert max(_closure(r, GPS) for r in six_seeds.values()) <= 0.5
+
+
+@pytest.mark.slow
+def test_the_apps_default_5_hz_with_per_sensor_offsets_closes_the_loop_as_50_hz_does(
+    loop: tuple[HeadlessRun, Path, ReplayResult], tmp_path: Path,
+) -> None:
+    # The same loop with the phone at SensorServer's default 5 Hz, its gyroscope and rotation vector 150 and
+    # 140 ms after the accelerometer: pairing by each sensor's own time keeps dead reckoning as good.
+    _, _, at_50_hz = loop
+    timing = PhoneTiming(rate_hz=5.0, offsets_s=(("accelerometer", 0.0), ("gyroscope", 0.150),
+                                                 ("rotation_vector", 0.140), ("magnetic_field", 0.075)))
+    path = tmp_path / "loop_5hz.mcap"
+    run_headless(config_mod.Config(), field_loop(), record=path, phone_timing=timing)
+    at_5_hz = replay(str(path), config_mod.Config(), ["wheel+imu"])
+    assert _closure(at_5_hz, "wheel+imu") == pytest.approx(_closure(at_50_hz, "wheel+imu"), rel=0.10)
