@@ -11,6 +11,7 @@ the service's own /api/health answers for it instead.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import errno
 import grp
 import json
@@ -493,9 +494,8 @@ def check_firmware_via_service(port: str, health: dict[str, Any] | None) -> Chec
                  "to probe the board directly: sudo systemctl stop roverd && roverd doctor")
 
 
-def check_phone_app(health: dict[str, Any] | None) -> Check:
+def check_phone_app(health: dict[str, Any] | None, name: str = "phone app") -> Check:
     """With the service running, its /api/health says what the phone app refused or lacks (links.phone.problem)."""
-    name = "phone app"
     if health is None:
         return Check(name, Status.SKIP, "the running roverd did not answer /api/health")
     link = health.get("links", {}).get("phone", {})
@@ -509,6 +509,37 @@ def check_phone_app(health: dict[str, Any] | None) -> Check:
         return Check(name, Status.OK, problem)
     return Check(name, Status.FAIL, problem, "docs/operations.md, 'Phone problems', says what each message means "
                  "and what to change on the phone")
+
+
+PHONE_PROBE_S = 2.5  # long enough for the app to refuse, for the link's fallbacks, and for data to flow
+
+
+async def probe_phone_app(url: str, phone: config_mod.PhoneConfig, seconds: float = PHONE_PROBE_S) -> Check:
+    """Run the daemon's own phone link against a SensorServer for `seconds`: what the app refuses or lacks."""
+    from roverd.bus import Bus
+    from roverd.links.phone import PhoneLink, without_credentials
+
+    name = f"phone app {without_credentials(url)}"
+    link = PhoneLink(Bus(), phone.model_copy(update={"reconnect_min_s": 0.1, "reconnect_max_s": 0.5}), [url])
+    task = asyncio.create_task(link.run(), name="doctor_phone_probe")
+    try:
+        await asyncio.sleep(seconds)
+        out = dict(link.out)
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+    problem = out.get("problem")
+    if isinstance(problem, str):
+        return check_phone_app({"links": {"phone": out}}, name)
+    if not out.get("connected"):
+        return Check(name, Status.SKIP, f"no SensorServer answered a WebSocket there within {seconds:g} s")
+    return Check(name, Status.OK, f"streams {out.get('imu_samples', 0)} IMU samples in {seconds:g} s "
+                 f"(heading from {out.get('orientation_source') or 'nothing'}); refused nothing")
+
+
+def check_phone_app_direct(url: str, phone: config_mod.PhoneConfig) -> Check:
+    """`probe_phone_app` from synchronous code (roverd doctor without the service)."""
+    return asyncio.run(probe_phone_app(url, phone))
 
 
 # --- network ----------------------------------------------------------------------------------------------
@@ -652,6 +683,7 @@ class Machine:
     run: Runner = _run
     fetch_health: HealthFetcher = _fetch_health
     prober: Callable[[str, int, float], Probe] = probe_hello
+    phone_app_prober: Callable[[str, config_mod.PhoneConfig], Check] = check_phone_app_direct
     probe_timeout_s: float = PROBE_TIMEOUT_S
     connect_timeout_s: float = CONNECT_TIMEOUT_S
 
@@ -679,7 +711,11 @@ def run_checks(config_path: str | None, machine: Machine | None = None) -> list[
         holders = port_holders(port, m.proc_dir, os.getpid())
         checks.append(check_firmware(port, cfg.arduino.baud, m.probe_timeout_s, holders, m.prober))
     if cfg.phone.urls:
-        checks += [check_phone_url(u, m.connect_timeout_s, state.running) for u in cfg.phone.urls]
+        for u in cfg.phone.urls:
+            reach = check_phone_url(u, m.connect_timeout_s, state.running)
+            checks.append(reach)
+            if not state.running and reach.status is Status.OK and u.startswith("ws://"):
+                checks.append(m.phone_app_prober(u, cfg.phone))
         if state.running:
             checks.append(check_phone_app(health()))
     else:

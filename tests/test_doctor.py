@@ -8,6 +8,7 @@ whether open() fails.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import contextlib
 import io
 import json
@@ -430,3 +431,29 @@ def test_phone_problem_of_the_running_service_is_shown() -> None:
     assert c.status is Status.OK and c.detail == lacks  # hardware: nothing to fix, roverd copes
     assert doctor.check_phone_app({"links": {"phone": {"connected": True, "problem": None}}}).status is Status.OK
     assert doctor.check_phone_app(None).status is Status.SKIP
+
+
+# The daemon's own link, run by doctor against the phone: a SensorServer without the location permission.
+@pytest.mark.allow_blocking
+async def test_doctor_asks_the_phone_app_itself_when_the_service_is_not_running() -> None:
+    from roverd.config import PhoneConfig
+    from roverd.sim.phone import PhoneTiming, SimPhone, SimPhoneParams
+    from roverd.sim.realtime import RealTimeRunner
+    from roverd.sim.rover import RoverParams, SimRover
+
+    rover = SimRover(params=RoverParams().noiseless(), seed=3)
+    runner = RealTimeRunner(rover, speed=1.0)
+    phone = SimPhone(runner, SimPhoneParams(location_permission=False, timing=PhoneTiming(rate_hz=50.0)))
+    await phone.start()
+    task = asyncio.create_task(runner.run(), name="sim_runner")
+    try:
+        c = await doctor.probe_phone_app(phone.url, PhoneConfig(), seconds=1.5)
+        phone.params = SimPhoneParams(timing=PhoneTiming(rate_hz=50.0))
+        ok = await doctor.probe_phone_app(phone.url, PhoneConfig(), seconds=1.5)
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        await phone.close()
+    assert c.failed and c.detail.startswith("location permission missing on the phone"), c
+    assert c.name == f"phone app {phone.url}"
+    assert ok.status is Status.OK and "heading from rotation_vector" in ok.detail, ok
