@@ -483,3 +483,24 @@ def test_record_button_toggles_the_daemons_recorder(page: Any, server: FixtureSe
     button.click()
     page.wait_for_function("() => document.querySelector('#record').dataset.recording === 'false'", timeout=3000)
     assert not server.recording
+
+
+def test_the_phone_apps_problem_is_shown_with_the_phone_link(page: Any, server: FixtureServer) -> None:
+    page.goto(f"{server.base_url}/#token={server.token}")
+    page.wait_for_function("() => roverdPage.state() !== null", timeout=5000)
+    problem = ("location permission missing on the phone (allow Location for SensorServer in Android's app "
+               "settings): no GPS from the phone, the IMU goes on; asking again every 5 s")
+
+    def refused(doc: dict[str, Any]) -> dict[str, Any]:
+        doc["links"]["phone"]["problem"] = problem
+        return doc
+
+    server.state_filter = refused
+    page.wait_for_function("() => roverdPage.state().links.phone.problem !== undefined", timeout=2000)
+    page.wait_for_timeout(300)
+    text = page.inner_text("#l-phone")
+    assert text.startswith("connected") and text.endswith(" · " + problem)
+    server.state_filter = None
+    page.wait_for_function("() => roverdPage.state().links.phone.problem === undefined", timeout=2000)
+    page.wait_for_timeout(300)
+    assert "permission" not in page.inner_text("#l-phone")
