@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import math
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
+from typing import Any
 
 import aiohttp
 import pytest
@@ -15,9 +17,10 @@ from scipy.spatial.transform import Rotation
 from roverd.bus import Bus
 from roverd.config import PhoneConfig
 from roverd.links.phone import PhoneLink
+from roverd.messages import ImuSample
 from roverd.protocol import sensorserver
 from roverd.protocol.sensorserver import LocationReading, SensorReading
-from roverd.sim.phone import SimPhone
+from roverd.sim.phone import PhoneTiming, SimPhone, SimPhoneParams
 from roverd.sim.realtime import RealTimeRunner
 from roverd.sim.rover import RoverParams, SimRover, heading_from_rotation
 from roverd.topics import PHONE_GPS, PHONE_IMU
@@ -80,12 +83,14 @@ async def test_sensors_socket_streams_the_imu_in_the_phone_frame(rig: Rig) -> No
     acc = by_kind["accelerometer"]
     # Standing still, noiseless: specific force is gravity along phone +z (float32 on the wire).
     assert acc[-1].values == pytest.approx((0.0, 0.0, 9.80665), abs=1e-5)
-    # 50 Hz on the phone's boot clock, which has its own large offset.
+    # The app's default 5 Hz on the phone's boot clock (which has its own large offset), each sensor at its
+    # own phase with a little jitter, as Android stamps sensor events.
     stamps = [r.timestamp_ns for r in acc]
-    assert {b - a for a, b in zip(stamps, stamps[1:], strict=False)} == {20_000_000}
-    offset_ns = rig.rover.params.sensors.clock.boot_offset_s * 1e9
-    assert stamps[0] - offset_ns == pytest.approx(round(stamps[0] - offset_ns, -7), abs=1e6)
-    assert stamps[0] > offset_ns
+    assert all(abs(b - a - 200_000_000) < 5_000_000 for a, b in zip(stamps, stamps[1:], strict=False))
+    assert stamps[0] > rig.rover.params.sensors.clock.boot_offset_s * 1e9
+    gyro = [r.timestamp_ns for r in by_kind["gyroscope"]]
+    phase = [(g - a) % 200_000_000 for a, g in zip(stamps, gyro, strict=False)]
+    assert all(abs(p - 37_000_000) < 5_000_000 for p in phase), phase
     rot = by_kind["rotation_vector"][-1]
     assert len(rot.values) == 5 and rot.values[3] >= 0.0
     # Facing west in truth; the quaternion is referenced to magnetic north (declination -5.6 deg).
@@ -99,16 +104,66 @@ async def test_sensors_socket_streams_the_imu_in_the_phone_frame(rig: Rig) -> No
     assert math.hypot(*mag) == pytest.approx(math.hypot(25.0, 38.0), abs=2.0)
 
 
+async def closed_with(session: aiohttp.ClientSession, url: str) -> tuple[int | None, str]:
+    """Open a socket as the app accepts every handshake, then return the close code and reason it sends."""
+    async with session.ws_connect(url) as ws:
+        async with asyncio.timeout(TIMEOUT_S):
+            msg = await ws.receive()
+    assert msg.type == aiohttp.WSMsgType.CLOSE, msg
+    return msg.data, msg.extra
+
+
 async def test_single_sensor_socket_has_no_type_field_and_bad_types_are_refused(rig: Rig) -> None:
     async with rig.session.ws_connect(rig.phone.url + "/sensor/connect?type=android.sensor.gyroscope") as ws:
         texts = await receive(ws, 5)
     assert all("type" not in json.loads(t) for t in texts)
     gyro = sensorserver.decode(texts[-1], "android.sensor.gyroscope")
     assert isinstance(gyro, SensorReading) and gyro.kind == "gyroscope"
-    with pytest.raises(aiohttp.WSServerHandshakeError):
-        await rig.session.ws_connect(rig.phone.url + "/sensor/connect?type=android.sensor.light")
-    with pytest.raises(aiohttp.WSServerHandshakeError):
-        await rig.session.ws_connect(rig.phone.url + "/sensors/connect?types=oops")
+    url = rig.phone.url
+    assert await closed_with(rig.session, url + "/sensor/connect?type=android.sensor.light") == (
+        4001, "Sensor of type android.sensor.light not found")
+    assert await closed_with(rig.session, url + "/sensors/connect?types=oops") == (
+        4006, "Syntax error : oops is not valid JSON array")
+
+
+# The app's refusals, from SensorWebSocketServer.kt (v6.4.0): the handshake completes, then a close with its code.
+@pytest.mark.parametrize(("path", "code"), [
+    ("/nothing", 4002),
+    ("/sensor/connect", 4003),
+    ("/sensor/connect?type=", 4008),
+    ("/sensors/connect", 4003),
+    ('/sensors/connect?types=["android.sensor.gyroscope"]', 4007),
+    ("/sensors/connect?types=[]", 4008),
+    ('/sensors/connect?types=["android.sensor.gyroscope","android.sensor.light"]', 4001),
+])
+async def test_bad_requests_are_closed_after_the_handshake_with_the_apps_codes(
+        rig: Rig, path: str, code: int) -> None:
+    got, _ = await closed_with(rig.session, rig.phone.url + path)
+    assert got == code
+
+
+async def test_paths_and_types_are_matched_without_case_as_the_app_does(rig: Rig) -> None:
+    path = '/SENSORS/Connect?types=["ANDROID.SENSOR.Gyroscope","android.sensor.ACCELEROMETER"]'
+    async with rig.session.ws_connect(rig.phone.url + path) as ws:
+        texts = await receive(ws, 4)
+    assert {json.loads(t)["type"] for t in texts} <= set(TYPES)
+
+
+async def test_missing_sensors_permission_and_stop_close_as_the_app_does(rig: Rig) -> None:
+    rig.phone.params = dataclasses.replace(rig.phone.params, missing_sensors=frozenset({"gyroscope"}),
+                                           location_permission=False)
+    url = rig.phone.url
+    code, reason = await closed_with(rig.session, url + "/sensors/connect?types=" + json.dumps(TYPES[:3]))
+    assert (code, reason) == (4001, "sensor of type android.sensor.gyroscope not found")
+    assert sensorserver.missing_sensor(reason) == "gyroscope"
+    assert (await closed_with(rig.session, url + "/gps"))[0] == 4009
+    async with rig.session.ws_connect(url + "/sensors/connect?types=" + json.dumps(TYPES[::2])) as ws:
+        await receive(ws, 2)
+        await rig.phone.close()
+        async with asyncio.timeout(TIMEOUT_S):
+            while (msg := await ws.receive()).type == aiohttp.WSMsgType.TEXT:
+                pass
+    assert (msg.type, msg.data, msg.extra) == (aiohttp.WSMsgType.CLOSE, 4004, "Server stopped")
 
 
 async def test_gps_socket_sends_fixes_and_answers_last_known_location(rig: Rig) -> None:
@@ -156,3 +211,129 @@ async def test_the_daemons_phone_link_accepts_the_simulated_phone(rig: Rig) -> N
     finally:
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
+
+
+async def _link_against(rover: SimRover, params: SimPhoneParams, seconds: float,
+                        config: PhoneConfig, speed: float = 1.0) -> tuple[dict[str, Any], SimPhone, list[ImuSample]]:
+    """Run the daemon's phone link for `seconds` (wall) against a phone so made."""
+    runner = RealTimeRunner(rover, speed=speed)
+    phone = SimPhone(runner, params)
+    await phone.start()
+    bus = Bus()
+    imu = bus.get(PHONE_IMU).subscribe("t", policy="all", maxlen=100_000)
+    link = PhoneLink(bus, config, [phone.url])
+    tasks = [asyncio.create_task(runner.run(), name="sim_runner"), asyncio.create_task(link.run(), name="link")]
+    try:
+        await asyncio.sleep(seconds)
+        out = dict(link.out)  # the state while it runs
+    finally:
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        await phone.close()
+    return out, phone, imu.drain()
+
+
+FAST_RETRY = PhoneConfig(reconnect_min_s=0.05, reconnect_max_s=0.2)
+AT_50_HZ = PhoneTiming(rate_hz=50.0)  # the app set to 20000 us, each sensor at its own phase
+
+
+@pytest.mark.allow_blocking  # the link's connection setup, as above
+async def test_a_gps_socket_closed_for_the_permission_leaves_the_imu_at_its_full_rate(rover: SimRover) -> None:
+    params = SimPhoneParams(location_permission=False, timing=AT_50_HZ)
+    link, phone, samples = await _link_against(rover, params, 3.0, FAST_RETRY)
+    full = [s for s in samples if s.orientation_xyzw and s.angular_velocity_rps and s.linear_accel_mps2]
+    # 3 s at the simulated phone's 50 Hz is 150 samples; with both sockets tied to one another each 4009
+    # would drop the IMU socket too, and reconnecting it over and over leaves a handful.
+    assert len(full) >= 120, len(full)
+    assert phone.refused.get(4009, 0) >= 2  # the GPS socket was asked again, on its own
+    assert link["connected"] is True
+    assert link["problem"] is not None and link["problem"].startswith("location permission missing")
+
+
+@pytest.mark.allow_blocking
+async def test_a_phone_without_a_gyroscope_streams_the_rest_and_says_so(rover: SimRover) -> None:
+    params = SimPhoneParams(missing_sensors=frozenset({"gyroscope"}), timing=AT_50_HZ)
+    link, phone, samples = await _link_against(rover, params, 1.5, FAST_RETRY)
+    assert phone.refused == {4001: 1}  # asked once, then without the gyroscope
+    with_heading = [s for s in samples if s.orientation_xyzw and s.linear_accel_mps2]
+    assert len(with_heading) >= 40 and all(s.angular_velocity_rps is None for s in samples)
+    assert link["problem"] == ("phone has no gyroscope: using accelerometer and rotation vector "
+                               "(no yaw rate from the phone)")
+    assert link["orientation_source"] == "rotation_vector"
+
+
+@pytest.mark.allow_blocking
+async def test_an_app_before_5_gives_the_gps_on_location(rover: SimRover) -> None:
+    link, phone, _ = await _link_against(rover, SimPhoneParams(serves_gps=False, timing=AT_50_HZ), 2.5, FAST_RETRY)
+    assert phone.refused == {4002: 1} and link["gps_fixes"] >= 1
+    assert link["problem"] == "the phone app serves no /gps (SensorServer before 5): using /location for the GPS"
+
+
+@pytest.mark.allow_blocking
+async def test_at_the_apps_default_5_hz_the_link_pairs_each_sensor_by_its_own_time(rover: SimRover) -> None:
+    # gyroscope 150 ms and rotation vector 140 ms after the accelerometer: nothing within ms of anything else
+    timing = PhoneTiming(rate_hz=5.0, offsets_s=(("accelerometer", 0.0), ("gyroscope", 0.150),
+                                                 ("rotation_vector", 0.140), ("magnetic_field", 0.075)))
+    _, _, samples = await _link_against(rover, SimPhoneParams(timing=timing), 3.0, FAST_RETRY, speed=4.0)
+    with_q = [s for s in samples if s.orientation_xyzw is not None]
+    complete = [s for s in with_q if s.angular_velocity_rps is not None and s.linear_accel_mps2 is not None]
+    assert len(with_q) >= 40  # 12 s simulated at 5 Hz, less the connection's start
+    assert len(complete) >= 0.95 * len(with_q) - 1, (len(complete), len(with_q))
+
+
+def _yaw(q: tuple[float, float, float, float]) -> float:
+    return float(Rotation.from_quat(q).as_euler("xyz")[2])
+
+
+# A phone without a gyroscope has no rotation vector either (AOSP fuses it from the gyroscope); the app
+# refuses the first missing type it meets with 4001, and the link falls back step by step.
+@pytest.mark.allow_blocking
+@pytest.mark.parametrize(("missing", "source", "problem"), [
+    ({"gyroscope", "rotation_vector"}, "geomagnetic_rotation_vector",
+     "phone has no gyroscope and rotation vector: using accelerometer and geomagnetic rotation vector "
+     "(no yaw rate from the phone; heading from the geomagnetic rotation vector)"),
+    ({"gyroscope", "rotation_vector", "geomagnetic_rotation_vector"}, "accelerometer+magnetometer",
+     "phone has no gyroscope, rotation vector and geomagnetic rotation vector: using accelerometer and "
+     "magnetic field (no yaw rate from the phone; heading from the accelerometer and magnetometer)"),
+])
+async def test_a_phone_without_a_gyroscope_still_gives_fusion_a_heading(
+        rover: SimRover, missing: set[str], source: str, problem: str) -> None:
+    decl_deg = math.degrees(rover.world.datum.declination_rad)
+    config = PhoneConfig(magnetic_declination_deg=decl_deg, reconnect_min_s=0.05, reconnect_max_s=0.2)
+    params = SimPhoneParams(missing_sensors=frozenset(missing), timing=AT_50_HZ)
+    link, phone, samples = await _link_against(rover, params, 2.0, config)
+    assert phone.refused == {4001: len(missing)}  # one missing type at a time, as the app names them
+    headed = [s for s in samples if s.orientation_xyzw is not None]
+    assert len(headed) >= 40 and all(s.angular_velocity_rps is None for s in samples)
+    # facing west in truth, through the world's declination: the true heading, within the compass noise
+    # (0.5 uT on a 25 uT horizontal field: 1.1 deg sigma)
+    assert all(abs(math.remainder(_yaw(s.orientation_xyzw) - math.pi, math.tau)) < math.radians(5.0)
+               for s in headed if s.orientation_xyzw is not None)
+    assert (link["orientation_source"], link["problem"]) == (source, problem)
+
+
+@pytest.mark.allow_blocking
+async def test_the_app_stopping_is_one_problem_line(rover: SimRover) -> None:
+    runner = RealTimeRunner(rover, speed=1.0)
+    phone = SimPhone(runner, SimPhoneParams(timing=AT_50_HZ))
+    await phone.start()
+    link = PhoneLink(Bus(), FAST_RETRY, [phone.url])
+    tasks = [asyncio.create_task(runner.run(), name="sim_runner"), asyncio.create_task(link.run(), name="link")]
+    try:
+        for _ in range(100):
+            await asyncio.sleep(0.05)
+            if link.out.get("connected"):
+                break
+        await phone.close()  # Stop in the app: every socket closed with 4004
+        for _ in range(100):
+            await asyncio.sleep(0.05)
+            if link.out.get("problem") is not None:
+                break
+        await asyncio.sleep(0.5)  # the retries find nothing listening: the app's last word stays
+    finally:
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+    assert link.out["problem"] == ("the phone app's server was stopped (Stop pressed or the app closed): "
+                                   "reconnecting when it runs")

@@ -3,14 +3,16 @@
 Shapes, as the apps' sources write them (Jackson, no spaces, insertion order):
 - SensorServer `/sensor/connect?type=T`: {"values":[...],"timestamp":ns,"accuracy":0..3}
 - SensorServer `/sensors/connect?types=[...]`: the same plus "type":"android.sensor.*"
-- SensorServer `/gps` (v6+) and `/location?provider=gps` (v5, adds "provider"): longitude, latitude, altitude
-  (WGS84 ellipsoid), bearing, accuracy (68 % radius), speed, time (UTC ms), lastKnowLocation [sic], and on
-  Android 8+ speedAccuracyMetersPerSecond, bearingAccuracyDegrees, elapsedRealtimeNanos,
-  verticalAccuracyMeters (13+: elapsedRealtimeAgeMillis; 10+: elapsedRealtimeUncertaintyNanos).
+- SensorServer `/gps` (5 and later) and `/location` (3.x-4.0, which answer `/gps` with 4002; may add
+  "provider"): longitude, latitude, altitude (WGS84 ellipsoid), bearing, accuracy (68 % radius), speed, time
+  (UTC ms), lastKnowLocation [sic], and on Android 8+ speedAccuracyMetersPerSecond, bearingAccuracyDegrees,
+  elapsedRealtimeNanos, verticalAccuracyMeters (13+: elapsedRealtimeAgeMillis; 10+:
+  elapsedRealtimeUncertaintyNanos).
 - SensaGram datagrams: {"timestamp":ns,"values":[...],"type":"android.sensor.*"} (no accuracy), and GPS as
   {"type":"android.gps", ...same location keys without lastKnowLocation}.
 `timestamp` and `elapsedRealtimeNanos` are on the phone's elapsedRealtimeNanos clock. Extra keys are ignored.
-Jackson writes a NaN float as the string "NaN", which is rejected as non-finite.
+Jackson writes a NaN float as the string "NaN", which is rejected as non-finite. Android reports altitude, bearing
+and speed as 0.0 when it has none (and their accuracies as 0.0): those decode as unknown (NaN / None).
 Values are range-checked here, so nothing downstream sees what no phone can measure: sensor values beyond
 `SENSOR_LIMITS`, device times outside a Java long, altitudes outside `ALT_RANGE_M`, negative or absurd
 accuracies, speeds and bearings are rejected as out_of_range.
@@ -23,7 +25,7 @@ import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import StrEnum
+from enum import IntEnum, StrEnum
 from typing import Literal
 
 import numpy as np
@@ -33,12 +35,17 @@ from roverd.messages import GpsFix
 
 MAX_MESSAGE_BYTES = 64 * 1024
 
-SensorKind = Literal["accelerometer", "gyroscope", "rotation_vector", "magnetic_field"]
+SensorKind = Literal["accelerometer", "gyroscope", "rotation_vector", "magnetic_field",
+                     "geomagnetic_rotation_vector"]
+# Android's rotation vectors: the fused one (gyroscope, accelerometer, magnetometer) and the one AOSP offers on
+# phones without a gyroscope (accelerometer and magnetometer); both in the same frame, heading accuracy 5th.
+ROTATION_VECTORS: frozenset[str] = frozenset({"rotation_vector", "geomagnetic_rotation_vector"})
 
 SENSOR_TYPES: dict[str, SensorKind] = {
     "android.sensor.accelerometer": "accelerometer",
     "android.sensor.gyroscope": "gyroscope",
     "android.sensor.rotation_vector": "rotation_vector",
+    "android.sensor.geomagnetic_rotation_vector": "geomagnetic_rotation_vector",
     "android.sensor.magnetic_field": "magnetic_field",
 }
 TYPE_OF_KIND: dict[SensorKind, str] = {v: k for k, v in SENSOR_TYPES.items()}
@@ -48,6 +55,7 @@ _MIN_VALUES: dict[SensorKind, int] = {
     "gyroscope": 3,
     "magnetic_field": 3,
     "rotation_vector": 3,  # API < 18 sends x, y, z only
+    "geomagnetic_rotation_vector": 3,
 }
 _NON_FINITE_STRINGS = frozenset({"NaN", "Infinity", "-Infinity", "+Infinity"})
 # |value| limits per sensor, well above any phone's full scale (accelerometers: 16-32 g, gyroscopes: 2000-4000
@@ -57,6 +65,7 @@ SENSOR_LIMITS: dict[SensorKind, float] = {
     "gyroscope": 200.0,  # rad/s
     "magnetic_field": 1e4,  # uT
     "rotation_vector": 1.01,  # rounding of float32 components
+    "geomagnetic_rotation_vector": 1.01,
 }
 MAX_HEADING_ACCURACY_RAD = 2.0 * math.pi
 MAX_VALUES = 16  # no Android sensor sends more; a long array would only cost time to check
@@ -111,7 +120,7 @@ class SensorReading:
     @property
     def heading_accuracy_rad(self) -> float | None:
         """Rotation vector's estimated heading accuracy (rad), None when absent or unavailable (-1)."""
-        if self.kind != "rotation_vector" or len(self.values) < 5 or self.values[4] < 0.0:
+        if self.kind not in ROTATION_VECTORS or len(self.values) < 5 or self.values[4] < 0.0:
             return None
         return self.values[4]
 
@@ -174,6 +183,33 @@ def connect_path(kinds: Sequence[SensorKind]) -> str:
     if len(types) == 1:
         return f"/sensor/connect?type={types[0]}"
     return "/sensors/connect?types=" + json.dumps(types, separators=(",", ":"))
+
+
+# --- close codes: SensorServer (v6.4.0) completes the WebSocket handshake, then closes with one of these ----
+
+
+class CloseCode(IntEnum):
+    """The app's own close codes (SensorWebSocketServer's CLOSE_CODE_*)."""
+
+    SENSOR_NOT_FOUND = 4001  # a requested type is not on this phone (the reason names it)
+    UNSUPPORTED_REQUEST = 4002  # a path this app version does not serve
+    PARAMETER_MISSING = 4003  # no type= / types= in the query
+    SERVER_STOPPED = 4004  # Stop pressed in the app, or the app closed
+    CLOSED_BY_APP_USER = 4005  # the user closed this connection from the app
+    INVALID_JSON_ARRAY = 4006  # types= is not a JSON array
+    TOO_FEW_SENSORS = 4007  # types= names a single sensor (use /sensor/connect?type= for one)
+    NO_SENSOR_SPECIFIED = 4008  # an empty type= or types=[]
+    PERMISSION_DENIED = 4009  # /gps without the location permission
+
+
+def missing_sensor(reason: str) -> SensorKind | None:
+    """The sensor a 4001 close names ("sensor of type android.sensor.gyroscope not found"), if roverd knows it."""
+    words = reason.lower().split()
+    for w in words:
+        kind = SENSOR_TYPES.get(w.strip(".,:;\"'"))
+        if kind is not None:
+            return kind
+    return None
 
 
 class _Bad(Exception):
@@ -293,10 +329,10 @@ def _sensor(obj: dict[str, object], kind: SensorKind) -> SensorReading:
             raise _Bad(RejectReason.NON_FINITE, f"values[{i}]")
         vals.append(f)
     limit = SENSOR_LIMITS[kind]
-    checked = vals[:4] if kind == "rotation_vector" else vals[:3]
+    checked = vals[:4] if kind in ROTATION_VECTORS else vals[:3]
     if any(abs(v) > limit for v in checked):
         raise _Bad(RejectReason.OUT_OF_RANGE, f"{kind} value beyond {limit:g}")
-    if kind == "rotation_vector" and len(vals) >= 5 and not -1.0 <= vals[4] <= MAX_HEADING_ACCURACY_RAD:
+    if kind in ROTATION_VECTORS and len(vals) >= 5 and not -1.0 <= vals[4] <= MAX_HEADING_ACCURACY_RAD:
         raise _Bad(RejectReason.OUT_OF_RANGE, f"heading accuracy {vals[4]:.6g}")
     ts = _integer(obj, "timestamp")
     if ts < 0:
@@ -325,23 +361,42 @@ def _location(obj: dict[str, object]) -> LocationReading:
     if not isinstance(last, bool):
         raise _Bad(RejectReason.WRONG_TYPE, "lastKnowLocation is not a boolean")
     accuracy = _opt_ranged(obj, "accuracy", 0.0, MAX_ACCURACY_M)
+    v_acc = _opt_ranged(obj, "verticalAccuracyMeters", 0.0, MAX_ACCURACY_M)
+    s_acc = _opt_ranged(obj, "speedAccuracyMetersPerSecond", 0.0, MAX_SPEED_MPS)
+    b_acc = _opt_ranged(obj, "bearingAccuracyDegrees", 0.0, 360.0)
+    speed = _unknown_if_zero(_opt_ranged(obj, "speed", 0.0, MAX_SPEED_MPS), s_acc)
+    bearing = _unknown_if_zero(_opt_ranged(obj, "bearing", 0.0, 360.0), b_acc)
+    if speed == 0.0:
+        bearing = None  # standing still: a course means nothing, whatever the chipset wrote
+    alt = _unknown_if_zero(alt, v_acc)
     return LocationReading(
         latitude_deg=lat,
         longitude_deg=lon,
         altitude_m=alt if alt is not None else math.nan,
         accuracy_m=accuracy,
-        bearing_deg=_opt_ranged(obj, "bearing", 0.0, 360.0),
-        speed_mps=_opt_ranged(obj, "speed", 0.0, MAX_SPEED_MPS),
+        bearing_deg=bearing,
+        speed_mps=speed,
         time_ms=_opt_long(obj, "time"),
         elapsed_realtime_ns=_opt_long(obj, "elapsedRealtimeNanos"),
-        vertical_accuracy_m=_opt_ranged(obj, "verticalAccuracyMeters", 0.0, MAX_ACCURACY_M),
-        speed_accuracy_mps=_opt_ranged(obj, "speedAccuracyMetersPerSecond", 0.0, MAX_SPEED_MPS),
-        bearing_accuracy_deg=_opt_ranged(obj, "bearingAccuracyDegrees", 0.0, 360.0),
+        vertical_accuracy_m=v_acc or None,
+        speed_accuracy_mps=s_acc or None,
+        bearing_accuracy_deg=b_acc or None,
         elapsed_realtime_age_ms=_opt_long(obj, "elapsedRealtimeAgeMillis"),
         elapsed_realtime_uncertainty_ns=_opt_ranged(obj, "elapsedRealtimeUncertaintyNanos", 0.0, 1e18),
         provider=provider,
         last_known=last,
     )
+
+
+def _unknown_if_zero(value: float | None, accuracy: float | None) -> float | None:
+    """None for a value Android did not have. The apps write Location's getters unconditionally, and those
+    return exactly 0.0 without hasAltitude()/hasBearing()/hasSpeed(); a measured value comes with its own
+    accuracy on Android 8+ (0.0 again when there is none). A measured value of exactly 0.0 without an
+    accuracy cannot be told from "none", so it is taken as unknown: an unknown value must never pass as a
+    real altitude of 0 m, a course due north or a standstill."""
+    if value == 0.0 and not accuracy:
+        return None
+    return value
 
 
 def decode(data: bytes | str, sensor_type: str | None = None) -> Reading | Rejected:

@@ -3,6 +3,11 @@
 Paths as the SensorServer app serves them: `/sensor/connect?type=android.sensor.X` (one sensor, messages
 without "type"), `/sensors/connect?types=["android.sensor.X",...]` (several, with "type"), and `/gps`
 (location fixes; the text "getLastKnownLocation" is answered with the last fix marked lastKnowLocation).
+Like the app (SensorServer v6.4.0), it completes every WebSocket handshake and then closes a request it cannot
+serve with the app's code and reason (`CloseCode`: 4001 a sensor this phone lacks, 4002 an unknown path,
+4003/4006/4007/4008 a malformed query, 4009 /gps without the location permission), matches paths and types
+case-insensitively, and closes everything with 4004 "Server stopped" when it stops. `SimPhoneParams` makes it a
+phone without some sensors, without the location permission, or an app before 5 (/location instead of /gps).
 The JSON is produced by roverd.protocol.sensorserver's encoders, timestamps on the phone's boot clock
 (elapsedRealtimeNanos, with its own offset), values in the phone frame (sensors.py explains the frame).
 """
@@ -19,10 +24,10 @@ import socket
 from dataclasses import dataclass, field
 
 import numpy as np
-from aiohttp import WSCloseCode, WSMsgType, web
+from aiohttp import WSMsgType, web
 
 from roverd.protocol import sensorserver
-from roverd.protocol.sensorserver import LocationReading, SensorKind
+from roverd.protocol.sensorserver import CloseCode, LocationReading, SensorKind
 from roverd.protocol.sensorserver import SensorReading as PhoneEvent
 from roverd.sim.physics import NormalBuffer
 from roverd.sim.realtime import RealTimeRunner
@@ -31,6 +36,95 @@ from roverd.sim.sensors import GpsReading, ImuReading, SensorReading
 log = logging.getLogger(__name__)
 
 SENSOR_STATUS_ACCURACY_HIGH = 3
+
+
+APP_DEFAULT_RATE_HZ = 5.0  # SensorServer's samplingRate default: 200000 us, one global setting in the app
+
+
+@dataclass(frozen=True, slots=True)
+class PhoneTiming:
+    """When the simulated app delivers each sensor: Android runs every sensor on its own schedule and stamps
+    each event with its own sensorEvent.timestamp, so at one rate the sensors still come at different times."""
+
+    rate_hz: float = APP_DEFAULT_RATE_HZ
+    # Each sensor's phase after the accelerometer (s): a phone's gyroscope and its fused rotation vector
+    # come tens of ms after the accelerometer at SENSOR_DELAY_NORMAL.
+    offsets_s: tuple[tuple[SensorKind, float], ...] = (
+        ("accelerometer", 0.0), ("gyroscope", 0.037), ("rotation_vector", 0.113), ("magnetic_field", 0.071),
+        ("geomagnetic_rotation_vector", 0.089))
+    jitter_s: float = 0.001  # standard deviation of each event's time about its schedule
+
+    @classmethod
+    def shared(cls, rate_hz: float) -> PhoneTiming:
+        """Every sensor at the same instant, without jitter (the simplest phone, for comparisons)."""
+        return cls(rate_hz, tuple((k, 0.0) for k, _ in cls().offsets_s), 0.0)
+
+
+class SensorTimeline:
+    """Turns the simulator's IMU readings into each sensor's own events: at its rate and phase, the values
+    interpolated to its own time between the two readings around it, stamped with that time."""
+
+    def __init__(self, timing: PhoneTiming, rng: np.random.Generator) -> None:
+        """Nothing scheduled until the first reading."""
+        self.timing = timing
+        self._rng = rng
+        self._period = 1.0 / timing.rate_hz
+        self._due: dict[SensorKind, float] = {}
+        self._n: dict[SensorKind, int] = {}
+        self._base = 0.0
+        self._prev: ImuReading | None = None
+
+    def _schedule(self, kind: SensorKind, offset_s: float) -> None:
+        n = self._n[kind]
+        j = self.timing.jitter_s
+        e = float(np.clip(self._rng.normal(0.0, j), -self._period / 4, self._period / 4)) if j > 0 else 0.0
+        self._due[kind] = self._base + offset_s + n * self._period + e
+
+    def events(self, r: ImuReading) -> list[tuple[SensorKind, ImuReading]]:
+        """The sensor events that fall up to this reading, in time order."""
+        prev = self._prev
+        if prev is None:
+            self._base = r.t_s
+            for kind, off in self.timing.offsets_s:
+                self._n[kind] = 0
+                self._schedule(kind, off)
+            prev = r
+        out: list[tuple[float, SensorKind, ImuReading]] = []
+        for kind, off in self.timing.offsets_s:
+            while self._due[kind] <= r.t_s + 1e-9:
+                t = self._due[kind]
+                if t >= prev.t_s - 1e-9:
+                    out.append((t, kind, _interpolate(prev, r, t)))
+                self._n[kind] += 1
+                self._schedule(kind, off)
+        self._prev = r
+        out.sort(key=lambda e: e[0])
+        return [(k, v) for _, k, v in out]
+
+
+def _interpolate(a: ImuReading, b: ImuReading, t_s: float) -> ImuReading:
+    """The reading at t_s between a and b (linear; the quaternion normalised after)."""
+    if abs(b.t_s - t_s) < 1e-6 or b.t_s <= a.t_s:
+        return b
+    if abs(a.t_s - t_s) < 1e-6:
+        return a
+    f = (t_s - a.t_s) / (b.t_s - a.t_s)
+
+    def lerp3(u: tuple[float, float, float], v: tuple[float, float, float]) -> tuple[float, float, float]:
+        return (u[0] + f * (v[0] - u[0]), u[1] + f * (v[1] - u[1]), u[2] + f * (v[2] - u[2]))
+
+    qa, qb = a.rotation_xyzw, b.rotation_xyzw
+    sign = -1.0 if sum(x * y for x, y in zip(qa, qb, strict=True)) < 0 else 1.0
+    q = [x + f * (sign * y - x) for x, y in zip(qa, qb, strict=True)]
+    n = math.sqrt(sum(c * c for c in q))
+    return ImuReading(
+        t_s=t_s,
+        boot_ns=round(a.boot_ns + f * (b.boot_ns - a.boot_ns)),
+        accel_mps2=lerp3(a.accel_mps2, b.accel_mps2),
+        gyro_rps=lerp3(a.gyro_rps, b.gyro_rps),
+        rotation_xyzw=(q[0] / n, q[1] / n, q[2] / n, q[3] / n),
+        heading_accuracy_rad=a.heading_accuracy_rad + f * (b.heading_accuracy_rad - a.heading_accuracy_rad),
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -42,6 +136,10 @@ class SimPhoneParams:
     mag_up_ut: float = -38.0  # vertical component, up positive (it points down in the north)
     mag_noise_ut: float = 0.5
     queue_size: int = 512  # per client; beyond it the oldest messages are dropped (a slow reader)
+    location_permission: bool = True  # False: /gps is closed with 4009, as the app does without the permission
+    missing_sensors: frozenset[str] = frozenset()  # SensorKind values this phone lacks (requests get 4001)
+    serves_gps: bool = True  # False: an app before 5, which answers /gps with 4002
+    timing: PhoneTiming = field(default_factory=PhoneTiming)  # the app's rate, each sensor's phase and jitter
 
 
 @dataclass(eq=False)
@@ -88,8 +186,11 @@ class SimPhone:
         self._sockets: set[web.WebSocketResponse] = set()
         # Its own stream, derived from the rover's seed, so the magnetometer does not reshuffle the IMU's noise.
         self._mag_noise = NormalBuffer(np.random.default_rng([runner.rover.seed or 0, 0x4D4147]))
+        self._timeline = SensorTimeline(self.params.timing,
+                                        np.random.default_rng([runner.rover.seed or 0, 0x54494D45]))
         self._remove_hook = runner.add_hook(self._on_step)
         self.messages_sent = 0
+        self.refused: dict[int, int] = {}  # close code -> requests refused with it
 
     def bind(self) -> str:
         """Bind the listening socket now (no await needed) so the URL is known before serving starts."""
@@ -107,19 +208,17 @@ class SimPhone:
         self.bind()
         assert self._sock is not None
         app = web.Application()
-        app.router.add_get("/sensor/connect", self._sensor)
-        app.router.add_get("/sensors/connect", self._sensors)
-        app.router.add_get("/gps", self._gps)
+        app.router.add_get("/{path:.*}", self._route)
         self._runner = web.AppRunner(app, handle_signals=False, access_log=None)
         await self._runner.setup()
         await web.SockSite(self._runner, self._sock).start()
         return self.url
 
     async def close(self) -> None:
-        """Close every WebSocket (GOING_AWAY) and stop serving; safe to call twice."""
+        """Close every WebSocket as the app's Stop does (4004 "Server stopped") and stop serving; safe twice."""
         for ws in list(self._sockets):
             with contextlib.suppress(Exception):
-                await ws.close(code=WSCloseCode.GOING_AWAY, message=b"phone app stopped")
+                await ws.close(code=CloseCode.SERVER_STOPPED, message=b"Server stopped")
         if self._runner is not None:
             await self._runner.cleanup()
             self._runner = None
@@ -135,26 +234,68 @@ class SimPhone:
 
     # --- handlers ----------------------------------------------------------------------------------------
 
+    async def _route(self, request: web.Request) -> web.StreamResponse:
+        # As the app: every path and query completes the handshake; a request it cannot serve is then closed
+        # with its own code and reason. Paths and sensor types are matched case-insensitively.
+        path = request.path.lower()
+        if path == "/sensor/connect":
+            return await self._sensor(request)
+        if path == "/sensors/connect":
+            return await self._sensors(request)
+        if path == ("/gps" if self.params.serves_gps else "/location"):
+            return await self._gps(request)
+        return await self._refuse(request, CloseCode.UNSUPPORTED_REQUEST, "unsupported request")
+
+    def _find(self, name: str) -> SensorKind | None:
+        kind = sensorserver.SENSOR_TYPES.get(name.lower())
+        return None if kind is None or kind in self.params.missing_sensors else kind
+
     async def _sensor(self, request: web.Request) -> web.StreamResponse:
-        kind = sensorserver.SENSOR_TYPES.get(request.query.get("type", ""))
+        name = request.query.get("type")
+        if name is None:
+            return await self._refuse(request, CloseCode.PARAMETER_MISSING, "<type> param required")
+        if not name:
+            return await self._refuse(request, CloseCode.NO_SENSOR_SPECIFIED, "No sensor specified")
+        kind = self._find(name)
         if kind is None:
-            return web.Response(status=400, text=f"unsupported sensor type {request.query.get('type')!r}")
+            return await self._refuse(request, CloseCode.SENSOR_NOT_FOUND, f"Sensor of type {name} not found")
         return await self._serve(request, _Client(frozenset({kind}), multi=False))
 
     async def _sensors(self, request: web.Request) -> web.StreamResponse:
+        raw = request.query.get("types")
+        if raw is None:
+            return await self._refuse(request, CloseCode.PARAMETER_MISSING, "<Types> parameter required")
         try:
-            types = json.loads(request.query.get("types", ""))
+            types = json.loads(raw)
         except ValueError:
             types = None
-        if not isinstance(types, list) or not types:
-            return web.Response(status=400, text="types must be a JSON list of android.sensor.* names")
-        kinds = [sensorserver.SENSOR_TYPES.get(t) if isinstance(t, str) else None for t in types]
-        if any(k is None for k in kinds):
-            return web.Response(status=400, text=f"unsupported sensor types in {types!r}")
-        return await self._serve(request, _Client(frozenset(k for k in kinds if k is not None), multi=True))
+        if not isinstance(types, list) or not all(isinstance(t, str) for t in types):
+            return await self._refuse(request, CloseCode.INVALID_JSON_ARRAY,
+                                      f"Syntax error : {raw} is not valid JSON array")
+        if len(types) == 1:
+            return await self._refuse(request, CloseCode.TOO_FEW_SENSORS, "At least two sensor types must be specified")
+        if not types:
+            return await self._refuse(request, CloseCode.NO_SENSOR_SPECIFIED, " No sensor specified")
+        kinds: list[SensorKind] = []
+        for t in types:
+            kind = self._find(t)
+            if kind is None:
+                return await self._refuse(request, CloseCode.SENSOR_NOT_FOUND, f"sensor of type {t} not found")
+            kinds.append(kind)
+        return await self._serve(request, _Client(frozenset(kinds), multi=True))
 
     async def _gps(self, request: web.Request) -> web.StreamResponse:
+        if not self.params.location_permission:
+            return await self._refuse(request, CloseCode.PERMISSION_DENIED,
+                                      "Location permission required. Please enable it in your device's App Settings.")
         return await self._serve(request, _Client(frozenset({"gps"}), multi=False))
+
+    async def _refuse(self, request: web.Request, code: int, reason: str) -> web.StreamResponse:
+        ws = web.WebSocketResponse()
+        await ws.prepare(request)
+        self.refused[code] = self.refused.get(code, 0) + 1
+        await ws.close(code=code, message=reason.encode())
+        return ws
 
     async def _serve(self, request: web.Request, client: _Client) -> web.StreamResponse:
         client.queue = asyncio.Queue(maxsize=self.params.queue_size)
@@ -167,7 +308,7 @@ class SimPhone:
                 sender = tg.create_task(self._send_loop(ws, client), name="sim_phone_send")
                 async for msg in ws:
                     if msg.type == WSMsgType.TEXT and "gps" in client.kinds and self._last_fix is not None:
-                        if msg.data.strip() in ("getLastKnownLocation", "getLastKnowLocation"):
+                        if msg.data.lower() == "getlastknownlocation":
                             old = dataclasses.replace(self._last_fix, last_known=True)
                             self._put(client, sensorserver.encode_location(old, self.params.api_level))
                 sender.cancel()
@@ -195,8 +336,10 @@ class SimPhone:
     def _on_step(self, t_s: float, readings: list[SensorReading]) -> None:
         for r in readings:
             if isinstance(r, ImuReading):
-                if self._clients:
-                    self._publish_imu(r)
+                # The timeline runs with no client too: each sensor keeps its phase, as on a phone.
+                for kind, ev in self._timeline.events(r):
+                    if self._clients:
+                        self._publish_event(kind, ev)
             elif isinstance(r, GpsReading):
                 loc = self._location(r)
                 self._last_fix = loc
@@ -204,17 +347,13 @@ class SimPhone:
                     if "gps" in c.kinds:
                         self._put(c, sensorserver.encode_location(loc, self.params.api_level))
 
-    def _publish_imu(self, r: ImuReading) -> None:
-        events: dict[SensorKind, PhoneEvent] = {}
+    def _publish_event(self, kind: SensorKind, r: ImuReading) -> None:
+        text: dict[bool, str] = {}
         for c in self._clients:
-            for kind in c.kinds:
-                if kind == "gps":
-                    continue
-                k: SensorKind = kind  # type: ignore[assignment]
-                ev = events.get(k)
-                if ev is None:
-                    ev = events[k] = self._event(k, r)
-                self._put(c, sensorserver.encode_sensor_event(ev, multi=c.multi))
+            if kind in c.kinds:
+                if c.multi not in text:
+                    text[c.multi] = sensorserver.encode_sensor_event(self._event(kind, r), multi=c.multi)
+                self._put(c, text[c.multi])
 
     def _event(self, kind: SensorKind, r: ImuReading) -> PhoneEvent:
         if kind != "magnetic_field":
@@ -236,7 +375,8 @@ def imu_event(kind: SensorKind, r: ImuReading) -> PhoneEvent:
         values: tuple[float, ...] = r.accel_mps2
     elif kind == "gyroscope":
         values = r.gyro_rps
-    elif kind == "rotation_vector":
+    elif kind in sensorserver.ROTATION_VECTORS:
+        # The geomagnetic one (a phone without a gyroscope) is given the same noisy orientation.
         values = (*r.rotation_xyzw, r.heading_accuracy_rad)
     else:
         raise ValueError(f"imu_event does not make {kind} events")
