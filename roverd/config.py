@@ -280,6 +280,22 @@ class NavsatConfig(Section):
     # simulator's Gauss-Markov bias; stationary receivers' error autocorrelation bends near a minute and
     # keeps a tail of several.
     gps_error_correlation_s: Annotated[float, Field(ge=0, le=3600)] = 100.0
+    # Heading alignment from motion (core/yaw_align.py), for a map-frame configuration that fuses an IMU's
+    # absolute yaw and has no configured datum: the offset from the IMU's yaw to ENU is fitted from how the
+    # fixes move against odometry over the last heading_window_m of travel, and added to the IMU yaw the map
+    # filter fuses, so the map frame is ENU whatever the compass says. Until the offset is known no fix is
+    # fused (the map is published, marked unaligned). declination + yaw_offset is the prior; false: taken as
+    # true (navsat_transform).
+    align_heading: bool = True
+    # How well declination + yaw_offset is known; at or below heading_aligned_sigma_rad the map is aligned
+    # from the start. pi: any offset (a phone mounted any way round).
+    heading_prior_sigma_rad: Annotated[float, Field(gt=0, le=10)] = math.pi
+    # The fit's window of travelled distance: longer averages more GPS error, shorter follows a drifting
+    # compass faster (40 m at 0.4 m/s: under two minutes, where 1 deg/min of drift is under 2 degrees).
+    heading_window_m: Annotated[float, Field(gt=0, le=1000)] = 40.0
+    # Travel in the window before the fit may decide, and the offset's sigma at which it is taken as known.
+    heading_min_distance_m: Annotated[float, Field(ge=0, le=1000)] = 25.0
+    heading_aligned_sigma_rad: Annotated[float, Field(gt=0, le=1)] = 0.05
 
 
 class FusionConfig(Section):
@@ -360,6 +376,11 @@ class SimConfig(Section):
     air_temperature_c: Annotated[float, Field(ge=-40, le=60)] = 20.0
     battery_run_time_s: Positive = 3600.0
     noise: bool = True
+    # The phone's compass: an offset of its yaw from the true one (a phone mounted sideways, motors next to
+    # it) and a steady drift of that offset; the IMU yaw is true yaw + offset + drift * t.
+    compass_offset_deg: Annotated[float, Field(ge=-360, le=360)] = 0.0
+    compass_drift_deg_per_min: Annotated[float, Field(ge=-60, le=60)] = 0.0
+    gps_rate_hz: Annotated[float, Field(gt=0, le=20)] = 1.0  # phone GPS fixes per second
 
 
 class ShutdownConfig(Section):

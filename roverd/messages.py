@@ -193,6 +193,8 @@ class FusedState:
     lon_deg: float | None = None
     stale: bool = False  # nothing measures the motion now: wheel odometry (or, without it, every sensor) silent
     silent: tuple[str, ...] = ()  # the configuration's sensors that have sent nothing for their silent_after_s
+    aligned: bool | None = None  # map frame: whether its heading is known (GPS fused); None in the odom frame
+    heading_offset_rad: float | None = None  # map frame: added to the IMU yaw to make it ENU
 
 
 @dataclass(frozen=True, slots=True)

@@ -151,6 +151,9 @@ class ReplayResult:
                 "loop_closure_m": math.hypot(lx, ly),
                 "loop_closure_xy_m": [lx, ly],
             }
+            if track.frame == "map":
+                entry["aligned"] = bool(f.aligned)
+                entry["heading_offset_rad"] = f.heading_offset_rad
             true_err = self.true_final_error_m(name)
             if true_err is not None:
                 entry["true_final_error_m"] = true_err

@@ -91,7 +91,8 @@ def test_gps_anchors_the_global_chain_and_gives_lat_lon() -> None:
     # navsat_transform's own semantics (no datum window): the first fix alone anchors the map. With r_l's
     # process noise and independent fixes the filter follows the fixes quickly despite the biased odometry.
     cfg = load(None, env={}, overrides={"fusion.navsat.datum_window_s": 0.0,
-                                        "fusion.navsat.gps_error_correlation_s": 0.0})
+                                        "fusion.navsat.gps_error_correlation_s": 0.0,
+                                        "fusion.navsat.align_heading": False})
     gps_cfg = cfg.fusion.configs["wheel+imu+gps"]
     cfg.fusion.configs["wheel+imu+gps"] = gps_cfg.model_copy(update={"process_noise_covariance": None})
     engine = build_engines(cfg, ["wheel+imu+gps"])["wheel+imu+gps"]
@@ -123,7 +124,9 @@ def test_gps_anchors_the_global_chain_and_gives_lat_lon() -> None:
 
 
 def test_gps_outlier_is_gated() -> None:
-    engine: FusionEngine = build_engines(Config(), ["wheel+imu+gps"])["wheel+imu+gps"]
+    # the heading taken as known (a tight prior), so fixes are fused from the first: this is about the gate
+    cfg = load(None, env={}, overrides={"fusion.navsat.heading_prior_sigma_rad": 0.01})
+    engine: FusionEngine = build_engines(cfg, ["wheel+imu+gps"])["wheel+imu+gps"]
     ref = NavSat(NavSatParams(use_local_cartesian=True))
     ref.set_datum(42.0, -71.0, 0.0)
     for k in range(1, 1001):

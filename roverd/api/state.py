@@ -129,7 +129,8 @@ def build_state(bus: Bus, runtime: Runtime) -> dict[str, Any]:
         doc["map"] = {"x": _num(glob.x_m), "y": _num(glob.y_m), "yaw": _num(glob.yaw_rad),
                       "lat": _num(glob.lat_deg, 8), "lon": _num(glob.lon_deg, 8),
                       "cov_xy": _cov(glob.cov_xy), "var_yaw": _num(glob.var_yaw, 6),
-                      "stale": glob.stale, "silent": list(glob.silent)}
+                      "stale": glob.stale, "silent": list(glob.silent),
+                      "aligned": bool(glob.aligned), "heading_offset_rad": _num(glob.heading_offset_rad, 6)}
     if gps is not None:
         doc["gps"] = {"lat": _num(gps.lat_deg, 8), "lon": _num(gps.lon_deg, 8), "alt": _num(gps.alt_m, 3),
                       "accuracy_m": _num(gps.accuracy_m, 2), "t": round(gps.t, 4)}

@@ -20,6 +20,7 @@ import itertools
 import logging
 import math
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -47,6 +48,7 @@ from roverd.core.measurement import (
     twist_measurement,
 )
 from roverd.core.navsat import NavSat, NavSatParams
+from roverd.core.yaw_align import YawAligner, YawAlignParams
 from roverd.messages import FusedState, GpsFix, ImuSample, WheelOdom
 from roverd.record.rosbag import BagOdometry
 from roverd.topics import FUSION_GLOBAL, FUSION_LOCAL, ODOM_WHEEL, PHONE_GPS, PHONE_IMU
@@ -182,9 +184,29 @@ class FusionEngine:
         self._datum_window_s = 0.0 if nav.datum is not None else nav.datum_window_s
         self._datum_t0: float | None = None  # time of the fix that set the datum, while it is being refined
         self._datum_residuals: list[np.ndarray] = []
+        # Heading alignment: the IMUs whose absolute yaw the map filter fuses get the fitted offset added, so
+        # the map frame is ENU; navsat then needs no offset of its own. A configured datum keeps
+        # navsat_transform's semantics (its yaw and the configured offsets taken as true).
+        prior = nav.magnetic_declination_rad + nav.yaw_offset_rad
+        yaw_imus = [n for n, sc in self.sensors.items() if sc.kind == "imu" and sc.config[S.YAW]
+                    and not sc.differential and not sc.relative]
+        self.aligner: YawAligner | None = None
+        self.heading_offset_rad: float | None = prior if has_gps else None
+        if has_gps and nav.align_heading and nav.datum is None and yaw_imus and self.frame == "map":
+            self.aligner = YawAligner(YawAlignParams(
+                prior_rad=prior, prior_sigma_rad=nav.heading_prior_sigma_rad, window_m=nav.heading_window_m,
+                min_distance_m=nav.heading_min_distance_m, aligned_sigma_rad=nav.heading_aligned_sigma_rad))
+            self.heading_offset_rad = self.aligner.offset_rad
+            if not self.aligner.aligned:
+                self._datum_window_s = 0.0  # the alignment's fit places the map
+        self._yaw_imus = frozenset(yaw_imus) if self.aligner is not None else frozenset()
+        self._raw_yaw: float | None = None  # the corrected IMUs' latest base_link yaw in their own reference
+        self._datum_xy = (0.0, 0.0)  # the robot's map position at the datum fix (m)
         if has_gps:
+            own_offsets = self.aligner is None
             self.navsat = NavSat(NavSatParams(
-                magnetic_declination_rad=nav.magnetic_declination_rad, yaw_offset_rad=nav.yaw_offset_rad,
+                magnetic_declination_rad=nav.magnetic_declination_rad if own_offsets else 0.0,
+                yaw_offset_rad=nav.yaw_offset_rad if own_offsets else 0.0,
                 zero_altitude=nav.zero_altitude, antenna=mounting(nav.antenna),
                 use_local_cartesian=nav.use_local_cartesian, datum=nav.datum))
             if nav.datum is not None:
@@ -238,8 +260,12 @@ class FusionEngine:
                                           source=name)]
                 if key is not None:
                     self._shared.put(msg, key, made)
+            if self.aligner is not None and self._raw_yaw is not None:
+                self.aligner.add_motion(msg.t, msg.vx_mps, self._raw_yaw)
             return made
         if s.kind == "odometry" and isinstance(msg, BagOdometry):
+            if self.aligner is not None and self._raw_yaw is not None:
+                self.aligner.add_motion(msg.t, msg.linear_mps[0], self._raw_yaw)
             # nav_msgs/Odometry: the twist in child_frame_id with its full 6x6 covariance.
             return [twist_measurement(msg.t, msg.linear_mps, msg.angular_rps, np.reshape(msg.twist_cov, (6, 6)),
                                       config, mounting=self._mountings[name], state_angular_rps=self._omega(name),
@@ -262,10 +288,52 @@ class FusionEngine:
                     linear_acceleration_covariance=msg.linear_accel_cov)
                 if imu_key is not None:
                     self._shared.put(msg, imu_key, made)
+            if name in self._yaw_imus:
+                return self._corrected(made)
             return made
         if s.kind == "gps" and isinstance(msg, GpsFix) and self.navsat is not None:
             return self._gps(name, s, msg, self.filter.state)
         return []
+
+    def _corrected(self, made: list[Measurement]) -> list[Measurement]:
+        """IMU measurements with the heading offset added to their yaw (the map frame is then ENU)."""
+        out = []
+        offset = self.heading_offset_rad or 0.0
+        for m in made:
+            if m.update_mask[S.YAW]:
+                self._raw_yaw = float(m.vector[S.YAW])
+                v = m.vector.copy()
+                v[S.YAW] += offset
+                m = replace(m, vector=v)
+            out.append(m)
+        return out
+
+    def _reseed(self, name: str, fix: GpsFix, s: FusionSensorConfig, z_m: float, prior_rad: float,
+                state: np.ndarray) -> Measurement:
+        """The pose once the heading is known: dead reckoning turned about the datum by the offset's change.
+
+        The map then keeps its start where it was (the datum point), and is moved, as the datum window does,
+        so that the fixes land where the fit put the robot: the map does not jump by the first fix's error.
+        """
+        assert self.aligner is not None and self.navsat is not None and self._raw_yaw is not None
+        fitted = self.aligner.position_now()
+        assert fitted is not None
+        turn = self.aligner.offset_rad - prior_rad
+        c, sn = math.cos(turn), math.sin(turn)
+        ox, oy = self._datum_xy
+        dx, dy = float(state[S.X]) - ox, float(state[S.Y]) - oy
+        x, y = ox + c * dx - sn * dy, oy + sn * dx + c * dy
+        self.navsat.shift_map((x - fitted[0], y - fitted[1], 0.0))
+        vector = np.zeros(STATE_SIZE)
+        vector[S.X], vector[S.Y], vector[S.Z] = x, y, z_m
+        vector[S.YAW] = self._raw_yaw + self.aligner.offset_rad
+        cov = np.zeros((STATE_SIZE, STATE_SIZE))
+        cov[0:3, 0:3] = self.navsat.covariance_to_map(np.asarray(fix.cov_enu_m2).reshape(3, 3))
+        # the yaw is set, not weighed: the filter's is the prior's, off by whatever the fit found
+        cov[S.YAW, S.YAW] = 1e-6
+        mask = [bool(v) for v in s.config[:3]] + [False] * (STATE_SIZE - 3)
+        mask[S.YAW] = True
+        return Measurement(fix.t, vector, cov, tuple(mask), math.inf, self.gate, name)
 
     def _gps(self, name: str, s: FusionSensorConfig, fix: GpsFix, state: np.ndarray) -> list[Measurement]:
         assert self.navsat is not None
@@ -273,7 +341,11 @@ class FusionEngine:
             if not self.filter.initialized:
                 return []  # the datum needs the robot's pose in the map frame: wait for the first odometry
             # navsat_transform: the first good fix, the robot's map pose then, and the IMU heading fix the map.
+            # With alignment the filter's yaw is already ENU (the offset is in its IMU yaw): no rotation.
             imu_yaw = self._last_imu_yaw if self._last_imu_yaw is not None else float(state[S.YAW])
+            if self.aligner is not None:
+                imu_yaw = float(state[S.YAW])
+                self._datum_xy = (float(state[S.X]), float(state[S.Y]))
             self.navsat.set_datum_from_fix(fix.lat_deg, fix.lon_deg, fix.alt_m if math.isfinite(fix.alt_m) else 0.0,
                                            (float(state[S.X]), float(state[S.Y]), 0.0), float(state[S.YAW]),
                                            imu_yaw)
@@ -283,6 +355,19 @@ class FusionEngine:
         alt = fix.alt_m if math.isfinite(fix.alt_m) else 0.0
         rpy = (float(state[S.ROLL]), float(state[S.PITCH]), float(state[S.YAW]))
         pos = self.navsat.geodetic_to_map(fix.lat_deg, fix.lon_deg, alt, rpy)
+        if self.aligner is not None:
+            prior = self.aligner.offset_rad
+            known = self.aligner.add_fix(float(pos[0]), float(pos[1]))
+            self.heading_offset_rad = self.aligner.offset_rad
+            if not self.aligner.aligned:
+                # A fix through a wrong rotation would pull the map the wrong way: none is fused until then.
+                return []
+            if known and self._raw_yaw is not None and self.aligner.fit is not None:
+                log.info("event=heading_aligned config=%s offset_deg=%.1f sigma_deg=%.1f travelled_m=%.1f",
+                         self.name, math.degrees(self.aligner.offset_rad), math.degrees(self.aligner.sigma_rad),
+                         self.aligner.travelled_m)
+                self._last_fix_t = fix.t
+                return [self._reseed(name, fix, s, float(pos[2]), prior, state)]
         if self._datum_t0 is not None:
             # Refining the datum: where each fix lands relative to where odometry and IMU put the robot. Over
             # a short drive that dead reckoning is good to decimetres, so the median of these offsets is the
@@ -364,7 +449,7 @@ class FusionEngine:
             stale = len(silent) == len(self._silence_s)
         return FusedState(t, self.frame, self.name, xs[S.X], xs[S.Y], xs[S.Z], xs[S.YAW], xs[S.VX], xs[S.VY],
                           xs[S.VYAW], ((p00, p01), (p10, p11)), pyaw, xs[S.ROLL], xs[S.PITCH], lat, lon, stale,
-                          silent)
+                          silent, self.aligned, self.heading_offset_rad)
 
     def _fuse(self, m: Measurement) -> bool:
         ok = self.history.process(m) if self.history is not None else self.filter.process(m)
@@ -397,6 +482,13 @@ class FusionEngine:
             self.standstills += 1
             self._standstill_t = t
         return True
+
+    @property
+    def aligned(self) -> bool | None:
+        """Map frame: whether the heading is known (configured, or fitted); None for an odom-frame filter."""
+        if self.navsat is None:
+            return None
+        return True if self.aligner is None else self.aligner.aligned
 
     @property
     def state_size(self) -> int:

@@ -78,6 +78,8 @@ class ImuParams:
     heading_bias_std_rad: float = math.radians(2.0)  # magnetic disturbance, Gauss-Markov
     heading_bias_tau_s: float = 60.0
     tilt_noise_std_rad: float = math.radians(0.2)  # white, roll and pitch of the rotation vector
+    compass_offset_rad: float = 0.0  # the rotation vector's yaw minus the true yaw (a phone mounted sideways)
+    compass_drift_rad_per_s: float = 0.0  # steady drift of that offset (motors, temperature)
 
 
 @dataclass(frozen=True, slots=True)
@@ -341,6 +343,7 @@ class PhoneImu:
         self.accel_bias = tuple(params.accel_bias_std_mps2 * n.next() for _ in range(3))
         self.gyro_bias = [params.gyro_bias_std_rps * n.next() for _ in range(3)]
         self.heading_bias_rad = params.heading_bias_std_rad * n.next()
+        self.compass_rad = params.compass_offset_rad  # offset + drift so far
 
     def sample(self, dt_s: float, yaw_rad: float, w_rps: float, ax_mps2: float, ay_mps2: float) -> tuple[
         tuple[float, float, float], tuple[float, float, float], tuple[float, float, float, float], float
@@ -367,7 +370,8 @@ class PhoneImu:
         gyro = (bg[0] + sg * n.next(), bg[1] + sg * n.next(), w_rps + bg[2] + sg * n.next())
         # The phone's y axis points along the rover's heading; in the magnetic ENU frame the rover's yaw
         # is the true yaw + declination (magnetic heading = true heading - declination).
-        theta = yaw_rad + self.declination_rad - math.pi / 2 + self.heading_bias_rad
+        self.compass_rad += p.compass_drift_rad_per_s * max(dt_s, 0.0)
+        theta = yaw_rad + self.declination_rad - math.pi / 2 + self.heading_bias_rad + self.compass_rad
         theta += p.heading_noise_std_rad * n.next()
         half = 0.5 * theta
         q = (0.0, 0.0, math.sin(half), math.cos(half))

@@ -79,7 +79,16 @@ def build_rover(cfg: SimConfig) -> SimRover:
         battery_run_time_s=cfg.battery_run_time_s,
     )
     sensors = SensorParams()
-    sensors = replace(sensors, sonar=replace(sensors.sonar, air_temp_c=cfg.air_temperature_c))
+    sensors = replace(
+        sensors,
+        sonar=replace(sensors.sonar, air_temp_c=cfg.air_temperature_c),
+        imu=replace(
+            sensors.imu,
+            compass_offset_rad=math.radians(cfg.compass_offset_deg),
+            compass_drift_rad_per_s=math.radians(cfg.compass_drift_deg_per_min) / 60.0,
+        ),
+        gps=replace(sensors.gps, rate_hz=cfg.gps_rate_hz),
+    )
     params = RoverParams(physics, sensors)
     return SimRover(world, params.noiseless() if not cfg.noise else params, seed=cfg.seed)
 

@@ -1,0 +1,78 @@
+"""Heading alignment from motion (core/yaw_align.py): the offset from a track against fixes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from roverd.core.yaw_align import YawAligner, YawAlignParams, fit_rotation, wrap
+
+
+def _drive(aligner: YawAligner, offset_rad: float, rng: np.random.Generator, noise_m: float = 2.0,
+           seconds: float = 200.0, rate_hz: float = 2.5, drift_rad_per_s: float = 0.0) -> float | None:
+    """A gently curving drive at 0.5 m/s; IMU yaw = true yaw - offset; returns the distance when aligned."""
+    dt = 0.02
+    x = y = yaw = 0.0
+    t = 0.0
+    next_fix = 0.0
+    aligned_at = None
+    while t < seconds:
+        off = offset_rad + drift_rad_per_s * t
+        aligner.add_motion(t, 0.5, wrap(yaw - off))
+        if t >= next_fix:
+            next_fix += 1.0 / rate_hz
+            aligner.add_fix(x + noise_m * rng.standard_normal(), y + noise_m * rng.standard_normal())
+            if aligner.aligned and aligned_at is None:
+                aligned_at = aligner.travelled_m
+        x += 0.5 * dt * math.cos(yaw)
+        y += 0.5 * dt * math.sin(yaw)
+        yaw += 0.05 * math.sin(0.02 * t) * dt
+        t += dt
+    return aligned_at
+
+
+def test_the_closed_form_fit_recovers_rotation_and_translation_and_refuses_an_outlier() -> None:
+    rng = np.random.default_rng(3)
+    p = np.cumsum(rng.uniform(-1, 1, (200, 2)) + [0.5, 0.1], axis=0)
+    a = 2.2
+    r = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    g = p @ r.T + [5.0, -3.0] + 0.3 * rng.standard_normal((200, 2))
+    g[50] += [40.0, 0.0]
+    fit = fit_rotation(p, g)
+    assert fit is not None
+    assert abs(wrap(fit.angle_rad - a)) < 0.01
+    assert math.hypot(fit.tx_m - 5.0, fit.ty_m + 3.0) < 0.5
+    assert 196 <= fit.inliers <= 199  # the outlier out, perhaps a good point beyond 3.5 sigma too
+    assert fit_rotation(p[:1], g[:1]) is None  # one point has no direction
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(-math.pi, math.pi - 1e-9), st.integers(0, 2**31))
+def test_any_offset_is_recovered_from_a_synthetic_track(offset: float, seed: int) -> None:
+    aligner = YawAligner(YawAlignParams())
+    at = _drive(aligner, offset, np.random.default_rng(seed), seconds=120.0)
+    assert at is not None and at <= 30.0
+    assert abs(wrap(aligner.offset_rad - offset)) < math.radians(6.0)
+
+
+def test_a_drifting_offset_is_followed() -> None:
+    drift = math.radians(1.0) / 60.0
+    aligner = YawAligner(YawAlignParams())
+    _drive(aligner, 2.16, np.random.default_rng(7), seconds=400.0, drift_rad_per_s=drift)
+    assert abs(wrap(aligner.offset_rad - (2.16 + drift * 400.0))) < math.radians(4.0)
+
+
+def test_a_trusted_prior_is_aligned_at_once_and_a_loose_one_waits_for_travel() -> None:
+    trusted = YawAligner(YawAlignParams(prior_rad=0.3, prior_sigma_rad=0.01))
+    assert trusted.aligned and trusted.offset_rad == pytest.approx(0.3)
+    loose = YawAligner(YawAlignParams(prior_rad=0.3))
+    assert not loose.aligned and loose.offset_rad == pytest.approx(0.3)  # the prior is used until the fit decides
+    rng = np.random.default_rng(1)
+    for i in range(100):  # standing still: no direction to learn
+        loose.add_motion(i * 0.4, 0.0, 0.0)
+        loose.add_fix(2.0 * rng.standard_normal(), 2.0 * rng.standard_normal())
+    assert not loose.aligned and loose.fit is None
