@@ -12,7 +12,7 @@ import pytest
 
 from roverd.config import Config, parse
 from roverd.messages import FusedState, WheelOdom
-from roverd.topics import FUSION_LOCAL, ODOM_WHEEL
+from roverd.topics import FUSION_GLOBAL, FUSION_LOCAL, ODOM_WHEEL
 from tests.helpers import api_rig
 from tests.helpers.api_rig import Rig
 
@@ -128,6 +128,16 @@ async def test_websocket_foreign_origin_refused_own_origin_accepted(rig: Rig) ->
     msg = await ws.receive_json(timeout=2)
     assert msg["type"] == "state"
     await ws.close()
+
+
+async def test_state_map_says_whether_its_heading_is_aligned(rig: Rig) -> None:
+    rig.bus.get(FUSION_GLOBAL).publish(FusedState(
+        t=time.monotonic(), frame="map", config="wheel+imu+gps", x_m=3.0, y_m=1.0, z_m=0, yaw_rad=0.3, vx_mps=0.2,
+        vy_mps=0, vyaw_rps=0.1, cov_xy=((4.0, 0.0), (0.0, 4.0)), var_yaw=0.001, lat_deg=42.0, lon_deg=-71.0,
+        aligned=False, heading_offset_rad=-2.1642))
+    r = await rig.client.get("/api/state", headers={"Authorization": f"Bearer {TOKEN}"})
+    doc = (await r.json())["map"]
+    assert doc["aligned"] is False and doc["heading_offset_rad"] == -2.1642
 
 
 async def test_websocket_streams_state_at_the_configured_rate(rig: Rig) -> None:
