@@ -287,9 +287,12 @@ class NavsatConfig(Section):
     # fused (the map is published, marked unaligned). declination + yaw_offset is the prior; false: taken as
     # true (navsat_transform).
     align_heading: bool = True
-    # How well declination + yaw_offset is known; at or below heading_aligned_sigma_rad the map is aligned
-    # from the start. pi: any offset (a phone mounted any way round).
-    heading_prior_sigma_rad: Annotated[float, Field(gt=0, le=10)] = math.pi
+    # declination + yaw_offset as a prior: right to within heading_prior_sigma_rad with this probability,
+    # else any angle (a phone mounted any way round); a fit that agrees with it is averaged with it, one that
+    # does not ignores it. 1: taken as true, the map aligned from the start (navsat_transform).
+    heading_prior_probability: Annotated[float, Field(ge=0, le=1)] = 0.5
+    # A phone's rotation vector, when it is right, is good to a few degrees (the simulator's: 2 degrees).
+    heading_prior_sigma_rad: Annotated[float, Field(gt=0, le=10)] = 0.05
     # The fit's window of travelled distance: longer averages more GPS error, shorter follows a drifting
     # compass faster (40 m at 0.4 m/s: under two minutes, where 1 deg/min of drift is under 2 degrees).
     heading_window_m: Annotated[float, Field(gt=0, le=1000)] = 40.0

@@ -124,8 +124,8 @@ def test_gps_anchors_the_global_chain_and_gives_lat_lon() -> None:
 
 
 def test_gps_outlier_is_gated() -> None:
-    # the heading taken as known (a tight prior), so fixes are fused from the first: this is about the gate
-    cfg = load(None, env={}, overrides={"fusion.navsat.heading_prior_sigma_rad": 0.01})
+    # the heading taken as known (the prior as true), so fixes are fused from the first: this is about the gate
+    cfg = load(None, env={}, overrides={"fusion.navsat.heading_prior_probability": 1.0})
     engine: FusionEngine = build_engines(cfg, ["wheel+imu+gps"])["wheel+imu+gps"]
     ref = NavSat(NavSatParams(use_local_cartesian=True))
     ref.set_datum(42.0, -71.0, 0.0)

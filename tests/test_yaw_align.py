@@ -67,7 +67,7 @@ def test_a_drifting_offset_is_followed() -> None:
 
 
 def test_a_trusted_prior_is_aligned_at_once_and_a_loose_one_waits_for_travel() -> None:
-    trusted = YawAligner(YawAlignParams(prior_rad=0.3, prior_sigma_rad=0.01))
+    trusted = YawAligner(YawAlignParams(prior_rad=0.3, prior_probability=1.0))
     assert trusted.aligned and trusted.offset_rad == pytest.approx(0.3)
     loose = YawAligner(YawAlignParams(prior_rad=0.3))
     assert not loose.aligned and loose.offset_rad == pytest.approx(0.3)  # the prior is used until the fit decides
@@ -76,3 +76,16 @@ def test_a_trusted_prior_is_aligned_at_once_and_a_loose_one_waits_for_travel() -
         loose.add_motion(i * 0.4, 0.0, 0.0)
         loose.add_fix(2.0 * rng.standard_normal(), 2.0 * rng.standard_normal())
     assert not loose.aligned and loose.fit is None
+
+
+def test_a_prior_that_agrees_with_the_fit_is_averaged_in_one_that_does_not_is_ignored() -> None:
+    agreeing = YawAligner(YawAlignParams(prior_rad=0.5))
+    _drive(agreeing, 0.5, np.random.default_rng(11), seconds=60.0)
+    alone = YawAligner(YawAlignParams(prior_rad=0.5, prior_probability=0.0))
+    _drive(alone, 0.5, np.random.default_rng(11), seconds=60.0)
+    assert agreeing.aligned and alone.aligned
+    assert abs(wrap(agreeing.offset_rad - 0.5)) <= abs(wrap(alone.offset_rad - 0.5)) + 1e-9
+    assert agreeing.sigma_rad < alone.sigma_rad
+    wrong = YawAligner(YawAlignParams(prior_rad=0.5))  # the phone turned round: the prior is far off
+    _drive(wrong, 0.5 + 2.0, np.random.default_rng(11), seconds=60.0)
+    assert abs(wrap(wrong.offset_rad - 2.5)) < math.radians(6.0)

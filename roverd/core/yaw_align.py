@@ -8,7 +8,7 @@ closed form, the angle of sum(p x g), sum(p . g) over the centred tracks). That 
 offset for white GPS noise over every angle at once, so there is no bank of hypotheses to discretise or prune
 (ArduPilot's EKF-GSF needs one because it sees only velocity innovations, one at a time); a second pass
 without the fixes far from the first fit refuses outliers. The window follows a slowly drifting offset. The
-configured offset is a Gaussian prior on the angle.
+configured offset is a prior: either right (Gaussian about it) or not (any angle), whichever the fit favours.
 """
 
 from __future__ import annotations
@@ -24,6 +24,9 @@ _MEDIAN_NORM = math.sqrt(2.0 * math.log(2.0))
 # After alignment the offset only drifts: refit once per this much travel, not at every fix (cost).
 _REFIT_EVERY_M = 0.5
 _MIN_POINTS = 8
+# 1.5 m of Gauss-Markov GPS bias (tau 100 s) changes by about a metre over a 40 m window at walking pace:
+# about 3 degrees of rotation between its two halves.
+_FIT_FLOOR_RAD = 0.05
 
 
 def wrap(angle_rad: float) -> float:
@@ -89,7 +92,8 @@ class YawAlignParams:
     """Prior offset (rad, IMU yaw + offset = ENU yaw) and its sigma; the window and when to call it known."""
 
     prior_rad: float = 0.0
-    prior_sigma_rad: float = math.pi  # pi: any offset (a phone can be mounted any way round)
+    prior_sigma_rad: float = 0.05  # the configured offset's accuracy when it is right
+    prior_probability: float = 0.5  # that it is right; 1: taken as true from the start; 0: any offset
     window_m: float = 40.0  # fit over the fixes of the last this many metres travelled
     min_distance_m: float = 25.0  # travel needed in the window before the fit can decide
     aligned_sigma_rad: float = 0.05  # the offset is known once its sigma is below this
@@ -113,8 +117,10 @@ class YawAligner:
         self.fit: RotationFit | None = None
         self._fit_t: float | None = None
         self.offset_rad = wrap(params.prior_rad)
-        self.sigma_rad = params.prior_sigma_rad
-        self.aligned = params.prior_sigma_rad <= params.aligned_sigma_rad
+        self.aligned = params.prior_probability >= 1.0
+        self.sigma_rad = params.prior_sigma_rad if self.aligned else math.pi
+        # once known: the offset the fits alone follow, and its variance (the prior is applied on top)
+        self._track, self._track_var = self.offset_rad, self.sigma_rad**2
 
     def add_motion(self, t: float, v_forward_mps: float, yaw_rad: float) -> None:
         """A forward speed (m/s) at time t (s) and the IMU's latest yaw (rad, its own reference)."""
@@ -160,22 +166,41 @@ class YawAligner:
             t = self._t if self._t is not None else 0.0
             dt = max(t - self._fit_t, 0.0) if self._fit_t is not None else 0.0
             self._fit_t = t
-            var = self.sigma_rad**2 + self.p.drift_rad_per_sqrt_s**2 * dt
-            r = fit_var * self.p.window_m / _REFIT_EVERY_M
+            var = self._track_var + self.p.drift_rad_per_sqrt_s**2 * dt
+            # A window's fit is no better than the GPS error's wander over it allows (a slowly changing
+            # bias looks like a rotation): at least _FIT_FLOOR_RAD, whatever its white residuals say.
+            r = max(fit_var, _FIT_FLOOR_RAD**2) * self.p.window_m / _REFIT_EVERY_M
             gain = var / (var + r)
-            self.offset_rad = wrap(self.offset_rad + gain * wrap(fit.angle_rad - self.offset_rad))
-            self.sigma_rad = math.sqrt((1.0 - gain) * var)
+            self._track = wrap(self._track + gain * wrap(fit.angle_rad - self._track))
+            self._track_var = (1.0 - gain) * var
+            # the prior again: a compass that agrees is the steadier heading (GPS errors wander over minutes)
+            self.offset_rad, self.sigma_rad = self._with_prior(self._track, self._track_var)
             return False
-        # the first decision: the fit combined with the prior, both Gaussian in the angle
-        w0 = 1.0 / self.p.prior_sigma_rad**2
-        wf = 1.0 / fit_var
-        self.offset_rad = wrap(fit.angle_rad + w0 / (w0 + wf) * wrap(self.p.prior_rad - fit.angle_rad))
-        self.sigma_rad = 1.0 / math.sqrt(w0 + wf)
+        self.offset_rad, self.sigma_rad = self._with_prior(fit.angle_rad, fit_var)
         if self.sigma_rad <= self.p.aligned_sigma_rad:
             self.aligned = True
+            self._track, self._track_var = fit.angle_rad, fit_var
             self._fit_t = self._t
             return True
         return False
+
+    def _with_prior(self, fit_rad: float, fit_var: float) -> tuple[float, float]:
+        """The fit and the prior as two hypotheses: the configured offset right (Gaussian), or any (uniform).
+
+        The likelier one given the fit wins: a compass that agrees with the fit is averaged with it (it is
+        usually the better heading), one that does not is ignored, however far off it is.
+        """
+        p = self.p
+        right = min(max(p.prior_probability, 0.0), 1.0)
+        var0 = p.prior_sigma_rad**2
+        d = wrap(fit_rad - p.prior_rad)
+        like_right = right * math.exp(-0.5 * d * d / (var0 + fit_var)) / math.sqrt(2.0 * math.pi * (var0 + fit_var))
+        like_any = (1.0 - right) / (2.0 * math.pi)
+        if like_right <= like_any:
+            return fit_rad, math.sqrt(fit_var)
+        # the product of the two Gaussians
+        var = 1.0 / (1.0 / var0 + 1.0 / fit_var)
+        return wrap(p.prior_rad + var / fit_var * d), math.sqrt(var)
 
     def position_now(self) -> tuple[float, float] | None:
         """Where the last fit puts the robot now, in the fixes' frame (m); None before a fit."""

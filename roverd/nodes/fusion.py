@@ -20,7 +20,6 @@ import itertools
 import logging
 import math
 import time
-from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -194,7 +193,8 @@ class FusionEngine:
         self.heading_offset_rad: float | None = prior if has_gps else None
         if has_gps and nav.align_heading and nav.datum is None and yaw_imus and self.frame == "map":
             self.aligner = YawAligner(YawAlignParams(
-                prior_rad=prior, prior_sigma_rad=nav.heading_prior_sigma_rad, window_m=nav.heading_window_m,
+                prior_rad=prior, prior_sigma_rad=nav.heading_prior_sigma_rad,
+                prior_probability=nav.heading_prior_probability, window_m=nav.heading_window_m,
                 min_distance_m=nav.heading_min_distance_m, aligned_sigma_rad=nav.heading_aligned_sigma_rad))
             self.heading_offset_rad = self.aligner.offset_rad
             if not self.aligner.aligned:
@@ -302,9 +302,11 @@ class FusionEngine:
         for m in made:
             if m.update_mask[S.YAW]:
                 self._raw_yaw = float(m.vector[S.YAW])
-                v = m.vector.copy()
-                v[S.YAW] += offset
-                m = replace(m, vector=v)
+                if offset:
+                    # a copy: the measurement may be shared with engines that fuse the IMU's own yaw
+                    v = m.vector.copy()
+                    v[S.YAW] += offset
+                    m = Measurement(m.t, v, m.covariance, m.update_mask, m.mahalanobis_threshold, m.gate, m.source)
             out.append(m)
         return out
 
