@@ -306,6 +306,25 @@ class NavsatConfig(Section):
     # is: the map filter dead reckons on a wrong position it is sure of (a wrong datum, a drift while GPS was
     # out), and its gate would refuse every fix forever. Its position is re-seeded from those fixes. 0: never.
     reseed_after_s: Annotated[float, Field(ge=0, le=3600)] = 10.0
+    # Heading alignment from motion (core/yaw_align.py), for a map-frame configuration that fuses an IMU's
+    # absolute yaw and has no configured datum: the offset from the IMU's yaw to ENU is fitted from how the
+    # fixes move against odometry over the last heading_window_m of travel, and added to the IMU yaw the map
+    # filter fuses, so the map frame is ENU whatever the compass says. Until the offset is known no fix is
+    # fused (the map is published, marked unaligned). declination + yaw_offset is the prior; false: taken as
+    # true (navsat_transform).
+    align_heading: bool = True
+    # declination + yaw_offset as a prior: right to within heading_prior_sigma_rad with this probability,
+    # else any angle (a phone mounted any way round); a fit that agrees with it is averaged with it, one that
+    # does not ignores it. 1: taken as true, the map aligned from the start (navsat_transform).
+    heading_prior_probability: Annotated[float, Field(ge=0, le=1)] = 0.5
+    # A phone's rotation vector, when it is right, is good to a few degrees (the simulator's: 2 degrees).
+    heading_prior_sigma_rad: Annotated[float, Field(gt=0, le=10)] = 0.05
+    # The fit's window of travelled distance: longer averages more GPS error, shorter follows a drifting
+    # compass faster (40 m at 0.4 m/s: under two minutes, where 1 deg/min of drift is under 2 degrees).
+    heading_window_m: Annotated[float, Field(gt=0, le=1000)] = 40.0
+    # Travel in the window before the fit may decide, and the offset's sigma at which it is taken as known.
+    heading_min_distance_m: Annotated[float, Field(ge=0, le=1000)] = 25.0
+    heading_aligned_sigma_rad: Annotated[float, Field(gt=0, le=1)] = 0.05
 
 
 class FusionConfig(Section):
@@ -393,6 +412,11 @@ class SimConfig(Section):
     # The simulated phone app's sampling rate, as set in the app. Each sensor keeps its own phase and jitter
     # at that rate (roverd.sim.phone.PhoneTiming); SensorServer's own default is 5 Hz.
     phone_rate_hz: Annotated[float, Field(gt=0, le=200)] = 50.0
+    # The phone's compass: an offset of its yaw from the true one (a phone mounted sideways, motors next to
+    # it) and a steady drift of that offset; the IMU yaw is true yaw + offset + drift * t.
+    compass_offset_deg: Annotated[float, Field(ge=-360, le=360)] = 0.0
+    compass_drift_deg_per_min: Annotated[float, Field(ge=-60, le=60)] = 0.0
+    gps_rate_hz: Annotated[float, Field(gt=0, le=20)] = 1.0  # phone GPS fixes per second
 
 
 class ShutdownConfig(Section):

@@ -174,6 +174,8 @@ class ReplayResult:
             }
             if track.frame == "map":
                 entry["gps_reseeds"] = track.reseeds
+                entry["aligned"] = bool(f.aligned)
+                entry["heading_offset_rad"] = f.heading_offset_rad
             true_err = self.true_final_error_m(name)
             if true_err is not None:
                 entry["true_final_error_m"] = true_err
