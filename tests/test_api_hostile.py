@@ -143,11 +143,31 @@ async def test_a_very_long_static_file_name_answers_404(rig: Rig, logs: pytest.L
     assert_clean_log(logs)
 
 
+async def test_expect_100_continue_still_drives(rig: Rig) -> None:
+    body = b'{"linear": 0.2, "angular": 0.0}'
+    head = http(rig, "POST /api/cmd_vel HTTP/1.1", [("Expect", b"100-continue"), *AUTH_RAW,
+                                                    ("Content-Length", str(len(body)).encode())])
+    reader, writer = await asyncio.open_connection(str(rig.client.host), int(rig.client.port or 0))
+    try:
+        writer.write(head)
+        await writer.drain()
+        interim = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), 5)
+        assert interim.startswith(b"HTTP/1.1 100")
+        writer.write(body)
+        await writer.drain()
+        final = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), 5)
+        assert final.startswith(b"HTTP/1.1 200")
+    finally:
+        writer.close()
+    assert [(c.linear_mps, c.angular_rps) for c in rig.cmds.drain()] == [(0.2, 0.0)]
+
+
+@pytest.mark.parametrize("value", [b"!", b"\xed\xa0\x80", b"102-processing"])
 @pytest.mark.parametrize(("method", "path"), [("GET", "/api/cmd_vel"), ("POST", "/api/cmd_vel"), ("GET", "/nope")])
 async def test_an_unknown_expectation_answers_417_in_the_json_shape(
-        rig: Rig, logs: pytest.LogCaptureFixture, method: str, path: str) -> None:
-    # aiohttp answers Expect before any middleware runs, matched route or not.
-    status, doc, _ = await raw_request(rig, http(rig, f"{method} {path} HTTP/1.1", [("Expect", b"!"), *AUTH_RAW]))
+        rig: Rig, logs: pytest.LogCaptureFixture, method: str, path: str, value: bytes) -> None:
+    # aiohttp answers Expect before any middleware runs, matched route or not; not UTF-8, it failed with a 500.
+    status, doc, _ = await raw_request(rig, http(rig, f"{method} {path} HTTP/1.1", [("Expect", value), *AUTH_RAW]))
     assert_json_error(status, doc, 417)
     assert rig.cmds.drain() == []
     assert_clean_log(logs)

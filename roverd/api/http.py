@@ -235,9 +235,17 @@ class ApiServer(web.Server):
     async def _json_errors(self, request: web.BaseRequest) -> web.StreamResponse:
         """The app's answer; an HTTP error raised before its middlewares run, in the JSON error shape too.
 
-        aiohttp answers an `Expect` header before any middleware, and an unknown expectation (on any path,
-        matched or not) raises 417, which would otherwise go out with aiohttp's text body.
+        aiohttp answers an `Expect` header before any middleware: an unknown expectation (on any path, matched
+        or not) raises 417 with a text body quoting the header, and one that is not UTF-8 fails while building
+        that text. Only 100-continue means anything to HTTP/1.1 (RFC 9110 10.1.1): anything else is refused
+        here, before aiohttp reads it.
         """
+        expect = request.headers.get("Expect")
+        if expect is not None and expect.strip().lower() != "100-continue":
+            self.refusals.count("expectation_failed")
+            resp = _error_body(417, "the only expectation understood is 100-continue")
+            resp.force_close()
+            return resp
         try:
             return await self._app_handler(request)
         except web.HTTPException as exc:
