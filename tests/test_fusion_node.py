@@ -250,7 +250,9 @@ def _straight_with_fixes(engine: FusionEngine, ref: NavSat, seconds: float, ever
 
 
 def test_each_sensor_counts_what_it_fused_and_what_was_rejected() -> None:
-    engine = build_engines(Config(), ["wheel+imu+gps"])["wheel+imu+gps"]
+    # the compass taken as true: a 20 m drive is too short to fit the heading, whose fixes would wait for it
+    cfg = load(None, env={}, overrides={"fusion.navsat.heading_prior_probability": 1.0})
+    engine = build_engines(cfg, ["wheel+imu+gps"])["wheel+imu+gps"]
     ref = NavSat(NavSatParams(use_local_cartesian=True))
     ref.set_datum(42.0, -71.0, 0.0)
     _straight_with_fixes(engine, ref, 20.0, every=50, outlier_at=900)

@@ -35,11 +35,17 @@ def drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+# The counts are checked with the compass taken as true: with the map heading fitted from motion instead, the
+# fixes of the first 25 m wait for it, neither fused nor rejected (tests/test_heading_align_sim.py).
+TRUSTED_COMPASS = {"fusion.navsat.heading_prior_probability": 1.0}
+
+
 @pytest.fixture(scope="module")
 def outputs(drive: Path) -> tuple[dict[str, Any], Path, Path, str]:
     out = drive.parent
-    proc = subprocess.run([sys.executable, "-m", "roverd", "replay", str(drive), "--json", str(out / "r.json"),
-                           "--gpx", str(out / "r.gpx"), "--plot", str(out / "r.png")],
+    (out / "trusted.toml").write_text("[fusion.navsat]\nheading_prior_probability = 1.0\n")
+    proc = subprocess.run([sys.executable, "-m", "roverd", "replay", str(drive), "--config", str(out / "trusted.toml"),
+                           "--json", str(out / "r.json"), "--gpx", str(out / "r.gpx"), "--plot", str(out / "r.png")],
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     return json.loads((out / "r.json").read_text()), out / "r.gpx", out / "r.png", proc.stdout
@@ -47,7 +53,7 @@ def outputs(drive: Path) -> tuple[dict[str, Any], Path, Path, str]:
 
 @pytest.fixture(scope="module")
 def result(drive: Path) -> ReplayResult:
-    return replay(str(drive), config_mod.Config(), jobs=1)
+    return replay(str(drive), _with(TRUSTED_COMPASS), jobs=1)
 
 
 def test_json_counts_each_sensor_of_each_configuration(outputs: tuple[dict[str, Any], Path, Path, str],
@@ -121,7 +127,7 @@ def test_plot_draws_the_fixes_fused_and_rejected_apart(outputs: tuple[dict[str, 
     assert png.stat().st_size > 10_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     import matplotlib.pyplot as plt
 
-    fig = figure(result, config_mod.Config())
+    fig = figure(result, _with(TRUSTED_COMPASS))
     try:
         lines = {ln.get_gid(): ln for ax in fig.axes for ln in ax.get_lines() if ln.get_gid()}
         fixes = result.tracks[GPS].fixes

@@ -379,6 +379,8 @@ class FusionEngine:
                          self.name, math.degrees(self.aligner.offset_rad), math.degrees(self.aligner.sigma_rad),
                          self.aligner.travelled_m)
                 self._last_fix_t = fix.t
+                if self.fix_log is not None:
+                    self.fix_log.append((fix.t, fix.lat_deg, fix.lon_deg, True))
                 return [self._aligned_pose(name, fix, s, float(pos[2]), prior, state)]
         if self._datum_t0 is not None:
             # Refining the datum: where each fix lands relative to where odometry and IMU put the robot. Over
