@@ -106,8 +106,9 @@ async def _phase(http: aiohttp.ClientSession, url: str, token: str, seconds: flo
     return out
 
 
-async def _phone_values(http: aiohttp.ClientSession, url: str) -> dict[str, float]:
-    async with http.get(url + "metrics") as resp:
+async def _phone_values(http: aiohttp.ClientSession, url: str, token: str) -> dict[str, float]:
+    # with the token: the link's overrun counter is not on the public view of /metrics
+    async with http.get(url + "metrics", headers={"Authorization": f"Bearer {token}"}) as resp:
         return {k: float(v) for k, v in VALUE_RX.findall(await resp.text())}
 
 
@@ -136,7 +137,7 @@ async def _measure(url: str, token: str, ports: dict[str, int], phase_s: float,
             await asyncio.sleep(0.1)
         await asyncio.sleep(1.0)
         for name, floods in phases.items():
-            before = await _phone_values(http, url)
+            before = await _phone_values(http, url, token)
             procs = [_start_flood(kind, ports[kind], rate, phase_s + 0.5) for kind, rate in floods]
             await asyncio.sleep(0.5 if procs else 0.0)  # measure the steady state of the flood
             cpu0, t0 = cpu_s(daemon_pid), time.monotonic()
@@ -147,7 +148,7 @@ async def _measure(url: str, token: str, ports: dict[str, int], phase_s: float,
                 out, _ = await asyncio.to_thread(p.communicate, timeout=30)
                 sent += int(out.strip().splitlines()[-1])
             await asyncio.sleep(1.0)  # the decaying lag gauge settles before the next phase
-            after = await _phone_values(http, url)
+            after = await _phone_values(http, url, token)
             results[name] = {
                 "loop_lag_p50_ms": float(np.median(got["lag_ms"])),
                 "loop_lag_p99_ms": float(np.percentile(got["lag_ms"], 99)),
