@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import time
-from collections.abc import AsyncIterator
 
 import aiohttp
 import pytest
 
-from roverd.config import Config, parse
+from roverd.config import parse
 from roverd.messages import FusedState, FusionStatus, WheelOdom
 from roverd.topics import FUSION_GLOBAL, FUSION_LOCAL, FUSION_STATUS, ODOM_WHEEL
 from tests.helpers import api_rig
@@ -20,15 +20,8 @@ TOKEN = "test-token-123"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
-async def make_rig(config: Config | None = None) -> AsyncIterator[Rig]:
-    async for r in api_rig.make_rig(TOKEN, config):
-        yield r
-
-
-@pytest.fixture
-async def rig() -> AsyncIterator[Rig]:
-    async for r in make_rig():
-        yield r
+make_rig = functools.partial(api_rig.make_rig, TOKEN)
+rig = api_rig.rig_fixture(TOKEN)
 
 
 async def test_everything_that_moves_needs_the_token(rig: Rig) -> None:

@@ -9,12 +9,12 @@ send what aiohttp's client refuses to.
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import logging
 import math
 import os
 import struct
-from collections.abc import AsyncIterator
 from typing import Any
 
 import aiohttp
@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 
 from roverd.api.http import REFUSALS, MaskedFramesOnly
 from roverd.api.server import CLIENTS, LIMITS, MAX_ANGULAR_RPS, MAX_LINEAR_MPS
-from roverd.config import Config, parse
+from roverd.config import parse
 from roverd.messages import CmdVel, MotorCmd
 from roverd.topics import MOTOR_CMD
 from tests.helpers import api_rig
@@ -36,15 +36,8 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 AUTH_RAW = [("Authorization", f"Bearer {TOKEN}".encode())]
 
 
-async def make_rig(config: Config | None = None) -> AsyncIterator[Rig]:
-    async for r in api_rig.make_rig(TOKEN, config):
-        yield r
-
-
-@pytest.fixture
-async def rig() -> AsyncIterator[Rig]:
-    async for r in make_rig():
-        yield r
+make_rig = functools.partial(api_rig.make_rig, TOKEN)
+rig = api_rig.rig_fixture(TOKEN)
 
 
 @pytest.fixture

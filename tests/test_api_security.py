@@ -9,18 +9,19 @@ never answers pings), and the real daemon's whole log searched for the token aft
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import os
 import struct
 import time
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import aiohttp
 import pytest
 
 from roverd.api.server import CLIENTS
-from roverd.config import Config, parse
+from roverd.config import parse
 from roverd.messages import CmdVel
 from tests.daemon import DaemonProcess
 from tests.helpers import api_rig
@@ -31,15 +32,8 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 SAFE_METHODS = {"GET", "HEAD", "OPTIONS"}
 
 
-async def make_rig(config: Config | None = None) -> AsyncIterator[Rig]:
-    async for r in api_rig.make_rig(TOKEN, config):
-        yield r
-
-
-@pytest.fixture
-async def rig() -> AsyncIterator[Rig]:
-    async for r in make_rig():
-        yield r
+make_rig = functools.partial(api_rig.make_rig, TOKEN)
+rig = api_rig.rig_fixture(TOKEN)
 
 
 # --- raw WebSocket peer ----------------------------------------------------------------------------------

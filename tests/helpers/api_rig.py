@@ -10,6 +10,7 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from typing import Any
 
+import pytest
 from aiohttp import web
 from aiohttp.test_utils import BaseRunner, TestClient, TestServer
 
@@ -50,3 +51,14 @@ async def make_rig(token: str, config: Config | None = None) -> AsyncIterator[Ri
     app = create_app(bus, cfg, rt)
     async with TestClient(DaemonTestServer(app)) as client:
         yield Rig(client, app, bus, rt, cmds)
+
+
+def rig_fixture(token: str) -> Any:
+    """A pytest fixture: a fresh rig with `token` for each test (`rig = rig_fixture(TOKEN)` in a test module)."""
+
+    @pytest.fixture
+    async def rig() -> AsyncIterator[Rig]:
+        async for r in make_rig(token):
+            yield r
+
+    return rig
