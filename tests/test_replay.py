@@ -46,19 +46,60 @@ def test_jackal_json_follows_the_contract(jackal_json: dict) -> None:  # type: i
         assert set(imu) == {"fused", "rejected"} and imu["fused"] + imu["rejected"] >= 3000
 
 
+# robot_localization's published answer for this bag (test/test_ekf_localization_node_bag2.test): the last
+# /odometry/filtered position, compared by 3D distance (its tolerance: 0.1383 m).
+RL_FINAL_XYZ = (1.0206, 3.4292, 0.7419)
+# Its node parameters for the bag (the same file), as etc/jackal-bag.toml's "odom+imu" must express them.
+RL_PROCESS_NOISE = [0.03, 0.03, 0.4, 0.03, 0.03, 0.06, 0.025, 0.025, 0.05, 0.002, 0.002, 0.004, 0.01, 0.01, 0.01]
+
+
+def _rl_distance(final: dict) -> float:  # type: ignore[type-arg]
+    return math.dist((final["x"], final["y"], final["z"]), RL_FINAL_XYZ)
+
+
+def test_jackal_config_is_robot_localizations_test() -> None:
+    cfg = load(JACKAL, env={}).fusion.configs["odom+imu"]
+    assert (cfg.frequency_hz, cfg.sensor_timeout_s, cfg.two_d_mode, cfg.world_frame) == (50.0, 0.1, False, "odom")
+    assert cfg.process_noise_covariance == RL_PROCESS_NOISE
+    assert cfg.initial_estimate_covariance == [1e-9] * 15
+    # r_l's defaults for what the test file leaves unset
+    assert not (cfg.smooth_lagged_data or cfg.predict_to_current_time or cfg.dynamic_process_noise_covariance)
+    assert not cfg.stop_when_wheels_silent
+    odom, imu = cfg.sensors["odom0"], cfg.sensors["imu0"]
+    assert [i for i, on in enumerate(odom.config) if on] == [6, 7, 8, 11]  # vx vy vz vyaw
+    assert [i for i, on in enumerate(imu.config) if on] == [3, 4, 5, 9, 10, 11, 12, 13, 14]
+    assert imu.remove_gravitational_acceleration
+    for s in (odom, imu):
+        assert not (s.differential or s.relative)
+        assert s.pose_rejection_threshold is s.twist_rejection_threshold is None
+        assert s.linear_acceleration_rejection_threshold is None
+
+
+def test_jackal_3d_ends_where_robot_localization_does(jackal_json: dict) -> None:  # type: ignore[type-arg]
+    # robot_localization's own test passes within 0.1383 m; ours is held to half of that.
+    full = jackal_json["fusion"]["odom+imu"]
+    assert _rl_distance(full["final"]) < 0.07
+    # the robot climbed 0.74 m: the 3D state follows it
+    assert full["final"]["z"] == pytest.approx(RL_FINAL_XYZ[2], abs=0.07)
+
+
 def test_jackal_imu_fixes_the_skid_steer_heading(jackal_json: dict) -> None:  # type: ignore[type-arg]
-    fused, odom = jackal_json["fusion"]["odom+imu 2d"], jackal_json["fusion"]["odom"]
+    full, flat, odom = (jackal_json["fusion"][n] for n in ("odom+imu", "odom+imu 2d", "odom"))
     # The odometry's path length is right; its heading is not (skid steering over-reports turning 7x).
-    assert fused["path_length_m"] == pytest.approx(84.2, rel=0.01)
+    assert flat["path_length_m"] == pytest.approx(84.2, rel=0.01)
     assert odom["path_length_m"] == pytest.approx(84.2, rel=0.01)
     # Final yaw equals the IMU's own last orientation (-1.1466 rad; tests/test_ekf.py reads it from the bag).
-    assert fused["final"]["yaw"] == pytest.approx(-1.1466, abs=0.02)
-    # The same filter as tests/test_ekf.py's direct run: x 1.016, y 3.644 (no replay-specific drift).
-    assert fused["final"]["x"] == pytest.approx(1.016, abs=0.05)
-    assert fused["final"]["y"] == pytest.approx(3.644, abs=0.05)
-    assert odom["loop_closure_m"] > 5 * fused["loop_closure_m"]
-    full = jackal_json["fusion"]["odom+imu"]
-    assert math.hypot(full["final"]["x"] - fused["final"]["x"], full["final"]["y"] - fused["final"]["y"]) < 0.5
+    for entry in (full, flat):
+        assert entry["final"]["yaw"] == pytest.approx(-1.1466, abs=0.02)
+    # Without the IMU the heading drifts: the end is metres from robot_localization's, with it centimetres.
+    assert _rl_distance(odom["final"]) > 10.0
+    assert odom["loop_closure_m"] > 5 * flat["loop_closure_m"]
+    # two_d_mode flattens a drive that climbed 0.74 m: its horizontal end is within 0.25 m of r_l's 3D answer
+    # (the flat path is a little longer), farther than the 3D filter's.
+    flat_xy = math.dist((flat["final"]["x"], flat["final"]["y"]), RL_FINAL_XYZ[:2])
+    full_xy = math.dist((full["final"]["x"], full["final"]["y"]), RL_FINAL_XYZ[:2])
+    assert flat["final"]["z"] == 0.0
+    assert full_xy < flat_xy < 0.25
 
 
 def test_jackal_gpx_has_a_time_on_every_point_even_without_utc(tmp_path: Path) -> None:
