@@ -228,7 +228,9 @@ def replay(path: str, config: Config, names: list[str] | None = None,
     """
     started = time.perf_counter()
     chosen = list(names or config.fusion.configs)
-    build_engines(config, chosen)  # unknown names fail here, before anything forks
+    # Unknown names fail here, before anything forks; the compiled kernels the configurations need load here
+    # once (from numba's cache), and the forked workers inherit them.
+    build_engines(config, chosen, compiled=True)
     if not is_rosbag(path):
         _check_mcap(path)
     groups = _split(config, chosen, _jobs(config.replay.jobs if jobs is None else jobs, len(chosen)))

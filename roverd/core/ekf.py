@@ -14,7 +14,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,6 +28,8 @@ from roverd.core.filter_common import Gate as Gate
 from roverd.core.filter_common import StateMember as StateMember
 
 if TYPE_CHECKING:
+    from types import ModuleType
+
     from roverd.core.measurement import Measurement
 
 ANGLE_INDICES = (StateMember.ROLL, StateMember.PITCH, StateMember.YAW)
@@ -203,24 +205,26 @@ class EkfSnapshot(NamedTuple):
     initialized: bool
 
 
-def _flat(pairs: Sequence[tuple[int, int]]) -> NDArray[np.intp]:
-    return np.array([r * STATE_SIZE + c for r, c in pairs], dtype=np.intp)
-
-
-# Entries of F beyond the identity, and the entries J adds to F, in the order motion_model fills them.
-_F_AT = _flat(
-    [(r, c) for r in range(3) for c in (6, 7, 8)] + [(r, c) for r in range(3) for c in (12, 13, 14)]
-    + [(3, 9), (3, 10), (3, 11), (4, 10), (4, 11), (5, 10), (5, 11), (6, 12), (7, 13), (8, 14)]
-)
-_J_AT = _flat([(0, 3), (1, 3), (2, 3), (0, 4), (1, 4), (2, 4), (0, 5), (1, 5), (3, 3), (3, 4), (4, 3), (5, 3), (5, 4)])
-
+# Plain ints for the state members: the Jacobian below is written entry by entry, as robot_localization's
+# ekf.cpp writes transferFunction_(StateMemberX, StateMemberVx), and IntEnum indexing costs 3x more.
+X, Y, Z = int(StateMember.X), int(StateMember.Y), int(StateMember.Z)
+ROLL, PITCH, YAW = int(StateMember.ROLL), int(StateMember.PITCH), int(StateMember.YAW)
+VX, VY, VZ = int(StateMember.VX), int(StateMember.VY), int(StateMember.VZ)
+VROLL, VPITCH, VYAW = int(StateMember.VROLL), int(StateMember.VPITCH), int(StateMember.VYAW)
+AX, AY, AZ = int(StateMember.AX), int(StateMember.AY), int(StateMember.AZ)
 
 MIN_COS_PITCH = 0.01  # |sec(pitch)| <= 100 in the motion model and its Jacobian
 
 
 def motion_model(x: FloatArray, dt: float) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """One omnidirectional-model step of dt seconds: (transfer function F, its Jacobian J, F @ x unwrapped)."""
-    _, _, _, roll, pitch, yaw, vx, vy, vz, _, vpitch, vyaw, ax, ay, az = x.tolist()
+    """One omnidirectional-model step of dt seconds: (transfer function F, its Jacobian J, F @ x unwrapped).
+
+    core/ekf_jit.py compiles the same entries (tests/test_ekf_jit.py holds the two equal).
+    """
+    roll, pitch, yaw = float(x[ROLL]), float(x[PITCH]), float(x[YAW])
+    vx, vy, vz = float(x[VX]), float(x[VY]), float(x[VZ])
+    vpitch, vyaw = float(x[VPITCH]), float(x[VYAW])
+    ax, ay, az = float(x[AX]), float(x[AY]), float(x[AZ])
     sp, cp = math.sin(pitch), math.cos(pitch)
     # The Euler-rate terms carry 1 / cos(pitch), which is infinite at +-90 deg (gimbal lock): one step
     # there multiplied P by 1e10 and overflowed it (tests/test_ekf.py, seed 933). Bounding the secant only
@@ -231,45 +235,48 @@ def motion_model(x: FloatArray, dt: float) -> tuple[FloatArray, FloatArray, Floa
     sy, cy = math.sin(yaw), math.cos(yaw)
     h = 0.5 * dt * dt
 
-    # Body-frame velocity to world-frame position: rows of R(roll, pitch, yaw) = Rz Ry Rx.
+    # Body-frame velocity to world-frame position: R(roll, pitch, yaw) = Rz Ry Rx.
     r00, r01, r02 = cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr
     r10, r11, r12 = sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr
     r20, r21, r22 = -sp, cp * sr, cp * cr
     f = _EYE.copy()
-    f.put(_F_AT, (
-        # position += R v dt + R a dt^2 / 2
-        r00 * dt, r01 * dt, r02 * dt, r10 * dt, r11 * dt, r12 * dt, r20 * dt, r21 * dt, r22 * dt,
-        r00 * h, r01 * h, r02 * h, r10 * h, r11 * h, r12 * h, r20 * h, r21 * h, r22 * h,
-        # Euler angles += E(roll, pitch) w dt (body rates to Euler-angle rates); v += a dt
-        dt, sr * tp * dt, cr * tp * dt, cr * dt, -sr * dt, sr * cpi * dt, cr * cpi * dt,
-        dt, dt, dt,
-    ))
+    # position += R v dt + R a dt^2 / 2
+    f[X, VX], f[X, VY], f[X, VZ] = r00 * dt, r01 * dt, r02 * dt
+    f[Y, VX], f[Y, VY], f[Y, VZ] = r10 * dt, r11 * dt, r12 * dt
+    f[Z, VX], f[Z, VY], f[Z, VZ] = r20 * dt, r21 * dt, r22 * dt
+    f[X, AX], f[X, AY], f[X, AZ] = r00 * h, r01 * h, r02 * h
+    f[Y, AX], f[Y, AY], f[Y, AZ] = r10 * h, r11 * h, r12 * h
+    f[Z, AX], f[Z, AY], f[Z, AZ] = r20 * h, r21 * h, r22 * h
+    # Euler angles += E(roll, pitch) w dt: body rates to Euler-angle rates
+    f[ROLL, VROLL], f[ROLL, VPITCH], f[ROLL, VYAW] = dt, sr * tp * dt, cr * tp * dt
+    f[PITCH, VPITCH], f[PITCH, VYAW] = cr * dt, -sr * dt
+    f[YAW, VPITCH], f[YAW, VYAW] = sr * cpi * dt, cr * cpi * dt
+    # v += a dt
+    f[VX, AX], f[VY, AY], f[VZ, AZ] = dt, dt, dt
 
     # J = d(F(x) x)/dx: F plus the derivatives of the angle-dependent terms (analytic, as ekf.cpp).
-    dx0, dx1, dx2 = -cy * sp, cy * cp * sr, cy * cp * cr  # d(row 0 of R)/dpitch
-    dy0, dy1, dy2 = -sy * sp, sy * cp * sr, sy * cp * cr
-    dz0, dz1, dz2 = -cp, -sp * sr, -sp * cr
+    dx0, dx1, dx2 = -cy * sp, cy * cp * sr, cy * cp * cr  # d(row X of R)/dpitch
+    dy0, dy1, dy2 = -sy * sp, sy * cp * sr, sy * cp * cr  # d(row Y of R)/dpitch
+    dz0, dz1, dz2 = -cp, -sp * sr, -sp * cr  # d(row Z of R)/dpitch
     j = f.copy()
-    j.put(_J_AT, (
-        # d/droll of the position rows: d(col 1)/droll = col 2, d(col 2)/droll = -col 1
-        (r02 * vy - r01 * vz) * dt + (r02 * ay - r01 * az) * h,
-        (r12 * vy - r11 * vz) * dt + (r12 * ay - r11 * az) * h,
-        (r22 * vy - r21 * vz) * dt + (r22 * ay - r21 * az) * h,
-        # d/dpitch of the position rows
-        (dx0 * vx + dx1 * vy + dx2 * vz) * dt + (dx0 * ax + dx1 * ay + dx2 * az) * h,
-        (dy0 * vx + dy1 * vy + dy2 * vz) * dt + (dy0 * ax + dy1 * ay + dy2 * az) * h,
-        (dz0 * vx + dz1 * vy + dz2 * vz) * dt + (dz0 * ax + dz1 * ay + dz2 * az) * h,
-        # d/dyaw of x and y: d(row 0)/dyaw = -row 1, d(row 1)/dyaw = row 0
-        -(r10 * vx + r11 * vy + r12 * vz) * dt - (r10 * ax + r11 * ay + r12 * az) * h,
-        (r00 * vx + r01 * vy + r02 * vz) * dt + (r00 * ax + r01 * ay + r02 * az) * h,
-        # Euler-rate rows
-        1.0 + (cr * tp * vpitch - sr * tp * vyaw) * dt,
-        (cpi * cpi * sr * vpitch + cpi * cpi * cr * vyaw) * dt,
-        (-sr * vpitch - cr * vyaw) * dt,
-        (cr * cpi * vpitch - sr * cpi * vyaw) * dt,
-        # some ekf.cpp versions have "- cr*tp*cpi*vyaw" here; the derivative of cr*vyaw/cos(pitch) is +.
-        (sr * tp * cpi * vpitch + cr * tp * cpi * vyaw) * dt,
-    ))
+    # d/droll of the position rows: d(column VY of R)/droll = column VZ, d(column VZ)/droll = -column VY
+    j[X, ROLL] = (r02 * vy - r01 * vz) * dt + (r02 * ay - r01 * az) * h
+    j[Y, ROLL] = (r12 * vy - r11 * vz) * dt + (r12 * ay - r11 * az) * h
+    j[Z, ROLL] = (r22 * vy - r21 * vz) * dt + (r22 * ay - r21 * az) * h
+    # d/dpitch of the position rows
+    j[X, PITCH] = (dx0 * vx + dx1 * vy + dx2 * vz) * dt + (dx0 * ax + dx1 * ay + dx2 * az) * h
+    j[Y, PITCH] = (dy0 * vx + dy1 * vy + dy2 * vz) * dt + (dy0 * ax + dy1 * ay + dy2 * az) * h
+    j[Z, PITCH] = (dz0 * vx + dz1 * vy + dz2 * vz) * dt + (dz0 * ax + dz1 * ay + dz2 * az) * h
+    # d/dyaw of x and y: d(row X of R)/dyaw = -row Y, d(row Y)/dyaw = row X (z does not depend on yaw)
+    j[X, YAW] = -(r10 * vx + r11 * vy + r12 * vz) * dt - (r10 * ax + r11 * ay + r12 * az) * h
+    j[Y, YAW] = (r00 * vx + r01 * vy + r02 * vz) * dt + (r00 * ax + r01 * ay + r02 * az) * h
+    # Euler-rate rows
+    j[ROLL, ROLL] = 1.0 + (cr * tp * vpitch - sr * tp * vyaw) * dt
+    j[ROLL, PITCH] = (cpi * cpi * sr * vpitch + cpi * cpi * cr * vyaw) * dt
+    j[PITCH, ROLL] = (-sr * vpitch - cr * vyaw) * dt
+    j[YAW, ROLL] = (cr * cpi * vpitch - sr * cpi * vyaw) * dt
+    # some ekf.cpp versions have "- cr*tp*cpi*vyaw" here; the derivative of cr*vyaw/cos(pitch) is +.
+    j[YAW, PITCH] = (sr * tp * cpi * vpitch + cr * tp * cpi * vyaw) * dt
     return f, j, f @ x
 
 
@@ -336,10 +343,37 @@ class Rewindable(ABC):
         return x.tolist(), (p00, p01, p10, p11, pyaw)
 
 
+_MASK_INDICES: dict[tuple[bool, ...], NDArray[np.int64]] = {}
+
+
+def _mask_indices(mask: tuple[bool, ...]) -> NDArray[np.int64]:
+    """The state indices a 15-entry update mask selects (measurements come with a handful of masks)."""
+    idx = _MASK_INDICES.get(mask)
+    if idx is None:
+        idx = _MASK_INDICES[mask] = np.array([i for i, on in enumerate(mask) if on], dtype=np.int64)
+    return idx
+
+
+@lru_cache(maxsize=256)
+def _gate_table(gate: Gate, threshold: float) -> FloatArray:
+    """Squared-Mahalanobis gate for each measurement dimension 0..15 (the compiled correct picks by size)."""
+    return np.array([gate_threshold_sq(gate, threshold, n) if n else math.inf for n in range(STATE_SIZE + 1)])
+
+
 class Ekf(Rewindable):
     """The 15-state filter: predict(t) to an absolute time, correct(measurement) -> accepted."""
 
-    def __init__(self, params: EkfParams) -> None:
+    def __init__(self, params: EkfParams, compiled: bool = False) -> None:
+        """compiled=True runs the numba kernels (core/ekf_jit.py) where numba is installed and two_d_mode is
+        off; else the numpy path (the reference, and the live daemon's)."""
+        # ekf_jit is imported only when asked for: numba and its kernels hold ~110 MB, which a replay earns
+        # back in speed and a live daemon (100 measurements a second) does not.
+        self._jit: ModuleType | None = None
+        if compiled and not params.two_d_mode:
+            from roverd.core import ekf_jit
+
+            self._jit = ekf_jit if ekf_jit.AVAILABLE else None
+        self.compiled = self._jit is not None
         self._params = params
         self._q = params.process_noise_matrix()
         self._x = params.initial_state_vector()
@@ -378,7 +412,11 @@ class Ekf(Rewindable):
         dt = t - self._t
         if dt <= 0.0:
             return
-        self._predict_dt(dt)
+        if self._jit is not None:
+            self._jit.predict(self._x, self._p, self._q, dt, self._params.dynamic_process_noise_covariance,
+                              MAX_VARIANCE)
+        else:
+            self._predict_dt(dt)
         self._t = t
 
     def _process_noise(self) -> FloatArray:
@@ -438,12 +476,48 @@ class Ekf(Rewindable):
         if not self._initialized:
             self._initialize(m)
             return True
+        if self._jit is not None and self._t is not None:
+            # predict and correct in one compiled call (the common path: half the call overhead)
+            dt = m.t - self._t
+            code = self._kernel(self._jit.process, m, (self._q, dt, self._params.dynamic_process_noise_covariance,
+                                                      MAX_VARIANCE))
+            if dt > 0.0:
+                self._t = m.t
+            return code if code is not None else self._correct_numpy(m)
         if self._t is None or m.t > self._t:
             self.predict(m.t)
         return self.correct(m)
 
+    def _kernel(self, fn: Any, m: Measurement, predict_args: tuple[Any, ...]) -> bool | None:
+        """Run a compiled correct (or process); None when S was singular and the numpy path must decide."""
+        idx = _mask_indices(m.update_mask)
+        gate = _gate_table(m.gate, m.mahalanobis_threshold)
+        floor = self._params.variance_floor
+        try:
+            code = fn(self._x, self._p, *predict_args, idx, m.vector, m.covariance, floor, gate)
+        except TypeError:  # numba takes only writable C-contiguous float64: copy what a caller built otherwise
+            code = fn(self._x, self._p, *predict_args, idx, np.array(m.vector, dtype=np.float64),
+                      np.array(m.covariance, dtype=np.float64), floor, gate)
+        jit = self._jit
+        assert jit is not None  # only the compiled paths call this
+        if code == jit.ACCEPTED:
+            return True
+        if code == jit.GATED:
+            return False
+        if code == jit.REPAIR:
+            self._p = ensure_psd(self._p, self._params.variance_floor)
+            return True
+        return None  # S was not positive definite: nothing changed; numpy inverts by LU
+
     def correct(self, m: Measurement) -> bool:
         """Fuse one measurement; True if fused, False if gated out or nothing finite was measured."""
+        if self._jit is not None:
+            code = self._kernel(self._jit.correct, m, ())
+            if code is not None:
+                return code
+        return self._correct_numpy(m)
+
+    def _correct_numpy(self, m: Measurement) -> bool:
         z, r, mask = self._effective(m)
         idx = self._valid_indices(z, r, mask)
         n = idx.size

@@ -471,6 +471,13 @@ class ImuSensor:
         self._direct = self._joint and params.mounting.is_identity and not params.differential \
             and not params.relative
         self._pose_mask = self._orientation.mask
+        # what every acceleration sample needs of the (frozen) parameters, computed once
+        self._mount_rot = params.mounting.rotation()
+        self._accel_mask = (False,) * 12 + tuple(_rotate_mask(self._mount_rot, params.config[12:15]))
+        self._gravity = np.array([0.0, 0.0, params.gravitational_acceleration_mps2])
+        lever = params.mounting.translation()
+        # w x (w x p) is exactly 0 without a lever arm (the filter's w is finite): skip it then
+        self._lever = lever if params.lever_arm_acceleration and lever.any() else None
         # merged() reads neither the filter state nor anything of earlier samples: its result depends on the
         # sample and these parameters alone (the fusion engines share it between filters)
         self.stateless = self._direct and not self._use_accel
@@ -581,25 +588,24 @@ class ImuSensor:
     ) -> Measurement:
         """prepareAcceleration: gravity removal, mounting rotation, optional lever-arm centripetal term."""
         p = self._p
-        mount_rot = p.mounting.rotation()
+        mount_rot = self._mount_rot
         acc = np.asarray(accel, dtype=np.float64).reshape(3)
         if p.remove_gravitational_acceleration:
             if rot_wi is None:
                 # no orientation in the message: use the filter's attitude, carried to the IMU frame
                 rot_wi = rpy_to_matrix(float(x[3]), float(x[4]), float(x[5])) @ mount_rot
             # an accelerometer at rest reads +g up; in the IMU frame that is R_world_imu^T (0, 0, g)
-            acc = acc - rot_wi.T @ np.array([0.0, 0.0, p.gravitational_acceleration_mps2])
+            acc = acc - rot_wi.T @ self._gravity
         acc_b = mount_rot @ acc
-        if p.lever_arm_acceleration:
+        if self._lever is not None:
             omega = x[9:12]
-            acc_b = acc_b - np.cross(omega, np.cross(omega, p.mounting.translation()))
-        mask = [False] * STATE_SIZE
-        mask[12:15] = _rotate_mask(mount_rot, p.config[12:15])
+            acc_b = acc_b - np.cross(omega, np.cross(omega, self._lever))
         vector = np.zeros(STATE_SIZE)
         vector[12:15] = acc_b
         cov = np.zeros((STATE_SIZE, STATE_SIZE))
         cov[12:15, 12:15] = mount_rot @ _cov(covariance, 3) @ mount_rot.T
-        return Measurement(t, vector, cov, tuple(mask), p.linear_acceleration_rejection_threshold, p.gate, p.source)
+        return Measurement(t, vector, cov, self._accel_mask, p.linear_acceleration_rejection_threshold, p.gate,
+                           p.source)
 
 
 _MaskInfo = tuple[int, NDArray[np.intp], NDArray[np.intp]]

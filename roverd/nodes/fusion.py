@@ -132,7 +132,7 @@ class FusionEngine:
 
     def __init__(self, name: str, cfg: FusionFilterConfig, config: Config,
                  shared: SharedConversions | None = None, compiled: bool = False) -> None:
-        """compiled: the planar filter through numba (replay's choice), else numpy (the live daemon's)."""
+        """compiled: the filter (15-state or planar) through numba (replay's choice), else numpy (the live daemon's)."""
         self.name = name
         self._shared = shared if shared is not None else SharedConversions()
         self.cfg = cfg
@@ -153,7 +153,7 @@ class FusionEngine:
             p0[S.X] = p0[S.Y] = UNKNOWN_POSITION_VAR_M2
             kwargs["initial_estimate_covariance"] = tuple(p0)
         params = EkfParams(**kwargs)
-        self.filter: Ekf | Ekf2d = Ekf2d(params, compiled) if cfg.two_d_mode else Ekf(params)
+        self.filter: Ekf | Ekf2d = Ekf2d(params, compiled) if cfg.two_d_mode else Ekf(params, compiled)
         self.history = FusionHistory(self.filter, cfg.history_length_s) if cfg.smooth_lagged_data else None
         self.sensors: dict[str, FusionSensorConfig] = dict(cfg.sensors)
         self._mountings = {n: mounting(sc.mounting) for n, sc in self.sensors.items()}
