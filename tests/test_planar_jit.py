@@ -176,3 +176,36 @@ def test_merged_measurement_fuses_like_its_parts_in_turn() -> None:
     np.testing.assert_allclose(one.planar_state, seq.planar_state, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(one.covariance, seq.covariance, rtol=1e-9, atol=1e-12)
     assert one.state[S.YAW] == pytest.approx(0.8, abs=0.01)
+
+
+def test_every_filter_path_caps_variances_alike() -> None:
+    # An unobserved velocity with a huge variance, predicted for 30 s: var(x) ~ 1e11 * 30^2 uncapped. Every
+    # path (15-state numpy and compiled, planar numpy and compiled) stops at MAX_VARIANCE with the same P.
+    from roverd.core import ekf_jit
+    from roverd.core.ekf import MAX_VARIANCE
+
+    p0 = [1e-9] * STATE_SIZE
+    p0[S.VX] = p0[S.VY] = 1e11
+    x0 = [0.0] * STATE_SIZE
+    x0[S.YAW] = 0.4
+    params = EkfParams(two_d_mode=True, initial_estimate_covariance=tuple(p0), initial_state=tuple(x0))
+    filters = {"ekf two_d": Ekf(params), "ekf2d numpy": Ekf2d(params), "ekf2d compiled": Ekf2d(params, True)}
+    params3 = EkfParams(initial_estimate_covariance=tuple(p0), initial_state=tuple(x0))
+    filters["ekf"] = Ekf(params3)
+    if ekf_jit.AVAILABLE:
+        filters["ekf compiled"] = Ekf(params3, compiled=True)
+    published = {}
+    for name, f in filters.items():
+        f.predict(0.0)
+        published[name] = f.estimate(30.0)[1]  # what a FusedState would carry, predicted without stepping
+        f.predict(30.0)
+    ref = filters["ekf"].covariance[np.ix_(PLANAR_MEMBERS, PLANAR_MEMBERS)]
+    for name, f in filters.items():
+        p = f.covariance
+        assert np.all(np.isfinite(p)), name
+        assert p.diagonal().max() == pytest.approx(MAX_VARIANCE, rel=1e-12), name
+        np.testing.assert_allclose(p[np.ix_(PLANAR_MEMBERS, PLANAR_MEMBERS)], ref, rtol=1e-9,
+                                   atol=1e-9 * MAX_VARIANCE, err_msg=name)
+        np.testing.assert_allclose(published[name], published["ekf"], rtol=1e-9, atol=1e-9 * MAX_VARIANCE,
+                                   err_msg=name)
+    assert min(f.covariance[S.X, S.X] for f in filters.values()) == pytest.approx(MAX_VARIANCE, rel=1e-9)

@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from roverd.core.ekf import (
+    MAX_VARIANCE,
     STATE_SIZE,
     TWO_D_FORCED,
     EkfParams,
@@ -23,6 +24,7 @@ from roverd.core.ekf import (
     Gate,
     Rewindable,
     StateMember,
+    cap_variances,
     ensure_psd,
     gate_threshold_sq,
     inv_spd,
@@ -44,11 +46,10 @@ PLANAR = np.array(
 PLANAR_SIZE = 8
 _TO_PLANAR = np.full(STATE_SIZE, -1, dtype=np.intp)
 _TO_PLANAR[PLANAR] = np.arange(PLANAR_SIZE)
-_YAW2 = 2  # index of yaw in the planar state
+# Index of each planar state entry (the Jacobian below is written entry by entry, as ekf.cpp does)
+PX, PY, PYAW, PVX, PVY, PVYAW, PAX, PAY = range(PLANAR_SIZE)
+_YAW2 = PYAW
 _EYE8 = np.eye(PLANAR_SIZE)
-# Entries of the planar Jacobian beyond the identity (flat indices), in the order planar_motion_model fills them.
-_J_AT = np.array([r * PLANAR_SIZE + c for r, c in (
-    (0, 3), (0, 4), (0, 6), (0, 7), (1, 3), (1, 4), (1, 6), (1, 7), (2, 5), (3, 6), (4, 7))], dtype=np.intp)
 _PLANAR_LIST = [int(i) for i in PLANAR]
 _FLAT_PLANAR = (PLANAR[:, None] * STATE_SIZE + PLANAR[None, :]).ravel()  # the 8x8 block inside 15x15
 _PUBLISHED_PLANAR = np.array([0, 1, PLANAR_SIZE, PLANAR_SIZE + 1, 2 * (PLANAR_SIZE + 1)])  # xx xy yx yy yaw-yaw
@@ -85,16 +86,24 @@ def _planar_block(mat: FloatArray, name: str) -> FloatArray:
 
 
 def planar_motion_model(x: FloatArray, dt: float) -> tuple[FloatArray, FloatArray]:
-    """One planar step of dt seconds: (Jacobian J, new state unwrapped) for the 8-state vector."""
-    _, _, yaw, vx, vy, _, ax, ay = x.tolist()
+    """One planar step of dt seconds: (Jacobian J, new state unwrapped) for the 8-state vector.
+
+    core/planar_jit.py compiles the same entries (tests/test_planar_jit.py holds the two equal).
+    """
+    yaw, vx, vy = float(x[PYAW]), float(x[PVX]), float(x[PVY])
+    ax, ay = float(x[PAX]), float(x[PAY])
     sy, cy = math.sin(yaw), math.cos(yaw)
     h = 0.5 * dt * dt
     j = _EYE8.copy()
-    j.put(_J_AT, (cy * dt, -sy * dt, cy * h, -sy * h, sy * dt, cy * dt, sy * h, cy * h, dt, dt, dt))
-    new = j @ x
+    # position += R(yaw) v dt + R(yaw) a dt^2 / 2; yaw += vyaw dt; v += a dt
+    j[PX, PVX], j[PX, PVY], j[PX, PAX], j[PX, PAY] = cy * dt, -sy * dt, cy * h, -sy * h
+    j[PY, PVX], j[PY, PVY], j[PY, PAX], j[PY, PAY] = sy * dt, cy * dt, sy * h, cy * h
+    j[PYAW, PVYAW] = dt
+    j[PVX, PAX], j[PVY, PAY] = dt, dt
+    new = j @ x  # the transfer function F x (J equals F but for the yaw column)
     # d/dyaw of the position rows
-    j[0, 2] = -(sy * vx + cy * vy) * dt - (sy * ax + cy * ay) * h
-    j[1, 2] = (cy * vx - sy * vy) * dt + (cy * ax - sy * ay) * h
+    j[PX, PYAW] = -(sy * vx + cy * vy) * dt - (sy * ax + cy * ay) * h
+    j[PY, PYAW] = (cy * vx - sy * vy) * dt + (cy * ax - sy * ay) * h
     return j, new
 
 
@@ -147,7 +156,8 @@ class Ekf2d(Rewindable):
         if t is not None and self._t is not None and t > self._t:
             if self._jit is not None:
                 x, p = x.copy(), p.copy()
-                self._jit.predict(x, p, self._q, t - self._t, self._params.dynamic_process_noise_covariance)
+                self._jit.predict(x, p, self._q, t - self._t, self._params.dynamic_process_noise_covariance,
+                                  MAX_VARIANCE)
             else:
                 snap = self.snapshot()
                 self.predict(t)
@@ -180,7 +190,8 @@ class Ekf2d(Rewindable):
         if dt <= 0.0:
             return
         if self._jit is not None:
-            self._jit.predict(self._x, self._p, self._q, dt, self._params.dynamic_process_noise_covariance)
+            self._jit.predict(self._x, self._p, self._q, dt, self._params.dynamic_process_noise_covariance,
+                              MAX_VARIANCE)
             self._t = t
             return
         q = self._q
@@ -195,7 +206,7 @@ class Ekf2d(Rewindable):
         # P = J P J' + Q dt
         p = j @ self._p @ j.T
         p += dt * q
-        self._p = 0.5 * (p + p.T)  # keep exact symmetry against rounding
+        self._p = cap_variances(0.5 * (p + p.T))  # keep exact symmetry against rounding; Ekf's variance cap
         self._t = t
 
     def _planar(self, m: Measurement) -> tuple[NDArray[np.intp], FloatArray, FloatArray]:
@@ -229,7 +240,8 @@ class Ekf2d(Rewindable):
         if self._jit is not None and self._t is not None:
             # predict and correct in one compiled call (the common path: half the call overhead)
             dt = m.t - self._t
-            code = self._kernel(self._jit.process, m, (self._q, dt, self._params.dynamic_process_noise_covariance))
+            code = self._kernel(self._jit.process, m, (self._q, dt, self._params.dynamic_process_noise_covariance,
+                                                      MAX_VARIANCE))
             if dt > 0.0:
                 self._t = m.t
             if code is not None:

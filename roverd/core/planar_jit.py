@@ -7,7 +7,8 @@ overhead each, so `roverd replay` spent most of its time in call overhead. numba
 may differ in the last bits); tests/test_planar_jit.py holds the two equal. Without numba (`AVAILABLE` False)
 Ekf2d uses its numpy path.
 
-`process` is predict (when dt > 0) then correct in one call, as Ekf2d.process. Return codes of `correct`:
+`predict` applies Ekf's variance cap (core/ekf.py cap_variances) as the numpy path does. `process` is predict
+(when dt > 0) then correct in one call, as Ekf2d.process. Return codes of `correct`:
 ACCEPTED, GATED, REPAIR (accepted; P failed the Cholesky check and the caller must run the eigenvalue
 repair), SINGULAR (S not positive definite: nothing changed, the caller takes the numpy path, which falls
 back to LU as Ekf does).
@@ -22,7 +23,8 @@ import numpy as np
 
 ACCEPTED, GATED, REPAIR, SINGULAR = 1, 0, 2, -1
 N = 8  # planar state size
-YAW = 2  # index of yaw in the planar state
+# Index of each planar state entry (core/ekf2d.py's order), as plain ints numba folds into the code
+PX, PY, YAW, VX, VY, VYAW, AX, AY = range(N)
 
 numba: Any
 try:
@@ -33,26 +35,20 @@ except ImportError:  # no wheel for this platform: Ekf2d runs its numpy path
 AVAILABLE = numba is not None
 
 
-def _predict(x: Any, p: Any, q: Any, dt: float, dynamic: bool) -> None:
-    yaw, vx, vy, vyaw, ax, ay = x[2], x[3], x[4], x[5], x[6], x[7]
+def _predict(x: Any, p: Any, q: Any, dt: float, dynamic: bool, cap: float) -> None:
+    yaw, vx, vy, vyaw, ax, ay = x[YAW], x[VX], x[VY], x[VYAW], x[AX], x[AY]
     sy, cy = math.sin(yaw), math.cos(yaw)
     h = 0.5 * dt * dt
     j = np.eye(N)
-    j[0, 3] = cy * dt
-    j[0, 4] = -sy * dt
-    j[0, 6] = cy * h
-    j[0, 7] = -sy * h
-    j[1, 3] = sy * dt
-    j[1, 4] = cy * dt
-    j[1, 6] = sy * h
-    j[1, 7] = cy * h
-    j[2, 5] = dt
-    j[3, 6] = dt
-    j[4, 7] = dt
+    # position += R(yaw) v dt + R(yaw) a dt^2 / 2; yaw += vyaw dt; v += a dt (core/ekf2d.py planar_motion_model)
+    j[PX, VX], j[PX, VY], j[PX, AX], j[PX, AY] = cy * dt, -sy * dt, cy * h, -sy * h
+    j[PY, VX], j[PY, VY], j[PY, AX], j[PY, AY] = sy * dt, cy * dt, sy * h, cy * h
+    j[YAW, VYAW] = dt
+    j[VX, AX], j[VY, AY] = dt, dt
     new = _mv(j, x)
     # d/dyaw of the position rows
-    j[0, 2] = -(sy * vx + cy * vy) * dt - (sy * ax + cy * ay) * h
-    j[1, 2] = (cy * vx - sy * vy) * dt + (cy * ax - sy * ay) * h
+    j[PX, YAW] = -(sy * vx + cy * vy) * dt - (sy * ax + cy * ay) * h
+    j[PY, YAW] = (cy * vx - sy * vy) * dt + (cy * ax - sy * ay) * h
     speed_sq = vx * vx + vy * vy + vyaw * vyaw
     out = _abt(_ab(j, p), j)  # J P J'
     for r in range(N):
@@ -62,6 +58,7 @@ def _predict(x: Any, p: Any, q: Any, dt: float, dynamic: bool) -> None:
                 qrc *= speed_sq
             out[r, c] += dt * qrc
     _store_symmetric(p, out)
+    _cap_variances(p, cap)
     for r in range(N):
         x[r] = new[r]
     x[YAW] = _wrap(x[YAW])
@@ -109,6 +106,24 @@ def _store_symmetric(p: Any, out: Any) -> None:
     for r in range(N):
         for c in range(N):
             p[r, c] = 0.5 * (out[r, c] + out[c, r])
+
+
+def _cap_variances(p: Any, cap: float) -> None:
+    """core/ekf.py cap_variances in place: P <- S P S, S = diag(min(1, sqrt(cap / P_ii))), when some P_ii > cap."""
+    big = False
+    for i in range(N):
+        if p[i, i] > cap:
+            big = True
+    if not big:
+        return
+    s = np.empty(N)
+    for i in range(N):
+        s[i] = math.sqrt(min(1.0, cap / max(p[i, i], cap * 1e-300)))
+    capped = np.empty((N, N))
+    for r in range(N):
+        for c in range(N):
+            capped[r, c] = p[r, c] * s[r] * s[c]
+    _store_symmetric(p, capped)
 
 
 def _cholesky_ok(a: Any, n: int, floor: float) -> bool:
@@ -217,10 +232,10 @@ def _correct(x: Any, p: Any, keep: Any, full: Any, vec: Any, cov: Any, floor: fl
     return ACCEPTED if _cholesky_ok(p, N, floor) else REPAIR
 
 
-def _process(x: Any, p: Any, q: Any, dt: float, dynamic: bool, keep: Any, full: Any, vec: Any, cov: Any,
-             floor: float, gate_by_dim: Any) -> int:
+def _process(x: Any, p: Any, q: Any, dt: float, dynamic: bool, cap: float, keep: Any, full: Any, vec: Any,
+             cov: Any, floor: float, gate_by_dim: Any) -> int:
     if dt > 0.0:
-        _predict(x, p, q, dt, dynamic)
+        _predict(x, p, q, dt, dynamic, cap)
     return _correct(x, p, keep, full, vec, cov, floor, gate_by_dim)
 
 
@@ -236,15 +251,16 @@ if numba is not None:
         _opts["cache"] = False
         _wrap = numba.njit(**_opts)(_wrap)
     # helpers without signatures: typed and compiled with the kernels that call them, below
-    _ab, _abt, _mv, _store_symmetric = (numba.njit(**_opts)(f) for f in (_ab, _abt, _mv, _store_symmetric))
+    _ab, _abt, _mv, _store_symmetric, _cap_variances = (
+        numba.njit(**_opts)(f) for f in (_ab, _abt, _mv, _store_symmetric, _cap_variances))
     _cholesky_ok = numba.njit("boolean(float64[:, ::1], int64, float64)", **_opts)(_cholesky_ok)
     _inv_spd = numba.njit("Tuple((float64[:, ::1], boolean))(float64[:, ::1], int64)", **_opts)(_inv_spd)
     predict = numba.njit(
-        "void(float64[::1], float64[:, ::1], float64[:, ::1], float64, boolean)", **_opts)(_predict)
+        "void(float64[::1], float64[:, ::1], float64[:, ::1], float64, boolean, float64)", **_opts)(_predict)
     correct = numba.njit(
         "int64(float64[::1], float64[:, ::1], int64[::1], int64[::1], float64[::1], float64[:, ::1], float64,"
         " float64[::1])", **_opts)(_correct)
     _predict, _correct = predict, correct
     process = numba.njit(
-        "int64(float64[::1], float64[:, ::1], float64[:, ::1], float64, boolean, int64[::1], int64[::1],"
+        "int64(float64[::1], float64[:, ::1], float64[:, ::1], float64, boolean, float64, int64[::1], int64[::1],"
         " float64[::1], float64[:, ::1], float64, float64[::1])", **_opts)(_process)
