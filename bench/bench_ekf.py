@@ -1,5 +1,6 @@
-"""Microseconds per fused measurement (predict + correct): Ekf, Ekf in two_d_mode, Ekf2d (compiled and numpy)
-and filterpy's EKF.
+"""Microseconds per fused measurement (predict + correct): Ekf (compiled and numpy), Ekf in two_d_mode, Ekf2d
+(compiled and numpy) and filterpy's EKF. Goal: the 15-state step (compiled, as replay runs it) at most 1/3 of
+filterpy's.
 
 All filters run side by side in each round on the same 6-value measurements (yaw, vx, vy, vyaw, ax, ay at
 50 Hz). filterpy's ExtendedKalmanFilter gets the same state size (15), the same measurement size and, to do
@@ -115,6 +116,7 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
     planar = EkfParams(two_d_mode=True)
     steppers = {
         "ekf15": _roverd_stepper(Ekf(EkfParams()), first),
+        "ekf15_compiled": _roverd_stepper(Ekf(EkfParams(), compiled=True), first),  # numba where available
         "ekf15_two_d": _roverd_stepper(Ekf(planar), first),
         "ekf2d": _roverd_stepper(Ekf2d(planar, compiled=True), first),  # compiled (numba) where available
         "ekf2d_numpy": _roverd_stepper(Ekf2d(planar), first),
@@ -128,8 +130,12 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         for name, step in steppers.items():
             runs[name].append(step(chunk) / len(chunk) * 1e6)
     med = {k: statistics.median(v) for k, v in runs.items()}
+    compiled_ratio = med["ekf15_compiled"] / med["filterpy"]
     return {
         "ekf15_us_per_measurement": round(med["ekf15"], 2),
+        "ekf15_compiled_us_per_measurement": round(med["ekf15_compiled"], 2),
+        "ekf15_compiled": int(Ekf(EkfParams(), compiled=True).compiled),
+        "ratio_ekf15_numpy_to_compiled": round(med["ekf15"] / med["ekf15_compiled"], 2),
         "ekf15_two_d_us_per_measurement": round(med["ekf15_two_d"], 2),
         "ekf2d_us_per_measurement": round(med["ekf2d"], 2),
         "ekf2d_compiled": int(Ekf2d(planar, compiled=True).compiled),
@@ -140,6 +146,9 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         "filterpy_ekf_numpy_inv_us_per_measurement": round(med["filterpy_numpy_inv"], 2),
         "ratio_ekf15_to_filterpy": round(med["ekf15"] / med["filterpy"], 3),
         "ratio_ekf15_to_filterpy_numpy_inv": round(med["ekf15"] / med["filterpy_numpy_inv"], 3),
+        "ratio_ekf15_compiled_to_filterpy": round(compiled_ratio, 3),
+        "ratio_ekf15_compiled_to_filterpy_numpy_inv": round(med["ekf15_compiled"] / med["filterpy_numpy_inv"], 3),
+        "goal_ekf15_compiled_to_filterpy": f"<= 0.333: {'met' if compiled_ratio <= 1 / 3 else 'missed'}",
         "ratio_ekf2d_to_filterpy": round(med["ekf2d"] / med["filterpy"], 3),
         "ratio_ekf2d_to_filterpy_numpy_inv": round(med["ekf2d"] / med["filterpy_numpy_inv"], 3),
         "ratio_ekf2d_to_ekf15_two_d": round(med["ekf2d"] / med["ekf15_two_d"], 3),

@@ -1,25 +1,79 @@
 """Replay speed of the simulated 5.5-minute field loop through the three fusion configurations, and the
-headless recording speed, both as multiples of real time; with where the replay's time goes."""
+headless recording speed, both as multiples of real time; with where the replay's time goes. Then
+robot_localization's Jackal bag (61 s) through etc/jackal-bag.toml (its own 3D test configuration, plus the
+2D and odometry-only variants): `roverd replay` from the shell (wall time of the whole process, and its CPU
+time, which load on a shared machine inflates less), and each configuration alone in-process."""
 
 from __future__ import annotations
 
 import gc
 import logging
+import os
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 from roverd import config as config_mod
 from roverd.record.reader import ReadReport, read_log
-from roverd.record.rosbag import BAG_TOPIC_TYPES
+from roverd.record.rosbag import BAG_TOPIC_TYPES, read_bag
 from roverd.replay import RAW_TOPICS, replay
 from roverd.sim.headless import run_headless
 from roverd.sim.scenarios import field_loop
 
+ROOT = Path(__file__).resolve().parent.parent
+JACKAL_BAG = ROOT.parent / "shared" / "data" / "rosbag" / "jackal-odom-imu-61s.bag"
+JACKAL_CONFIG = ROOT / "etc" / "jackal-bag.toml"
+GOAL_X_REAL_TIME = 200
+
+
+def _shell_replay(argv: list[str], repeats: int) -> tuple[float, float]:
+    """Medians of (wall s, CPU s of user + system) of `python -m roverd replay ARGV`, as from a shell."""
+    walls, cpus = [], []
+    for _ in range(repeats):
+        before = os.times()
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "roverd", "replay", *argv], cwd=ROOT, check=True,
+                       capture_output=True, timeout=300)
+        walls.append(time.perf_counter() - t0)
+        after = os.times()
+        cpus.append(after.children_user - before.children_user + after.children_system - before.children_system)
+    return statistics.median(walls), statistics.median(cpus)
+
+
+def jackal(quick: bool = False) -> dict[str, float | int | str]:
+    """robot_localization's Jackal bag through etc/jackal-bag.toml: from the shell and per configuration."""
+    if not JACKAL_BAG.exists():
+        return {"jackal_bag": "absent"}
+    cfg = config_mod.load(JACKAL_CONFIG, env={})
+    repeats = 1 if quick else 3
+    duration = replay(str(JACKAL_BAG), cfg, ["odom"], jobs=1).duration_s  # also warms numba's cache
+    wall, cpu = _shell_replay([str(JACKAL_BAG), "--config", str(JACKAL_CONFIG)], repeats)
+    out: dict[str, float | int | str] = {
+        "jackal_bag_s": round(duration, 1),
+        "jackal_shell_wall_s": round(wall, 3),
+        "jackal_shell_cpu_s": round(cpu, 3),
+        "jackal_shell_x_real_time": round(duration / wall, 1),
+        "jackal_shell_cpu_x_real_time": round(duration / cpu, 1),
+        "jackal_goal_x_real_time": GOAL_X_REAL_TIME,
+    }
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        sum(1 for _ in read_bag(str(JACKAL_BAG), dict(cfg.replay.topic_map)))
+    read = (time.perf_counter() - t0) / repeats
+    out["jackal_read_decode_only_x_real_time"] = round(duration / read, 1)
+    for name in cfg.fusion.configs:
+        walls = [replay(str(JACKAL_BAG), cfg, [name], jobs=1).wall_s for _ in range(repeats)]
+        key = name.replace("+", "_").replace(" ", "_")
+        out[f"jackal_{key}_only_x_real_time"] = round(duration / statistics.median(walls), 1)
+        out[f"jackal_{key}_only_read_share"] = round(read / statistics.median(walls), 3)
+    return out
+
 
 def run(quick: bool = False) -> dict[str, float | int | str]:
-    """Record the loop headless once, replay it (3 configurations) several times; medians."""
+    """Record the loop headless once, replay it (3 configurations) several times; medians. Then the Jackal bag."""
     logging.getLogger("roverd").setLevel(logging.WARNING)
     scenario = field_loop(long_leg_m=12.0, short_leg_m=7.0, duration_s=60.0) if quick else field_loop()
     repeats = 1 if quick else 3
@@ -62,7 +116,8 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         for name in names:
             key = name.replace("+", "_")
             out[f"replay_{key}_only_x_real_time"] = round(duration / statistics.median(per_config[name]), 1)
-        return out
+    out.update(jackal(quick))
+    return out
 
 
 if __name__ == "__main__":
