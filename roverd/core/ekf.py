@@ -397,6 +397,19 @@ class Ekf(Rewindable):
         """Copy of the 15x15 estimate error covariance."""
         return self._p.copy()
 
+    def estimate(self, t: float | None) -> tuple[list[float], tuple[float, float, float, float, float]]:
+        """As Rewindable.estimate; compiled, the prediction runs on copies of x and P (no snapshot, no restore)."""
+        x, p = self._x, self._p
+        if t is not None and self._t is not None and t > self._t:
+            if self._jit is not None:
+                x, p = x.copy(), p.copy()
+                self._jit.predict(x, p, self._q, t - self._t, self._params.dynamic_process_noise_covariance,
+                                  MAX_VARIANCE)
+            else:
+                x, p = self.predicted(t)
+        p00, p01, p10, p11, pyaw = p.take(_PUBLISHED_COV).tolist()
+        return x.tolist(), (p00, p01, p10, p11, pyaw)
+
     def set_state(self, state: FloatArray, covariance: FloatArray, t: float) -> None:
         """Overwrite state (15), covariance (15x15) and time t (s); marks the filter initialized."""
         self._x = np.array(state, dtype=np.float64).reshape(STATE_SIZE)

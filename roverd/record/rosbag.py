@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from mcap.reader import SeekingReader
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
@@ -93,6 +94,9 @@ def _quat(q: Any) -> Quat:
 
 
 def _floats(a: Any) -> tuple[float, ...]:
+    if isinstance(a, np.ndarray) and a.dtype == np.float64 and a.ndim == 1:
+        # how rosbags gives a float64[N] field: tolist() makes the same Python floats in one call
+        return tuple(a.tolist())
     return tuple(float(x) for x in a)
 
 
@@ -220,10 +224,13 @@ def _describe(exc: BaseException) -> str:
 @contextmanager
 def _open(path: str | Path) -> Iterator[AnyReader]:
     """The bag, open; BagError when it is not one (or its header or index is damaged)."""
-    # ROS1 bags carry their message definitions; ROS2 bags before Iron do not, so default to a ROS2 store.
+    # ROS1 bags carry their message definitions; ROS2 bags before Iron do not, so default to a ROS2 store
+    # (built only for those: importing its message tables costs ~0.1 s of CPU per process).
     paths = _bag_paths(path)
     try:
-        reader = AnyReader(paths, default_typestore=get_typestore(Stores.ROS2_HUMBLE))  # reads ROS2 metadata
+        ros1 = all(p.suffix == ".bag" for p in paths)  # how AnyReader tells the formats apart
+        default = None if ros1 else get_typestore(Stores.ROS2_HUMBLE)
+        reader = AnyReader(paths, default_typestore=default)  # reads ROS2 metadata
         reader.open()  # reads a ROS1 bag's header and index
     except Exception as exc:  # noqa: BLE001 - rosbags raises its own errors, but also UnicodeDecodeError,
         # KeyError, struct.error ... on files that only look like bags; every one means "cannot read this bag".
