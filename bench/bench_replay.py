@@ -69,6 +69,13 @@ def jackal(quick: bool = False) -> dict[str, float | int | str]:
         key = name.replace("+", "_").replace(" ", "_")
         out[f"jackal_{key}_only_x_real_time"] = round(duration / statistics.median(walls), 1)
         out[f"jackal_{key}_only_read_share"] = round(read / statistics.median(walls), 3)
+    # side by side: robot_localization's 3D configuration through the compiled and the numpy 15-state filter
+    fast, slow = [], []
+    for _ in range(repeats):
+        fast.append(replay(str(JACKAL_BAG), cfg, ["odom+imu"], jobs=1).wall_s)
+        slow.append(replay(str(JACKAL_BAG), cfg, ["odom+imu"], jobs=1, compiled=False).wall_s)
+    out["jackal_odom_imu_numpy_filter_x_real_time"] = round(duration / statistics.median(slow), 1)
+    out["ratio_jackal_odom_imu_numpy_to_compiled"] = round(statistics.median(slow) / statistics.median(fast), 2)
     return out
 
 

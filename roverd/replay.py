@@ -220,33 +220,34 @@ def _messages(path: str, config: Config, report: ReadReport | BagReport) -> Iter
 
 
 def replay(path: str, config: Config, names: list[str] | None = None,
-           progress: TextIO | None = None, jobs: int | None = None) -> ReplayResult:
+           progress: TextIO | None = None, jobs: int | None = None, compiled: bool = True) -> ReplayResult:
     """Run the log through the chosen fusion configurations (default: all) and collect their estimates.
 
     The configurations are independent, so with `jobs` > 1 (default: config replay.jobs; 0 = one per CPU)
     they are split over forked processes that each read the log: the result is the same as in one process.
+    compiled: the filters through numba (FusionEngine's); False runs the numpy reference paths (benches, tests).
     """
     started = time.perf_counter()
     chosen = list(names or config.fusion.configs)
     # Unknown names fail here, before anything forks; the compiled kernels the configurations need load here
     # once (from numba's cache), and the forked workers inherit them.
-    build_engines(config, chosen, compiled=True)
+    build_engines(config, chosen, compiled=compiled)
     if not is_rosbag(path):
         _check_mcap(path)
     groups = _split(config, chosen, _jobs(config.replay.jobs if jobs is None else jobs, len(chosen)))
     if len(groups) == 1:
-        return _replay(path, config, chosen, progress)
+        return _replay(path, config, chosen, progress, compiled)
     ctx = multiprocessing.get_context("fork")
     children = []
     for group in groups[1:]:
         receive, send = ctx.Pipe(duplex=False)
-        proc = ctx.Process(target=_child, args=(send, path, config, group), daemon=True)
+        proc = ctx.Process(target=_child, args=(send, path, config, group, compiled), daemon=True)
         proc.start()
         send.close()
         children.append((proc, receive))
     parts: list[tuple[dict[str, tuple[str, _Rows, _Extra]], dict[str, NavSat]] | BaseException] = []
     try:
-        result = _replay(path, config, groups[0], progress)  # this process takes the first share
+        result = _replay(path, config, groups[0], progress, compiled)  # this process takes the first share
         for _, receive in children:
             try:
                 parts.append(receive.recv())
@@ -314,11 +315,11 @@ _Rows = list[tuple[Any, ...]]
 _Extra = tuple[dict[str, tuple[int, int]], list[tuple[float, float, float, bool]], int]
 
 
-def _child(send: Any, path: str, config: Config, names: list[str]) -> None:
+def _child(send: Any, path: str, config: Config, names: list[str], compiled: bool) -> None:
     """A worker process: replay its share and send the tracks (or the error) back."""
     part: tuple[dict[str, tuple[str, _Rows, _Extra]], dict[str, NavSat]] | BaseException
     try:
-        result = _replay(path, config, names, None)
+        result = _replay(path, config, names, None, compiled)
         # estimates as plain tuples: a third of the pickling cost of the dataclasses, both ways
         fields = [f.name for f in dataclasses.fields(FusedState)]
         tracks = {n: (t.frame, [tuple(getattr(s, f) for f in fields) for s in t.states],
@@ -332,9 +333,10 @@ def _child(send: Any, path: str, config: Config, names: list[str]) -> None:
         send.close()
 
 
-def _replay(path: str, config: Config, names: list[str], progress: TextIO | None) -> ReplayResult:
+def _replay(path: str, config: Config, names: list[str], progress: TextIO | None,
+            compiled: bool = True) -> ReplayResult:
     started = time.perf_counter()
-    engines: dict[str, FusionEngine] = build_engines(config, names, compiled=True)
+    engines: dict[str, FusionEngine] = build_engines(config, names, compiled=compiled)
     tracks = {n: Track(n, e.frame) for n, e in engines.items()}
     for e in engines.values():
         if e.navsat is not None:

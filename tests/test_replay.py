@@ -83,6 +83,17 @@ def test_jackal_3d_ends_where_robot_localization_does(jackal_json: dict) -> None
     assert full["final"]["z"] == pytest.approx(RL_FINAL_XYZ[2], abs=0.07)
 
 
+def test_jackal_3d_compiled_equals_the_numpy_filter() -> None:
+    # replay's compiled 15-state filter against the numpy reference on the whole bag: the same answer
+    cfg = load(JACKAL, env={})
+    fast = replay(str(BAG), cfg, ["odom+imu"], jobs=1).tracks["odom+imu"]
+    ref = replay(str(BAG), cfg, ["odom+imu"], jobs=1, compiled=False).tracks["odom+imu"]
+    assert len(fast.states) == len(ref.states) > 3000
+    a, b = fast.final, ref.final
+    assert math.dist((a.x_m, a.y_m, a.z_m), (b.x_m, b.y_m, b.z_m)) < 1e-6
+    assert a.yaw_rad == pytest.approx(b.yaw_rad, abs=1e-9)
+
+
 def test_jackal_imu_fixes_the_skid_steer_heading(jackal_json: dict) -> None:  # type: ignore[type-arg]
     full, flat, odom = (jackal_json["fusion"][n] for n in ("odom+imu", "odom+imu 2d", "odom"))
     # The odometry's path length is right; its heading is not (skid steering over-reports turning 7x).
