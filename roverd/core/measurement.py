@@ -474,7 +474,8 @@ class ImuSensor:
         # what every acceleration sample needs of the (frozen) parameters, computed once
         self._mount_rot = params.mounting.rotation()
         self._accel_mask = (False,) * 12 + tuple(_rotate_mask(self._mount_rot, params.config[12:15]))
-        self._gravity = np.array([0.0, 0.0, params.gravitational_acceleration_mps2])
+        self._g = params.gravitational_acceleration_mps2
+        self._rotated = bool(params.mounting.roll_rad or params.mounting.pitch_rad or params.mounting.yaw_rad)
         lever = params.mounting.translation()
         # w x (w x p) is exactly 0 without a lever arm (the filter's w is finite): skip it then
         self._lever = lever if params.lever_arm_acceleration and lever.any() else None
@@ -594,16 +595,19 @@ class ImuSensor:
             if rot_wi is None:
                 # no orientation in the message: use the filter's attitude, carried to the IMU frame
                 rot_wi = rpy_to_matrix(float(x[3]), float(x[4]), float(x[5])) @ mount_rot
-            # an accelerometer at rest reads +g up; in the IMU frame that is R_world_imu^T (0, 0, g)
-            acc = acc - rot_wi.T @ self._gravity
-        acc_b = mount_rot @ acc
+            # an accelerometer at rest reads +g up; in the IMU frame that is R_world_imu^T (0, 0, g), i.e. g times
+            # the last row of R_world_imu
+            acc = acc - rot_wi[2] * self._g
+        # into base_link (an unrotated mounting: as it is)
+        acc_b = mount_rot @ acc if self._rotated else acc
         if self._lever is not None:
             omega = x[9:12]
             acc_b = acc_b - np.cross(omega, np.cross(omega, self._lever))
         vector = np.zeros(STATE_SIZE)
         vector[12:15] = acc_b
         cov = np.zeros((STATE_SIZE, STATE_SIZE))
-        cov[12:15, 12:15] = mount_rot @ _cov(covariance, 3) @ mount_rot.T
+        cov3 = _cov(covariance, 3)
+        cov[12:15, 12:15] = mount_rot @ cov3 @ mount_rot.T if self._rotated else cov3
         return Measurement(t, vector, cov, self._accel_mask, p.linear_acceleration_rejection_threshold, p.gate,
                            p.source)
 
