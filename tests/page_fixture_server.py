@@ -39,10 +39,30 @@ SONAR_MAX_RANGE_M = 3.0
 WALL_HALF_SIZE_M = 4.0  # the fake world: a square yard around the start, plus one post
 POST_XY_M = (2.0, 1.0)
 POST_RADIUS_M = 0.3
+# The local estimate has no absolute fix: its position variance grows with the distance rolled (m^2 per m), along
+# and across the track, so that after a 20-minute drive its 2-sigma ellipse is as big as the lot driven in.
+VAR_ALONG_PER_M = 0.05
+VAR_ACROSS_PER_M = 0.1
+# fast_forward's drive: laps of a 30 m x 15 m parking-lot loop at 0.5 m/s, (duration s, linear m/s, angular rad/s)
+LAP = ((60.0, 0.5, 0.0), (math.pi, 0.5, 0.5), (30.0, 0.5, 0.0), (math.pi, 0.5, 0.5)) * 2
+LAP_S = sum(seg[0] for seg in LAP)
+SIM_STEP_S = 0.05
+
+
+def lap_command(t_s: float) -> tuple[float, float]:
+    """The (linear m/s, angular rad/s) of the parking-lot lap at t_s seconds into the drive."""
+    t = t_s % LAP_S
+    for duration_s, lin, ang in LAP:
+        if t < duration_s:
+            return lin, ang
+        t -= duration_s
+    return LAP[-1][1], LAP[-1][2]
 CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                  ".css": "text/css; charset=utf-8"}
-# The page must work under this policy (no inline script, nothing from elsewhere); the daemon may send it too.
-PAGE_CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data:; "
+# The page must work under this policy (no inline script, nothing from elsewhere but the default map tiles); the
+# daemon may send it too.
+PAGE_CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; "
+            "img-src 'self' data: https://tile.openstreetmap.org; "
             "connect-src 'self' ws: wss:; base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
 
 
@@ -96,6 +116,7 @@ class FakeRover:
     imu_samples: int = 0
     gps_fixes: int = 0
     gps: dict[str, Any] | None = None
+    path_m: float = 0.0  # distance rolled, for the odometry covariance
 
     def __post_init__(self) -> None:
         self.rng = random.Random(self.seed)
@@ -119,6 +140,7 @@ class FakeRover:
         want_v, want_w = (0.0, 0.0) if (self.estop or self.deadman_expired()) else self.cmd
         self.vx_mps += max(-MAX_ACCEL_MPS2 * dt_s, min(MAX_ACCEL_MPS2 * dt_s, want_v - self.vx_mps))
         self.vyaw_rps += max(-MAX_ANG_ACCEL_RPS3 * dt_s, min(MAX_ANG_ACCEL_RPS3 * dt_s, want_w - self.vyaw_rps))
+        self.path_m += abs(self.vx_mps) * dt_s
         x, y, yaw = self.truth
         self.truth = [x + self.vx_mps * math.cos(yaw) * dt_s, y + self.vx_mps * math.sin(yaw) * dt_s,
                       yaw + self.vyaw_rps * dt_s]
@@ -163,13 +185,18 @@ class FakeRover:
         ml, mr = v - w * TRACK_WIDTH_M / 2, v + w * TRACK_WIDTH_M / 2
         mx, my, myaw = self.truth[0] + 0.05, self.truth[1] - 0.03, self.truth[2] + 0.01
         lat, lon = self._latlon(mx, my)
-        dist_var = 0.01 + 0.02 * math.hypot(*self.odom[:2])
+        d = self.path_m
+        var_along, var_lat = 0.01 + VAR_ALONG_PER_M * d, 0.01 + VAR_ACROSS_PER_M * d
+        co, si = math.cos(self.odom[2]), math.sin(self.odom[2])
+        cxx, cxy, cyy = co * co * var_along + si * si * var_lat, co * si * (var_along - var_lat), \
+            si * si * var_along + co * co * var_lat
         mode = "estop" if self.estop else ("idle" if self.deadman_expired() else "teleop")
         return {
             "t": round(self.t_s, 3),
             "mode": mode,
             "odom": {"x": self.odom[0], "y": self.odom[1], "yaw": self.odom[2], "vx": v, "vyaw": w,
-                     "cov_xy": [[dist_var, 0.3 * dist_var], [0.3 * dist_var, 0.5 * dist_var]], "var_yaw": 0.001},
+                     "cov_xy": [[cxx, cxy], [cxy, cyy]],
+                     "var_yaw": 0.001},
             "map": {"x": mx, "y": my, "yaw": myaw, "lat": lat, "lon": lon,
                     "cov_xy": [[0.25, 0.0], [0.0, 0.16]], "var_yaw": 0.002},
             "wheels": {"left": {"target_mps": tl, "measured_mps": ml, "command": tl / MAX_WHEEL_MPS},
@@ -195,6 +222,8 @@ class FixtureServer:
         self.rover = FakeRover(seed=seed)
         # Applied to every state document before sending (tests use it to send nulls and partial documents).
         self.state_filter: Callable[[dict[str, Any]], dict[str, Any]] | None = None
+        self.silent = False      # True: keep the sockets open but send no state (a daemon that hangs)
+        self.refuse_ws = False   # True: answer WebSocket upgrades with 503 (a daemon that is gone)
         self._received: list[Received] = []
         self._lock = threading.Lock()
         # each open WebSocket and its TCP transport (aborted to fake a network drop)
@@ -217,6 +246,32 @@ class FixtureServer:
             self._received.clear()
             self.rover = FakeRover(seed=self.rover.seed)
         self.state_filter = None
+        self.silent = False
+        self.refuse_ws = False
+
+    def fast_forward(self, sim_s: float, doc_every_s: float = 0.5, timeout_s: float = 30.0) -> None:
+        """Drive laps of the parking-lot loop for sim_s simulated seconds as fast as the page takes the states
+        (one every doc_every_s of simulated time); returns when the last one is sent."""
+        assert self._loop is not None
+        asyncio.run_coroutine_threadsafe(self._fast_forward(sim_s, doc_every_s), self._loop).result(timeout_s)
+
+    async def _fast_forward(self, sim_s: float, doc_every_s: float) -> None:
+        rover = self.rover
+        start_s, next_doc_s = rover.t_s, rover.t_s + doc_every_s
+        while rover.t_s - start_s < sim_s:
+            rover.on_cmd_vel(*lap_command(rover.t_s - start_s))
+            rover.step(SIM_STEP_S)
+            if rover.t_s >= next_doc_s:
+                next_doc_s += doc_every_s
+                await self._send_state()
+        rover.on_cmd_vel(0.0, 0.0)
+
+    async def _send_state(self) -> None:
+        text = json.dumps({"type": "state", **self._doc()})
+        for ws in list(self._clients):
+            if not ws.closed:
+                with contextlib.suppress(ConnectionError, RuntimeError):
+                    await ws.send_str(text)
 
     def drop_clients(self) -> None:
         """Close every WebSocket as a network drop would (abnormal close), to exercise reconnect."""
@@ -271,11 +326,14 @@ class FixtureServer:
             self.recording = bool(body.get("recording"))
             self._record({"type": "record", "recording": self.recording, "via": "http"})
         return web.json_response({"recording": self.recording, "available": True,
-                                  "path": "recordings/fixture.mcap" if self.recording else None})
+                                  "path": "recordings/fixture.mcap" if self.recording else None,
+                                  "bytes": 2_400_000 if self.recording else 0})
 
     async def _ws(self, request: web.Request) -> web.StreamResponse:
         if not self._authorised(request, allow_query=True):
             return self._unauthorised()
+        if self.refuse_ws:
+            return web.json_response({"error": "unavailable", "detail": "the fake daemon is down"}, status=503)
         origin = request.headers.get("Origin")
         if origin is not None and origin != f"{request.scheme}://{request.host}":
             return web.json_response({"error": "forbidden_origin", "detail": origin}, status=403)
@@ -331,11 +389,8 @@ class FixtureServer:
             now = loop.time()
             self.rover.step(now - last)
             last = now
-            text = json.dumps({"type": "state", **self._doc()})
-            for ws in list(self._clients):
-                if not ws.closed:
-                    with contextlib.suppress(ConnectionError, RuntimeError):
-                        await ws.send_str(text)
+            if not self.silent:
+                await self._send_state()
 
     def make_app(self) -> web.Application:
         """The aiohttp application (GET /, /{file}, /api/state, POST /api/estop, GET /api/ws)."""

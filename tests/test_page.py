@@ -7,16 +7,21 @@ page itself sees, so the same helper drives the real daemon:
     with DaemonProcess(["-m", "roverd", "run", "--port", "0"]) as d:      # see test_page_drives_the_daemon
         drive_page(page, d.url(), d.token(), screenshot=ARTIFACTS / "page-daemon.png")
 
-Screenshots land in test-artifacts/page.png (mid-drive) and test-artifacts/page-phone.png.
+Screenshots land in test-artifacts/page.png (mid-drive) and test-artifacts/page-phone.png; the two after a
+20-minute drive (page-1280x800.png, page-390x844.png) go to test-artifacts/ too, or to the folder named by
+ROVERD_SCREENSHOTS (`ROVERD_SCREENSHOTS=docs/img pytest tests/test_page.py` refreshes the ones in the docs).
+
+No test reaches the internet: map tiles are answered by Playwright routes (a generated PNG, or a failure).
 """
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +39,29 @@ CHROMIUM_ARGS = [
 ]
 SEND_RATE_HZ = 20.0
 STOPPED_MPS = 0.05  # |odom.vx| below this counts as stopped
+TILE_HOST = "https://tile.openstreetmap.org/"
+TILE_RGB = (170, 211, 223)  # the generated tile's colour (OSM's water blue), told apart from the grid's near-white
+TWENTY_MINUTES_S = 20 * 60.0
+# A map pixel that is "plain": the canvas background or the grid (light and nearly grey). Sampled every 7th pixel.
+PLAIN_FRACTION_JS = """() => {
+  const c = document.getElementById('map'), d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+  let plain = 0, n = 0;
+  for (let i = 0; i < d.length; i += 4 * 7) {
+    n += 1;
+    const r = d[i], g = d[i + 1], b = d[i + 2], a = d[i + 3], lo = Math.min(r, g, b), hi = Math.max(r, g, b);
+    if (a === 0 || (lo >= 225 && hi - lo <= 12)) plain += 1;
+  }
+  return plain / n;
+}"""
+TILE_FRACTION_JS = """([r0, g0, b0]) => {
+  const c = document.getElementById('map'), d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+  let hit = 0, n = 0;
+  for (let i = 0; i < d.length; i += 4 * 7) {
+    n += 1;
+    if (Math.abs(d[i] - r0) < 6 && Math.abs(d[i + 1] - g0) < 6 && Math.abs(d[i + 2] - b0) < 6) hit += 1;
+  }
+  return hit / n;
+}"""
 
 
 def _unavailable(message: str) -> None:
@@ -80,6 +108,51 @@ def server() -> Iterator[FixtureServer]:
         s.stop()
 
 
+def _tile_png() -> bytes:
+    """A 256 px map tile: flat TILE_RGB with a darker 1 px border (what the route answers for every tile)."""
+    from PIL import Image, ImageDraw
+
+    img = Image.new("RGB", (256, 256), TILE_RGB)
+    ImageDraw.Draw(img).rectangle((0, 0, 255, 255), outline=(120, 160, 175))
+    out = io.BytesIO()
+    img.save(out, format="PNG")
+    return out.getvalue()
+
+
+@dataclass
+class TileServer:
+    """Playwright's stand-in for tile.openstreetmap.org: answers with a generated PNG, or fails when told to."""
+
+    failing: bool = False
+    requests: list[tuple[str, str | None]] = field(default_factory=list)  # (url, Referer)
+
+    def install(self, context: Any) -> None:
+        png = _tile_png()
+
+        def handle(route: Any) -> None:
+            self.requests.append((route.request.url, route.request.headers.get("referer")))
+            if self.failing:
+                route.fulfill(status=503, body="tile server down", headers={"Access-Control-Allow-Origin": "*"})
+            else:
+                route.fulfill(status=200, body=png, content_type="image/png",
+                              headers={"Access-Control-Allow-Origin": "*", "Cache-Control": "max-age=600"})
+
+        context.route(TILE_HOST + "**", handle)
+
+    def zxy(self) -> list[tuple[int, int, int]]:
+        """The (z, x, y) of every tile asked for, in order."""
+        out = []
+        for url, _ in self.requests:
+            z, x, y = url[len(TILE_HOST):].removesuffix(".png").split("/")
+            out.append((int(z), int(x), int(y)))
+        return out
+
+
+@pytest.fixture
+def tiles() -> TileServer:
+    return TileServer()
+
+
 @pytest.fixture
 def page_problems() -> list[str]:
     """Uncaught page errors, console errors and requests that left the daemon, seen by the `page` fixture."""
@@ -87,21 +160,28 @@ def page_problems() -> list[str]:
 
 
 @pytest.fixture
-def page(browser: Any, server: FixtureServer, page_problems: list[str]) -> Iterator[Any]:
-    """A desktop-sized page in a fresh context; fails the test on any page error, console error or foreign request."""
+def page(browser: Any, server: FixtureServer, page_problems: list[str], tiles: TileServer) -> Iterator[Any]:
+    """A desktop-sized page in a fresh context; fails the test on any page error, console error or request that
+    goes neither to the daemon nor to the (routed) tile server."""
     server.reset()
     context = browser.new_context(viewport={"width": 1280, "height": 800})
+    tiles.install(context)
     p = context.new_page()
-    p.on("pageerror", lambda err: page_problems.append(f"page error: {err}"))
-    p.on("console", lambda m: page_problems.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
-    p.on("request", lambda r: None if r.url.startswith((server.base_url, "ws://127.0.0.1", "data:"))
-         else page_problems.append(f"request off the daemon: {r.url}"))
+    _watch(p, server, page_problems)
     try:
         yield p
         assert p.evaluate("roverdPage.errors().count") == 0, p.evaluate("roverdPage.errors().last")
         assert page_problems == []
     finally:
         context.close()
+
+
+def _watch(p: Any, server: FixtureServer, problems: list[str]) -> None:
+    p.on("pageerror", lambda err: problems.append(f"page error: {err}"))
+    p.on("console", lambda m: problems.append(f"console {m.type}: {m.text} at {m.location.get('url')}")
+         if m.type == "error" else None)
+    p.on("request", lambda r: None if r.url.startswith((server.base_url, "ws://127.0.0.1", "data:", TILE_HOST))
+         else problems.append(f"request off the daemon: {r.url}"))
 
 
 # ---------------------------------------------------------------------------------------------------- helpers
@@ -272,6 +352,7 @@ def test_page_drives_the_daemon(browser: Any) -> None:
     with DaemonProcess(["-m", "roverd", "run", "--port", "0"]) as daemon:
         base_url, token = daemon.url(), daemon.token()
         context = browser.new_context(viewport={"width": 1280, "height": 800})
+        TileServer().install(context)  # the simulator's GPS gives the map a datum: tiles from the route, not the net
         try:
             page = context.new_page()
             errors: list[str] = []
@@ -480,9 +561,14 @@ def test_record_button_toggles_the_daemons_recorder(page: Any, server: FixtureSe
     button.click()
     page.wait_for_function("() => document.querySelector('#record').dataset.recording === 'true'", timeout=3000)
     assert server.recording and button.text_content() == "■ Stop rec"
+    # the file's name and size on the map, without hovering (a phone cannot)
+    status = page.locator("#rec-status")
+    assert status.is_visible() and status.inner_text() == "● REC fixture.mcap · 2.4 MB"
+    box = status.bounding_box()
+    assert box is not None and 0 <= box["y"] and box["y"] + box["height"] <= 800
     button.click()
     page.wait_for_function("() => document.querySelector('#record').dataset.recording === 'false'", timeout=3000)
-    assert not server.recording
+    assert not server.recording and status.is_hidden()
 
 
 def test_fusion_counts_and_a_rejection_warning_are_shown(page: Any, server: FixtureServer) -> None:
@@ -525,3 +611,232 @@ def test_the_phone_apps_problem_is_shown_with_the_phone_link(page: Any, server: 
     page.wait_for_function("() => roverdPage.state().links.phone.problem === undefined", timeout=2000)
     page.wait_for_timeout(300)
     assert "permission" not in page.inner_text("#l-phone")
+
+
+# ---------------------------------------------------------------------------------------------------- a long drive
+def _screenshot(page: Any, name: str) -> Path:
+    """A CSS-pixel screenshot, palette-quantised to stay small, into $ROVERD_SCREENSHOTS or test-artifacts/."""
+    from PIL import Image
+
+    folder = Path(os.environ.get("ROVERD_SCREENSHOTS") or ARTIFACTS)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / name
+    img = Image.open(io.BytesIO(page.screenshot(scale="css"))).convert("RGB")
+    img.quantize(colors=128, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
+    return path
+
+
+def _drive_twenty_minutes(page: Any, server: FixtureServer) -> None:
+    """Laps of the parking lot for 20 simulated minutes; returns when the page has the last state."""
+    t0_s = float(_state(page)["t"])
+    server.fast_forward(TWENTY_MINUTES_S)
+    page.wait_for_function(f"() => roverdPage.state().t >= {t0_s + TWENTY_MINUTES_S}", timeout=5000)
+    page.wait_for_timeout(300)  # the auto-fit eases in over a few frames
+
+
+def test_map_stays_readable_after_twenty_minutes(page: Any, server: FixtureServer, tiles: TileServer) -> None:
+    page.goto(f"{server.base_url}/#token={server.token}")
+    page.wait_for_function("() => roverdPage.state() !== null && roverdPage.connection() === 'live'", timeout=5000)
+    page.click("#tiles")  # the grid, so that "plain" means the map background
+    assert page.get_attribute("#tiles", "aria-pressed") == "false"
+    requested = len(tiles.requests)
+    _drive_twenty_minutes(page, server)
+    cov = _state(page)["odom"]["cov_xy"]
+    # the dead-reckoning ellipse is now wider than the lot (2 sigma across > 15 m): filled, it would cover the map
+    assert 2 * math.sqrt(min(cov[0][0], cov[1][1])) > 10.0, cov
+    plain = page.evaluate(PLAIN_FRACTION_JS)
+    print(f"after 20 simulated minutes {plain:.1%} of the map is background or grid")
+    assert plain >= 0.85, f"only {plain:.1%} of the map is un-tinted"
+    assert len(tiles.requests) == requested, "tiles were fetched with the layer switched off"
+    _screenshot(page, "page-1280x800.png")
+
+
+def test_phone_after_twenty_minutes_keeps_the_essentials_on_screen(browser: Any, server: FixtureServer) -> None:
+    server.reset()
+    context = browser.new_context(viewport={"width": 390, "height": 844}, device_scale_factor=2, is_mobile=True,
+                                  has_touch=True)
+    TileServer().install(context)
+    problems: list[str] = []
+    try:
+        page = context.new_page()
+        _watch(page, server, problems)
+        page.goto(f"{server.base_url}/#token={server.token}&tiles=off")
+        page.wait_for_function("() => roverdPage.state() !== null && roverdPage.connection() === 'live'",
+                               timeout=5000)
+        assert page.is_hidden(".hint"), "the keyboard hint shows on a touch screen"
+        _drive_twenty_minutes(page, server)
+        plain = page.evaluate(PLAIN_FRACTION_JS)
+        print(f"phone: after 20 simulated minutes {plain:.1%} of the map is background or grid")
+        assert plain >= 0.75, f"only {plain:.1%} of the map is un-tinted"
+        # hold the joystick forward with a finger, as a driver does
+        cx, cy, radius = _joy_geometry(page)
+        cdp = context.new_cdp_session(page)
+        cdp.send("Input.dispatchTouchEvent", {"type": "touchStart", "touchPoints": [{"x": cx, "y": cy}]})
+        for k in range(1, 5):
+            cdp.send("Input.dispatchTouchEvent", {"type": "touchMove",
+                                                  "touchPoints": [{"x": cx, "y": cy - k * radius / 4}]})
+        page.wait_for_function("() => (roverdPage.state()?.odom?.vx ?? 0) > 0.3", timeout=3000)
+        page.wait_for_timeout(300)
+        header = page.locator("#top").bounding_box()
+        assert header is not None and header["height"] <= 48, f"the header wraps: {header}"
+        for sel in ("#conn", "#mode", "#h-speed", "#h-links", "#estop", "#record"):
+            box = page.locator(sel).bounding_box()
+            assert box is not None and page.is_visible(sel), sel
+            assert box["x"] >= 0 and box["x"] + box["width"] <= 390 and box["y"] >= 0 and \
+                box["y"] + box["height"] <= 844, f"{sel} is off the screen: {box}"
+        assert page.inner_text("#mode") == "teleop"
+        speed = float(page.inner_text("#h-speed").removesuffix(" m/s"))
+        assert speed > 0.3, page.inner_text("#h-speed")
+        assert page.get_attribute("#h-arduino-dot", "data-state") == "up"
+        assert page.evaluate("scrollY") == 0
+        _screenshot(page, "page-390x844.png")
+        cdp.send("Input.dispatchTouchEvent", {"type": "touchEnd", "touchPoints": []})
+        _wait_stopped(page)
+        assert page.evaluate("roverdPage.errors().count") == 0
+        assert problems == []
+    finally:
+        context.close()
+
+
+# ---------------------------------------------------------------------------------------------------- states
+def test_idle_reads_as_idle_and_a_missing_command_as_a_warning(page: Any, server: FixtureServer) -> None:
+    page.goto(f"{server.base_url}/#token={server.token}")
+    page.wait_for_function("() => roverdPage.state()?.safety?.deadman_expired === true", timeout=5000)
+    page.wait_for_timeout(300)
+    flag = page.locator("#s-deadman")
+    neutral = page.locator("#s-obstacle").evaluate("e => getComputedStyle(e).backgroundColor")
+    assert page.inner_text("#mode") == "mode idle"
+    assert "expired" not in flag.inner_text() and flag.inner_text().startswith("idle")
+    assert flag.get_attribute("data-level") == "idle"
+    assert flag.evaluate("e => getComputedStyle(e).backgroundColor") == neutral == "rgb(234, 238, 242)"
+    assert page.inner_text("#s-estop") == "e-stop off"
+    page.keyboard.down("w")
+    page.wait_for_function("() => roverdPage.state().mode === 'teleop'", timeout=2000)
+    page.wait_for_timeout(300)
+    assert flag.inner_text() == "driving" and flag.get_attribute("data-level") == "ok"
+    # commands held on the page but the daemon says none arrive: that is the warning
+    server.state_filter = lambda doc: {**doc, "safety": {**doc["safety"], "deadman_expired": True}}
+    page.wait_for_timeout(400)
+    assert flag.inner_text() == "commands not arriving (deadman)" and flag.get_attribute("data-level") == "warn"
+    assert flag.evaluate("e => getComputedStyle(e).backgroundColor") != neutral
+    page.keyboard.up("w")
+
+
+def test_estop_greys_out_the_joystick_and_it_sends_nothing(page: Any, server: FixtureServer) -> None:
+    page.goto(f"{server.base_url}/#token={server.token}")
+    page.wait_for_function("() => roverdPage.connection() === 'live'", timeout=5000)
+    joy = page.locator("#joy")
+    assert joy.get_attribute("aria-disabled") == "false" and page.is_hidden("#joy-lock")
+    page.click("#estop")
+    page.wait_for_function("() => roverdPage.state()?.safety?.estop === true", timeout=2000)
+    assert joy.get_attribute("aria-disabled") == "true" and page.is_visible("#joy-lock")
+    assert page.inner_text("#joy-lock").replace("\n", " ") == "E-STOP latched"
+    assert float(page.locator("#knob").evaluate("e => getComputedStyle(e).opacity")) <= 0.3
+    cx, cy, radius = _joy_geometry(page)
+    t_ms, t_s = _now_ms(page), time.monotonic()
+    page.mouse.move(cx, cy)
+    page.mouse.down()
+    page.mouse.move(cx, cy - radius, steps=3)
+    page.wait_for_timeout(500)
+    assert page.locator("#knob").evaluate("e => e.style.transform") == "", "the knob followed the finger"
+    assert not [m for m in _sent(page, "cmd_vel", t_ms) if m["linear"] or m["angular"]]
+    assert not [r for r in server.received("cmd_vel", t_s) if r.msg["linear"] or r.msg["angular"]]
+    page.mouse.up()
+    page.click("#estop")
+    page.wait_for_function("() => document.getElementById('joy').getAttribute('aria-disabled') === 'false'",
+                           timeout=2000)
+    assert page.is_hidden("#joy-lock")
+
+
+def test_links_go_stale_when_their_data_does(page: Any, server: FixtureServer, page_problems: list[str]) -> None:
+    page.goto(f"{server.base_url}/#token={server.token}")
+    page.wait_for_function("() => roverdPage.connection() === 'live'", timeout=5000)
+    page.wait_for_timeout(300)
+    assert page.inner_text("#l-arduino").startswith("connected")
+    # 1. the daemon still says "connected", but the Arduino's frame counter stopped
+    server.state_filter = lambda doc: {**doc, "links": {**doc["links"], "arduino": {
+        "connected": True, "frames": 1234, "crc_errors": 0}}}
+    page.wait_for_function("() => document.getElementById('l-arduino').textContent.startsWith('STALE')",
+                           timeout=3000)
+    assert page.get_attribute("#h-arduino-dot", "data-state") == "stale"
+    assert page.inner_text("#l-phone").startswith("connected")
+    server.state_filter = None
+    page.wait_for_function("() => document.getElementById('l-arduino').textContent.startsWith('connected')",
+                           timeout=2000)
+    # 2. the daemon hangs: the socket stays open, no state arrives
+    server.silent = True
+    t_ms = _now_ms(page)
+    page.wait_for_function("() => document.getElementById('l-arduino').textContent.startsWith('unknown')",
+                           timeout=3000)
+    assert _now_ms(page) - t_ms < 1600, "the stale links took too long to show"
+    assert page.inner_text("#h-speed") == "— m/s" and page.get_attribute("#h-phone-dot", "data-state") == "unknown"
+    # 3. the daemon is gone: the socket drops and every reconnect is refused
+    server.silent, server.refuse_ws = False, True
+    server.drop_clients()
+    page.wait_for_function("() => roverdPage.connection() === 'lost'", timeout=3000)
+    page.wait_for_timeout(300)
+    assert page.inner_text("#l-arduino").startswith("unknown · no news from the daemon for")
+    assert not page.inner_text("#l-phone").startswith("connected")
+    # Chromium logs the refused upgrades and the 503 answers on the console: expected here, nothing else is
+    assert all("503" in p or "WebSocket" in p for p in page_problems), page_problems
+    page_problems.clear()
+    server.refuse_ws = False
+
+
+# ---------------------------------------------------------------------------------------------------- map tiles
+def _tile_of(lat: float, lon: float, z: int) -> tuple[int, int]:
+    n = 2**z
+    lat_r = math.radians(lat)
+    return int((lon + 180) / 360 * n), int((1 - math.asinh(math.tan(lat_r)) / math.pi) / 2 * n)
+
+
+def test_osm_tiles_under_the_track_with_attribution(page: Any, server: FixtureServer, tiles: TileServer) -> None:
+    page.goto(f"{server.base_url}/#token={server.token}")
+    page.wait_for_function("() => document.getElementById('map').dataset.tiles === 'shown'", timeout=5000)
+    attrib = page.locator("#map-attrib")
+    assert attrib.is_visible() and attrib.inner_text() == "© OpenStreetMap contributors"
+    assert attrib.locator("a").get_attribute("href") == "https://www.openstreetmap.org/copyright"
+    page.wait_for_timeout(500)
+    share = page.evaluate(TILE_FRACTION_JS, list(TILE_RGB))
+    assert share > 0.5, f"tiles cover only {share:.0%} of the map"
+    # the tile under the rover was asked for, at a zoom of about one tile pixel per screen pixel (4 m in 900 px)
+    doc = _state(page)
+    zs = {z for z, _, _ in tiles.zxy()}
+    assert zs and min(zs) >= 17, zs
+    z = max(zs)
+    assert (z, *_tile_of(doc["map"]["lat"], doc["map"]["lon"], z)) in tiles.zxy()
+    # each tile once (kept in memory), and only the page's origin as the Referer: no path, no token
+    assert len(tiles.zxy()) == len(set(tiles.zxy()))
+    assert {ref for _, ref in tiles.requests} == {server.base_url + "/"}
+
+
+def test_a_failing_tile_server_falls_back_to_the_grid(page: Any, server: FixtureServer, tiles: TileServer,
+                                                      page_problems: list[str]) -> None:
+    tiles.failing = True
+    page.goto(f"{server.base_url}/#token={server.token}")
+    page.wait_for_function("() => document.getElementById('map').dataset.tiles === 'unavailable'", timeout=5000)
+    page.wait_for_function("() => roverdPage.state() !== null", timeout=2000)
+    page.wait_for_timeout(800)
+    assert tiles.requests, "no tile was asked for"
+    asked = len(tiles.requests)
+    assert page.is_hidden("#map-attrib")
+    assert page.evaluate(PLAIN_FRACTION_JS) > 0.85
+    # no hammering: after the first failures the page waits before asking again
+    page.wait_for_timeout(1000)
+    assert len(tiles.requests) == asked <= 6
+    assert all("503" in p and TILE_HOST in p for p in page_problems), page_problems
+    page_problems.clear()
+
+
+def test_no_tiles_without_a_datum(page: Any, server: FixtureServer, tiles: TileServer) -> None:
+    # a global estimate without lat/lon, then none at all (no GPS): nothing to place a tile by
+    server.state_filter = lambda doc: {**doc, "map": {**doc["map"], "lat": None, "lon": None}}
+    page.goto(f"{server.base_url}/#token={server.token}")
+    page.wait_for_function("() => roverdPage.state() !== null", timeout=5000)
+    page.wait_for_timeout(700)
+    assert page.get_attribute("#map", "data-tiles") == "nodatum"
+    server.state_filter = lambda doc: {**doc, "map": None, "gps": None}
+    page.wait_for_function("() => roverdPage.state().map === null", timeout=2000)
+    page.wait_for_timeout(700)
+    assert tiles.requests == [] and page.is_hidden("#map-attrib")
+    assert page.get_attribute("#map", "data-tiles") == "nodatum"

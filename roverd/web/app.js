@@ -12,6 +12,9 @@
   const AUTH_CLOSE_CODE = 4401;         // the server's "bad token" WebSocket close code
   const JOY_DEADZONE = 0.08;            // fraction of the pad radius that reads as zero
   const SENT_LOG_SIZE = 400;
+  const DOC_STALE_MS = 1000;            // no state document for this long: the links' last words are old news
+  const LINK_STALE_MS = { arduino: 1500, phone: 3000 };  // "connected" but no counter moved: stale (GPS is 1 Hz)
+  const LINK_COUNTERS = { arduino: ['frames'], phone: ['imu_samples', 'gps_fixes'] };
 
   const $ = (id) => document.getElementById(id);
 
@@ -32,6 +35,8 @@
     return n.toFixed(digits) + (unit ? ' ' + unit : '');
   }
   function deg(rad) { const n = num(rad); return n === null ? null : n * 180 / Math.PI; }
+  // a heading in (-180, 180]: an unwrapped yaw (several turns) says nothing more to the driver
+  function headingDeg(rad) { const d = deg(rad); return d === null ? null : 180 - ((((180 - d) % 360) + 360) % 360); }
   function setText(id, text) { const el = $(id); if (el && el.textContent !== text) el.textContent = text; }
   function setAttr(id, name, value) { const el = $(id); if (el && el.getAttribute(name) !== value) el.setAttribute(name, value); }
   function storageGet(store, key) { try { return store.getItem(key); } catch (e) { return null; } }
@@ -55,18 +60,22 @@
   // ---------------------------------------------------------------- token
   // The token arrives once in the fragment (never sent to the server in a request line or a Referer),
   // then lives in sessionStorage for this tab only and is wiped from the address bar and history.
-  function takeTokenFromFragment() {
+  // `#tiles=URL` (a template with {z}, {x}, {y}) or `#tiles=off` chooses the map layer and is remembered.
+  const fragment = { token: null, tiles: null };
+  (function takeFragment() {
     const hash = location.hash.replace(/^#/, '');
-    if (!hash) return null;
+    if (!hash) return;
     const params = new URLSearchParams(hash);
-    const tok = params.get('token');
-    if (tok === null) return null;
+    const tok = params.get('token'), tiles = params.get('tiles');
+    if (tok === null && tiles === null) return;
     params.delete('token');
+    params.delete('tiles');
     const rest = params.toString();
     history.replaceState(null, '', location.pathname + location.search + (rest ? '#' + rest : ''));
-    return tok.trim() || null;
-  }
-  let token = takeTokenFromFragment();
+    fragment.token = tok === null ? null : tok.trim() || null;
+    fragment.tiles = tiles;
+  })();
+  let token = fragment.token;
   if (token) storageSet(sessionStorage, TOKEN_KEY, token);
   else token = storageGet(sessionStorage, TOKEN_KEY);
 
@@ -92,7 +101,7 @@
 
   // ---------------------------------------------------------------- connection
   const conn = { ws: null, status: 'connecting', backoffMs: BACKOFF_MIN_MS, timer: null, lastMsgAt: 0,
-                 msgTimes: [] };
+                 lastStateAt: 0, msgTimes: [] };
 
   function setStatus(status, label) {
     conn.status = status;
@@ -198,6 +207,7 @@
     if (!obj(msg)) return;
     conn.lastMsgAt = performance.now();
     if (msg.type === 'state') {
+      conn.lastStateAt = conn.lastMsgAt;
       conn.msgTimes.push(conn.lastMsgAt);
       if (conn.msgTimes.length > 40) conn.msgTimes.shift();
       try { onState(msg); } catch (e) { noteError('state', e); }
@@ -215,6 +225,7 @@
 
   function onState(s) {
     lastState = s;
+    noteLinkCounters(s);
     try { map.add(s); } catch (e) { noteError('map', e); }
     updateEstop();
     if (estopLatched()) drive.inhibited = true;
@@ -223,8 +234,18 @@
   }
 
   // ---------------------------------------------------------------- drive: joystick, keys, 20 Hz sender
-  const settings = Object.assign({ maxSpeed: 0.5, maxTurn: 1.5 },
+  const settings = Object.assign({ maxSpeed: 0.5, maxTurn: 1.5, tiles: true, tileUrl: null },
     (() => { try { return JSON.parse(storageGet(localStorage, SETTINGS_KEY) || '{}'); } catch (e) { return {}; } })());
+  function saveSettings() { storageSet(localStorage, SETTINGS_KEY, JSON.stringify(settings)); }
+  if (fragment.tiles !== null) {
+    const t = fragment.tiles.trim();
+    if (t === 'off') settings.tiles = false;
+    else if (/^https?:\/\/[^\s]+$/.test(t) && ['{z}', '{x}', '{y}'].every((k) => t.includes(k))) {
+      settings.tiles = true; settings.tileUrl = t;
+    } else if (t === 'default' || t === 'on') { settings.tiles = true; settings.tileUrl = null; }
+    else setTimeout(() => notice('tiles= ignored: give an http(s) URL with {z}, {x} and {y}, "off" or "default"', 8000), 0);
+    saveSettings();
+  }
   const drive = {
     joy: null,           // {lin, ang} in -1..1 while the pad is held
     keys: new Set(),     // held key codes
@@ -307,9 +328,18 @@
     knob.style.transform = '';
     pad.setAttribute('data-active', 'false');
   }
+  // Under a latched (or just pressed) e-stop the pad is greyed out and ignores touches: it must not look live.
+  function joyDisabled() { return estopLatched() || estopPending(); }
+  function updateJoyEnabled() {
+    const off = joyDisabled();
+    setAttr('joy', 'data-disabled', off ? 'true' : 'false');
+    setAttr('joy', 'aria-disabled', off ? 'true' : 'false');
+    if (off && joyPointer !== null) releaseJoy();
+  }
   pad.addEventListener('pointerdown', (e) => {
     if (joyPointer !== null || (e.pointerType === 'mouse' && e.button !== 0)) return;
     e.preventDefault();
+    if (joyDisabled()) { notice('e-stop latched: release it to drive'); return; }
     joyPointer = e.pointerId;
     try { pad.setPointerCapture(e.pointerId); } catch (err) { /* synthetic pointer */ }
     pad.setAttribute('data-active', 'true');
@@ -354,7 +384,7 @@
     const update = () => {
       settings[key] = Number(input.value);
       setText(id + '-out', show(settings[key]));
-      storageSet(localStorage, SETTINGS_KEY, JSON.stringify(settings));
+      saveSettings();
     };
     input.addEventListener('input', update);
     update();
@@ -418,6 +448,7 @@
     estopBtn.textContent = latched ? 'RELEASE E-STOP' : (pending ? 'E-STOP…' : 'E-STOP');
     estopBtn.setAttribute('data-latched', latched ? 'true' : 'false');
     estopBtn.setAttribute('data-pending', pending ? 'true' : 'false');
+    updateJoyEnabled();
   }
 
   // ---------------------------------------------------------------- the map (map.js)
@@ -427,32 +458,75 @@
     colors: { odom: color('--odom', '#1f6feb'), map: color('--map', '#d9730d'), truth: color('--truth', '#2da44e'),
               scan: color('--scan', '#cf222e'), gps: color('--gps', '#8250df') },
     onAuto: (on) => $('fit').setAttribute('aria-pressed', on ? 'true' : 'false'),
+    tileUrl: settings.tileUrl || $('map').getAttribute('data-tile-url'),
+    tilesOn: settings.tiles,
+    // the attribution shows whenever a tile is on the screen
+    onTiles: (status) => { $('map-attrib').hidden = status !== 'shown'; setAttr('map', 'data-tiles', status); },
   });
   $('fit').addEventListener('click', () => map.fit());
+  const tilesBtn = $('tiles');
+  tilesBtn.setAttribute('aria-pressed', settings.tiles ? 'true' : 'false');
+  tilesBtn.addEventListener('click', () => {
+    settings.tiles = !settings.tiles;
+    saveSettings();
+    map.setTiles(settings.tiles);
+    tilesBtn.setAttribute('aria-pressed', settings.tiles ? 'true' : 'false');
+  });
   $('clear-paths').addEventListener('click', () => map.clear());
 
   // ---------------------------------------------------------------- readouts
-  function linkText(l, keys) {
-    if (!obj(l)) return '—';
-    const parts = [l.connected === true ? 'connected' : l.connected === false ? 'DOWN' : '?'];
-    for (const [k, label] of keys) { const v = num(l[k]); if (v !== null) parts.push(label + ' ' + v); }
+  // A link is only as "connected" as the newest word about it: when the daemon goes quiet (or the page lost it)
+  // or a connected link's counters stop moving, the row says stale instead.
+  const linkSeen = { arduino: { sum: null, at: 0 }, phone: { sum: null, at: 0 } };
+  function noteLinkCounters(s) {
+    const now = performance.now();
+    for (const name of Object.keys(linkSeen)) {
+      const l = obj(pick(s, 'links', name));
+      const sum = l ? LINK_COUNTERS[name].reduce((acc, k) => acc + (num(l[k]) || 0), 0) : null;
+      const seen = linkSeen[name];
+      if (sum !== seen.sum || l === null || l.connected !== true) { seen.sum = sum; seen.at = now; }
+    }
+  }
+  // {state: 'up'|'down'|'stale'|'unknown'|'off', text}
+  function linkStatus(name, l) {
+    const now = performance.now();
+    const docAge = conn.lastStateAt ? now - conn.lastStateAt : Infinity;
+    if (conn.status !== 'live' || docAge > DOC_STALE_MS) {
+      return { state: 'unknown', text: conn.lastStateAt
+        ? 'unknown · no news from the daemon for ' + (docAge / 1000).toFixed(0) + ' s' : 'unknown' };
+    }
+    if (!obj(l)) return { state: 'unknown', text: '—' };
+    if (l.connected === false) return { state: l.configured === false ? 'off' : 'down',
+                                        text: l.configured === false ? 'not configured' : 'DOWN' };
+    if (l.connected !== true) return { state: 'unknown', text: '?' };
+    const quiet = now - linkSeen[name].at;
+    if (quiet > LINK_STALE_MS[name]) return { state: 'stale', text: 'STALE · no data for ' + (quiet / 1000).toFixed(0) + ' s' };
+    return { state: 'up', text: 'connected' };
+  }
+  function linkText(st, l, keys) {
+    const parts = [st.text];
+    if (obj(l)) for (const [k, label] of keys) { const v = num(l[k]); if (v !== null) parts.push(label + ' ' + v); }
     return parts.join(' · ');
   }
-  function setDot(id, connected) { setAttr(id, 'data-on', connected === true ? 'true' : connected === false ? 'false' : ''); }
+  function setDot(id, state) { setAttr(id, 'data-state', state); }
 
   function updateReadouts() {
     const s = lastState;
+    const fresh = conn.status === 'live' && conn.lastStateAt && performance.now() - conn.lastStateAt <= DOC_STALE_MS;
     const mode = pick(s, 'mode');
-    setText('mode', 'mode ' + (typeof mode === 'string' ? mode : '—'));
+    setText('mode-v', typeof mode === 'string' ? mode : '—');
     setAttr('mode', 'data-mode', typeof mode === 'string' ? mode : '');
+    setAttr('mode', 'data-fresh', fresh ? 'true' : 'false');
     setText('r-speed', fmt(pick(s, 'odom', 'vx'), 2, 'm/s'));
+    const vx = num(pick(s, 'odom', 'vx'));
+    setText('h-speed', fresh && vx !== null ? vx.toFixed(2) + ' m/s' : '— m/s');
     const vyaw = num(pick(s, 'odom', 'vyaw'));
     setText('r-turn', vyaw === null ? '—' : vyaw.toFixed(2) + ' rad/s (' + deg(vyaw).toFixed(0) + '°/s)');
     // a stale estimate is held, not measured: say so, and which sensors are silent
     const staleText = (p) => p.stale !== true ? ''
       : ' · STALE' + (Array.isArray(p.silent) && p.silent.length ? ' (silent: ' + p.silent.join(', ') + ')' : '');
     const poseText = (p) => !obj(p) || num(p.x) === null ? '—'
-      : fmt(p.x, 2) + ', ' + fmt(p.y, 2) + ' m · ' + fmt(deg(p.yaw), 0, '°') + staleText(p);
+      : fmt(p.x, 2) + ', ' + fmt(p.y, 2) + ' m · ' + fmt(headingDeg(p.yaw), 0, '°') + staleText(p);
     setText('r-odom', poseText(pick(s, 'odom')));
     setText('r-map', poseText(pick(s, 'map')));
     const sonarRange = num(pick(s, 'sonar', 'range_m'));
@@ -478,21 +552,49 @@
       setText('w-' + side + '-command', fmt(pick(w, 'command'), 2));
     }
     const ard = pick(s, 'links', 'arduino'), phone = pick(s, 'links', 'phone');
-    setText('l-arduino', linkText(ard, [['frames', 'frames'], ['crc_errors', 'CRC errors']]));
+    const ardSt = linkStatus('arduino', ard), phoneSt = linkStatus('phone', phone);
+    setText('l-arduino', linkText(ardSt, ard, [['frames', 'frames'], ['crc_errors', 'CRC errors']]));
     const phoneProblem = pick(phone, 'problem');  // what the phone app refused or lacks, one line
-    setText('l-phone', linkText(phone, [['imu_samples', 'IMU'], ['gps_fixes', 'fixes'], ['rejected', 'rejected']]) +
+    setText('l-phone', linkText(phoneSt, phone, [['imu_samples', 'IMU'], ['gps_fixes', 'fixes'], ['rejected', 'rejected']]) +
       (typeof phoneProblem === 'string' ? ' · ' + phoneProblem : ''));
-    setDot('l-arduino-dot', pick(ard, 'connected'));
-    setDot('l-phone-dot', pick(phone, 'connected'));
-    for (const [id, key] of [['s-estop', 'estop'], ['s-deadman', 'deadman_expired'], ['s-obstacle', 'obstacle_hold']]) {
-      setAttr(id, 'data-on', pick(s, 'safety', key) === true ? 'true' : 'false');
+    for (const [id, st] of [['arduino', ardSt], ['phone', phoneSt]]) {
+      setDot('l-' + id + '-dot', st.state);
+      setDot('h-' + id + '-dot', st.state);
     }
+    setAttr('h-links', 'title', 'Arduino: ' + ardSt.text + ' · phone: ' + phoneSt.text);
+    updateFlags(s, fresh);
     const times = conn.msgTimes;
     const rate = times.length > 1 ? (times.length - 1) * 1000 / (times[times.length - 1] - times[0]) : null;
     const age = conn.lastMsgAt ? (performance.now() - conn.lastMsgAt) / 1000 : null;
     setText('r-rate', rate === null ? '—' : rate.toFixed(0) + ' Hz · age ' + age.toFixed(1) + ' s · t ' + fmt(pick(s, 't'), 1, 's'));
     $('legend-truth').hidden = !map.hasTruth();
     updateEstop();
+  }
+
+  // The safety flags in words a driver reads right: an expired deadman is the normal idle state (nobody is
+  // driving); it is a warning only while a control is held, when it means the commands are not arriving.
+  function updateFlags(s, fresh) {
+    const safety = obj(pick(s, 'safety'));
+    const flag = (id, on, text, level) => {
+      setAttr(id, 'data-on', on ? 'true' : 'false');
+      setAttr(id, 'data-level', level);
+      setText(id, text);
+    };
+    if (!safety || !fresh) {
+      flag('s-estop', false, 'e-stop ?', '');
+      flag('s-deadman', false, 'commands ?', '');
+      flag('s-obstacle', false, 'obstacle ?', '');
+      return;
+    }
+    const estop = safety.estop === true;
+    flag('s-estop', estop, estop ? 'E-STOP latched' : 'e-stop off', estop ? 'alarm' : 'ok');
+    const expired = safety.deadman_expired === true;
+    const driving = demand() !== null && !drive.inhibited && !estop;
+    if (!expired) flag('s-deadman', false, 'driving', 'ok');
+    else if (driving) flag('s-deadman', true, 'commands not arriving (deadman)', 'warn');
+    else flag('s-deadman', true, estop ? 'stopped' : 'idle · waiting for the joystick', 'idle');
+    const hold = safety.obstacle_hold === true;
+    flag('s-obstacle', hold, hold ? 'obstacle hold' : 'path clear', hold ? 'warn' : 'ok');
   }
 
   let lastReadoutsAt = 0;
@@ -517,6 +619,15 @@
     recordBtn.textContent = recording ? '■ Stop rec' : '● Rec';
     recordBtn.title = recording && st.path ? 'Recording to ' + st.path : 'Record every topic to an MCAP file on the rover';
     recordBtn.hidden = !!(st && st.available === false);
+    // on the map, readable on a phone (no hover there): the file's name, its size, or the recorder's error
+    const path = recording && typeof st.path === 'string' ? st.path : '';
+    const size = num(st && st.bytes);
+    const err = st && typeof st.error === 'string' && st.error ? st.error : '';
+    $('rec-status').hidden = !recording && !err;
+    setAttr('rec-status', 'data-error', err ? 'true' : 'false');
+    setAttr('rec-status', 'title', path);
+    setText('rec-file', err ? 'error: ' + err
+      : (path.split('/').pop() || 'recording') + (size !== null ? ' · ' + (size / 1e6).toFixed(1) + ' MB' : ''));
   }
   function recordRequest(method, body) {
     if (!token) return Promise.resolve(null);

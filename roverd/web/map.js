@@ -1,6 +1,8 @@
 // roverd page, the live map: paths, poses, covariance, sonar and GPS from state documents, drawn on a canvas.
 // Frames (REP-105): each estimate is kept in its own frame and placed in one display frame when drawn, as rviz
 // does: the map frame (ENU) when the state has a global estimate, else the odom frame. Screen: x right, y up.
+// Under the track: OpenStreetMap-style tiles when the global estimate has a lat/lon (a datum) and the tile server
+// answers, the metric grid otherwise (no data connection, no datum, tiles switched off).
 'use strict';
 
 window.RoverMap = (function () {
@@ -10,6 +12,15 @@ window.RoverMap = (function () {
   const JUMP_RESET_M = 50;         // a pose jump this large means the daemon restarted: old paths would mislead
   const EARTH_RADIUS_M = 6371008.8;
   const NO_ECHO_BEAM_M = 3.0;      // how long to draw the beam when the sonar heard nothing
+  // Web Mercator tiles (the OSM "slippy map" scheme): 256 px squares, 2^z of them across the world
+  const TILE_PX = 256;
+  const MERCATOR_M_PER_PX_Z0 = 2 * Math.PI * 6378137 / TILE_PX;  // ground metres per tile pixel at z 0, equator
+  const MAX_TILE_ZOOM = 19;        // the deepest zoom of tile.openstreetmap.org's standard layer
+  const MIN_TILE_ZOOM = 2;
+  const MAX_TILES_PER_VIEW = 48;   // a bigger view (very zoomed out) draws the grid instead
+  const TILE_CACHE_SIZE = 400;     // decoded tiles kept in memory: a parking lot at two or three zoom levels
+  const MAX_TILES_LOADING = 6;     // parallel requests, the browser's per-host limit
+  const TILE_RETRY_MS = 30000;     // after a failed tile, ask the server again only after this long
 
   function num(v) { return typeof v === 'number' && Number.isFinite(v) ? v : null; }
   function obj(v) { return v !== null && typeof v === 'object' && !Array.isArray(v) ? v : null; }
@@ -183,7 +194,7 @@ window.RoverMap = (function () {
     const world = new World();
     const view = { cx: 0, cy: 0, scale: 40, auto: true };  // scale: CSS px per metre
     const colors = options.colors;
-    let cssW = 300, cssH = 200, dirty = true, hasState = false;
+    let cssW = 300, cssH = 200, dirty = true, hasState = false, lastTileStatus = null;
 
     function resize() {
       const r = canvas.getBoundingClientRect();
@@ -252,6 +263,91 @@ window.RoverMap = (function () {
       canvas.addEventListener(type, (e) => { pointers.delete(e.pointerId); pinchPx = null; });
     }
 
+    // ---------------------------------------------------------------- the tile layer
+    // Tiles live in memory (a Map used as an LRU) and in the browser's HTTP cache; the page never asks for a tile
+    // without a datum, while switched off, while the browser says it is offline, or within TILE_RETRY_MS of a
+    // failed tile. Fetched with CORS so the canvas stays readable (tile.openstreetmap.org allows it) and with
+    // only the page's origin as the Referer (the tile usage policy asks for one; the path carries nothing).
+    const tiles = {
+      template: options.tileUrl || null,
+      on: options.tilesOn !== false,
+      cache: new Map(),     // "z/x/y" -> {img, state: 'loading'|'ok'|'failed', at}
+      loading: 0,
+      failedAt: -Infinity,
+      requested: 0,
+
+      url(z, x, y) {
+        return this.template.replace('{z}', String(z)).replace('{x}', String(x)).replace('{y}', String(y));
+      },
+      get(z, x, y, now) {
+        const key = z + '/' + x + '/' + y;
+        let e = this.cache.get(key);
+        if (e) {
+          this.cache.delete(key); this.cache.set(key, e);  // most recently used last
+          if (e.state !== 'failed' || now - e.at < TILE_RETRY_MS) return e;
+          this.cache.delete(key);
+        }
+        if (this.loading >= MAX_TILES_LOADING || now - this.failedAt < TILE_RETRY_MS ||
+            navigator.onLine === false) return null;
+        const img = new Image();
+        e = { img: img, state: 'loading', at: now };
+        img.crossOrigin = 'anonymous';
+        img.referrerPolicy = 'origin';
+        img.decoding = 'async';
+        img.onload = () => { this.loading -= 1; e.state = 'ok'; dirty = true; };
+        img.onerror = () => {
+          this.loading -= 1; e.state = 'failed'; e.at = performance.now(); this.failedAt = e.at; dirty = true;
+        };
+        this.loading += 1;
+        this.requested += 1;
+        img.src = this.url(z, x, y);
+        this.cache.set(key, e);
+        while (this.cache.size > TILE_CACHE_SIZE) this.cache.delete(this.cache.keys().next().value);
+        return e;
+      },
+      // Draws the tiles under the view; returns 'shown', 'unavailable' (none could be drawn), 'nodatum' or 'off'.
+      draw(ref) {
+        if (!this.on || !this.template) return 'off';
+        if (!ref) return 'nodatum';
+        const coslat = Math.cos(ref.lat * Math.PI / 180);
+        // the map frame is ENU: metres east/north of the reference pose to lat/lon (equirectangular, fine over km)
+        const toLat = (y) => ref.lat + (y - ref.y) / EARTH_RADIUS_M * 180 / Math.PI;
+        const toLon = (x) => ref.lon + (x - ref.x) / (EARTH_RADIUS_M * coslat) * 180 / Math.PI;
+        const toY = (lat) => ref.y + (lat - ref.lat) * Math.PI / 180 * EARTH_RADIUS_M;
+        const toX = (lon) => ref.x + (lon - ref.lon) * Math.PI / 180 * EARTH_RADIUS_M * coslat;
+        // one tile pixel per CSS pixel, about
+        const z = Math.max(MIN_TILE_ZOOM, Math.min(MAX_TILE_ZOOM,
+          Math.round(Math.log2(MERCATOR_M_PER_PX_Z0 * coslat * view.scale))));
+        const n = Math.pow(2, z);
+        const tileX = (lon) => (lon + 180) / 360 * n;
+        const tileY = (lat) => { const r = lat * Math.PI / 180; return (1 - Math.log(Math.tan(r) + 1 / Math.cos(r)) / Math.PI) / 2 * n; };
+        const lonOf = (tx) => tx / n * 360 - 180;
+        const latOf = (ty) => Math.atan(Math.sinh(Math.PI * (1 - 2 * ty / n))) * 180 / Math.PI;
+        const x0 = view.cx - cssW / 2 / view.scale, x1 = view.cx + cssW / 2 / view.scale;
+        const y0 = view.cy - cssH / 2 / view.scale, y1 = view.cy + cssH / 2 / view.scale;
+        const tx0 = Math.floor(tileX(toLon(x0))), tx1 = Math.floor(tileX(toLon(x1)));
+        const ty0 = Math.max(0, Math.floor(tileY(toLat(y1)))), ty1 = Math.min(n - 1, Math.floor(tileY(toLat(y0))));
+        if (!(tx1 >= tx0 && ty1 >= ty0) || (tx1 - tx0 + 1) * (ty1 - ty0 + 1) > MAX_TILES_PER_VIEW) return 'unavailable';
+        const now = performance.now();
+        let drawn = 0;
+        ctx.imageSmoothingEnabled = true;
+        for (let ty = ty0; ty <= ty1; ty++) {
+          for (let tx = tx0; tx <= tx1; tx++) {
+            const e = this.get(z, ((tx % n) + n) % n, ty, now);
+            if (!e || e.state !== 'ok') continue;
+            // the tile's north-west and south-east corners on the screen (Mercator is conformal: a rectangle)
+            const left = sx(toX(lonOf(tx))), right = sx(toX(lonOf(tx + 1)));
+            const top = sy(toY(latOf(ty))), bottom = sy(toY(latOf(ty + 1)));
+            // half a pixel of overlap hides the seams between tiles
+            ctx.drawImage(e.img, left - 0.25, top - 0.25, right - left + 0.5, bottom - top + 0.5);
+            drawn += 1;
+          }
+        }
+        return drawn > 0 ? 'shown' : 'unavailable';
+      },
+    };
+    window.addEventListener('online', () => { tiles.failedAt = -Infinity; dirty = true; });
+
     // ---------------------------------------------------------------- drawing
     const sx = (x) => cssW / 2 + (x - view.cx) * view.scale;
     const sy = (y) => cssH / 2 - (y - view.cy) * view.scale;
@@ -271,6 +367,9 @@ window.RoverMap = (function () {
       for (let x = Math.ceil(x0 / step) * step; x <= x1; x += step) { ctx.moveTo(sx(x), 0); ctx.lineTo(sx(x), cssH); }
       for (let y = Math.ceil(y0 / step) * step; y <= y1; y += step) { ctx.moveTo(0, sy(y)); ctx.lineTo(cssW, sy(y)); }
       ctx.stroke();
+    }
+
+    function drawAxes() {
       // the display frame's origin: x axis red, y axis green, 1 m long (as rviz draws frames)
       ctx.lineWidth = 2;
       ctx.strokeStyle = 'rgba(207,34,46,0.5)';
@@ -323,15 +422,18 @@ window.RoverMap = (function () {
       const r2 = 2 * Math.sqrt(Math.max(0, mean - diff)) * view.scale;
       const theta = 0.5 * Math.atan2(2 * b, a - d);
       if (!(r1 > 0.5) || !Number.isFinite(r1) || !Number.isFinite(r2)) return;
+      // even its short axis far longer than the screen: the outline lies off the screen (its centre, the pose, is on it)
+      if (r2 > 10 * Math.hypot(cssW, cssH)) return;
+      // an outline only: the uncertainty of dead reckoning grows without bound, and a filled ellipse would end
+      // up tinting the whole map
       ctx.strokeStyle = stroke;
-      ctx.fillStyle = stroke;
       ctx.lineWidth = 1.5;
-      ctx.globalAlpha = 0.15;
+      ctx.setLineDash([6, 4]);
+      ctx.globalAlpha = 0.8;
       ctx.beginPath();
       ctx.ellipse(sx(p.x), sy(p.y), r1, Math.max(r2, 0.5), -theta, 0, 2 * Math.PI);  // minus: screen y is down
-      ctx.fill();
-      ctx.globalAlpha = 0.8;
       ctx.stroke();
+      ctx.setLineDash([]);
       ctx.globalAlpha = 1;
     }
 
@@ -407,6 +509,8 @@ window.RoverMap = (function () {
       ctx.clearRect(0, 0, cssW, cssH);
       const step = niceStep(80 / view.scale);
       drawGrid(step);
+      const shown = tiles.draw(T.frame === 'map' ? world.mapRef : null);  // over the grid: a missing tile shows it
+      drawAxes();
       drawGps(T.gps);
       drawPath(world.truth, T.truth, colors.truth, [6, 4]);
       drawPath(world.odom, T.odom, colors.odom);
@@ -423,12 +527,16 @@ window.RoverMap = (function () {
         ctx.textAlign = 'left';
       }
       drawScaleBar(step, T.frame);
+      if (shown !== lastTileStatus) { lastTileStatus = shown; if (options.onTiles) options.onTiles(shown); }
     }
 
     return {
       add(state) { world.add(state); hasState = true; dirty = true; },
       clear() { world.clear(); dirty = true; },
       fit() { setAuto(true); },
+      // the tile layer: switch it on or off; how many tiles it has asked the server for
+      setTiles(on) { tiles.on = !!on; dirty = true; },
+      tileRequests() { return tiles.requested; },
       hasTruth() { return world.truth.pts.length > 0 || world.pose.truth !== null; },
       frame() { return world.displayFrame(); },
       // Draw when something changed; returns true when it drew.
