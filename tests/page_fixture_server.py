@@ -46,7 +46,7 @@ VAR_ACROSS_PER_M = 0.1
 # fast_forward's drive: laps of a 30 m x 15 m parking-lot loop at 0.5 m/s, (duration s, linear m/s, angular rad/s)
 LAP = ((60.0, 0.5, 0.0), (math.pi, 0.5, 0.5), (30.0, 0.5, 0.0), (math.pi, 0.5, 0.5)) * 2
 LAP_S = sum(seg[0] for seg in LAP)
-SIM_STEP_S = 0.05
+FAST_STEP_S = 0.1  # fast_forward's physics step: the accelerations settle within it, the laps stay closed
 
 
 def lap_command(t_s: float) -> tuple[float, float]:
@@ -249,7 +249,7 @@ class FixtureServer:
         self.silent = False
         self.refuse_ws = False
 
-    def fast_forward(self, sim_s: float, doc_every_s: float = 0.5, timeout_s: float = 30.0) -> None:
+    def fast_forward(self, sim_s: float, doc_every_s: float = 1.0, timeout_s: float = 30.0) -> None:
         """Drive laps of the parking-lot loop for sim_s simulated seconds as fast as the page takes the states
         (one every doc_every_s of simulated time); returns when the last one is sent."""
         assert self._loop is not None
@@ -260,7 +260,7 @@ class FixtureServer:
         start_s, next_doc_s = rover.t_s, rover.t_s + doc_every_s
         while rover.t_s - start_s < sim_s:
             rover.on_cmd_vel(*lap_command(rover.t_s - start_s))
-            rover.step(SIM_STEP_S)
+            rover.step(FAST_STEP_S)
             if rover.t_s >= next_doc_s:
                 next_doc_s += doc_every_s
                 await self._send_state()

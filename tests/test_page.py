@@ -622,7 +622,7 @@ def _screenshot(page: Any, name: str) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / name
     img = Image.open(io.BytesIO(page.screenshot(scale="css"))).convert("RGB")
-    img.quantize(colors=128, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
+    img.quantize(colors=256, method=Image.Quantize.FASTOCTREE).save(path, optimize=True)
     return path
 
 
@@ -631,7 +631,10 @@ def _drive_twenty_minutes(page: Any, server: FixtureServer) -> None:
     t0_s = float(_state(page)["t"])
     server.fast_forward(TWENTY_MINUTES_S)
     page.wait_for_function(f"() => roverdPage.state().t >= {t0_s + TWENTY_MINUTES_S}", timeout=5000)
-    page.wait_for_timeout(300)  # the auto-fit eases in over a few frames
+    # past the burst: the live states flow again (the links read "connected") and the auto-fit has eased in
+    page.wait_for_function("() => document.getElementById('l-arduino').textContent.startsWith('connected')",
+                           timeout=3000)
+    page.wait_for_timeout(300)
 
 
 def test_map_stays_readable_after_twenty_minutes(page: Any, server: FixtureServer, tiles: TileServer) -> None:
@@ -655,7 +658,8 @@ def test_phone_after_twenty_minutes_keeps_the_essentials_on_screen(browser: Any,
     server.reset()
     context = browser.new_context(viewport={"width": 390, "height": 844}, device_scale_factor=2, is_mobile=True,
                                   has_touch=True)
-    TileServer().install(context)
+    tile_server = TileServer()
+    tile_server.install(context)
     problems: list[str] = []
     try:
         page = context.new_page()
@@ -690,6 +694,7 @@ def test_phone_after_twenty_minutes_keeps_the_essentials_on_screen(browser: Any,
         assert page.get_attribute("#h-arduino-dot", "data-state") == "up"
         assert page.evaluate("scrollY") == 0
         _screenshot(page, "page-390x844.png")
+        assert tile_server.requests == [] and page.get_attribute("#map", "data-tiles") == "off"
         cdp.send("Input.dispatchTouchEvent", {"type": "touchEnd", "touchPoints": []})
         _wait_stopped(page)
         assert page.evaluate("roverdPage.errors().count") == 0
@@ -768,7 +773,7 @@ def test_links_go_stale_when_their_data_does(page: Any, server: FixtureServer, p
     t_ms = _now_ms(page)
     page.wait_for_function("() => document.getElementById('l-arduino').textContent.startsWith('unknown')",
                            timeout=3000)
-    assert _now_ms(page) - t_ms < 1600, "the stale links took too long to show"
+    assert _now_ms(page) - t_ms < 2100, "the stale links took too long to show"
     assert page.inner_text("#h-speed") == "— m/s" and page.get_attribute("#h-phone-dot", "data-state") == "unknown"
     # 3. the daemon is gone: the socket drops and every reconnect is refused
     server.silent, server.refuse_ws = False, True
@@ -840,3 +845,16 @@ def test_no_tiles_without_a_datum(page: Any, server: FixtureServer, tiles: TileS
     page.wait_for_timeout(700)
     assert tiles.requests == [] and page.is_hidden("#map-attrib")
     assert page.get_attribute("#map", "data-tiles") == "nodatum"
+
+
+def test_the_link_chooses_the_tile_server(page: Any, server: FixtureServer, tiles: TileServer) -> None:
+    template = TILE_HOST + "custom/{z}/{x}/{y}.png"
+    page.goto(f"{server.base_url}/#token={server.token}&tiles={template}")
+    page.wait_for_function("() => document.getElementById('map').dataset.tiles === 'shown'", timeout=5000)
+    assert "tiles" not in page.evaluate("location.href")
+    assert tiles.requests and all(url.startswith(TILE_HOST + "custom/") for url, _ in tiles.requests)
+    # remembered: a reload without it asks the same server
+    tiles.requests.clear()
+    page.goto(f"{server.base_url}/")
+    page.wait_for_function("() => document.getElementById('map').dataset.tiles === 'shown'", timeout=5000)
+    assert tiles.requests and all(url.startswith(TILE_HOST + "custom/") for url, _ in tiles.requests)

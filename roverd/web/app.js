@@ -12,7 +12,7 @@
   const AUTH_CLOSE_CODE = 4401;         // the server's "bad token" WebSocket close code
   const JOY_DEADZONE = 0.08;            // fraction of the pad radius that reads as zero
   const SENT_LOG_SIZE = 400;
-  const DOC_STALE_MS = 1000;            // no state document for this long: the links' last words are old news
+  const DOC_STALE_MS = 1500;            // no state document for this long: the links' last words are old news
   const LINK_STALE_MS = { arduino: 1500, phone: 3000 };  // "connected" but no counter moved: stale (GPS is 1 Hz)
   const LINK_COUNTERS = { arduino: ['frames'], phone: ['imu_samples', 'gps_fixes'] };
 
