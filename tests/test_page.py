@@ -167,7 +167,7 @@ def page(browser: Any, server: FixtureServer, page_problems: list[str], tiles: T
     context = browser.new_context(viewport={"width": 1280, "height": 800})
     tiles.install(context)
     p = context.new_page()
-    _watch(p, server, page_problems)
+    _watch(p, server.base_url, page_problems)
     try:
         yield p
         assert p.evaluate("roverdPage.errors().count") == 0, p.evaluate("roverdPage.errors().last")
@@ -176,11 +176,12 @@ def page(browser: Any, server: FixtureServer, page_problems: list[str], tiles: T
         context.close()
 
 
-def _watch(p: Any, server: FixtureServer, problems: list[str]) -> None:
+def _watch(p: Any, base_url: str, problems: list[str]) -> None:
+    """Note page errors, console errors and requests to anything but the daemon at base_url and the tile host."""
     p.on("pageerror", lambda err: problems.append(f"page error: {err}"))
     p.on("console", lambda m: problems.append(f"console {m.type}: {m.text} at {m.location.get('url')}")
          if m.type == "error" else None)
-    p.on("request", lambda r: None if r.url.startswith((server.base_url, "ws://127.0.0.1", "data:", TILE_HOST))
+    p.on("request", lambda r: None if r.url.startswith((base_url, "ws://127.0.0.1", "data:", TILE_HOST))
          else problems.append(f"request off the daemon: {r.url}"))
 
 
@@ -356,12 +357,21 @@ def test_page_drives_the_daemon(browser: Any) -> None:
         try:
             page = context.new_page()
             errors: list[str] = []
-            page.on("pageerror", lambda err: errors.append(str(err)))
+            _watch(page, base_url, errors)
             result = drive_page(page, base_url, token, screenshot=ARTIFACTS / "page-daemon.png")
             print(f"page on the daemon: stopped {result.stop_after_release_s:.3f} s after release")
             assert result.stop_after_release_s <= 0.5
             assert page.evaluate("roverdPage.errors().count") == 0
             assert errors == []
+            assert page.inner_text("#l-arduino").startswith("connected")
+            # the daemon stops: the page must not go on calling the Arduino connected
+            daemon.stop()
+            page.wait_for_function("() => roverdPage.connection() !== 'live'", timeout=5000)
+            page.wait_for_timeout(300)
+            assert page.inner_text("#l-arduino").startswith("unknown")
+            assert page.get_attribute("#h-arduino-dot", "data-state") == "unknown"
+            # Chromium logs the refused reconnects on the console: expected now, nothing else is
+            assert all("WebSocket" in e or "ERR_CONNECTION_REFUSED" in e for e in errors), errors
         finally:
             context.close()
 
@@ -463,8 +473,11 @@ def test_phone_layout_and_touch_joystick(browser: Any, server: FixtureServer) ->
     server.reset()
     context = browser.new_context(viewport={"width": 390, "height": 844}, device_scale_factor=2, is_mobile=True,
                                   has_touch=True)
+    TileServer().install(context)
+    problems: list[str] = []
     try:
         page = context.new_page()
+        _watch(page, server.base_url, problems)
         page.goto(f"{server.base_url}/#token={server.token}")
         page.wait_for_function("() => roverdPage.connection() === 'live'", timeout=5000)
         boxes = {sel: page.locator(sel).bounding_box() for sel in ("#map", "#joy", "#estop")}
@@ -493,6 +506,7 @@ def test_phone_layout_and_touch_joystick(browser: Any, server: FixtureServer) ->
         ARTIFACTS.mkdir(exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / "page-phone.png"))
         assert page.evaluate("roverdPage.errors().count") == 0
+        assert problems == []
     finally:
         context.close()
 
@@ -663,7 +677,7 @@ def test_phone_after_twenty_minutes_keeps_the_essentials_on_screen(browser: Any,
     problems: list[str] = []
     try:
         page = context.new_page()
-        _watch(page, server, problems)
+        _watch(page, server.base_url, problems)
         page.goto(f"{server.base_url}/#token={server.token}&tiles=off")
         page.wait_for_function("() => roverdPage.state() !== null && roverdPage.connection() === 'live'",
                                timeout=5000)
