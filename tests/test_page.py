@@ -866,6 +866,7 @@ def test_the_link_chooses_the_tile_server(page: Any, server: FixtureServer, tile
     page.goto(f"{server.base_url}/#token={server.token}&tiles={template}")
     page.wait_for_function("() => document.getElementById('map').dataset.tiles === 'shown'", timeout=5000)
     assert "tiles" not in page.evaluate("location.href")
+    assert page.inner_text("#notice") == "map tiles from tile.openstreetmap.org"
     assert tiles.requests and all(url.startswith(TILE_HOST + "custom/") for url, _ in tiles.requests)
     # remembered: a reload without it asks the same server
     tiles.requests.clear()

@@ -242,6 +242,8 @@
     if (t === 'off') settings.tiles = false;
     else if (/^https?:\/\/[^\s]+$/.test(t) && ['{z}', '{x}', '{y}'].every((k) => t.includes(k))) {
       settings.tiles = true; settings.tileUrl = t;
+      // a link chose where the page sends tile requests (and so roughly where the rover is): say so
+      setTimeout(() => notice('map tiles from ' + new URL(t.replace(/[{}]/g, '')).host, 8000), 0);
     } else if (t === 'default' || t === 'on') { settings.tiles = true; settings.tileUrl = null; }
     else setTimeout(() => notice('tiles= ignored: give an http(s) URL with {z}, {x} and {y}, "off" or "default"', 8000), 0);
     saveSettings();
