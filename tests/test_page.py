@@ -729,6 +729,7 @@ def test_idle_reads_as_idle_and_a_missing_command_as_a_warning(page: Any, server
     assert flag.get_attribute("data-level") == "idle"
     assert flag.evaluate("e => getComputedStyle(e).backgroundColor") == neutral == "rgb(234, 238, 242)"
     assert page.inner_text("#s-estop") == "e-stop off"
+    assert page.is_visible(".hint"), "the keyboard hint is missing on a desktop"
     page.keyboard.down("w")
     page.wait_for_function("() => roverdPage.state().mode === 'teleop'", timeout=2000)
     page.wait_for_timeout(300)
