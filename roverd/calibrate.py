@@ -1,9 +1,12 @@
-"""`roverd calibrate ticks|track|pid`: measure the rover's odometry and wheel-loop constants, print TOML.
+"""`roverd calibrate motors|ticks|track|pid`: check the wiring, measure odometry and wheel-loop constants, print TOML.
 
 Each command runs the whole daemon (the real serial link, odometry and drive nodes; the simulator behind a
 pseudo-terminal with --sim) plus one calibration procedure, then stops the daemon and prints the result with a
 config snippet. Nothing is written to the config file: paste the snippet in.
 
+- motors: with the wheels off the ground and the drive node disabled, spin each side forward alone (bounded duty
+  and time, raw drive/motor_cmd), read both encoders, and tell per side whether the motor and the encoder run
+  forward; which way the wheels really turned comes from the simulator's truth, or is asked afterwards.
 - ticks: drive straight about --distance-m under the drive node (cmd/vel source "auto"), stop, and divide each
   wheel's counts by the distance that wheel really rolled. The distance is the straight line between start and
   end (tape, --measured-m, stdin; GPS fixes averaged at both ends; or the simulator's truth); the phone's yaw
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import logging
 import math
 import statistics
@@ -682,6 +686,212 @@ async def calibrate_pid(daemon: CalibrationDaemon, probe: Probe, wheel: str = "b
     return PidResult(relays, wheel_gains, gains, step)
 
 
+# --- motors -----------------------------------------------------------------------------------------------
+
+MOTOR_DUTY_MAX = 0.5  # the most `calibrate motors` will command: half speed, wheels in the air
+MOTOR_SPIN_MAX_S = 3.0
+MOTOR_MIN_COUNTS = 20  # a tenth of a wheel turn: fewer counts in a spin is "did not count"
+MOTOR_STALE_S = 0.3  # no encoder counts for this long during a spin: stop (the link reports silence as well)
+MOTOR_PAUSE_S = 1.0  # standing still between the two sides, so whoever watches can tell them apart
+MOTOR_SETTLE_S = 3.0  # the wheels must stand still within this before a spin, and after it
+SIM_STILL_MPS = 0.01  # the simulator's true wheel speed below this: the wheel did not turn
+Side = Literal["left", "right"]
+Observed = Literal["forward", "backward", "still"]
+WIRING = {"left": "Sabertooth S1 on pin 5, encoder A/B on pins 3/7",
+          "right": "Sabertooth S2 on pin 6, encoder A/B on pins 2/4"}
+
+
+@dataclass(frozen=True)
+class SideSpin:
+    """One side spun forward alone: the counts of both encoders and what the wheels were seen to do."""
+
+    side: Side
+    duty: float
+    duration_s: float
+    own_counts: int  # this side's encoder, as the link publishes it (configured inversions applied)
+    other_counts: int  # the other side's encoder over the same spin
+    observed: Observed | None  # the simulator's truth or the watcher's answer; None: nobody said
+
+
+@dataclass(frozen=True)
+class SideVerdict:
+    """What a spin says about one side: each part's direction and the config keys that fix it."""
+
+    side: Side
+    motor_reversed: bool | None  # None: not known from this spin
+    encoder_reversed: bool | None
+    problem: str | None  # a fault no config key fixes, or what is still unknown; None: this side is right
+    changes: dict[str, bool] = field(default_factory=dict)  # arduino.KEY -> new value
+
+    @property
+    def ok(self) -> bool:
+        """Motor and encoder both run forward with a forward command, as configured."""
+        return self.problem is None and not self.changes
+
+
+def judge_spin(spin: SideSpin, invert_motor: bool, invert_encoder: bool) -> SideVerdict:
+    """The verdict on one side from its spin and the side's current arduino.invert_* values."""
+    side, other = spin.side, ("right" if spin.side == "left" else "left")
+    own, cross = abs(spin.own_counts) >= MOTOR_MIN_COUNTS, abs(spin.other_counts) >= MOTOR_MIN_COUNTS
+    seen = spin.observed
+    motor_key, encoder_key = f"invert_{side}_motor", f"invert_{side}_encoder"
+    if not own:
+        if cross:
+            return SideVerdict(side, None, None, (
+                f"only the {other} encoder counted ({spin.other_counts:+d}) while the {side} motor ran: the motor "
+                f"wires (S1/S2 or M1/M2) or the encoder cables are swapped between the sides; if the {other} "
+                f"wheels turned, swap the motors, else swap the encoders ({WIRING[side]})"))
+        if seen in ("forward", "backward"):
+            return SideVerdict(side, seen == "backward", None, (
+                f"the {side} wheels turned {seen} but the {side} encoder counted {spin.own_counts:+d}: check its "
+                f"5 V, ground and A/B wires ({WIRING[side]})"))
+        return SideVerdict(side, None, None, (
+            f"the {side} encoder counted {spin.own_counts:+d}{' and the wheels did not turn' if seen else ''}: "
+            f"check the battery, the Sabertooth's DIP switches and its {WIRING[side].split(',')[0]}, and the "
+            "common ground between the Sabertooth and the Arduino"))
+    counts_forward = spin.own_counts > 0
+    if seen == "still":
+        return SideVerdict(side, None, None, (
+            f"the {side} encoder counted {spin.own_counts:+d} although the wheels did not turn: noise on the "
+            f"encoder wires ({WIRING[side]}), or the wheels are not the ones you watched"))
+    cross_note = (f"; the {other} encoder also counted {spin.other_counts:+d}: are the wheels off the ground?"
+                  if cross else "")
+    if seen is None:
+        if counts_forward:
+            return SideVerdict(side, None, None, (
+                f"the {side} encoder counts up with a forward command: motor and encoder are either both right "
+                f"or both reversed; watch the wheels to tell{cross_note}"))
+        return SideVerdict(side, None, None, (
+            f"the {side} encoder counts down with a forward command: the motor or the encoder is reversed. If the "
+            f"wheels turned backward set arduino.{motor_key} = {str(not invert_motor).lower()}, if forward "
+            f"arduino.{encoder_key} = {str(not invert_encoder).lower()}{cross_note}"))
+    motor_reversed = seen == "backward"
+    # The count follows the wheel: up while it turns forward, when the encoder is right.
+    encoder_reversed = counts_forward != (seen == "forward")
+    changes = {}
+    if motor_reversed:
+        changes[motor_key] = not invert_motor
+    if encoder_reversed:
+        changes[encoder_key] = not invert_encoder
+    return SideVerdict(side, motor_reversed, encoder_reversed, cross_note.lstrip("; ") or None, changes)
+
+
+def motors_snippet(cfg: Config, verdicts: Sequence[SideVerdict]) -> str:
+    """The [arduino] invert lines with the verdicts' changes applied to the current values."""
+    a = cfg.arduino
+    values = {k: getattr(a, k) for k in ("invert_left_motor", "invert_right_motor", "invert_left_encoder",
+                                         "invert_right_encoder")}
+    for v in verdicts:
+        values.update(v.changes)
+    return "[arduino]\n" + "".join(f"{k} = {str(val).lower()}\n" for k, val in values.items())
+
+
+def _truth_wheel_mps(probe: Probe, side: Side) -> float | None:
+    """The simulator's true wheel speed, m/s (None without the simulator)."""
+    if probe.truth is None:
+        return None
+    return dict(probe.truth.extra).get(f"wheel_{side}_mps")
+
+
+async def _hold_zero(bus: Bus, probe: Probe, period_s: float, hold_s: float, timeout_s: float) -> bool:
+    """Publish zero motor commands until the wheels have stood still for hold_s (True) or timeout_s passed."""
+    motor = bus.get(MOTOR_CMD)
+    deadline = time.monotonic() + timeout_s
+    still_since: float | None = None
+    while time.monotonic() < deadline:
+        now = time.monotonic()
+        motor.publish(MotorCmd(t=now, left=0.0, right=0.0))
+        if probe.stopped():
+            still_since = now if still_since is None else still_since
+            if now - still_since >= hold_s:
+                return True
+        else:
+            still_since = None
+        await asyncio.sleep(period_s)
+    return False
+
+
+async def spin_side(
+    bus: Bus, probe: Probe, side: Side, duty: float, duration_s: float, rate_hz: float,
+    doubt: Callable[[], str | None], max_speed_mps: float,
+) -> SideSpin:
+    """Command one side forward at duty (0..MOTOR_DUTY_MAX) for duration_s, s, the other at zero; then zero.
+
+    Stops at once, with CalibrationError, on any doubt: doubt() names one (e-stop, link down), the encoder
+    counts stop for MOTOR_STALE_S, or a wheel reads faster than max_speed_mps. Zero is commanded on every exit.
+    """
+    if not 0.0 < duty <= MOTOR_DUTY_MAX or not 0.0 < duration_s <= MOTOR_SPIN_MAX_S:
+        raise CalibrationError(f"duty must be in (0, {MOTOR_DUTY_MAX}] and the spin in (0, {MOTOR_SPIN_MAX_S}] s")
+    motor = bus.get(MOTOR_CMD)
+    period = 1.0 / rate_hz
+    if not await _hold_zero(bus, probe, period, STOPPED_HOLD_S, MOTOR_SETTLE_S):
+        raise CalibrationError(f"the wheels did not stand still within {MOTOR_SETTLE_S:.0f} s before the spin")
+    l0, r0 = probe.left_ticks, probe.right_ticks
+    true_sum, true_n = 0.0, 0
+    cmd = (duty, 0.0) if side == "left" else (0.0, duty)
+    t0 = time.monotonic()
+    try:
+        while (now := time.monotonic()) - t0 < duration_s:
+            reason = doubt()
+            o = probe.odom
+            if reason is None and (o is None or now - o.t > MOTOR_STALE_S):
+                reason = f"no encoder counts for {MOTOR_STALE_S} s"
+            if reason is None and o is not None and max(abs(o.left_mps), abs(o.right_mps)) > max_speed_mps:
+                reason = (f"a wheel reads {max(abs(o.left_mps), abs(o.right_mps)):.2f} m/s, faster than the motors "
+                          f"can turn it ({max_speed_mps:.2f} m/s): encoder noise, or geometry.counts_per_rev is wrong")
+            if reason is not None:
+                raise CalibrationError(f"stopped the {side} spin: {reason}")
+            motor.publish(MotorCmd(t=now, left=cmd[0], right=cmd[1]))
+            v = _truth_wheel_mps(probe, side)
+            if v is not None:
+                true_sum, true_n = true_sum + v, true_n + 1
+            await asyncio.sleep(period)
+    finally:
+        motor.publish(MotorCmd(t=time.monotonic(), left=0.0, right=0.0))
+    # Counted until the wheels stand still again: the coast is part of what the encoder saw.
+    await _hold_zero(bus, probe, period, STOPPED_HOLD_S, MOTOR_SETTLE_S)
+    own, other = probe.left_ticks - l0, probe.right_ticks - r0
+    if side == "right":
+        own, other = other, own
+    observed: Observed | None = None
+    if true_n:
+        mean = true_sum / true_n
+        observed = "still" if abs(mean) < SIM_STILL_MPS else ("forward" if mean > 0 else "backward")
+    return SideSpin(side, duty, duration_s, own, other, observed)
+
+
+async def calibrate_motors(daemon: CalibrationDaemon, probe: Probe, duty: float = 0.25,
+                           duration_s: float = 1.5) -> list[SideSpin]:
+    """Spin the left side, then the right, forward alone (drive node disabled); the counts of each spin."""
+    cfg = daemon.config
+    runtime = daemon.runtime
+
+    def doubt() -> str | None:
+        if runtime.safety is not None and runtime.safety.estop:
+            return "the e-stop is engaged"
+        if not runtime.links.get("arduino", {}).get("connected", False):
+            return "the Arduino link is down"
+        return None
+
+    # A wheel in the air turns at most max_wheel_speed_mps at full duty; twice that is not a wheel.
+    max_speed = 2.0 * cfg.geometry.max_wheel_speed_mps
+    spins = []
+    budget_s = 2 * (duration_s + 2 * MOTOR_SETTLE_S + MOTOR_PAUSE_S) + 5.0
+    try:
+        async with asyncio.timeout(budget_s):
+            for i, side in enumerate(("left", "right")):
+                if i:
+                    await _hold_zero(daemon.bus, probe, 1.0 / cfg.drive.rate_hz, MOTOR_PAUSE_S, MOTOR_PAUSE_S)
+                print(f"spinning the {side.upper()} wheels forward: {duty:.0%} for {duration_s:g} s", file=sys.stderr)
+                spins.append(await spin_side(daemon.bus, probe, side, duty, duration_s, cfg.drive.rate_hz, doubt,
+                                             max_speed))
+    except TimeoutError:
+        raise CalibrationError(f"the motor check did not finish within {budget_s:.0f} s") from None
+    finally:
+        daemon.bus.get(MOTOR_CMD).publish(MotorCmd(t=time.monotonic(), left=0.0, right=0.0))
+    return spins
+
+
 # --- command line -----------------------------------------------------------------------------------------
 
 
@@ -783,3 +993,79 @@ def cmd_pid(args: argparse.Namespace) -> int:
         print("warning: the verification step misses the 0.5 s / 10 % spec", file=sys.stderr)
     print(pid_snippet(r.gains), end="")
     return 0 if not r.step or r.meets_step_spec else 1
+
+
+def _ask_observed(side: str) -> Observed | None:
+    """Ask on stdin which way a side's wheels turned; None when stdin is closed or the answer is '?'."""
+    answers: dict[str, Observed | None] = {"f": "forward", "b": "backward", "n": "still", "?": None}
+    while True:
+        try:
+            text = input(f"Which way did the {side.upper()} wheels turn: forward, backward, not at all, or "
+                         "don't know? [f/b/n/?] ")
+        except EOFError:
+            return None
+        key = text.strip().lower()[:1]
+        if key in answers:
+            return answers[key]
+        print("please type f, b, n or ?")
+
+
+def _confirm_lifted() -> None:
+    print("Put the rover on a box so that no wheel touches the ground, and keep clear of the wheels. Each side "
+          "spins forward briefly, left first; watch which way each turns. Ctrl-C stops the motors.")
+    try:
+        input("Press Enter when the wheels are off the ground: ")
+    except EOFError:
+        raise CalibrationError("no confirmation (stdin closed): lift the wheels, then run with --yes") from None
+
+
+def report_motors(cfg: Config, spins: Sequence[SideSpin], source: str) -> tuple[list[SideVerdict], str]:
+    """The verdicts on both sides and the report: one block per side, then the [arduino] lines."""
+    a = cfg.arduino
+    verdicts = [judge_spin(s, getattr(a, f"invert_{s.side}_motor"), getattr(a, f"invert_{s.side}_encoder"))
+                for s in spins]
+    lines = []
+    for s, v in zip(spins, verdicts, strict=True):
+        seen = "not known" if s.observed is None else {"forward": "turned forward", "backward": "turned backward",
+                                                       "still": "did not turn"}[s.observed]
+        lines.append(f"{s.side:<5} ({WIRING[s.side]}): forward at {s.duty:.0%} for {s.duration_s:g} s -> encoder "
+                     f"{s.own_counts:+d} counts (other side {s.other_counts:+d}); the wheels {seen} ({source})")
+        motor = {None: "unknown", True: "REVERSED", False: "forward"}[v.motor_reversed]
+        encoder = {None: "unknown", True: "REVERSED", False: "counts up going forward"}[v.encoder_reversed]
+        lines.append(f"      motor: {motor}; encoder: {encoder}")
+        for key, value in v.changes.items():
+            lines.append(f"      fix: arduino.{key} = {str(value).lower()}")
+        if v.problem:
+            lines.append(f"      {'note' if v.changes or v.motor_reversed is not None else 'problem'}: {v.problem}")
+        if v.ok:
+            lines.append("      ok: nothing to change")
+    return verdicts, "\n".join(lines) + "\n"
+
+
+def cmd_motors(args: argparse.Namespace) -> int:
+    """roverd calibrate motors: exit 0 when both sides are right as configured, 1 when something must change."""
+    if not 0.0 < args.duty <= MOTOR_DUTY_MAX:
+        print(f"--duty must be in (0, {MOTOR_DUTY_MAX}] (a fraction of full speed)", file=sys.stderr)
+        return 2
+    if not 0.0 < args.spin_s <= MOTOR_SPIN_MAX_S:
+        print(f"--spin-s must be in (0, {MOTOR_SPIN_MAX_S}] s", file=sys.stderr)
+        return 2
+    cfg = _load(args)
+    opts = _options(args, cfg)
+    if not opts.sim and not args.yes:
+        _confirm_lifted()
+
+    async def proc(d: CalibrationDaemon, p: Probe) -> list[SideSpin]:
+        return await calibrate_motors(d, p, args.duty, args.spin_s)
+
+    spins = asyncio.run(run_in_daemon(cfg, opts, proc, disabled=("drive",)))
+    source = "simulator"
+    if not opts.sim:
+        source = "as you saw them"
+        spins = [dataclasses.replace(s, observed=_ask_observed(s.side)) for s in spins]
+    verdicts, text = report_motors(cfg, spins, source)
+    print(text, end="")
+    if any(v.changes for v in verdicts):
+        print("Paste into the config ([arduino] section), or swap the named wires and keep the config as it is:")
+    print(motors_snippet(cfg, verdicts), end="")
+    return 0 if all(v.ok for v in verdicts) else 1

@@ -29,10 +29,20 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def add_calibrate_parser(sub: Any) -> None:
-    """Add `calibrate ticks|track|pid` to the roverd subparsers."""
-    cal = sub.add_parser("calibrate", help="calibrate ticks per metre, the skid multiplier or the wheel PID",
+    """Add `calibrate motors|ticks|track|pid` to the roverd subparsers."""
+    cal = sub.add_parser("calibrate", help="check the motor and encoder wiring; calibrate ticks per metre, the skid "
+                         "multiplier or the wheel PID",
                          description="Run the daemon with one calibration procedure and print a config snippet.")
     cal_sub = cal.add_subparsers(dest="calibrate_command", required=True, metavar="WHAT")
+
+    m = cal_sub.add_parser("motors", help="first power-on: spin each side briefly, wheels off the ground: motor "
+                           "direction and encoder sign, and the arduino.invert_* fix")
+    _common(m)
+    m.add_argument("--duty", type=float, default=0.25, help="motor command, a fraction of full speed (default 0.25, "
+                   "at most 0.5)")
+    m.add_argument("--spin-s", type=float, default=1.5, help="how long each side spins (default 1.5, at most 3)")
+    m.add_argument("--yes", action="store_true", help="the wheels are off the ground: do not ask")
+    m.set_defaults(func=_lazy("cmd_motors"))
 
     t = cal_sub.add_parser("ticks", help="drive straight a measured distance: ticks per metre per wheel")
     _common(t)

@@ -67,6 +67,20 @@ class ArduinoConfig(Section):
     sweep_step_deg: Annotated[int, Field(ge=1, le=45)] = 1
     sweep_step_delay_ms: Annotated[int, Field(ge=30, le=1000)] = 100
     stop_ack_timeout_s: Annotated[float, Field(gt=0, le=5)] = 0.5
+    # Wiring fixes, applied by the link alone (so drive, odometry, sonar and recordings all see forward as
+    # positive): a motor whose pulse drives it backwards, an encoder that counts down going forward.
+    invert_left_motor: bool = False
+    invert_right_motor: bool = False
+    invert_left_encoder: bool = False
+    invert_right_encoder: bool = False
+
+    def motor_signs(self) -> tuple[int, int]:
+        """(left, right) factors, +1 or -1, from a motor command to the pulse the firmware sends."""
+        return (-1 if self.invert_left_motor else 1, -1 if self.invert_right_motor else 1)
+
+    def encoder_signs(self) -> tuple[int, int]:
+        """(left, right) factors, +1 or -1, from the firmware's encoder counts to forward-positive counts."""
+        return (-1 if self.invert_left_encoder else 1, -1 if self.invert_right_encoder else 1)
 
     @model_validator(mode="after")
     def _sweep_order(self) -> ArduinoConfig:
@@ -386,6 +400,12 @@ class ApiConfig(Section):
     body_timeout_s: Annotated[float, Field(gt=0, le=300)] = 5.0
 
 
+class MdnsConfig(Section):
+    advertise: bool = True
+    name: str | None = Field(default=None, min_length=1, max_length=63)  # None: "roverd on HOSTNAME"
+    browse_s: Annotated[float, Field(gt=0, le=30)] = 2.0
+
+
 class SimConfig(Section):
     seed: int = 1
     speed_factor: Annotated[float, Field(gt=0, le=1000)] = 1.0
@@ -417,6 +437,12 @@ class SimConfig(Section):
     compass_offset_deg: Annotated[float, Field(ge=-360, le=360)] = 0.0
     compass_drift_deg_per_min: Annotated[float, Field(ge=-60, le=60)] = 0.0
     gps_rate_hz: Annotated[float, Field(gt=0, le=20)] = 1.0  # phone GPS fixes per second
+    # Miswiring of the simulated rover, for learning and testing `roverd calibrate motors`: a motor wired
+    # backwards to the Sabertooth, an encoder whose channels A and B are swapped.
+    left_motor_reversed: bool = False
+    right_motor_reversed: bool = False
+    left_encoder_reversed: bool = False
+    right_encoder_reversed: bool = False
 
 
 class ShutdownConfig(Section):
@@ -444,6 +470,7 @@ class Config(Section):
     record: RecordConfig = RecordConfig()
     replay: ReplayConfig = ReplayConfig()
     api: ApiConfig = ApiConfig()
+    mdns: MdnsConfig = MdnsConfig()
     sim: SimConfig = SimConfig()
     shutdown: ShutdownConfig = ShutdownConfig()
     log: LogConfig = LogConfig()

@@ -9,6 +9,9 @@ Safety: the writer sends MOTOR at a steady rate so that the firmware watchdog ne
 healthy, but it only forwards a `drive/motor_cmd` younger than `MOTOR_CMD_STALE_S`; if the drive node stalls
 or dies, zeros go out. At shutdown `stop_motors()` sends zero and waits (bounded) for the firmware to
 acknowledge that exact frame's sequence number.
+
+Wiring: `arduino.invert_*` negate a motor's command on the way out and an encoder's counts on the way in, here
+and nowhere else, so every topic above the link has forward positive for both wheels.
 """
 
 from __future__ import annotations
@@ -39,6 +42,11 @@ RESET_BACKSTEP_MS = 1000
 HELLO_ANSWER_WINDOW_S = 1.0
 
 
+def _int32(n: int) -> int:
+    """n wrapped to a signed 32-bit integer, as the firmware's counters wrap."""
+    return (n + 2**31) % 2**32 - 2**31
+
+
 class LinkDown(Exception):
     """The session ended: port error, silence, or a protocol mismatch."""
 
@@ -63,6 +71,8 @@ class ArduinoLink:
         self._last_motor_sent = -1e9
         self._ready = False  # handshake done: MOTOR frames may go out
         self._sweep = (config.sweep_min_deg, config.sweep_max_deg, config.sweep_step_deg)
+        self._motor_signs = config.motor_signs()
+        self._encoder_signs = config.encoder_signs()
         self._writer: asyncio.StreamWriter | None = None
         self._seq = 0
         self._stopping = False
@@ -191,15 +201,16 @@ class ArduinoLink:
             self.stats["frames"] += 1
             if isinstance(frame, wire.Encoders):
                 self._check_backstep(frame.device_ms, now)
-                self._encoders.publish(EncoderTicks(t=now, device_ms=frame.device_ms, left_ticks=frame.left_ticks,
-                                                    right_ticks=frame.right_ticks, ack_seq=frame.ack_seq))
+                left, right = self._counts(frame.left_ticks, frame.right_ticks)
+                self._encoders.publish(EncoderTicks(t=now, device_ms=frame.device_ms, left_ticks=left,
+                                                    right_ticks=right, ack_seq=frame.ack_seq))
                 if frame.ack_seq in self._zero_seqs:
                     self._acked.set()
             elif isinstance(frame, wire.Sonar):
                 self._check_backstep(frame.device_ms, now)
+                left, right = self._counts(frame.left_ticks, frame.right_ticks)
                 self._sonar.publish(SonarEcho(t=now, device_ms=frame.device_ms, angle_deg=frame.angle_deg,
-                                              echo_us=frame.echo_us, left_ticks=frame.left_ticks,
-                                              right_ticks=frame.right_ticks))
+                                              echo_us=frame.echo_us, left_ticks=left, right_ticks=right))
             elif isinstance(frame, wire.Hello):
                 self._on_hello(frame, now, in_handshake)
             elif isinstance(frame, wire.Status):
@@ -212,6 +223,11 @@ class ArduinoLink:
                 sent = self._heartbeat_sent.pop(frame.echoed_seq, None)
                 if sent is not None:
                     self.stats["rtt_ms"] = round((now - sent) * 1000, 2)
+
+    def _counts(self, left: int, right: int) -> tuple[int, int]:
+        """The firmware's int32 counts with the configured encoder inversions (an inverted count wraps too)."""
+        sl, sr = self._encoder_signs
+        return (left if sl > 0 else _int32(-left)), (right if sr > 0 else _int32(-right))
 
     def _on_hello(self, hello: wire.Hello, now: float, in_handshake: bool) -> None:
         if hello.protocol_version != wire.PROTOCOL_VERSION:
@@ -302,7 +318,8 @@ class ArduinoLink:
     # -- writing --
 
     def _send_motor(self, left: float, right: float) -> None:
-        frame = wire.Motor.from_normalised(left, right)
+        sl, sr = self._motor_signs
+        frame = wire.Motor.from_normalised(sl * left, sr * right)
         seq = self._send(frame)
         self._last_motor_sent = time.monotonic()
         if frame.left_permille == 0 and frame.right_permille == 0:

@@ -169,10 +169,14 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     last_motor_s = 0.0
     motor_timeout_s = cfg.arduino.motor_timeout_ms / 1000.0
 
+    # The link's wiring fixes (arduino.invert_*), as links.arduino applies them between the bus and the board.
+    motor_sl, motor_sr = cfg.arduino.motor_signs()
+    enc_sl, enc_sr = cfg.arduino.encoder_signs()
+
     def on_motor(m: Any) -> None:
         nonlocal last_motor_s
         if silence is None or not silence.silent("arduino", rover.t_s):
-            rover.set_motors(m.left, m.right)
+            rover.set_motors(motor_sl * m.left, motor_sr * m.right)
             last_motor_s = rover.t_s
 
     motor.listen("sim", on_motor)
@@ -216,6 +220,7 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
         for r in readings:
             if isinstance(r, EncoderReading):
                 left, right = _int32(r.left_ticks - count_offset[0]), _int32(r.right_ticks - count_offset[1])
+                left, right = _int32(enc_sl * left), _int32(enc_sr * right)
                 frame = wire.Encoders(int(t * 1000) & 0xFFFFFFFF, left, right, 0)
                 for d in decoder.feed(wire.encode(frame, seq)):
                     assert isinstance(d.frame, wire.Encoders)
@@ -226,8 +231,8 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
                 seq = (seq + 1) & 0xFF
             elif isinstance(r, SonarReading):
                 ping = SonarEcho(t=t, device_ms=int(t * 1000), angle_deg=r.angle_deg, echo_us=r.echo_us,
-                                 left_ticks=_int32(r.left_ticks - count_offset[0]),
-                                 right_ticks=_int32(r.right_ticks - count_offset[1]))
+                                 left_ticks=_int32(enc_sl * (r.left_ticks - count_offset[0])),
+                                 right_ticks=_int32(enc_sr * (r.right_ticks - count_offset[1])))
                 pings.publish(ping)
                 sonar.on_ping(ping)
             elif isinstance(r, ImuReading):

@@ -32,11 +32,22 @@ from roverd.sim.world import Pose2D, World, load_world
 
 
 @dataclass(frozen=True, slots=True)
+class Wiring:
+    """How the board's outputs and inputs meet the motors and encoders: +1 as designed, -1 reversed."""
+
+    left_motor: int = 1  # -1: the motor's two wires swapped on the Sabertooth (a forward pulse turns it back)
+    right_motor: int = 1
+    left_encoder: int = 1  # -1: channels A and B swapped (the count falls while the wheel turns forward)
+    right_encoder: int = 1
+
+
+@dataclass(frozen=True, slots=True)
 class RoverParams:
     """Physics and sensor parameters of the simulated rover."""
 
     physics: PhysicsParams = field(default_factory=PhysicsParams)
     sensors: SensorParams = field(default_factory=SensorParams)
+    wiring: Wiring = field(default_factory=Wiring)
 
     def noiseless(self) -> RoverParams:
         """Every random term off: for comparisons with analytic kinematics and geometry."""
@@ -74,7 +85,8 @@ class Truth:
             lat_deg=self.lat_deg,
             lon_deg=self.lon_deg,
             battery_v=self.battery_v,
-            extra=(("collisions", float(self.collisions)), ("blocked", float(self.blocked))),
+            extra=(("collisions", float(self.collisions)), ("blocked", float(self.blocked)),
+                   ("wheel_left_mps", self.wheel_left_mps), ("wheel_right_mps", self.wheel_right_mps)),
         )
 
 
@@ -179,8 +191,8 @@ class SimRover:
 
     def encoder_counts(self) -> tuple[int, int]:
         """Current int32 (left, right) encoder counts."""
-        ph = self.physics
-        return self.encoders.counts(ph.wheel_l_rad, ph.wheel_r_rad)
+        ph, w = self.physics, self.params.wiring
+        return self.encoders.counts(w.left_encoder * ph.wheel_l_rad, w.right_encoder * ph.wheel_r_rad)
 
     def truth(self) -> Truth:
         """Ground truth now."""
@@ -208,8 +220,8 @@ class SimRover:
 
     def step(self) -> list[SensorReading]:
         """Advance one physics step; return the readings that fell due (usually none)."""
-        ph = self.physics
-        ph.step(self._cmd_l, self._cmd_r)
+        ph, w = self.physics, self.params.wiring
+        ph.step(w.left_motor * self._cmd_l, w.right_motor * self._cmd_r)
         t = ph.t_s
         out: list[SensorReading] = []
         if self._imu.due(t):

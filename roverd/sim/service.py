@@ -25,7 +25,7 @@ from roverd.sim.hil_bridge import HilBridge, HilError, start_harness
 from roverd.sim.phone import PhoneTiming, SimPhone, SimPhoneParams, bind_socket
 from roverd.sim.physics import PhysicsParams
 from roverd.sim.realtime import RealTimeRunner
-from roverd.sim.rover import RoverParams, SimRover
+from roverd.sim.rover import RoverParams, SimRover, Wiring
 from roverd.sim.scenarios import SCENARIOS, Scenario, feed_forward
 from roverd.sim.sensors import SensorParams, SensorReading
 from roverd.sim.world import WORLDS_DIR, Datum, World, load_world
@@ -90,7 +90,10 @@ def build_rover(cfg: SimConfig) -> SimRover:
         ),
         gps=replace(sensors.gps, rate_hz=cfg.gps_rate_hz),
     )
-    params = RoverParams(physics, sensors)
+    wiring = Wiring(left_motor=-1 if cfg.left_motor_reversed else 1, right_motor=-1 if cfg.right_motor_reversed else 1,
+                    left_encoder=-1 if cfg.left_encoder_reversed else 1,
+                    right_encoder=-1 if cfg.right_encoder_reversed else 1)
+    params = RoverParams(physics, sensors, wiring)
     return SimRover(world, params.noiseless() if not cfg.noise else params, seed=cfg.seed)
 
 
