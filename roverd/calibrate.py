@@ -876,10 +876,11 @@ async def calibrate_motors(daemon: CalibrationDaemon, probe: Probe, duty: float 
     # A wheel in the air turns at most max_wheel_speed_mps at full duty; twice that is not a wheel.
     max_speed = 2.0 * cfg.geometry.max_wheel_speed_mps
     spins = []
+    sides: tuple[Side, Side] = ("left", "right")
     budget_s = 2 * (duration_s + 2 * MOTOR_SETTLE_S + MOTOR_PAUSE_S) + 5.0
     try:
         async with asyncio.timeout(budget_s):
-            for i, side in enumerate(("left", "right")):
+            for i, side in enumerate(sides):
                 if i:
                     await _hold_zero(daemon.bus, probe, 1.0 / cfg.drive.rate_hz, MOTOR_PAUSE_S, MOTOR_PAUSE_S)
                 print(f"spinning the {side.upper()} wheels forward: {duty:.0%} for {duration_s:g} s", file=sys.stderr)

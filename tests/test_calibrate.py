@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import asyncio
 import io
 import math
 
@@ -196,3 +197,179 @@ async def test_pid_autotune_gains_meet_the_step_spec() -> None:
     # what calibrate reports is what it measured
     assert r.meets_step_spec == all(r.step[w].settle_s <= STEP_SETTLE_MAX_S
                                     and r.step[w].overshoot <= STEP_OVERSHOOT_MAX for w in ("left", "right"))
+
+
+# --- motors: the first power-on check ----------------------------------------------------------------------
+
+
+def _spin(side: str, own: int, other: int, observed: str | None) -> object:
+    from roverd.calibrate import SideSpin
+
+    return SideSpin(side, 0.25, 1.5, own, other, observed)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(("own", "observed", "invert_motor", "invert_encoder", "changes"), [
+    (+250, "forward", False, False, {}),                                              # wired right
+    (-250, "forward", False, False, {"invert_left_encoder": True}),                   # encoder A/B swapped
+    (-250, "backward", False, False, {"invert_left_motor": True}),                    # motor wires swapped
+    (+250, "backward", False, False, {"invert_left_motor": True, "invert_left_encoder": True}),  # both
+    # Already inverted in the config, and the spin still shows it backwards: the fix is to undo that key.
+    (-250, "backward", True, False, {"invert_left_motor": False}),
+    (+250, "backward", False, True, {"invert_left_motor": True, "invert_left_encoder": False}),
+])
+def test_motors_verdict_names_the_key_that_fixes_each_miswiring(
+    own: int, observed: str, invert_motor: bool, invert_encoder: bool, changes: dict[str, bool],
+) -> None:
+    from roverd.calibrate import judge_spin
+
+    v = judge_spin(_spin("left", own, 0, observed), invert_motor, invert_encoder)  # type: ignore[arg-type]
+    assert v.changes == changes
+    assert v.ok is (not changes)
+    assert v.motor_reversed is ("invert_left_motor" in changes)
+    assert v.encoder_reversed is ("invert_left_encoder" in changes)
+
+
+def test_motors_verdict_without_a_witness_and_for_faults_no_key_fixes() -> None:
+    from roverd.calibrate import judge_spin
+
+    # Nobody saw the wheels: counting up is consistent (both right or both reversed), down is not.
+    up = judge_spin(_spin("right", 240, 0, None), False, False)  # type: ignore[arg-type]
+    assert not up.ok and up.changes == {} and up.motor_reversed is None and "watch the wheels" in (up.problem or "")
+    down = judge_spin(_spin("right", -240, 0, None), False, False)  # type: ignore[arg-type]
+    assert "invert_right_motor = true" in (down.problem or "") and "invert_right_encoder = true" in (down.problem or "")
+    # Only the other side's encoder counted: swapped between the sides, no invert key can fix it.
+    swapped = judge_spin(_spin("left", 2, 245, "forward"), False, False)  # type: ignore[arg-type]
+    assert swapped.changes == {} and "swapped between the sides" in (swapped.problem or "")
+    # A wheel that turned with an encoder that did not count; a motor that did not turn.
+    dead = judge_spin(_spin("left", 0, 0, "forward"), False, False)  # type: ignore[arg-type]
+    assert "pins 3/7" in (dead.problem or "")
+    still = judge_spin(_spin("right", 3, 0, "still"), False, False)  # type: ignore[arg-type]
+    assert "Sabertooth" in (still.problem or "") and "pin 6" in (still.problem or "")
+
+
+async def _run_motors_check(cfg: Config, spin_s: float = 0.8, during: object = None) -> tuple[object, dict]:
+    """calibrate_motors in the daemon against the simulator; what the motors were told and did at its end."""
+    from roverd.calibrate import calibrate_motors
+    from roverd.topics import MOTOR_CMD
+
+    seen: dict = {"cmds": []}
+
+    async def proc(d: CalibrationDaemon, p: Probe) -> object:
+        d.bus.get(MOTOR_CMD).listen("test", lambda m: seen["cmds"].append((m.left, m.right)))
+        task = asyncio.create_task(during(d)) if callable(during) else None  # type: ignore[operator]
+        try:
+            return await calibrate_motors(d, p, duty=0.25, duration_s=spin_s)
+        finally:
+            await asyncio.sleep(0.3)  # the last MOTOR frame reaches the simulated board
+            seen["last_cmd"] = seen["cmds"][-1]
+            seen["rover_motors"] = d.simulator.rover.motors
+            seen["truth_wheels_mps"] = _truth_wheels(p)
+            seen["max_duty"] = max(max(abs(a), abs(b)) for a, b in seen["cmds"])
+            if task is not None:
+                task.cancel()
+                await asyncio.gather(task, return_exceptions=True)
+
+    try:
+        result = await run_in_daemon(cfg, SIM, proc, disabled=("drive",))
+    except CalibrationError as exc:
+        result = exc
+    return result, seen
+
+
+def _truth_wheels(p: Probe) -> tuple[float, float]:
+    extra = dict(p.truth.extra) if p.truth is not None else {}
+    return extra.get("wheel_left_mps", math.nan), extra.get("wheel_right_mps", math.nan)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("sim_wiring", "changes"), [
+    ({}, {}),
+    ({"sim.right_motor_reversed": True, "sim.left_encoder_reversed": True},
+     {"invert_right_motor": True, "invert_left_encoder": True}),
+    ({"sim.left_motor_reversed": True, "sim.left_encoder_reversed": True},  # counts up, yet the wheel goes back
+     {"invert_left_motor": True, "invert_left_encoder": True}),
+], ids=["wired-right", "right-motor-and-left-encoder-reversed", "left-motor-and-encoder-reversed"])
+async def test_motors_check_on_the_simulator_finds_the_miswiring_and_ends_at_zero(
+    sim_wiring: dict[str, bool], changes: dict[str, bool],
+) -> None:
+    from roverd.calibrate import motors_snippet, report_motors
+
+    cfg = sim_config(**sim_wiring)
+    spins, seen = await _run_motors_check(cfg)
+    assert not isinstance(spins, BaseException), spins
+    verdicts, text = report_motors(cfg, spins, "simulator")  # type: ignore[arg-type]
+    got = {k: v for vd in verdicts for k, v in vd.changes.items()}
+    assert got == changes, text
+    assert all(v.problem is None for v in verdicts), text
+    for s in spins:  # type: ignore[attr-defined]
+        # 0.8 s at 25 % (about 0.3 m/s, 527 counts/m) and the coast: some 120 counts, none on the idle side
+        assert 60 <= abs(s.own_counts) <= 300 and abs(s.other_counts) < 5, s
+    assert seen["max_duty"] == pytest.approx(0.25)
+    assert seen["last_cmd"] == (0.0, 0.0) and seen["rover_motors"] == (0.0, 0.0)
+    assert max(abs(v) for v in seen["truth_wheels_mps"]) < 0.01
+    # The snippet, pasted into the config, makes the same miswired rover check out right.
+    snippet = motors_snippet(cfg, verdicts)
+    fixed = sim_config(**sim_wiring, **{f"arduino.{k}": v for k, v in changes.items()})
+    for k, v in changes.items():
+        assert f"{k} = {str(v).lower()}" in snippet
+    if changes:
+        spins2, _ = await _run_motors_check(fixed)
+        assert not isinstance(spins2, BaseException), spins2
+        verdicts2, text2 = report_motors(fixed, spins2, "simulator")  # type: ignore[arg-type]
+        assert all(v.ok for v in verdicts2), text2
+
+
+@pytest.mark.slow
+async def test_motors_check_stops_at_zero_when_the_estop_is_engaged_mid_spin() -> None:
+    async def engage(d: CalibrationDaemon) -> None:
+        await asyncio.sleep(2.0)  # mid-way through the left side's 3 s spin (it starts after a ~0.5 s settle)
+        d.runtime.safety.engage_estop("test")
+
+    result, seen = await _run_motors_check(sim_config(), spin_s=3.0, during=engage)
+    assert isinstance(result, CalibrationError) and "e-stop" in str(result)
+    assert sum(1 for a, _ in seen["cmds"] if a) < 2.2 * 50  # stopped early: well under the 3 s at 50 Hz
+    assert seen["last_cmd"] == (0.0, 0.0) and seen["rover_motors"] == (0.0, 0.0)
+
+
+async def test_motors_spin_stops_at_zero_when_the_encoders_fall_silent() -> None:
+    import time
+
+    from roverd.bus import Bus
+    from roverd.calibrate import MOTOR_STALE_S, spin_side
+    from roverd.messages import WheelOdom
+    from roverd.topics import MOTOR_CMD, ODOM_WHEEL
+
+    bus = Bus()
+    probe = Probe(bus)
+    cmds: list[tuple[float, float, float]] = []
+    bus.get(MOTOR_CMD).listen("test", lambda m: cmds.append((time.monotonic(), m.left, m.right)))
+
+    async def encoders_until_the_motor_runs() -> None:
+        while not any(left for _, left, _ in cmds):
+            bus.get(ODOM_WHEEL).publish(WheelOdom(t=time.monotonic(), x_m=0.0, y_m=0.0, yaw_rad=0.0, vx_mps=0.0,
+                                                  vyaw_rps=0.0, var_vx=1e-4, var_vyaw=1e-3))
+            await asyncio.sleep(0.02)
+
+    feeder = asyncio.create_task(encoders_until_the_motor_runs())
+    try:
+        with pytest.raises(CalibrationError, match="no encoder counts"):
+            await spin_side(bus, probe, "left", 0.25, 3.0, 50.0, lambda: None, 2.5)
+    finally:
+        await asyncio.gather(feeder, return_exceptions=True)
+        probe.close()
+    running = [t for t, left, _ in cmds if left]
+    assert running and cmds[-1][1:] == (0.0, 0.0)
+    # Commanded for the staleness limit and at most a command period or two more, not the 3 s asked for.
+    assert MOTOR_STALE_S - 0.05 <= running[-1] - running[0] <= MOTOR_STALE_S + 0.1
+    assert all(left <= 0.25 and right == 0.0 for _, left, right in cmds)
+
+
+def test_motors_command_refuses_unbounded_duty_and_time(capsys: pytest.CaptureFixture[str]) -> None:
+    from roverd.calibrate import cmd_motors
+
+    parser = argparse.ArgumentParser()
+    add_calibrate_parser(parser.add_subparsers(dest="command"))
+    for argv, word in ((["--duty", "0.9"], "--duty"), (["--spin-s", "10"], "--spin-s"), (["--duty", "0"], "--duty")):
+        args = parser.parse_args(["calibrate", "motors", "--sim", *argv])
+        assert cmd_motors(args) == 2
+        assert word in capsys.readouterr().err
