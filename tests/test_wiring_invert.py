@@ -57,6 +57,7 @@ def test_the_same_miswired_rover_without_the_fix_does_not() -> None:
 
 
 def test_an_inverted_count_wraps_like_the_firmwares_int32() -> None:
-    assert _int32(-(-(2**31))) == -(2**31)  # -INT32_MIN wraps to itself, as in C
+    int32_min = -(2**31)
+    assert _int32(-int32_min) == int32_min  # -INT32_MIN wraps to itself, as in C
     assert _int32(-(2**31 - 1)) == -(2**31 - 1)
     assert _int32(-5) == -5
