@@ -109,6 +109,8 @@ class Daemon:
                 if self.notifier.watchdog_s:
                     self._tasks.append(tg.create_task(self._run_watchdog(), name="watchdog"))
                 await self._start_http()
+                if self.config.mdns.advertise:
+                    self._tasks.append(tg.create_task(self._supervise(self._mdns_service()), name="mdns"))
                 # Everything built so far lives as long as the daemon: move it out of the collector's sight,
                 # so a full collection (tens of ms over the imported libraries' objects) cannot stall the
                 # control loop later. (No gc.collect() first: that would be the very pause we avoid.)
@@ -137,6 +139,15 @@ class Daemon:
         qr.print_if_terminal(host, port, self.runtime.token)
         self.add_hook("close_websockets", "http_shutdown", self._runner.shutdown)
         self.add_hook("close_ports", "http_cleanup", self._runner.cleanup)
+
+    def _mdns_service(self) -> Service:
+        """The mDNS advertisement of the page, once the server listens (it knows its port then)."""
+        from roverd import __version__, mdns
+
+        assert self._runner is not None
+        port = int(self._runner.addresses[0][1])
+        return Service("mdns", lambda: mdns.run_advertiser(self.config.mdns, self.config.api.host, port, __version__),
+                       restart=False)
 
     async def _supervise(self, service: Service) -> None:
         """Run one service, restarting it with exponential backoff; too many failures are fatal."""

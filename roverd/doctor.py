@@ -35,6 +35,7 @@ from roverd.protocol.cobs import CobsDecodeError, cobs_decode
 
 if TYPE_CHECKING:
     from roverd.config import Config, PhoneConfig
+    from roverd.mdns import Discovery
 
 DEFAULT_CONFIG = Path("/etc/roverd/roverd.toml")
 UDEV_RULE = "99-roverd.rules"
@@ -612,6 +613,43 @@ def _check_udp_port(name: str, bind_host: str, port: int, service_running: bool)
                  f"address, port {port})")
 
 
+def _discover(seconds: float) -> Discovery:
+    from roverd import mdns  # zeroconf: only when doctor runs
+
+    return mdns.discover(seconds)
+
+
+def _configured(url: str, phone_urls: Sequence[str]) -> bool:
+    return any(u == url or u.startswith(url + "/") or u.startswith(url + "?") for u in phone_urls)
+
+
+def check_mdns(found: Discovery, phone_urls: Sequence[str]) -> list[Check]:
+    """What mDNS found: SensorServer phones (and whether phone.urls has them), and roverd daemons."""
+    if found.error is not None:
+        return [Check("mdns", Status.SKIP, f"{found.error} (nothing found by name; phones by the address the app "
+                      "shows still work)")]
+    phones = found.of_kind("sensorserver")
+    if not phones:
+        phone = Check("mdns phones", Status.SKIP, f"no SensorServer advertised itself within {found.seconds:g} s "
+                      "(SensorServer 6.4 and later does while its server runs with Settings > Discoverable on; "
+                      "SensaGram and NMEA apps never do: use the address the app shows)")
+    else:
+        lines = []
+        for f in phones:
+            urls = [f"ws://{a}:{f.port}" for a in f.addresses] or [f.url]
+            where = next((u for u in urls if _configured(u, phone_urls)), None)
+            lines.append(f"{f.name} at {', '.join(urls)}: " + ("in phone.urls" if where else
+                         f'not in phone.urls (to use it: urls = ["{urls[0]}"] in [phone])'))
+        phone = Check("mdns phones", Status.OK, "\n".join(lines))
+    daemons = found.of_kind("roverd")
+    if not daemons:
+        rover = Check("mdns roverd", Status.SKIP, f"no roverd advertised itself within {found.seconds:g} s (a "
+                      "daemon does when api.host is not a loopback address and mdns.advertise = true)")
+    else:
+        rover = Check("mdns roverd", Status.OK, "\n".join(f"{f.name} at {f.url}" for f in daemons))
+    return [phone, rover]
+
+
 def check_http_port(host: str, port: int, service_running: bool,
                     health: Callable[[], dict[str, Any] | None], service_installed: bool = False) -> Check:
     """The API's host:port can be bound (or is served by a roverd: the service, or one run by hand)."""
@@ -701,12 +739,16 @@ class Machine:
     fetch_health: HealthFetcher = _fetch_health
     prober: Callable[[str, int, float], Probe] = probe_hello
     phone_app_prober: Callable[[str, PhoneConfig], Check] = check_phone_app_direct
+    discover: Callable[[float], Discovery] = _discover
     probe_timeout_s: float = PROBE_TIMEOUT_S
     connect_timeout_s: float = CONNECT_TIMEOUT_S
 
 
 def run_checks(config_path: str | None, machine: Machine | None = None) -> list[Check]:
-    """Every check, in the order a user fixes things: config, service, device, permissions, firmware, network."""
+    """Every check, in the order a user fixes things: config, service, device, permissions, firmware, network.
+
+    The network part ends with what mDNS finds in mdns.browse_s: SensorServer phones and roverd daemons.
+    """
     m = machine or Machine()
     path = Path(config_path) if config_path else (m.default_config if m.default_config.exists() else None)
     config_check, cfg = check_config(path, m.env)
@@ -737,6 +779,7 @@ def run_checks(config_path: str | None, machine: Machine | None = None) -> list[
             checks.append(check_phone_app(health()))
     else:
         checks.append(Check("phone", Status.SKIP, "no phone stream configured (phone.urls = []): no IMU or GPS"))
+    checks += check_mdns(m.discover(cfg.mdns.browse_s), cfg.phone.urls)
     checks.append(check_http_port(cfg.api.host, cfg.api.port, state.running, health, service_installed=state.loaded))
     return checks
 
@@ -763,7 +806,8 @@ def add_doctor_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     """Register `roverd doctor [--config FILE] [--json]` on the CLI's subparsers."""
     p = sub.add_parser(
         "doctor",
-        help="check the serial device, permissions, firmware, phone, ports, config and service",
+        help="check the serial device, permissions, firmware, phone, ports, config and service; list the "
+        "phones and daemons mDNS finds",
         description="Check everything roverd needs on this machine; every failure comes with the command that "
         "fixes it. Exit code 0 when all checks pass, 1 otherwise. Opening the Arduino's port resets the board, "
         "so with roverd.service running the firmware is checked through the service instead.",

@@ -28,6 +28,7 @@ import pytest
 
 from roverd import doctor
 from roverd.doctor import Check, Machine, Status
+from roverd.mdns import Discovery, Found
 from roverd.protocol import wire
 from roverd.protocol.cobs import cobs_encode
 
@@ -124,6 +125,7 @@ def fake(tmp_path: Path) -> Machine:
         udev_rules_dirs=(tmp_path / "rules",),
         systemctl=None,
         fetch_health=lambda host, port, timeout_s: None,
+        discover=lambda seconds: Discovery(seconds),  # the real browse is tests/test_mdns.py's
         probe_timeout_s=0.5,
         connect_timeout_s=0.5,
     )
@@ -482,3 +484,42 @@ async def test_doctor_asks_the_phone_app_itself_when_the_service_is_not_running(
     assert c.failed and c.detail.startswith("location permission missing on the phone"), c
     assert c.name == f"phone app {phone.url}"
     assert ok.status is Status.OK and "heading from rotation_vector" in ok.detail, ok
+
+
+# --- mDNS -------------------------------------------------------------------------------------------------
+
+
+def test_mdns_lists_sensorserver_phones_and_whether_phone_urls_has_them(fake: Machine, tmp_path: Path) -> None:
+    found = Discovery(2.0, (
+        Found("sensorserver", "SensorServer", ("192.168.1.7",), 8080),
+        Found("sensorserver", "SensorServer (2)", ("192.168.1.8",), 8081),
+        Found("websocket", "some-other-server", ("192.168.1.9",), 9000),
+        Found("roverd", "roverd on rover-laptop", ("192.168.1.5",), 8080, {"path": "/"}),
+    ))
+    conf = write_config(tmp_path / "c.toml", str(tmp_path / "dev" / "arduino"), free_tcp_port(),
+                        ["ws://192.168.1.7:8080"])
+    _, text, checks = run(conf, replace(fake, discover=lambda s: found))
+    phones = checks["mdns phones"]
+    assert phones.status is Status.OK
+    assert "SensorServer at ws://192.168.1.7:8080: in phone.urls" in phones.detail
+    assert 'SensorServer (2) at ws://192.168.1.8:8081: not in phone.urls (to use it: urls = ["ws://192.168.1.8:8081"]' \
+        in phones.detail
+    assert "some-other-server" not in text  # a WebSocket server that is not SensorServer is no phone
+    assert checks["mdns roverd"].status is Status.OK
+    assert checks["mdns roverd"].detail == "roverd on rover-laptop at http://192.168.1.5:8080/"
+
+
+def test_mdns_finding_nothing_or_unable_to_listen_is_a_skip_that_says_why(fake: Machine, tmp_path: Path) -> None:
+    _, _, checks = run(None, replace(fake, discover=lambda s: Discovery(s)))
+    assert checks["mdns phones"].status is Status.SKIP and "Discoverable" in checks["mdns phones"].detail
+    assert "SensaGram" in checks["mdns phones"].detail
+    assert checks["mdns roverd"].status is Status.SKIP and "api.host" in checks["mdns roverd"].detail
+    asked: list[float] = []
+
+    def broken(seconds: float) -> Discovery:
+        asked.append(seconds)
+        return Discovery(seconds, error="cannot listen for mDNS: [Errno 19] No such device")
+
+    code, _, checks = run(None, replace(fake, discover=broken))
+    assert checks["mdns"].status is Status.SKIP and "No such device" in checks["mdns"].detail
+    assert "mdns phones" not in checks and asked == [2.0]  # mdns.browse_s

@@ -1,4 +1,4 @@
-"""`roverd run` never imports the heavy stacks only replay and benches need; `--help` imports no numpy."""
+"""`roverd run` never imports the heavy stacks only replay and benches need; `--help` imports no numpy (nor zeroconf)."""
 
 from __future__ import annotations
 
@@ -37,7 +37,7 @@ def test_help_and_config_check_import_no_numeric_stack() -> None:
              "    cli.main(['--help'])\n"
              "    cli.main(['config', 'check', 'etc/roverd.toml'])\n"
              "print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] in ('numpy', 'scipy', 'aiohttp', "
-             "'numba', 'matplotlib', 'pyproj', 'mcap'))))\n")
+             "'numba', 'matplotlib', 'pyproj', 'mcap', 'zeroconf', 'ifaddr'))))\n")
     out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=60,
                          check=True)
     assert out.stdout.strip() == "", out.stdout  # the modules of those stacks that were imported
