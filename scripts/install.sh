@@ -116,6 +116,7 @@ say "$BINDIR/roverd -> $VENV/bin/roverd"
 record "$BINDIR/roverd"
 
 install_file "$SRC/docs/operations.md" "$PREFIX/docs/operations.md" 0644
+install_file "$SRC/docs/hardware.md" "$PREFIX/docs/hardware.md" 0644
 
 # --- the config -------------------------------------------------------------------------------------------
 # $PREFIX/share/roverd.toml.default is the default as last installed: a config still equal to it was never

@@ -49,6 +49,7 @@ if [ -z "$paths" ]; then
     paths="$PREFIX/venv/
 $BINDIR/roverd
 $PREFIX/docs/operations.md
+$PREFIX/docs/hardware.md
 $PREFIX/share/roverd.toml.default
 $CONFDIR/roverd.toml.dist
 $UNITDIR/roverd.service

@@ -229,7 +229,8 @@ def test_install_puts_every_file_where_expected(tmp_path: Path) -> None:
     assert (dest / "etc/udev/rules.d/99-roverd.rules").read_text() == RULES.read_text()
     conf = dest / "etc/roverd/roverd.toml"
     assert conf.read_text() == DEFAULT_TOML.read_text()
-    for f in (unit, conf, dest / "etc/udev/rules.d/99-roverd.rules", dest / "opt/roverd/docs/operations.md"):
+    for f in (unit, conf, dest / "etc/udev/rules.d/99-roverd.rules", dest / "opt/roverd/docs/operations.md",
+              dest / "opt/roverd/docs/hardware.md"):
         assert f.stat().st_mode & 0o777 == 0o644, f
     # The launcher and the venv point at the final location, not at the staging directory.
     assert os.readlink(dest / "usr/local/bin/roverd") == "/opt/roverd/venv/bin/roverd"

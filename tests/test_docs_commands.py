@@ -1,6 +1,6 @@
-"""The command lines of README.md and docs/operations.md work as written: each is classified, every `roverd` line
-parses with the current command line, and the ones that need no hardware, root or installed system run here
-and exit 0 (with `roverd` found on PATH as `. .venv/bin/activate` puts it)."""
+"""The command lines of README.md, docs/operations.md and docs/hardware.md work as written: each is classified,
+every `roverd` line parses with the current command line, and the ones that need no hardware, root or installed
+system run here and exit 0 (with `roverd` found on PATH as `. .venv/bin/activate` puts it)."""
 
 from __future__ import annotations
 
@@ -19,14 +19,15 @@ from tests.conftest import require_tool
 from tests.daemon import DaemonProcess
 
 ROOT = Path(__file__).resolve().parent.parent
-DOCS = ("README.md", "docs/operations.md")
-FENCE = re.compile(r"^```(\w*)\n(.*?)^```", re.S | re.M)
+DOCS = ("README.md", "docs/operations.md", "docs/hardware.md")
+FENCE = re.compile(r"^ *```(\w*)\n(.*?)^ *```", re.S | re.M)  # also a block indented inside a list item
 COMMENT = re.compile(r"\s+#(?:\s.*)?$")
 
 # Every shell line of the docs' code blocks, and why it does or does not run here. A new line in the docs fails
 # test_every_documented_line_is_known until it is added here.
 LIVE = "run against a live daemon"
 RUN = "run here"
+HERE = "run here as written (test_the_lines_that_need_no_rover_run_as_written)"
 SLOW = "run here (slow)"
 NOT_HERE = "needs the rover, root, the installed service, or runs until stopped"
 KNOWN: dict[str, str] = {
@@ -74,6 +75,16 @@ KNOWN: dict[str, str] = {
     "git pull": NOT_HERE,
     "journalctl -u roverd -b": NOT_HERE,
     "journalctl -u roverd -f": NOT_HERE,
+    # docs/hardware.md
+    "ip route": HERE,
+    "roverd calibrate motors --serial /dev/arduino": NOT_HERE,
+    "roverd calibrate motors --sim": HERE,
+    "roverd calibrate ticks --serial /dev/arduino --phone ws://PHONE_IP:8080 --measured-m 9.87": NOT_HERE,
+    "roverd calibrate track --serial /dev/arduino --phone ws://PHONE_IP:8080": NOT_HERE,
+    "roverd calibrate pid --serial /dev/arduino": NOT_HERE,
+    "roverd run --config /etc/roverd/roverd.toml --record drive1.mcap": NOT_HERE,
+    "roverd replay drive1.mcap --config /etc/roverd/roverd.toml --plot drive1.png --gpx drive1.gpx "
+    "--json drive1.json": NOT_HERE,
 }
 # Not commands: what a block shows (a log line, a URL, a unit file's lines).
 SHOWN = ("level=info ", "http://HOST:8080/#token=TOKEN", "[Service]", "ExecStart=")
@@ -197,3 +208,19 @@ def test_after_activating_the_venv_roverd_is_a_command() -> None:
     env["PATH"] = "/usr/local/bin:/usr/bin:/bin"
     done = _bash(". .venv/bin/activate\nroverd --version", env, ROOT)
     assert done.returncode == 0 and done.stdout.startswith("roverd "), done.stderr
+
+
+def test_the_lines_that_need_no_rover_run_as_written(tmp_path: Path) -> None:
+    env = _shell_env(tmp_path)
+    env["HOME"] = str(tmp_path)  # the daemons these lines start keep their token here, not in the user's home
+    lines = [line for line in documented_lines() if KNOWN.get(line) == HERE]
+    assert "roverd calibrate motors --sim" in lines
+    for line in lines:
+        if line.startswith("ip "):
+            require_tool("ip")
+        done = _bash(line, env, ROOT, timeout_s=120)
+        assert done.returncode == 0, f"{line}\n{done.stdout}\n{done.stderr}"
+        if line == "roverd calibrate motors --sim":
+            # The simulated rover is wired right: both sides say so, and the snippet changes nothing.
+            assert done.stdout.count("ok: nothing to change") == 2, done.stdout
+            assert "invert_left_motor = false" in done.stdout and "invert_right_encoder = false" in done.stdout

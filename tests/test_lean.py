@@ -1,4 +1,4 @@
-"""`roverd run` never imports the heavy stacks only replay and benches need; `--help` imports no numpy (nor zeroconf)."""
+"""`roverd run` never imports the heavy stacks only replay and benches need; `--help` imports no numpy nor zeroconf."""
 
 from __future__ import annotations
 
