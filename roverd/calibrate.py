@@ -1017,6 +1017,7 @@ def _confirm_lifted() -> None:
     try:
         input("Press Enter when the wheels are off the ground: ")
     except EOFError:
+        print()
         raise CalibrationError("no confirmation (stdin closed): lift the wheels, then run with --yes") from None
 
 

@@ -3,18 +3,24 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Callable
 from typing import Any
 
 
 def _lazy(name: str) -> Callable[[argparse.Namespace], int]:
-    """The roverd.calibrate command `name`, imported when it runs (it brings the whole daemon)."""
+    """The roverd.calibrate command `name`, imported when it runs (it brings the whole daemon); a CalibrationError
+    is one line on stderr and exit code 1."""
 
     def run(args: argparse.Namespace) -> int:
         from roverd import calibrate
 
         command: Callable[[argparse.Namespace], int] = getattr(calibrate, name)
-        return command(args)
+        try:
+            return command(args)
+        except calibrate.CalibrationError as exc:  # the daemon has stopped the motors by now
+            print(f"calibrate {args.calibrate_command}: {exc}", file=sys.stderr)
+            return 1
 
     return run
 

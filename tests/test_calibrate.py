@@ -282,6 +282,7 @@ def _truth_wheels(p: Probe) -> tuple[float, float]:
 
 
 @pytest.mark.slow
+@pytest.mark.allow_blocking  # the whole daemon (fusion included) on a loaded machine, as the drives above
 @pytest.mark.parametrize(("sim_wiring", "changes"), [
     ({}, {}),
     ({"sim.right_motor_reversed": True, "sim.left_encoder_reversed": True},
@@ -320,6 +321,7 @@ async def test_motors_check_on_the_simulator_finds_the_miswiring_and_ends_at_zer
 
 
 @pytest.mark.slow
+@pytest.mark.allow_blocking
 async def test_motors_check_stops_at_zero_when_the_estop_is_engaged_mid_spin() -> None:
     async def engage(d: CalibrationDaemon) -> None:
         await asyncio.sleep(2.0)  # mid-way through the left side's 3 s spin (it starts after a ~0.5 s settle)
@@ -373,3 +375,36 @@ def test_motors_command_refuses_unbounded_duty_and_time(capsys: pytest.CaptureFi
         args = parser.parse_args(["calibrate", "motors", "--sim", *argv])
         assert cmd_motors(args) == 2
         assert word in capsys.readouterr().err
+
+
+def test_motors_check_asks_the_watcher_and_a_closed_stdin_is_not_an_answer(monkeypatch: pytest.MonkeyPatch) -> None:
+    from roverd import calibrate
+
+    answers = iter(["sideways", "B"])
+    monkeypatch.setattr("builtins.input", lambda prompt: next(answers))
+    assert calibrate._ask_observed("left") == "backward"  # asked again after an answer it does not know
+    monkeypatch.setattr("builtins.input", lambda prompt: "?")
+    assert calibrate._ask_observed("right") is None
+
+    def closed(prompt: str) -> str:
+        raise EOFError
+
+    monkeypatch.setattr("builtins.input", closed)
+    assert calibrate._ask_observed("right") is None
+    with pytest.raises(CalibrationError, match="--yes"):
+        calibrate._confirm_lifted()
+
+
+def test_a_failed_calibration_is_one_line_and_exit_code_1(monkeypatch: pytest.MonkeyPatch,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    from roverd import calibrate
+
+    def fails(args: argparse.Namespace) -> int:
+        raise CalibrationError("stopped the left spin: the e-stop is engaged")
+
+    monkeypatch.setattr(calibrate, "cmd_motors", fails)
+    parser = argparse.ArgumentParser()
+    add_calibrate_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["calibrate", "motors", "--sim"])
+    assert args.func(args) == 1
+    assert capsys.readouterr().err == "calibrate motors: stopped the left spin: the e-stop is engaged\n"
