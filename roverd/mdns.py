@@ -17,7 +17,7 @@ import asyncio
 import ipaddress
 import logging
 import socket
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -31,6 +31,7 @@ WEBSOCKET_TYPE = "_websocket._tcp.local."
 SENSORSERVER_NAME = "SensorServer"
 RESOLVE_TIMEOUT_MS = 1000
 GOODBYE_TIMEOUT_S = 0.35  # the goodbye packets take about 0.26 s; inside the daemon's 0.5 s cancel stage
+ADDRESS_CHECK_S = 10.0  # with api.host 0.0.0.0: how often the advertised addresses are compared with the interfaces
 
 
 def advertised_addresses(host: str, interface_addresses: Sequence[str] | None = None) -> list[str]:
@@ -76,41 +77,72 @@ def service_info(name: str, addresses: Sequence[str], port: int, version: str) -
     )
 
 
-async def run_advertiser(cfg: MdnsConfig, host: str, port: int, version: str) -> None:
-    """Advertise the daemon until cancelled, then say goodbye (bounded); never raises but CancelledError.
-
-    A network without multicast (or no interface to advertise on) logs one warning and returns: the daemon
-    runs on, undiscoverable.
-    """
-    addresses = advertised_addresses(host)
-    if not addresses:
-        log.info("event=mdns_skipped reason=%s", "api.host is a loopback address: nothing on the network can reach "
-                 "it" if host not in ("", "0.0.0.0", "::") else "no IPv4 address on any interface")
-        return
+async def _advertise(info: Any, addresses: Sequence[str]) -> Any:
+    """A zeroconf instance on `addresses` with `info` registered; None (one warning) where multicast fails."""
     try:
         from zeroconf import IPVersion
         from zeroconf.asyncio import AsyncZeroconf
 
-        azc = AsyncZeroconf(ip_version=IPVersion.V4Only, interfaces=addresses)
+        azc = AsyncZeroconf(ip_version=IPVersion.V4Only, interfaces=list(addresses))
     except Exception as exc:  # OSError from the multicast socket options, or zeroconf's own errors
         log.warning("event=mdns_unavailable reason=%r action=not_advertised", exc)
-        return
-    info = service_info(instance_name(cfg), addresses, port, version)
+        return None
     try:
-        try:
-            await azc.async_register_service(info, allow_name_change=True)
-        except Exception as exc:
-            log.warning("event=mdns_unavailable reason=%r action=not_advertised", exc)
-            return
-        log.info("event=mdns_advertised name=%r type=%s addresses=%s port=%d", info.name, ROVERD_TYPE,
-                 ",".join(addresses), port)
-        await asyncio.Event().wait()  # until cancelled
+        await azc.async_register_service(info, allow_name_change=True)
+    except Exception as exc:
+        log.warning("event=mdns_unavailable reason=%r action=not_advertised", exc)
+        await _close(azc)
+        return None
+    log.info("event=mdns_advertised name=%r type=%s addresses=%s port=%d", info.name, ROVERD_TYPE,
+             ",".join(addresses), info.port)
+    return azc
+
+
+async def _close(azc: Any) -> None:
+    """Unregister (goodbye packets) and close the sockets, bounded by GOODBYE_TIMEOUT_S."""
+    try:
+        async with asyncio.timeout(GOODBYE_TIMEOUT_S):
+            await azc.async_close()
+    except (TimeoutError, OSError):
+        azc.zeroconf.close()
+
+
+async def run_advertiser(cfg: MdnsConfig, host: str, port: int, version: str,
+                         addresses_of: Callable[[str], list[str]] = advertised_addresses,
+                         check_s: float = ADDRESS_CHECK_S) -> None:
+    """Advertise the daemon until cancelled, then say goodbye (bounded); never raises but CancelledError.
+
+    With api.host 0.0.0.0 the addresses are looked at again every check_s, s, and the advertisement follows
+    them: a phone's USB tether or hotspot often comes up after the service has started. A network without
+    multicast logs one warning and the daemon runs on, undiscoverable; a loopback api.host advertises nothing.
+    """
+    wildcard = host in ("", "0.0.0.0", "::")
+    addresses = addresses_of(host)
+    if not addresses and not wildcard:
+        log.info("event=mdns_skipped reason=%s", f"api.host {host} is not reachable from the network")
+        return
+    if not addresses:
+        log.info("event=mdns_waiting reason=no_network_address check_s=%g", check_s)
+    azc: Any = None
+    try:
+        while True:
+            if addresses and azc is None:
+                azc = await _advertise(service_info(instance_name(cfg), addresses, port, version), addresses)
+                if azc is None:
+                    return
+            if not wildcard:
+                await asyncio.Event().wait()  # until cancelled
+            await asyncio.sleep(check_s)
+            now = addresses_of(host)
+            if now != addresses:
+                log.info("event=mdns_addresses_changed old=%s new=%s", ",".join(addresses) or "-", ",".join(now) or "-")
+                addresses = now
+                if azc is not None:
+                    await _close(azc)
+                    azc = None
     finally:
-        try:
-            async with asyncio.timeout(GOODBYE_TIMEOUT_S):
-                await azc.async_close()  # unregisters (goodbye packets), then closes the sockets
-        except (TimeoutError, OSError):
-            azc.zeroconf.close()
+        if azc is not None:
+            await _close(azc)
 
 
 # --- browsing ---------------------------------------------------------------------------------------------

@@ -172,3 +172,25 @@ async def test_advertise_false_or_a_loopback_api_advertises_nothing(caplog: pyte
     finally:
         daemon.request_stop("test")
         assert await asyncio.wait_for(task, 10) == 0
+
+
+async def test_the_advertisement_follows_a_network_that_comes_up_after_the_start() -> None:
+    phone_zc = await _zeroconf_or_skip()
+    await phone_zc.async_close()  # type: ignore[attr-defined]
+    lan = _lan_addresses()
+    up: list[list[str]] = [[]]  # what the interfaces offer now: nothing (the phone's tether is not up yet)
+    port = random.randrange(20000, 60000)
+    advertiser = asyncio.create_task(mdns.run_advertiser(MdnsConfig(name=f"roverd late {port}"), "0.0.0.0", port,
+                                                         "0.1.0", addresses_of=lambda host: up[0], check_s=0.2))
+    try:
+        assert not [f for f in (await mdns.browse(0.6)).of_kind("roverd") if f.port == port]
+        up[0] = lan[:1]  # the tether comes up
+        await asyncio.sleep(1.6)  # the next check (0.2 s), then the name probe before the announcement
+        found = [f for f in (await mdns.browse(1.5)).of_kind("roverd") if f.port == port]
+        assert [f.addresses for f in found] == [tuple(lan[:1])]
+        up[0] = []  # and goes away: the daemon says goodbye
+        await asyncio.sleep(0.8)
+        assert not [f for f in (await mdns.browse(1.0)).of_kind("roverd") if f.port == port]
+    finally:
+        advertiser.cancel()
+        await asyncio.gather(advertiser, return_exceptions=True)
