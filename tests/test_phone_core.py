@@ -438,3 +438,73 @@ def test_accel_and_magnetometer_stand_in_for_a_missing_rotation_vector() -> None
     assert math.degrees(abs(math.remainder(yaw_of(s.orientation_xyzw) - yaw_of(expected), math.tau))) < 1e-6
     assert s.orientation_cov[0] == pytest.approx(math.radians(5.0) ** 2)  # tilt from a moving rover
     assert s.orientation_cov[8] == pytest.approx(max(math.radians(5.0) ** 2, 3e-2))
+
+
+# --- game rotation vector + magnetometer ---------------------------------------------------------------------
+
+
+def _game_phone(heading_mag_deg: float, roll_deg: float, pitch_deg: float, game_offset_deg: float) -> tuple[
+        list[float], list[float], Rotation]:
+    """A tilted phone's game rotation vector (its world frame turned game_offset from the magnetic one) and the
+    field (uT) its magnetometer sees, with R_mag_phone."""
+    r_mag_phone = Rotation.from_euler("zyx", [-heading_mag_deg, pitch_deg, roll_deg], degrees=True)
+    r_game_phone = Rotation.from_euler("z", -game_offset_deg, degrees=True) * r_mag_phone
+    mag = r_mag_phone.inv().apply([0.0, 25.0, -38.0])
+    return [float(v) for v in r_game_phone.as_quat()], [float(v) for v in mag], r_mag_phone
+
+
+@given(heading=st.floats(0.0, 359.0), roll=st.floats(-30.0, 30.0), pitch=st.floats(-30.0, 30.0),
+       offset=st.floats(-180.0, 180.0), decl=st.floats(-20.0, 20.0))
+def test_game_rotation_vector_aligned_by_the_magnetometer_gives_the_rotation_vectors_orientation(
+        heading: float, roll: float, pitch: float, offset: float, decl: float) -> None:
+    q_game, mag, r_mag_phone = _game_phone(heading, roll, pitch, offset)
+    conv = ImuConverter(ImuConfig(declination_rad=math.radians(decl)))
+    conv.expected_parts = frozenset({"orientation"})
+    assert conv.on_game_magnetometer(1.0, 1.0, mag) == []  # the magnetometer is not a sample part itself
+    (s,) = conv.on_game_rotation_vector(1.05, 1.05, q_game)
+    assert s.orientation_xyzw is not None
+    expected = conv.orientation_enu([float(v) for v in r_mag_phone.as_quat()])
+    assert (Rotation.from_quat(s.orientation_xyzw) * Rotation.from_quat(expected).inv()).magnitude() < 1e-6
+
+
+def test_game_rotation_vector_gives_no_orientation_before_the_magnetometer_aligns_it() -> None:
+    q_game, mag, _ = _game_phone(30.0, 0.0, 0.0, 75.0)
+    conv = ImuConverter(ImuConfig())
+    conv.expected_parts = frozenset({"orientation", "linear_accel"})
+    out = conv.on_accelerometer(1.0, 1.0, [0.0, 0.0, 9.8]) + conv.on_game_rotation_vector(1.1, 1.1, q_game)
+    assert len(out) == 1 and out[0].orientation_xyzw is None and out[0].linear_accel_mps2 is not None
+    conv.on_game_magnetometer(1.17, 1.17, mag)
+    out = conv.on_accelerometer(1.2, 1.2, [0.0, 0.0, 9.8]) + conv.on_game_rotation_vector(1.3, 1.3, q_game)
+    assert len(out) == 1 and out[0].orientation_xyzw is not None
+    assert math.degrees(abs(math.remainder(yaw_of(out[0].orientation_xyzw) - math.radians(90.0 - 30.0),
+                                           math.tau))) < 1e-6
+
+
+def test_game_alignment_averages_the_magnetometer_noise_and_ignores_the_rovers_acceleration() -> None:
+    # A flat phone on a rover accelerating forward at 2 m/s^2: the accelerometer's "up" leans back by 11.5 deg,
+    # and with Earth's field dipping at 57 deg the accelerometer + magnetometer compass is off by degrees. The
+    # game rotation vector's tilt is gyro-referenced and its alignment averages 0.5 uT of magnetometer noise.
+    rng = np.random.default_rng(5)
+    heading = 40.0
+    q_game, mag, r_mag_phone = _game_phone(heading, 0.0, 0.0, -120.0)
+    accel_moving = Rotation.from_quat(r_mag_phone.as_quat()).inv().apply([0.0, 0.0, 9.80665]) + \
+        r_mag_phone.inv().apply([2.0 * math.sin(math.radians(heading)), 2.0 * math.cos(math.radians(heading)), 0.0])
+    game = ImuConverter(ImuConfig())
+    game.expected_parts = frozenset({"orientation"})
+    compass = ImuConverter(ImuConfig())
+    compass.expected_parts = frozenset({"linear_accel", "magnetic"})
+    game_err, compass_err = [], []
+    truth = math.radians(90.0 - heading)
+    for k in range(100):  # 20 s at 5 Hz, each sensor at its own phase
+        d = 10.0 + 0.2 * k
+        noisy = [m + 0.5 * float(rng.standard_normal()) for m in mag]
+        game.on_game_magnetometer(d + 0.071, d + 0.071, noisy)
+        for s in game.on_game_rotation_vector(d + 0.101, d + 0.101, q_game):
+            assert s.orientation_xyzw is not None
+            game_err.append(math.remainder(yaw_of(s.orientation_xyzw) - truth, math.tau))
+        out = compass.on_accelerometer(d, d, accel_moving) + compass.on_magnetometer(d + 0.071, d + 0.071, noisy)
+        compass_err += [math.remainder(yaw_of(s.orientation_xyzw) - truth, math.tau)
+                        for s in out if s.orientation_xyzw is not None]
+    settled = np.degrees(np.abs(game_err[20:]))  # after 4 s, two time constants
+    assert len(game_err) >= 99 and settled.max() < 0.8, settled.max()
+    assert np.degrees(np.median(np.abs(compass_err))) > 5.0  # what the fallback below it would give here

@@ -286,18 +286,27 @@ def _yaw(q: tuple[float, float, float, float]) -> float:
     return float(Rotation.from_quat(q).as_euler("xyz")[2])
 
 
-# A phone without a gyroscope has no rotation vector either (AOSP fuses it from the gyroscope); the app
+# Each fallback against the simulated phone configured without the sensors above it. A phone without a
+# gyroscope has no rotation vector or game rotation vector either (AOSP fuses both from the gyroscope); the app
 # refuses the first missing type it meets with 4001, and the link falls back step by step.
+NO_GYRO = {"gyroscope", "rotation_vector", "game_rotation_vector"}
+FALLBACKS = [
+    ({"rotation_vector"}, "game_rotation_vector+magnetometer",
+     "phone has no rotation vector: using accelerometer, gyroscope, game rotation vector and magnetic field "
+     "(heading from the game rotation vector, turned to north by the magnetometer)"),
+    (NO_GYRO, "geomagnetic_rotation_vector",
+     "phone has no gyroscope, rotation vector and game rotation vector: using accelerometer and geomagnetic "
+     "rotation vector (no yaw rate from the phone; heading from the geomagnetic rotation vector)"),
+    (NO_GYRO | {"geomagnetic_rotation_vector"}, "accelerometer+magnetometer",
+     "phone has no gyroscope, rotation vector, game rotation vector and geomagnetic rotation vector: using "
+     "accelerometer and magnetic field (no yaw rate from the phone; heading from the accelerometer and "
+     "magnetometer)"),
+]
+
+
 @pytest.mark.allow_blocking
-@pytest.mark.parametrize(("missing", "source", "problem"), [
-    ({"gyroscope", "rotation_vector"}, "geomagnetic_rotation_vector",
-     "phone has no gyroscope and rotation vector: using accelerometer and geomagnetic rotation vector "
-     "(no yaw rate from the phone; heading from the geomagnetic rotation vector)"),
-    ({"gyroscope", "rotation_vector", "geomagnetic_rotation_vector"}, "accelerometer+magnetometer",
-     "phone has no gyroscope, rotation vector and geomagnetic rotation vector: using accelerometer and "
-     "magnetic field (no yaw rate from the phone; heading from the accelerometer and magnetometer)"),
-])
-async def test_a_phone_without_a_gyroscope_still_gives_fusion_a_heading(
+@pytest.mark.parametrize(("missing", "source", "problem"), FALLBACKS)
+async def test_a_phone_without_the_rotation_vector_still_gives_fusion_a_heading(
         rover: SimRover, missing: set[str], source: str, problem: str) -> None:
     decl_deg = math.degrees(rover.world.datum.declination_rad)
     config = PhoneConfig(magnetic_declination_deg=decl_deg, reconnect_min_s=0.05, reconnect_max_s=0.2)
@@ -305,12 +314,34 @@ async def test_a_phone_without_a_gyroscope_still_gives_fusion_a_heading(
     link, phone, samples = await _link_against(rover, params, 2.0, config)
     assert phone.refused == {4001: len(missing)}  # one missing type at a time, as the app names them
     headed = [s for s in samples if s.orientation_xyzw is not None]
-    assert len(headed) >= 40 and all(s.angular_velocity_rps is None for s in samples)
+    assert len(headed) >= 40
+    # a yaw rate only from a gyroscope the phone has (the first few samples, before the link knows each
+    # sensor's period, may miss a part)
+    with_rate = [s for s in headed if s.angular_velocity_rps is not None]
+    if "gyroscope" in missing:
+        assert not with_rate
+    else:
+        assert len(with_rate) >= 0.95 * len(headed) - 3, (len(with_rate), len(headed))
     # facing west in truth, through the world's declination: the true heading, within the compass noise
-    # (0.5 uT on a 25 uT horizontal field: 1.1 deg sigma)
+    # (0.5 uT on a 25 uT horizontal field: 1.1 deg sigma), whatever the game rotation vector's own reference
     assert all(abs(math.remainder(_yaw(s.orientation_xyzw) - math.pi, math.tau)) < math.radians(5.0)
                for s in headed if s.orientation_xyzw is not None)
     assert (link["orientation_source"], link["problem"]) == (source, problem)
+
+
+@pytest.mark.allow_blocking
+async def test_a_phone_without_a_magnetometer_gives_no_heading_and_says_so(rover: SimRover) -> None:
+    # no magnetometer: no rotation vector, no geomagnetic one, nothing to turn the game rotation vector north
+    missing = {"magnetic_field", "rotation_vector", "geomagnetic_rotation_vector"}
+    params = SimPhoneParams(missing_sensors=frozenset(missing), timing=AT_50_HZ)
+    link, phone, samples = await _link_against(rover, params, 2.0, FAST_RETRY)
+    assert phone.refused == {4001: 3}
+    assert len(samples) >= 40 and all(s.orientation_xyzw is None for s in samples)
+    full = [s for s in samples if s.angular_velocity_rps is not None and s.linear_accel_mps2 is not None]
+    assert len(full) >= 0.95 * len(samples) - 3, (len(full), len(samples))
+    assert link["orientation_source"] is None
+    assert link["problem"] == ("phone has no rotation vector, magnetic field and geomagnetic rotation vector: "
+                               "using accelerometer and gyroscope (no heading from the phone)")
 
 
 @pytest.mark.allow_blocking

@@ -1,4 +1,4 @@
-"""Phone readings -> base_link `ImuSample`s and ENU `GpsFix`es (pure: times are arguments, no I/O).
+"""Phone readings -> base_link IMU samples and ENU position fixes (pure: times are arguments, no I/O).
 
 Frames. Android's sensor frame ("phone frame"): x to the right of the screen, y toward the top edge, z out of
 the screen. Android's rotation vector rotates phone-frame vectors into a world frame with x east, y magnetic
@@ -11,6 +11,14 @@ R_base_phone = Rz(yaw) Ry(pitch) Rx(roll)), so v_base = R_base_phone v_phone. De
 top edge toward the front: phone y = base x, phone x = -base y, phone z = base z, which is a yaw of -90 deg.
 
 Orientation: R_enu_base = Rz(-D) R_mag_phone R_base_phone^T.
+
+Heading sources, best first: the rotation vector (R_mag_phone itself); the game rotation vector, whose world
+frame has no north (R_game_phone = Rz(-a) R_mag_phone for an unknown, slowly drifting a), turned by the a
+found from the magnetometer seen through the game rotation vector's own tilt; the accelerometer +
+magnetometer compass (the rover's own accelerations then tilt it).
+
+Outputs are plain values (`ImuParts`, `FixValues`: NamedTuples with the fields of roverd.messages' ImuSample
+and GpsFix); the link turns them into bus messages.
 """
 
 from __future__ import annotations
@@ -18,11 +26,55 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple, Protocol
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from roverd.messages import GpsFix, ImuSample, Mat3, Vec3
+Vec3 = tuple[float, float, float]
+Mat3 = tuple[float, float, float, float, float, float, float, float, float]
+Quat = tuple[float, float, float, float]
+
+
+class ImuParts(NamedTuple):
+    """One base_link IMU sample (the fields of roverd.messages.ImuSample); any part may be None."""
+
+    t: float
+    orientation_xyzw: Quat | None = None  # ENU (x east, y north)
+    orientation_cov: Mat3 | None = None
+    angular_velocity_rps: Vec3 | None = None
+    angular_velocity_cov: Mat3 | None = None
+    linear_accel_mps2: Vec3 | None = None  # specific force, gravity included
+    linear_accel_cov: Mat3 | None = None
+    device_t_s: float = math.nan
+
+
+class FixValues(NamedTuple):
+    """One position fix (the fields of roverd.messages.GpsFix); alt_m is ellipsoidal, NaN when unknown."""
+
+    t: float
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    accuracy_m: float
+    cov_enu_m2: Mat3
+    source: str = "phone"
+    utc_s: float = math.nan
+    speed_mps: float = math.nan
+    bearing_deg: float = math.nan
+
+
+class PositionFix(Protocol):
+    """What the fix gate reads of a fix (FixValues and roverd.messages.GpsFix both have it)."""
+
+    @property
+    def t(self) -> float: ...
+    @property
+    def lat_deg(self) -> float: ...
+    @property
+    def lon_deg(self) -> float: ...
+    @property
+    def accuracy_m(self) -> float: ...
 
 # For a circular 2-D Gaussian, P(r <= R) = 1 - exp(-R^2 / (2 sigma^2)); at P = 0.68, R = 1.5096 sigma.
 R68_PER_SIGMA_2D = math.sqrt(-2.0 * math.log(1.0 - 0.68))
@@ -76,6 +128,11 @@ class ImuConfig:
     # Orientation variance per axis (rad^2) of the accelerometer + magnetometer compass: the rover's own
     # accelerations tilt its idea of "down", and with it the heading, by a few degrees.
     accel_mag_var_rad2: float = math.radians(5.0) ** 2
+    # The game rotation vector's yaw reference against magnetic north, from the magnetometer: a low-pass of
+    # this time constant (device s) over the per-reading estimates. One magnetometer reading is good to about
+    # a degree (0.5 uT noise on a 25 uT horizontal field); the reference itself only drifts slowly, so seconds
+    # of averaging cost nothing and take the noise down by the square root of the readings averaged.
+    game_align_tau_s: float = 2.0
     expected_parts: frozenset[str] = ALL_IMU_PARTS
 
 
@@ -160,7 +217,7 @@ def _rotate_cov(r: np.ndarray, var_xyz: tuple[float, float, float]) -> Mat3:
 
 
 class ImuConverter:
-    """Turns phone-frame readings into base_link `ImuSample`s, grouping readings taken at the same moment."""
+    """Turns phone-frame readings into base_link `ImuParts`s, grouping readings taken at the same moment."""
 
     def __init__(self, config: ImuConfig) -> None:
         """Precompute rotations from `config`."""
@@ -180,6 +237,12 @@ class ImuConverter:
         self.expected_parts = config.expected_parts
         self._period: dict[str, float] = {}  # part -> its sampling period (device s), from its own stamps
         self._last_key: dict[str, float] = {}
+        # game rotation vector alignment: latest game quaternion and magnetometer reading (device key), and
+        # the yaw a (rad) that turns the game frame into the magnetic one, q_mag_phone = Rz(a) q_game_phone
+        self._game_q: tuple[float, tuple[float, float, float, float]] | None = None
+        self._game_mag: tuple[float, Vec3] | None = None
+        self._game_yaw: float | None = None
+        self._game_yaw_key = -math.inf
 
     # --- pure conversions --------------------------------------------------------------------------------
 
@@ -224,20 +287,20 @@ class ImuConverter:
 
     # --- grouping ----------------------------------------------------------------------------------------
 
-    def on_accelerometer(self, t: float, device_t_s: float, xyz: Sequence[float]) -> list[ImuSample]:
+    def on_accelerometer(self, t: float, device_t_s: float, xyz: Sequence[float]) -> list[ImuParts]:
         """Accelerometer (m/s^2, gravity included) at laptop time t -> samples completed by it."""
         g = self._group(t, device_t_s, "linear_accel")
         g.accel = self.vector_to_base(xyz)
         g.accel_phone = (float(xyz[0]), float(xyz[1]), float(xyz[2]))
         return self._emit_ready()
 
-    def on_gyroscope(self, t: float, device_t_s: float, xyz: Sequence[float]) -> list[ImuSample]:
+    def on_gyroscope(self, t: float, device_t_s: float, xyz: Sequence[float]) -> list[ImuParts]:
         """Gyroscope (rad/s) at laptop time t -> samples completed by it."""
         g = self._group(t, device_t_s, "angular_velocity")
         g.gyro = self.vector_to_base(xyz)
         return self._emit_ready()
 
-    def on_magnetometer(self, t: float, device_t_s: float, xyz: Sequence[float]) -> list[ImuSample]:
+    def on_magnetometer(self, t: float, device_t_s: float, xyz: Sequence[float]) -> list[ImuParts]:
         """Magnetic field (uT, phone frame) at laptop time t -> samples completed by it. Used for the heading
         only on a phone with no rotation vector: paired with the accelerometer, a tilt-compensated compass."""
         g = self._group(t, device_t_s, "magnetic")
@@ -251,7 +314,7 @@ class ImuConverter:
         values: Sequence[float],
         heading_accuracy_rad: float | None = None,
         status: int | None = None,
-    ) -> list[ImuSample]:
+    ) -> list[ImuParts]:
         """Rotation vector at laptop time t -> samples completed by it; a degenerate vector is dropped."""
         try:
             q = self.orientation_enu(values)
@@ -262,7 +325,66 @@ class ImuConverter:
         g.q_cov = self.orientation_cov(heading_accuracy_rad, status)
         return self._emit_ready()
 
-    def flush(self) -> list[ImuSample]:
+    def on_game_rotation_vector(
+        self, t: float, device_t_s: float, values: Sequence[float], status: int | None = None
+    ) -> list[ImuParts]:
+        """Game rotation vector (no north) at laptop time t -> samples completed by it. Its orientation is
+        given once the magnetometer (`on_game_magnetometer`) has aligned its yaw with magnetic north; before
+        that the sample carries no orientation."""
+        try:
+            q_game = rotation_vector_to_quat(values)
+        except ValueError:
+            return []
+        key = device_t_s if math.isfinite(device_t_s) else t
+        self._game_q = (key, q_game)
+        self._align_game()
+        g = self._group(t, device_t_s, "orientation")
+        if self._game_yaw is not None:
+            half = self._game_yaw / 2.0
+            g.q = self._enu_from_mag_phone(_qmul((0.0, 0.0, math.sin(half), math.cos(half)), q_game))
+            vr, vp, vy = self._cfg.orientation_var_rad2
+            if status is not None and status <= 0:
+                vy = max(vy, self._cfg.unreliable_yaw_var_rad2)
+            g.q_cov = _diag(vr, vp, max(vy, self._cfg.accel_mag_var_rad2))
+        return self._emit_ready()
+
+    def on_game_magnetometer(self, t: float, device_t_s: float, xyz: Sequence[float]) -> list[ImuParts]:
+        """Magnetic field (uT, phone frame) that aligns the game rotation vector's yaw with magnetic north; it is
+        not part of a sample itself."""
+        key = device_t_s if math.isfinite(device_t_s) else t
+        self._game_mag = (key, (float(xyz[0]), float(xyz[1]), float(xyz[2])))
+        self._align_game()
+        return []
+
+    @property
+    def game_yaw_rad(self) -> float | None:
+        """The game rotation vector's yaw reference from magnetic north (rad, CCW), None until aligned."""
+        return self._game_yaw
+
+    def _align_game(self) -> None:
+        """One magnetometer reading, seen through the nearest game quaternion, updates the yaw reference."""
+        if self._game_q is None or self._game_mag is None:
+            return
+        (kq, q), (km, b) = self._game_q, self._game_mag
+        if km <= self._game_yaw_key or abs(kq - km) > self._cfg.max_pair_s:
+            return  # this reading was used already, or no game orientation near it
+        # b_game = R_game_phone b_phone: tilt-compensated by the game vector's gravity-referenced roll and
+        # pitch (not by the accelerometer, which feels the rover's own accelerations).
+        bx, by, _ = Rotation.from_quat(q).apply(b)
+        if math.hypot(bx, by) < 1.0:
+            return  # no horizontal field to speak of (near a magnetic pole, or a saturated sensor)
+        # magnetic north lies along (bx, by) in the game frame and along +y in the magnetic one:
+        # Rz(a) turns azimuth atan2(by, bx) into pi/2.
+        a = math.pi / 2.0 - math.atan2(by, bx)
+        if self._game_yaw is None:
+            self._game_yaw = math.remainder(a, math.tau)
+        else:
+            k = min(1.0, (km - self._game_yaw_key) / self._cfg.game_align_tau_s)
+            self._game_yaw = math.remainder(self._game_yaw + k * math.remainder(a - self._game_yaw, math.tau),
+                                            math.tau)
+        self._game_yaw_key = km
+
+    def flush(self) -> list[ImuParts]:
         """Emit every held sample, complete or not (call on disconnect or when readings stopped)."""
         out = [self._sample(g) for g in self._open]
         self._open = []
@@ -318,7 +440,7 @@ class ImuConverter:
         self._open.sort(key=lambda x: x.key)
         return g
 
-    def _emit_ready(self) -> list[ImuSample]:
+    def _emit_ready(self) -> list[ImuParts]:
         expected = self.expected_parts
         horizon = self._newest_key - self.hold_now_s()
         ready = [g for g in self._open if expected <= g.parts or g.key < horizon]
@@ -329,14 +451,14 @@ class ImuConverter:
         self._open = [g for g in self._open if g not in ready]
         return [self._sample(g) for g in ready]
 
-    def _sample(self, g: _Group) -> ImuSample:
+    def _sample(self, g: _Group) -> ImuParts:
         if g.q is None and g.accel_phone is not None and g.mag_phone is not None:
             q = accel_mag_quat(g.accel_phone, g.mag_phone)
             if q is not None:
                 g.q = self._enu_from_mag_phone(q)
                 a = self._cfg.accel_mag_var_rad2
                 g.q_cov = _diag(a, a, max(a, self._cfg.orientation_var_rad2[2]))
-        return ImuSample(
+        return ImuParts(
             t=g.t,
             orientation_xyzw=g.q,
             orientation_cov=g.q_cov,
@@ -460,8 +582,9 @@ def gps_fix_from_location(
     bearing_deg: float | None = None,
     utc_ms: int | None = None,
     source: str = "phone",
-) -> GpsFix | None:
-    """Android Location fields (ellipsoidal alt, 68 % radius accuracy, m) -> `GpsFix`, None if unusable."""
+) -> FixValues | None:
+    """Android Location fields (ellipsoidal alt, 68 % radius accuracy, m; NaN altitude: unknown) -> the fix's
+    values, None if unusable."""
     if not valid_position(lat_deg, lon_deg):
         return None
     acc = accuracy_m if accuracy_m is not None else math.nan
@@ -469,7 +592,7 @@ def gps_fix_from_location(
     reported = accuracy_from_cov(cov)
     if reported > cfg.max_accuracy_m:
         return None
-    return GpsFix(
+    return FixValues(
         t=t,
         lat_deg=lat_deg,
         lon_deg=lon_deg,
@@ -517,17 +640,17 @@ class FixGate:
         """No anchor yet: the next fix is accepted."""
         self.config = config or FixGateConfig()
         self.rejected = 0
-        self._anchor: GpsFix | None = None
-        self._candidates: list[GpsFix] = []
+        self._anchor: PositionFix | None = None
+        self._candidates: list[PositionFix] = []
 
-    def _reachable(self, a: GpsFix, b: GpsFix) -> bool:
+    def _reachable(self, a: PositionFix, b: PositionFix) -> bool:
         cfg = self.config
         acc = sum(min(f.accuracy_m, cfg.max_accuracy_credit_m) if math.isfinite(f.accuracy_m) else 0.0
                   for f in (a, b))
         allowed = cfg.max_speed_mps * abs(b.t - a.t) + cfg.slack_m + cfg.accuracy_factor * acc
         return great_circle_m(a.lat_deg, a.lon_deg, b.lat_deg, b.lon_deg) <= allowed
 
-    def accept(self, fix: GpsFix) -> bool:
+    def accept(self, fix: PositionFix) -> bool:
         """True if the fix is plausible after the accepted ones (it becomes the anchor); False counts it."""
         if self._anchor is None or self._reachable(self._anchor, fix):
             self._anchor = fix

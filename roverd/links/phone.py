@@ -35,7 +35,7 @@ import aiohttp
 from roverd.bus import Bus
 from roverd.config import PhoneConfig
 from roverd.core.clocksync import ClockSync
-from roverd.core.phone import FixGate, FixGateConfig, GpsConfig, ImuConfig, ImuConverter, PhoneMount
+from roverd.core.phone import FixGate, FixGateConfig, GpsConfig, ImuConfig, ImuConverter, ImuParts, PhoneMount
 from roverd.messages import GpsFix, ImuSample
 from roverd.protocol import nmea, sensorserver
 from roverd.protocol.sensorserver import LocationReading, SensorReading
@@ -43,18 +43,28 @@ from roverd.topics import PHONE_GPS, PHONE_IMU
 
 log = logging.getLogger(__name__)
 
-IMU_KINDS: tuple[sensorserver.SensorKind, ...] = ("accelerometer", "gyroscope", "rotation_vector")
+RATE_KINDS: tuple[sensorserver.SensorKind, ...] = ("accelerometer", "gyroscope")
+IMU_KINDS: tuple[sensorserver.SensorKind, ...] = (*RATE_KINDS, "rotation_vector")  # what a full phone is asked
+# Where the heading comes from (links.phone.orientation_source) and the sensors it needs, best first. AOSP fuses
+# the rotation vector from the gyroscope, accelerometer and magnetometer. The game rotation vector (gyroscope and
+# accelerometer) has roll and pitch as good but no north: the magnetometer aligns its yaw. A phone without a
+# gyroscope has neither; it offers the geomagnetic rotation vector (accelerometer + magnetometer), and failing
+# that roverd builds the same tilt-compensated compass itself.
+HEADING_SOURCES: tuple[tuple[str, tuple[sensorserver.SensorKind, ...]], ...] = (
+    ("rotation_vector", ("rotation_vector",)),
+    ("game_rotation_vector+magnetometer", ("game_rotation_vector", "magnetic_field")),
+    ("geomagnetic_rotation_vector", ("geomagnetic_rotation_vector",)),
+    ("accelerometer+magnetometer", ("accelerometer", "magnetic_field")),
+)
+HEADING_WORDS: dict[str, str] = {
+    "rotation_vector": "the rotation vector",
+    "game_rotation_vector+magnetometer": "the game rotation vector, turned to north by the magnetometer",
+    "geomagnetic_rotation_vector": "the geomagnetic rotation vector",
+    "accelerometer+magnetometer": "the accelerometer and magnetometer",
+}
 PART_OF_KIND: dict[sensorserver.SensorKind, str] = {
     "accelerometer": "linear_accel", "gyroscope": "angular_velocity", "rotation_vector": "orientation",
-    "geomagnetic_rotation_vector": "orientation", "magnetic_field": "magnetic"}
-# What stands in for a sensor the phone lacks, best first. AOSP fuses the rotation vector from the gyroscope,
-# accelerometer and magnetometer, so a phone without a gyroscope has none; it offers the geomagnetic rotation
-# vector (accelerometer + magnetometer) instead, and failing that roverd builds the same compass itself.
-FALLBACK: dict[sensorserver.SensorKind, sensorserver.SensorKind] = {
-    "rotation_vector": "geomagnetic_rotation_vector", "geomagnetic_rotation_vector": "magnetic_field"}
-HEADING_SOURCE: tuple[tuple[sensorserver.SensorKind, str], ...] = (
-    ("rotation_vector", "rotation_vector"), ("geomagnetic_rotation_vector", "geomagnetic_rotation_vector"),
-    ("magnetic_field", "accelerometer+magnetometer"))
+    "geomagnetic_rotation_vector": "orientation", "game_rotation_vector": "orientation"}
 # SensorServer 5 and later serve /gps; 3.x-4.0 serve /location (and answer /gps with 4002).
 GPS_PATHS = ("/gps", "/location?provider=gps")
 ACCEPTED_AFTER_S = 1.0  # a socket open this long without a close was accepted by the app
@@ -243,8 +253,8 @@ class PhoneLink:
         self._last_reading = -math.inf
         self._ws_up: dict[str, set[Role]] = {t: set() for t in self._url_text}
         self._app_refusal: dict[Role, str | None] = {}
+        self._missing: list[sensorserver.SensorKind] = []  # the phone lacks these, in the order it said so
         self._imu_kinds: list[sensorserver.SensorKind] = list(IMU_KINDS)
-        self._missing: list[sensorserver.SensorKind] = []
         self._gps_path = GPS_PATHS[0]
         self.out["orientation_source"] = self.orientation_source
         self._export()
@@ -255,9 +265,9 @@ class PhoneLink:
         self.stats.export(self.out, self.clock)
         self.out["problem"] = self.problem
 
-    def _publish_imu(self, samples: list[ImuSample]) -> None:
+    def _publish_imu(self, samples: list[ImuParts]) -> None:
         for s in samples:
-            self._imu.publish(s)
+            self._imu.publish(ImuSample(**s._asdict()))
         self.stats.imu_samples += len(samples)
 
     def _publish_fix(self, fix: GpsFix | None, now: float) -> None:
@@ -294,9 +304,15 @@ class PhoneLink:
         elif reading.kind in sensorserver.ROTATION_VECTORS:
             self._publish_imu(self.converter.on_rotation_vector(
                 t, dev_t, reading.values, reading.heading_accuracy_rad, reading.accuracy))
-        elif reading.kind == "magnetic_field" and "magnetic" in self.converter.expected_parts:
-            self._publish_imu(self.converter.on_magnetometer(t, dev_t, reading.xyz))
-        # Otherwise magnetic_field is decoded and counted but not fused: the rotation vector already uses it.
+        elif reading.kind == "game_rotation_vector":
+            self._publish_imu(self.converter.on_game_rotation_vector(t, dev_t, reading.values, reading.accuracy))
+        elif reading.kind == "magnetic_field":
+            source = self.orientation_source
+            if source == "game_rotation_vector+magnetometer":
+                self._publish_imu(self.converter.on_game_magnetometer(t, dev_t, reading.xyz))
+            elif source == "accelerometer+magnetometer":
+                self._publish_imu(self.converter.on_magnetometer(t, dev_t, reading.xyz))
+            # Otherwise it is decoded and counted but not fused: the rotation vector already uses it.
 
     # -- running --
 
@@ -403,7 +419,7 @@ class PhoneLink:
         """One socket until it closes: (code, reason) of the app's close, None if the network dropped it."""
         if role == "imu" and not self._imu_kinds:
             await asyncio.sleep(self.config.reconnect_max_s)  # nothing left to ask for; look again later
-            self._imu_kinds = list(IMU_KINDS)
+            self._missing = []
             self._update_expected_parts()
         base = f"ws://{url.host}:{url.port}"
         timeout = aiohttp.ClientWSTimeout(ws_receive=5.0)
@@ -431,7 +447,8 @@ class PhoneLink:
             self._ws_up[text].add(role)
             # What the link does instead (a sensor left out, another GPS path) stays reported while it lasts.
             if role == "imu":
-                self._app_refusal[role] = _missing_problem(self._missing, self._imu_kinds) if self._missing else None
+                self._app_refusal[role] = (_missing_problem(self._missing, self._imu_kinds, self.orientation_source)
+                                           if self._missing else None)
             elif self._gps_path == GPS_PATHS[0]:
                 self._app_refusal[role] = None
             self._connected(text)
@@ -442,15 +459,9 @@ class PhoneLink:
         if role == "imu" and code == C.SENSOR_NOT_FOUND:
             kind = sensorserver.missing_sensor(reason)
             if kind is not None and kind in self._imu_kinds:
-                i = self._imu_kinds.index(kind)
-                self._imu_kinds.remove(kind)
                 self._missing.append(kind)
-                stand_in = FALLBACK.get(kind)
-                if stand_in is not None and stand_in not in self._missing and stand_in not in self._imu_kinds:
-                    if stand_in != "magnetic_field" or "accelerometer" in self._imu_kinds:
-                        self._imu_kinds.insert(i, stand_in)
                 self._update_expected_parts()
-                self._app_refusal[role] = _missing_problem(self._missing, self._imu_kinds)
+                self._app_refusal[role] = _missing_problem(self._missing, self._imu_kinds, self.orientation_source)
                 return True
             self._app_refusal[role] = f"the phone app has no sensor it was asked for ({reason[:80]}): retrying"
             return False
@@ -466,19 +477,30 @@ class PhoneLink:
         self._app_refusal[role] = _close_problem(role, code, reason, self.config.reconnect_max_s)
         if code == C.SERVER_STOPPED:
             # The app may come back on another phone, or with its sensors: ask for everything again.
-            self._imu_kinds, self._missing = list(IMU_KINDS), []
+            self._missing = []
             self._update_expected_parts()
         return False
 
     def _update_expected_parts(self) -> None:
-        self.converter.expected_parts = frozenset(PART_OF_KIND[k] for k in self._imu_kinds)
-        self.out["orientation_source"] = self.orientation_source
+        """The request and the sample's parts for what the phone has: the rate sensors it has, and the best
+        heading source whose sensors it has."""
+        kinds = [k for k in RATE_KINDS if k not in self._missing]
+        source = self.orientation_source
+        for k in dict(HEADING_SOURCES).get(source or "", ()):
+            if k not in kinds:
+                kinds.append(k)
+        self._imu_kinds = kinds
+        parts = {PART_OF_KIND[k] for k in kinds if k in PART_OF_KIND}
+        if source == "accelerometer+magnetometer":
+            parts.add("magnetic")  # the magnetometer is part of the sample: the compass is built per sample
+        self.converter.expected_parts = frozenset(parts)
+        self.out["orientation_source"] = source
 
     @property
     def orientation_source(self) -> str | None:
-        """Where the phone's heading comes from now: "rotation_vector", "geomagnetic_rotation_vector",
-        "accelerometer+magnetometer", or None (the phone gives none)."""
-        return next((name for kind, name in HEADING_SOURCE if kind in self._imu_kinds), None)
+        """Where the phone's heading comes from now: "rotation_vector", "game_rotation_vector+magnetometer",
+        "geomagnetic_rotation_vector", "accelerometer+magnetometer", or None (the phone gives none)."""
+        return next((name for name, needs in HEADING_SOURCES if not set(needs) & set(self._missing)), None)
 
     @property
     def problem(self) -> str | None:
@@ -610,7 +632,8 @@ def _names(kinds: list[sensorserver.SensorKind]) -> str:
     return words[0] if len(words) == 1 else ", ".join(words[:-1]) + " and " + words[-1]
 
 
-def _missing_problem(missing: list[sensorserver.SensorKind], left: list[sensorserver.SensorKind]) -> str:
+def _missing_problem(missing: list[sensorserver.SensorKind], left: list[sensorserver.SensorKind],
+                     source: str | None) -> str:
     """The problem line for sensors the phone lacks, saying what the link streams instead."""
     if not left:
         return f"phone has no {_names(missing)}: no IMU from it (asking again later)"
@@ -619,13 +642,10 @@ def _missing_problem(missing: list[sensorserver.SensorKind], left: list[sensorse
         effects.append("no yaw rate from the phone")
     if "accelerometer" in missing:
         effects.append("no acceleration from the phone")
-    if "rotation_vector" in missing:
-        source = next((name for kind, name in HEADING_SOURCE if kind in left), None)
-        if source is None:
-            effects.append("no heading from the phone")
-        else:
-            effects.append("heading from the " + ("accelerometer and magnetometer" if source.startswith("acc")
-                                                  else source.replace("_", " ")))
+    if source is None:
+        effects.append("no heading from the phone")
+    elif source != HEADING_SOURCES[0][0]:
+        effects.append("heading from " + HEADING_WORDS[source])
     return f"phone has no {_names(missing)}: using {_names(left)} ({'; '.join(effects)})"
 
 

@@ -36,10 +36,13 @@ from roverd.messages import GpsFix
 MAX_MESSAGE_BYTES = 64 * 1024
 
 SensorKind = Literal["accelerometer", "gyroscope", "rotation_vector", "magnetic_field",
-                     "geomagnetic_rotation_vector"]
+                     "geomagnetic_rotation_vector", "game_rotation_vector"]
 # Android's rotation vectors: the fused one (gyroscope, accelerometer, magnetometer) and the one AOSP offers on
 # phones without a gyroscope (accelerometer and magnetometer); both in the same frame, heading accuracy 5th.
 ROTATION_VECTORS: frozenset[str] = frozenset({"rotation_vector", "geomagnetic_rotation_vector"})
+# The game rotation vector (gyroscope and accelerometer, no magnetometer) is a unit quaternion too, but its
+# world frame's y axis points wherever the phone started, not north, and it has no heading accuracy.
+QUATERNIONS: frozenset[str] = ROTATION_VECTORS | {"game_rotation_vector"}
 
 SENSOR_TYPES: dict[str, SensorKind] = {
     "android.sensor.accelerometer": "accelerometer",
@@ -47,6 +50,7 @@ SENSOR_TYPES: dict[str, SensorKind] = {
     "android.sensor.rotation_vector": "rotation_vector",
     "android.sensor.geomagnetic_rotation_vector": "geomagnetic_rotation_vector",
     "android.sensor.magnetic_field": "magnetic_field",
+    "android.sensor.game_rotation_vector": "game_rotation_vector",
 }
 TYPE_OF_KIND: dict[SensorKind, str] = {v: k for k, v in SENSOR_TYPES.items()}
 GPS_TYPE = "android.gps"
@@ -56,6 +60,7 @@ _MIN_VALUES: dict[SensorKind, int] = {
     "magnetic_field": 3,
     "rotation_vector": 3,  # API < 18 sends x, y, z only
     "geomagnetic_rotation_vector": 3,
+    "game_rotation_vector": 3,
 }
 _NON_FINITE_STRINGS = frozenset({"NaN", "Infinity", "-Infinity", "+Infinity"})
 # |value| limits per sensor, well above any phone's full scale (accelerometers: 16-32 g, gyroscopes: 2000-4000
@@ -66,6 +71,7 @@ SENSOR_LIMITS: dict[SensorKind, float] = {
     "magnetic_field": 1e4,  # uT
     "rotation_vector": 1.01,  # rounding of float32 components
     "geomagnetic_rotation_vector": 1.01,
+    "game_rotation_vector": 1.01,
 }
 MAX_HEADING_ACCURACY_RAD = 2.0 * math.pi
 MAX_VALUES = 16  # no Android sensor sends more; a long array would only cost time to check
@@ -159,7 +165,7 @@ def fix_from_location(loc: LocationReading, t: float, cfg: GpsConfig, source: st
     (an old fix replayed on request is not a new measurement)."""
     if loc.last_known:
         return None
-    return gps_fix_from_location(
+    values = gps_fix_from_location(
         t,
         loc.latitude_deg,
         loc.longitude_deg,
@@ -172,6 +178,7 @@ def fix_from_location(loc: LocationReading, t: float, cfg: GpsConfig, source: st
         utc_ms=loc.time_ms,
         source=source,
     )
+    return None if values is None else GpsFix(**values._asdict())
 
 
 def connect_path(kinds: Sequence[SensorKind]) -> str:
@@ -329,7 +336,7 @@ def _sensor(obj: dict[str, object], kind: SensorKind) -> SensorReading:
             raise _Bad(RejectReason.NON_FINITE, f"values[{i}]")
         vals.append(f)
     limit = SENSOR_LIMITS[kind]
-    checked = vals[:4] if kind in ROTATION_VECTORS else vals[:3]
+    checked = vals[:4] if kind in QUATERNIONS else vals[:3]
     if any(abs(v) > limit for v in checked):
         raise _Bad(RejectReason.OUT_OF_RANGE, f"{kind} value beyond {limit:g}")
     if kind in ROTATION_VECTORS and len(vals) >= 5 and not -1.0 <= vals[4] <= MAX_HEADING_ACCURACY_RAD:

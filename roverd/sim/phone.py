@@ -7,7 +7,9 @@ Like the app (SensorServer v6.4.0), it completes every WebSocket handshake and t
 serve with the app's code and reason (`CloseCode`: 4001 a sensor this phone lacks, 4002 an unknown path,
 4003/4006/4007/4008 a malformed query, 4009 /gps without the location permission), matches paths and types
 case-insensitively, and closes everything with 4004 "Server stopped" when it stops. `SimPhoneParams` makes it a
-phone without some sensors, without the location permission, or an app before 5 (/location instead of /gps).
+phone without any subset of its six sensors (accelerometer, gyroscope, magnetometer, rotation vector, game
+rotation vector, geomagnetic rotation vector), without the location permission, or an app before 5
+(/location instead of /gps).
 The JSON is produced by roverd.protocol.sensorserver's encoders, timestamps on the phone's boot clock
 (elapsedRealtimeNanos, with its own offset), values in the phone frame (sensors.py explains the frame).
 """
@@ -51,7 +53,7 @@ class PhoneTiming:
     # come tens of ms after the accelerometer at SENSOR_DELAY_NORMAL.
     offsets_s: tuple[tuple[SensorKind, float], ...] = (
         ("accelerometer", 0.0), ("gyroscope", 0.037), ("rotation_vector", 0.113), ("magnetic_field", 0.071),
-        ("geomagnetic_rotation_vector", 0.089))
+        ("geomagnetic_rotation_vector", 0.089), ("game_rotation_vector", 0.101))
     jitter_s: float = 0.001  # standard deviation of each event's time about its schedule
 
     @classmethod
@@ -140,6 +142,9 @@ class SimPhoneParams:
     missing_sensors: frozenset[str] = frozenset()  # SensorKind values this phone lacks (requests get 4001)
     serves_gps: bool = True  # False: an app before 5, which answers /gps with 4002
     timing: PhoneTiming = field(default_factory=PhoneTiming)  # the app's rate, each sensor's phase and jitter
+    # The game rotation vector's world frame: turned about up from the magnetic one by this much (rad, CCW),
+    # as a real one starts wherever the phone pointed when the sensor was enabled.
+    game_yaw_offset_rad: float = 1.2
 
 
 @dataclass(eq=False)
@@ -148,6 +153,16 @@ class _Client:
     multi: bool
     queue: asyncio.Queue[str] = field(default_factory=lambda: asyncio.Queue(maxsize=512))
     dropped: int = 0
+
+
+def _qmul(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> tuple[
+    float, float, float, float
+]:
+    """Hamilton product a * b of (x, y, z, w) quaternions: rotation b first, then a."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz)
 
 
 def _rotate_into_phone(q: tuple[float, float, float, float], v: tuple[float, float, float]) -> tuple[
@@ -356,6 +371,11 @@ class SimPhone:
                 self._put(c, text[c.multi])
 
     def _event(self, kind: SensorKind, r: ImuReading) -> PhoneEvent:
+        if kind == "game_rotation_vector":
+            # R_game_phone = Rz(-a) R_mag_phone: the same attitude, its yaw from another reference
+            h = -self.params.game_yaw_offset_rad / 2.0
+            q = _qmul((0.0, 0.0, math.sin(h), math.cos(h)), r.rotation_xyzw)
+            return PhoneEvent(kind, q, r.boot_ns, SENSOR_STATUS_ACCURACY_HIGH)
         if kind != "magnetic_field":
             return imu_event(kind, r)
         # magnetic_field: Earth's field seen through the phone's (noisy) orientation
