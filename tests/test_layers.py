@@ -258,22 +258,10 @@ def test_no_import_cycle() -> None:
     assert not cycles, "import cycles:\n" + "\n".join(" -> ".join(c) for c in cycles)
 
 
-@pytest.mark.xfail(strict=True, reason="core/phone.py builds ImuSample and GpsFix from roverd.messages: it should "
-                   "return core types (or plain tuples) that links/phone.py turns into messages; moving the "
-                   "dataclasses themselves would rename their MCAP schemas (roverd.messages.ImuSample)")
 def test_core_imports_nothing_above_it() -> None:
     banned = ("roverd.bus", "roverd.topics", "roverd.messages", "roverd.nodes", "roverd.links", "roverd.api",
               "roverd.sim", "roverd.record", "roverd.app", "roverd.wiring", "roverd.config")
     assert not (bad := _forbidden("roverd.core", banned)), "\n".join(bad)
-
-
-def test_core_imports_nothing_above_it_but_the_phone_messages() -> None:
-    # what holds today, so that no new upward import slips in while the one above waits
-    banned = ("roverd.bus", "roverd.topics", "roverd.messages", "roverd.nodes", "roverd.links", "roverd.api",
-              "roverd.sim", "roverd.record", "roverd.app", "roverd.wiring", "roverd.config")
-    bad = [b for b in _forbidden("roverd.core", banned) if not b.startswith("roverd/core/phone.py:25 imports "
-                                                                         "roverd.messages")]
-    assert not bad, "\n".join(bad)
 
 
 def test_nodes_import_nothing_of_record() -> None:

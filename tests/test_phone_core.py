@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -18,9 +19,11 @@ from roverd.core.phone import (
     R68_PER_SIGMA_2D,
     FixGate,
     FixGateConfig,
+    FixValues,
     GpsConfig,
     ImuConfig,
     ImuConverter,
+    ImuParts,
     PhoneMount,
     accel_mag_quat,
     accuracy_from_cov,
@@ -508,3 +511,9 @@ def test_game_alignment_averages_the_magnetometer_noise_and_ignores_the_rovers_a
     settled = np.degrees(np.abs(game_err[20:]))  # after 4 s, two time constants
     assert len(game_err) >= 99 and settled.max() < 0.8, settled.max()
     assert np.degrees(np.median(np.abs(compass_err))) > 5.0  # what the fallback below it would give here
+
+
+def test_core_values_carry_exactly_the_bus_messages_fields() -> None:
+    # the link and the codecs build ImuSample / GpsFix from these by field name
+    assert ImuParts._fields == tuple(f.name for f in fields(ImuSample))
+    assert FixValues._fields == tuple(f.name for f in fields(GpsFix))
