@@ -337,3 +337,39 @@ def test_node_publishes_the_counts_on_fusion_status() -> None:
     assert rows[("wheel+imu", "odom")][0] > 90 and rows[("wheel+imu+gps", "gps")] == (0, 0)
     assert last.warnings == () and last.reseeds == 0
     node.close()
+
+
+def test_a_datum_fix_without_altitude_never_makes_the_map_height_zero_metres_above_the_ellipsoid() -> None:
+    # A phone without an altitude at first (it sends 0.0; decoded NaN), then 563.4 m: the datum takes its
+    # altitude from that first measured one, so the map z stays at the robot's height.
+    cfg = load(None, env={}, overrides={"fusion.navsat.datum_window_s": 0.0, "fusion.navsat.zero_altitude": False,
+                                        "fusion.navsat.align_heading": False})
+    base = cfg.fusion.configs["wheel+imu+gps"]
+    gps = base.sensors["gps"].model_copy(update={"config": [True, True, True] + [False] * 12})
+    cfg.fusion.configs["wheel+imu+gps"] = base.model_copy(
+        update={"two_d_mode": False, "sensors": {**base.sensors, "gps": gps}})
+    engine = build_engines(cfg, ["wheel+imu+gps"])["wheel+imu+gps"]
+    ref = NavSat(NavSatParams(use_local_cartesian=True))
+    lat0, lon0 = 42.2936, -71.2630
+    ref.set_datum(lat0, lon0, 0.0)
+    est = None
+    zs = []
+    for k in range(1, 1501):  # 30 s on a circle
+        t = k * 0.02
+        engine.add("odom/wheel", odom(t))
+        if k % 2 == 0:
+            engine.add("phone/imu", imu(t, W * t))
+        if k % 50 == 0:
+            x, y, _ = circle_truth(t)
+            lat, lon, _ = ref.map_to_geodetic((x, y, 0.0))
+            alt = math.nan if k <= 250 else 563.4  # the first 5 s without an altitude
+            engine.add("phone/gps", GpsFix(t=t, lat_deg=lat, lon_deg=lon, alt_m=alt, accuracy_m=1.5,
+                                           cov_enu_m2=(1.0, 0, 0, 0, 1.0, 0, 0, 0, 4.0)))
+        if k % 2 == 0:
+            est = engine.step(t)
+            zs.append(est.z_m if est is not None else 0.0)
+    assert est is not None and est.frame == "map"
+    # every fix fused (with the datum at 0 m each measured altitude is 563 m off and all 25 are refused),
+    # and the height stays the robot's
+    assert engine.rejected == 0
+    assert max(abs(z) for z in zs) < 0.5, max(abs(z) for z in zs)

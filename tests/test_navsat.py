@@ -178,3 +178,33 @@ def test_map_to_geodetic_is_the_projection_of_map_to_enu(p: tuple[float, float, 
         (lon2, lat2), alt2 = nav._proj.transform(e, n, direction=TransformDirection.INVERSE), u
     assert lat == pytest.approx(lat2, abs=1e-12) and lon == pytest.approx(lon2, abs=1e-12)
     assert alt == pytest.approx(alt2, abs=1e-6)
+
+
+@pytest.mark.parametrize("local", [False, True])
+def test_a_datum_fix_without_altitude_takes_the_first_measured_one(local: bool) -> None:
+    # A phone that had no altitude at the datum fix (it sends 0.0, decoded as NaN): the datum's altitude is
+    # unknown, not 0 m, until a fix with one comes; that fix lands at the robot's height then.
+    nav = NavSat(NavSatParams(use_local_cartesian=local))
+    nav.set_datum_from_fix(LAT0, LON0, math.nan, (1.0, 2.0, 0.0), 0.0, 0.3)
+    assert not nav.altitude_known
+    lat, lon = _offset(LAT0, LON0, 30.0, -40.0)
+    p = nav.geodetic_to_map(lat, lon, math.nan)
+    known = NavSat(NavSatParams(use_local_cartesian=local))
+    known.set_datum_from_fix(LAT0, LON0, 0.0, (1.0, 2.0, 0.0), 0.0, 0.3)
+    assert math.isnan(p[2]) and np.allclose(p[:2], known.geodetic_to_map(lat, lon, 0.0)[:2], atol=1e-3)
+    # the first measured altitude: 563.4 m, with the robot at z = 0.2 m in the map
+    nav.set_datum_altitude(lat, lon, 563.4, 0.2)
+    assert nav.altitude_known
+    assert nav.geodetic_to_map(lat, lon, 563.4)[2] == pytest.approx(0.2, abs=1e-3)
+    assert nav.geodetic_to_map(lat, lon, 565.4)[2] == pytest.approx(2.2, abs=1e-3)  # 2 m higher
+    assert math.isnan(nav.geodetic_to_map(lat, lon, math.nan)[2])  # a fix without altitude: no z
+    lat2, lon2, alt2 = nav.map_to_geodetic(tuple(nav.geodetic_to_map(lat, lon, 563.4)))
+    assert (lat2, lon2, alt2) == pytest.approx((lat, lon, 563.4), abs=1e-8)
+
+
+def test_without_any_altitude_the_map_still_gives_lat_lon_and_no_altitude() -> None:
+    nav = NavSat(NavSatParams(use_local_cartesian=True))
+    nav.set_datum_from_fix(LAT0, LON0, math.nan, (0.0, 0.0, 0.0), 0.0, 0.0)
+    lat, lon, alt = nav.map_to_geodetic((10.0, 5.0, 0.0))
+    assert math.isnan(alt)
+    assert (lat, lon) == pytest.approx(_offset(LAT0, LON0, 10.0, 5.0), abs=1e-7)

@@ -5,6 +5,12 @@ and its IMU heading at that moment, or a configured (lat, lon, yaw) (navsat_tran
 datum). Positions go through pyproj to UTM (navsat_transform's default) or to a local tangent plane (ENU) at
 the datum. The IMU heading is taken as ENU yaw (0 = east, CCW positive) and corrected by the magnetic
 declination and a yaw offset, as navsat_transform does: heading = imu_yaw + declination + yaw_offset.
+
+An altitude may be unknown (NaN: a phone sends 0.0 when Android has none, and the codec makes that NaN). A
+datum fix without one leaves the datum's altitude unknown until the first fix that has one sets it
+(`set_datum_altitude`); until then, and for every fix without an altitude, the map z is NaN (not measured).
+A local tangent plane is then placed at the ellipsoid (h_0 = 0): its east and north scale by (R + h) / R, a
+relative 1e-4 at 600 m.
 """
 
 from __future__ import annotations
@@ -59,6 +65,7 @@ class NavSat:
         self._origin_enu = np.zeros(3)  # robot origin in projected coordinates at the datum (m)
         self._origin_map = np.zeros(3)  # robot position in the map frame at the datum (m)
         self._theta = 0.0  # rotation of the map frame from the projected (ENU) frame about z (rad)
+        self._h_sub = 0.0  # altitude (m) the projection is given for a fix without one: the datum's, or 0
         if params.datum is not None:
             lat, lon, yaw = params.datum
             self.set_datum(lat, lon, yaw)
@@ -85,16 +92,23 @@ class NavSat:
         return Transformer.from_crs("EPSG:4326", f"EPSG:{epsg}", always_xy=True)
 
     def _forward(self, proj: Transformer, lat_deg: float, lon_deg: float, alt_m: float) -> FloatArray:
+        known = math.isfinite(alt_m)
         if self._p.use_local_cartesian:
-            e, n, u = proj.transform(lon_deg, lat_deg, alt_m)
-            return np.array([e, n, u], dtype=np.float64)
+            e, n, u = proj.transform(lon_deg, lat_deg, alt_m if known else self._h_sub)
+            return np.array([e, n, u if known else math.nan], dtype=np.float64)
         e, n = proj.transform(lon_deg, lat_deg)
         return np.array([e, n, alt_m], dtype=np.float64)
+
+    @property
+    def altitude_known(self) -> bool:
+        """True once the datum has an altitude (a measured one, or a configured datum's)."""
+        return self._proj is not None and math.isfinite(float(self._origin_enu[2]))
 
     def set_datum(self, lat_deg: float, lon_deg: float, yaw_rad: float, alt_m: float = 0.0) -> None:
         """Configured datum: the map origin at (lat, lon), facing yaw_rad + declination + yaw offset (as rl)."""
         # navsat_transform's datum service: robot at the map origin with identity orientation, the datum's
         # yaw treated as an IMU reading (declination and yaw offset added), no antenna correction.
+        self._h_sub = alt_m
         proj = self._projection(lat_deg, lon_deg, alt_m)
         heading = yaw_rad + self._p.magnetic_declination_rad + self._p.yaw_offset_rad
         self._set(proj, self._forward(proj, lat_deg, lon_deg, alt_m), np.zeros(3), 0.0, heading)
@@ -108,14 +122,29 @@ class NavSat:
         robot_yaw_map_rad: float,
         imu_yaw_rad: float,
     ) -> None:
-        """Datum from the first good fix, the robot's map pose at that time and its IMU (ENU) yaw."""
-        proj = self._projection(lat_deg, lon_deg, alt_m)
+        """Datum from the first good fix, the robot's map pose at that time and its IMU (ENU) yaw; a NaN
+        altitude leaves the datum's altitude unknown (see `set_datum_altitude`)."""
+        self._h_sub = alt_m if math.isfinite(alt_m) else 0.0
+        proj = self._projection(lat_deg, lon_deg, self._h_sub)
         heading = imu_yaw_rad + self._p.magnetic_declination_rad + self._p.yaw_offset_rad
         gps = self._forward(proj, lat_deg, lon_deg, alt_m)
         # the fix is at the antenna: the robot origin is the antenna minus its offset turned by the heading
         origin = gps - _rz(heading) @ self._p.antenna.translation()
         self._set(proj, origin, np.asarray(robot_position_map_m, dtype=np.float64).reshape(3),
                   robot_yaw_map_rad, heading)
+
+    def set_datum_altitude(self, lat_deg: float, lon_deg: float, alt_m: float, robot_z_map_m: float,
+                           robot_rpy_map_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+        """The datum's altitude from the first fix that has one: that fix's base_link lands at robot_z_map_m."""
+        proj = self._require()
+        if not math.isfinite(alt_m):
+            raise ValueError("set_datum_altitude needs a measured altitude")
+        antenna_up = float((rpy_to_matrix(*robot_rpy_map_rad) @ self._p.antenna.translation())[2])
+        up = float(self._forward(proj, lat_deg, lon_deg, alt_m)[2])
+        # z_map = (up - origin_enu_z) + origin_map_z - antenna_up, rotation about z leaving z alone
+        self._origin_enu = np.array([self._origin_enu[0], self._origin_enu[1], up - antenna_up])
+        self._origin_map = np.array([self._origin_map[0], self._origin_map[1], robot_z_map_m])
+        self._h_sub = alt_m  # fixes without an altitude are placed at this one (a plane's scale: see above)
 
     def _set(self, proj: Transformer, origin_enu: FloatArray, origin_map: FloatArray, map_yaw: float,
              heading: float) -> None:
@@ -139,13 +168,21 @@ class NavSat:
         """A projected (UTM or local ENU) point (m) in the map frame (m)."""
         self._require()
         p = np.asarray(enu_m, dtype=np.float64).reshape(3)
-        return _rz(self._theta) @ (p - self._origin_enu) + self._origin_map
+        d = p - self._origin_enu
+        out = self._origin_map.copy()
+        out[:2] += _rz(self._theta)[:2, :2] @ d[:2]  # by the 2x2 block: an unknown (NaN) height stays in z
+        out[2] += d[2]
+        return out
 
     def map_to_enu(self, map_m: ArrayLike) -> FloatArray:
         """A map-frame point (m) in projected (UTM or local ENU) coordinates (m)."""
         self._require()
         p = np.asarray(map_m, dtype=np.float64).reshape(3)
-        return _rz(self._theta).T @ (p - self._origin_map) + self._origin_enu
+        d = p - self._origin_map
+        out = self._origin_enu.copy()
+        out[:2] += _rz(self._theta)[:2, :2].T @ d[:2]
+        out[2] += d[2]
+        return out
 
     def geodetic_to_map(
         self,
@@ -175,8 +212,10 @@ class NavSat:
         n = -s * dx + c * dy + oe[1]
         u = z - om[2] + oe[2]
         if self._p.use_local_cartesian:
-            lon, lat, alt = proj.transform(e, n, u, direction=TransformDirection.INVERSE)
-            return float(lat), float(lon), float(alt)
+            known = math.isfinite(u)
+            # without an altitude the point is taken at the plane's own height: its lat/lon are still right
+            lon, lat, alt = proj.transform(e, n, u if known else 0.0, direction=TransformDirection.INVERSE)
+            return float(lat), float(lon), float(alt) if known else math.nan
         lon, lat = proj.transform(e, n, direction=TransformDirection.INVERSE)
         return float(lat), float(lon), float(u)
 

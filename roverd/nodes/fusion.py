@@ -21,6 +21,7 @@ import logging
 import math
 import time
 from collections import deque
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -320,8 +321,8 @@ class FusionEngine:
             out.append(m)
         return out
 
-    def _aligned_pose(self, name: str, fix: GpsFix, s: FusionSensorConfig, z_m: float, prior_rad: float,
-                state: np.ndarray) -> Measurement:
+    def _aligned_pose(self, name: str, fix: GpsFix, config: Sequence[bool], z_m: float, prior_rad: float,
+                      state: np.ndarray) -> Measurement:
         """The pose once the heading is known: dead reckoning turned about the datum by the offset's change.
 
         The map then keeps its start where it was (the datum point), and is moved, as the datum window does,
@@ -343,7 +344,7 @@ class FusionEngine:
         cov[0:3, 0:3] = self.navsat.covariance_to_map(np.asarray(fix.cov_enu_m2).reshape(3, 3))
         # the yaw is set, not weighed: the filter's is the prior's, off by whatever the fit found
         cov[S.YAW, S.YAW] = 1e-6
-        mask = [bool(v) for v in s.config[:3]] + [False] * (STATE_SIZE - 3)
+        mask = [bool(v) for v in config[:3]] + [False] * (STATE_SIZE - 3)
         mask[S.YAW] = True
         return Measurement(fix.t, vector, cov, tuple(mask), math.inf, self.gate, name)
 
@@ -358,15 +359,22 @@ class FusionEngine:
             if self.aligner is not None:
                 imu_yaw = float(state[S.YAW])
                 self._datum_xy = (float(state[S.X]), float(state[S.Y]))
-            self.navsat.set_datum_from_fix(fix.lat_deg, fix.lon_deg, fix.alt_m if math.isfinite(fix.alt_m) else 0.0,
+            # an unknown altitude (NaN) stays unknown: the first fix with one gives the datum its altitude
+            self.navsat.set_datum_from_fix(fix.lat_deg, fix.lon_deg, fix.alt_m,
                                            (float(state[S.X]), float(state[S.Y]), 0.0), float(state[S.YAW]),
                                            imu_yaw)
             log.info("event=navsat_datum config=%s lat=%.7f lon=%.7f", self.name, fix.lat_deg, fix.lon_deg)
             if self._datum_window_s > 0.0:
                 self._datum_t0 = fix.t
-        alt = fix.alt_m if math.isfinite(fix.alt_m) else 0.0
         rpy = (float(state[S.ROLL]), float(state[S.PITCH]), float(state[S.YAW]))
-        pos = self.navsat.geodetic_to_map(fix.lat_deg, fix.lon_deg, alt, rpy)
+        if math.isfinite(fix.alt_m) and not self.navsat.altitude_known:
+            self.navsat.set_datum_altitude(fix.lat_deg, fix.lon_deg, fix.alt_m, float(state[S.Z]), rpy)
+        pos = self.navsat.geodetic_to_map(fix.lat_deg, fix.lon_deg, fix.alt_m, rpy)
+        config: Sequence[bool] = s.config
+        if not math.isfinite(float(pos[2])):
+            # no measured altitude: z is not fused (a placeholder keeps the vector finite)
+            pos[2] = float(state[S.Z])
+            config = tuple(v and i != S.Z for i, v in enumerate(s.config))
         if self.aligner is not None:
             prior = self.aligner.offset_rad
             known = self.aligner.add_fix(float(pos[0]), float(pos[1]))
@@ -381,7 +389,7 @@ class FusionEngine:
                 self._last_fix_t = fix.t
                 if self.fix_log is not None:
                     self.fix_log.append((fix.t, fix.lat_deg, fix.lon_deg, True))
-                return [self._aligned_pose(name, fix, s, float(pos[2]), prior, state)]
+                return [self._aligned_pose(name, fix, config, float(pos[2]), prior, state)]
         if self._datum_t0 is not None:
             # Refining the datum: where each fix lands relative to where odometry and IMU put the robot. Over
             # a short drive that dead reckoning is good to decimetres, so the median of these offsets is the
@@ -421,7 +429,7 @@ class FusionEngine:
             # would put its own white error back into the map pose.
             pos = np.array([state[S.X], state[S.Y], pos[2] - offset[2]])
         cov = self.navsat.covariance_to_map(np.asarray(fix.cov_enu_m2).reshape(3, 3))
-        dims = [i for i in (S.X, S.Y, S.Z) if s.config[i] and not (i == S.Z and self.cfg.two_d_mode)]
+        dims = [i for i in (S.X, S.Y, S.Z) if config[i] and not (i == S.Z and self.cfg.two_d_mode)]
         threshold = _threshold(s.pose_rejection_threshold)
         if dims and threshold != math.inf:
             # Gate on the fix's own covariance (an outlier is far from where this fix should be), before the
@@ -439,7 +447,7 @@ class FusionEngine:
         self._last_fix_t = fix.t
         if self.fix_log is not None:
             self.fix_log.append((fix.t, fix.lat_deg, fix.lon_deg, True))
-        return [position_measurement(fix.t, pos, cov * factor, s.config, gate=self.gate, source=name)]
+        return [position_measurement(fix.t, pos, cov * factor, config, gate=self.gate, source=name)]
 
     def _refuse(self, name: str, fix: GpsFix) -> None:
         """Count a fix the gate refused."""
