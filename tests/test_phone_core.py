@@ -463,6 +463,8 @@ def test_game_rotation_vector_aligned_by_the_magnetometer_gives_the_rotation_vec
     q_game, mag, r_mag_phone = _game_phone(heading, roll, pitch, offset)
     conv = ImuConverter(ImuConfig(declination_rad=math.radians(decl)))
     conv.expected_parts = frozenset({"orientation"})
+    (s,) = conv.on_game_rotation_vector(0.95, 0.95, q_game)
+    assert s.orientation_xyzw is None  # not aligned yet
     assert conv.on_game_magnetometer(1.0, 1.0, mag) == []  # the magnetometer is not a sample part itself
     (s,) = conv.on_game_rotation_vector(1.05, 1.05, q_game)
     assert s.orientation_xyzw is not None
@@ -474,9 +476,10 @@ def test_game_rotation_vector_gives_no_orientation_before_the_magnetometer_align
     q_game, mag, _ = _game_phone(30.0, 0.0, 0.0, 75.0)
     conv = ImuConverter(ImuConfig())
     conv.expected_parts = frozenset({"orientation", "linear_accel"})
+    conv.on_game_magnetometer(0.95, 0.95, mag)  # before the game vector's first reading: not used
     out = conv.on_accelerometer(1.0, 1.0, [0.0, 0.0, 9.8]) + conv.on_game_rotation_vector(1.1, 1.1, q_game)
     assert len(out) == 1 and out[0].orientation_xyzw is None and out[0].linear_accel_mps2 is not None
-    conv.on_game_magnetometer(1.17, 1.17, mag)
+    conv.on_game_magnetometer(1.17, 1.17, mag)  # waits for the game reading after it
     out = conv.on_accelerometer(1.2, 1.2, [0.0, 0.0, 9.8]) + conv.on_game_rotation_vector(1.3, 1.3, q_game)
     assert len(out) == 1 and out[0].orientation_xyzw is not None
     assert math.degrees(abs(math.remainder(yaw_of(out[0].orientation_xyzw) - math.radians(90.0 - 30.0),
@@ -502,14 +505,14 @@ def test_game_alignment_averages_the_magnetometer_noise_and_ignores_the_rovers_a
         d = 10.0 + 0.2 * k
         noisy = [m + 0.5 * float(rng.standard_normal()) for m in mag]
         game.on_game_magnetometer(d + 0.071, d + 0.071, noisy)
-        for s in game.on_game_rotation_vector(d + 0.101, d + 0.101, q_game):
-            assert s.orientation_xyzw is not None
-            game_err.append(math.remainder(yaw_of(s.orientation_xyzw) - truth, math.tau))
+        game_err += [math.remainder(yaw_of(s.orientation_xyzw) - truth, math.tau)
+                     for s in game.on_game_rotation_vector(d + 0.101, d + 0.101, q_game)
+                     if s.orientation_xyzw is not None]
         out = compass.on_accelerometer(d, d, accel_moving) + compass.on_magnetometer(d + 0.071, d + 0.071, noisy)
         compass_err += [math.remainder(yaw_of(s.orientation_xyzw) - truth, math.tau)
                         for s in out if s.orientation_xyzw is not None]
     settled = np.degrees(np.abs(game_err[20:]))  # after 4 s, two time constants
-    assert len(game_err) >= 99 and settled.max() < 0.8, settled.max()
+    assert len(game_err) == 99 and settled.max() < 0.8, settled.max()  # all but the first, before alignment
     assert np.degrees(np.median(np.abs(compass_err))) > 5.0  # what the fallback below it would give here
 
 

@@ -5,11 +5,13 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
 
 from roverd.core.phone import GpsConfig, ImuConfig, ImuConverter
 from roverd.protocol.sensorserver import (
@@ -394,3 +396,112 @@ def test_before_android_8_an_exact_zero_is_unknown() -> None:
     assert math.isnan(r.altitude_m) and r.bearing_deg is None and r.speed_mps is None
     r = decode(text.replace('"altitude":0.0', '"altitude":8.25'), "android.gps")
     assert isinstance(r, LocationReading) and r.altitude_m == 8.25
+
+
+# --- the apps' own messages (tests/helpers/app_messages.py builds them from the apps' source) ---------------
+
+APPS = FIXTURES / "apps"
+
+
+def _app_fixture(name: str) -> dict[str, Any]:
+    doc: dict[str, Any] = json.loads((APPS / name).read_text())
+    return doc
+
+
+def _check_decoded(r: SensorReading | LocationReading | Rejected, expect: dict[str, Any]) -> None:
+    if "kind" in expect:
+        assert isinstance(r, SensorReading), r
+        assert (r.kind, r.timestamp_ns, r.accuracy) == (expect["kind"], expect["timestamp_ns"], expect["accuracy"])
+        assert [float(np.float32(v)) for v in r.values] == expect["values"]  # exactly the app's floats
+        return
+    assert isinstance(r, LocationReading), r
+    for key, want in expect.items():
+        got = getattr(r, key)
+        if key == "altitude_m" and want is None:
+            assert math.isnan(got)
+        else:
+            assert got == (pytest.approx(want, rel=1e-7) if isinstance(want, float) else want), key
+
+
+@pytest.mark.parametrize("name", ["sensorserver_v6.4.0_multi.json", "sensorserver_v6.4.0_single.json",
+                                  "sensorserver_v6.4.0_gps.json"])
+def test_sensorserver_messages_from_its_source_decode_to_what_the_phone_measured(name: str) -> None:
+    doc = _app_fixture(name)
+    stream = doc.get("sensor_type", "android.gps" if doc["path"] == "/gps" else None)
+    for m in doc["messages"]:
+        _check_decoded(decode(m["text"], stream), m["expect"])
+
+
+def test_sensagram_datagrams_from_its_source_decode_to_what_the_phone_measured() -> None:
+    doc = _app_fixture("sensagram_v1.5.0_udp.json")
+    kinds = set()
+    for m in doc["messages"]:
+        r = decode_sensagram(m["text"].encode())
+        _check_decoded(r, m["expect"])
+        kinds.add(r.kind if isinstance(r, SensorReading) else "gps")
+    assert kinds == {"accelerometer", "gyroscope", "rotation_vector", "magnetic_field", "gps"}
+
+
+def test_our_encoders_write_what_the_apps_write() -> None:
+    # the simulated phone speaks with these encoders: byte for byte the apps' text, from their source
+    for m in _app_fixture("sensorserver_v6.4.0_multi.json")["messages"]:
+        r = decode(m["text"])
+        assert isinstance(r, SensorReading) and encode_sensor_event(r, multi=True) == m["text"]
+    single = _app_fixture("sensorserver_v6.4.0_single.json")
+    for m in single["messages"]:
+        r = decode(m["text"], single["sensor_type"])
+        assert isinstance(r, SensorReading)
+        if '"type"' not in m["text"]:  # (the app's shared map can leave a "type" in; we never add one)
+            assert encode_sensor_event(r) == m["text"]
+    for m in _app_fixture("sensorserver_v6.4.0_gps.json")["messages"]:
+        r = decode(m["text"], "android.gps")
+        assert isinstance(r, LocationReading) and encode_location(r, m["api"]) == m["text"]
+    for m in _app_fixture("sensagram_v1.5.0_udp.json")["messages"]:
+        r = decode_sensagram(m["text"].encode())
+        if isinstance(r, SensorReading):
+            assert encode_sensagram_event(r) == m["text"]
+        else:
+            assert isinstance(r, LocationReading) and encode_sensagram_location(r, m["api"]) == m["text"]
+
+
+def test_the_apps_unknown_zeros_become_unknown_fix_fields() -> None:
+    fixes = [fix_from_location(r, 1.0, GpsConfig()) for m in _app_fixture("sensorserver_v6.4.0_gps.json")["messages"]
+             if isinstance(r := decode(m["text"], "android.gps"), LocationReading)]
+    moving, standing, north, old, last_known = fixes
+    assert last_known is None  # an old fix replayed on request is no new measurement
+    assert moving is not None and moving.alt_m == pytest.approx(5.3, abs=1e-6)
+    assert moving.bearing_deg == pytest.approx(271.5) and moving.speed_mps == pytest.approx(0.62, rel=1e-6)
+    assert standing is not None
+    assert math.isnan(standing.alt_m) and math.isnan(standing.bearing_deg) and math.isnan(standing.speed_mps)
+    assert north is not None and north.bearing_deg == 0.0  # measured due north, with its accuracy
+    assert old is not None and old.bearing_deg == pytest.approx(45.3, rel=1e-6)
+
+
+def _yaws(kinds: set[str], converter: ImuConverter) -> list[float]:
+    out = []
+    for m in _app_fixture("sensorserver_v6.4.0_multi.json")["messages"]:
+        r = decode(m["text"])
+        assert isinstance(r, SensorReading)
+        d = r.device_t_s
+        if r.kind not in kinds:
+            continue
+        if r.kind == "rotation_vector":
+            got = converter.on_rotation_vector(d, d, r.values, r.heading_accuracy_rad, r.accuracy)
+        elif r.kind == "game_rotation_vector":
+            got = converter.on_game_rotation_vector(d, d, r.values, r.accuracy)
+        else:
+            got = converter.on_game_magnetometer(d, d, r.xyz)
+        out += [float(Rotation.from_quat(s.orientation_xyzw).as_euler("ZYX")[0]) for s in got
+                if s.orientation_xyzw is not None]
+    return out
+
+
+def test_the_apps_game_rotation_vector_turned_north_by_its_magnetometer_gives_the_rotation_vectors_heading() -> None:
+    cfg = ImuConfig(expected_parts=frozenset({"orientation"}))
+    rv = _yaws({"rotation_vector"}, ImuConverter(cfg))
+    game = _yaws({"game_rotation_vector", "magnetic_field"}, ImuConverter(cfg))
+    # the first game reading comes before any magnetometer reading between two game readings: no heading yet;
+    # then each 12 ms before its rotation vector while turning at 0.1 rad/s: 0.07 deg apart
+    assert (len(rv), len(game)) == (5, 4)
+    diffs = [math.degrees(math.remainder(a - b, math.tau)) for a, b in zip(rv[1:], game, strict=True)]
+    assert max(abs(d - 0.069) for d in diffs) < 0.005, diffs

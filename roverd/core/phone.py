@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from typing import NamedTuple, Protocol
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+from scipy.spatial.transform import Rotation, Slerp
 
 Vec3 = tuple[float, float, float]
 Mat3 = tuple[float, float, float, float, float, float, float, float, float]
@@ -237,9 +237,10 @@ class ImuConverter:
         self.expected_parts = config.expected_parts
         self._period: dict[str, float] = {}  # part -> its sampling period (device s), from its own stamps
         self._last_key: dict[str, float] = {}
-        # game rotation vector alignment: latest game quaternion and magnetometer reading (device key), and
-        # the yaw a (rad) that turns the game frame into the magnetic one, q_mag_phone = Rz(a) q_game_phone
-        self._game_q: tuple[float, tuple[float, float, float, float]] | None = None
+        # game rotation vector alignment: the last two game quaternions and the magnetometer reading waiting
+        # for them (device keys), and the yaw a (rad) that turns the game frame into the magnetic one,
+        # q_mag_phone = Rz(a) q_game_phone
+        self._game_q: list[tuple[float, tuple[float, float, float, float]]] = []
         self._game_mag: tuple[float, Vec3] | None = None
         self._game_yaw: float | None = None
         self._game_yaw_key = -math.inf
@@ -336,7 +337,7 @@ class ImuConverter:
         except ValueError:
             return []
         key = device_t_s if math.isfinite(device_t_s) else t
-        self._game_q = (key, q_game)
+        self._game_q = [*self._game_q[-1:], (key, q_game)]
         self._align_game()
         g = self._group(t, device_t_s, "orientation")
         if self._game_yaw is not None:
@@ -362,15 +363,28 @@ class ImuConverter:
         return self._game_yaw
 
     def _align_game(self) -> None:
-        """One magnetometer reading, seen through the nearest game quaternion, updates the yaw reference."""
-        if self._game_q is None or self._game_mag is None:
+        """The waiting magnetometer reading, seen through the game orientation at its own time (interpolated
+        between the game readings around it), updates the yaw reference. Taking the game reading nearest in
+        time instead would bias the reference by whatever the rover turned between the two readings."""
+        if not self._game_q or self._game_mag is None:
             return
-        (kq, q), (km, b) = self._game_q, self._game_mag
-        if km <= self._game_yaw_key or abs(kq - km) > self._cfg.max_pair_s:
-            return  # this reading was used already, or no game orientation near it
+        km, b = self._game_mag
+        kq, q = self._game_q[-1]
+        if kq < km:
+            return  # wait for the game reading after it
+        self._game_mag = None
+        if len(self._game_q) < 2:
+            return  # from before the game vector started
+        k0, q0 = self._game_q[0]
+        if k0 <= km and kq - k0 <= 2.0 * self._cfg.max_pair_s:
+            q_at = q if kq == k0 else _quat(Slerp([k0, kq], Rotation.from_quat([q0, q]))([km])[0])
+        elif km < k0 and k0 - km <= self._cfg.max_pair_s:
+            q_at = q0  # a late magnetometer reading (older than both): the nearest game reading
+        else:
+            return  # no game orientation near it
         # b_game = R_game_phone b_phone: tilt-compensated by the game vector's gravity-referenced roll and
         # pitch (not by the accelerometer, which feels the rover's own accelerations).
-        bx, by, _ = Rotation.from_quat(q).apply(b)
+        bx, by, _ = Rotation.from_quat(q_at).apply(b)
         if math.hypot(bx, by) < 1.0:
             return  # no horizontal field to speak of (near a magnetic pole, or a saturated sensor)
         # magnetic north lies along (bx, by) in the game frame and along +y in the magnetic one:
@@ -379,7 +393,7 @@ class ImuConverter:
         if self._game_yaw is None:
             self._game_yaw = math.remainder(a, math.tau)
         else:
-            k = min(1.0, (km - self._game_yaw_key) / self._cfg.game_align_tau_s)
+            k = min(1.0, max(0.0, km - self._game_yaw_key) / self._cfg.game_align_tau_s)
             self._game_yaw = math.remainder(self._game_yaw + k * math.remainder(a - self._game_yaw, math.tau),
                                             math.tau)
         self._game_yaw_key = km
