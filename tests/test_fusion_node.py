@@ -373,3 +373,29 @@ def test_a_datum_fix_without_altitude_never_makes_the_map_height_zero_metres_abo
     # and the height stays the robot's
     assert engine.rejected == 0
     assert max(abs(z) for z in zs) < 0.5, max(abs(z) for z in zs)
+
+
+def test_a_phone_without_a_gyroscope_gives_fusion_no_yaw_rate_only_its_heading() -> None:
+    # The link's samples from a phone without a gyroscope carry a heading and no angular velocity: fusion
+    # then takes its yaw rate from the wheels (and the heading), never a zero the phone did not measure.
+    def heading_only(t: float, yaw: float) -> ImuSample:
+        q = Rotation.from_euler("z", yaw).as_quat()
+        return ImuSample(t=t, orientation_xyzw=tuple(q), orientation_cov=(1e-4, 0, 0, 0, 1e-4, 0, 0, 0, 1e-4))
+
+    def zero_rate(t: float, yaw: float) -> ImuSample:  # what "no gyroscope" taken as 0 rad/s would give
+        return imu(t, yaw, w=0.0)
+
+    out = {}
+    for name, make in (("heading_only", heading_only), ("zero_rate", zero_rate)):
+        engine = build_engines(Config(), ["wheel+imu"])["wheel+imu"]
+        for k in range(1, 1501):
+            t = k * 0.02
+            engine.add("odom/wheel", odom(t))
+            if k % 2 == 0:
+                engine.add("phone/imu", make(t, W * t))
+        out[name] = engine.step(30.0)
+    good, bad = out["heading_only"], out["zero_rate"]
+    assert good is not None and bad is not None
+    assert good.vyaw_rps == pytest.approx(W, abs=0.01)  # the wheels' (true) turn rate
+    assert abs(math.remainder(good.yaw_rad - W * 30.0, math.tau)) < 0.02
+    assert abs(bad.vyaw_rps - W) > 0.05  # a fused zero rate drags it down

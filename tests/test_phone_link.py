@@ -23,7 +23,7 @@ from roverd.config import PhoneConfig
 from roverd.links.phone import BATCH, UDP_QUEUE, DatagramQueue, PhoneLink, PhoneUrl, PhoneUrlError, RateBudget
 from roverd.messages import GpsFix
 from roverd.protocol.nmea import NmeaStream, sentence
-from roverd.protocol.sensorserver import LocationReading, SensorReading, encode_sensagram_event
+from roverd.protocol.sensorserver import LocationReading, SensorReading, decode, encode_sensagram_event
 from roverd.topics import PHONE_GPS, PHONE_IMU
 
 FIXTURES = Path(__file__).parent / "fixtures" / "phone"
@@ -464,3 +464,21 @@ def test_any_datagrams_are_counted_or_give_valid_messages(scheme: str, datagrams
                    if part is not None for v in part)
     if scheme == "sensagram+udp":
         assert readings[0] + link.stats.rejected + link.stats.overrun == len(datagrams)
+
+
+def test_the_apps_fixes_reach_the_bus_with_unknown_altitude_bearing_and_speed_as_nan() -> None:
+    # SensorServer v6.4.0's /gps text (tests/fixtures/phone/apps): a moving fix, then one where Android had no
+    # altitude, bearing or speed and wrote 0.0 for each
+    doc = json.loads((Path(__file__).parent / "fixtures" / "phone" / "apps" / "sensorserver_v6.4.0_gps.json")
+                     .read_text())
+    bus = Bus()
+    gps = bus.get(PHONE_GPS).subscribe("t", policy="all")
+    link = PhoneLink(bus, PhoneConfig(), ["ws://127.0.0.1:9"])
+    for i, m in enumerate(doc["messages"][:2]):
+        r = decode(m["text"], "android.gps")
+        assert isinstance(r, LocationReading)
+        link.on_reading(r, 100.0 + i)
+    moving, standing = gps.drain()
+    assert isinstance(moving, GpsFix) and isinstance(standing, GpsFix)
+    assert moving.alt_m == pytest.approx(5.3) and moving.bearing_deg == pytest.approx(271.5)
+    assert math.isnan(standing.alt_m) and math.isnan(standing.bearing_deg) and math.isnan(standing.speed_mps)

@@ -368,3 +368,58 @@ async def test_the_app_stopping_is_one_problem_line(rover: SimRover) -> None:
         await asyncio.gather(*tasks, return_exceptions=True)
     assert link.out["problem"] == ("the phone app's server was stopped (Stop pressed or the app closed): "
                                    "reconnecting when it runs")
+
+
+@pytest.mark.allow_blocking
+async def test_at_5_hz_each_orientation_reaches_fusion_at_its_own_time_within_one_period(rover: SimRover) -> None:
+    # The app's default 5 Hz, gyroscope 150 ms and rotation vector 140 ms after the accelerometer. What fusion
+    # reads on phone/imu: each orientation reading, stamped with its own time (not the accelerometer's, 140 ms
+    # earlier), complete with the other parts, published within one period of the reading's arrival (measured
+    # against a second client of the app, so a loaded machine's late simulator does not count against the link).
+    timing = PhoneTiming(rate_hz=5.0, offsets_s=(("accelerometer", 0.0), ("gyroscope", 0.150),
+                                                 ("rotation_vector", 0.140)))
+    runner = RealTimeRunner(rover, speed=1.0)
+    phone = SimPhone(runner, SimPhoneParams(timing=timing))
+    await phone.start()
+    bus = Bus()
+    imu = bus.get(PHONE_IMU).subscribe("t", policy="all", maxlen=10_000)
+    link = PhoneLink(bus, FAST_RETRY, [phone.url])
+    arrived: list[tuple[float, ImuSample]] = []
+    rv_arrivals: dict[float, float] = {}  # the app's rotation vector stamps (device s) -> arrival (monotonic s)
+
+    async def fusion_side() -> None:
+        loop = asyncio.get_running_loop()
+        async for s in imu:
+            arrived.append((loop.time(), s))
+
+    async def app_side(session: aiohttp.ClientSession) -> None:  # what the app sends, seen by a second client
+        async with session.ws_connect(phone.url + "/sensor/connect?type=android.sensor.rotation_vector") as ws:
+            loop = asyncio.get_running_loop()
+            async for msg in ws:
+                rv_arrivals[json.loads(msg.data)["timestamp"] * 1e-9] = loop.time()
+
+    async with aiohttp.ClientSession() as session:
+        tasks = [asyncio.create_task(c, name=n) for c, n in (
+            (runner.run(), "sim_runner"), (link.run(), "link"), (fusion_side(), "fusion"),
+            (app_side(session), "app"))]
+        try:
+            await asyncio.sleep(8.0)
+        finally:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            await phone.close()
+    with_q = [(at, s) for at, s in arrived if s.orientation_xyzw is not None]
+    assert with_q
+    first = with_q[0][1].device_t_s
+    sent = [d for d in rv_arrivals if first <= d <= with_q[-1][1].device_t_s]
+    assert len(sent) >= 35  # 8 s at 5 Hz, less the connection's start
+
+    def own(s: ImuSample) -> float | None:
+        return next((d for d in rv_arrivals if abs(s.device_t_s - d) < 1e-6), None)
+
+    # stamped at the orientation's own time: every orientation sample's device time is a rotation vector's
+    assert all(own(s) is not None for _, s in with_q)
+    in_time = [s for at, s in with_q if s.angular_velocity_rps is not None and s.linear_accel_mps2 is not None
+               and at - rv_arrivals[own(s) or 0.0] <= 0.2]
+    assert len(in_time) >= 0.95 * len(sent), (len(in_time), len(sent))
