@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import aiohttp
+import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -20,9 +21,10 @@ from roverd.links.phone import PhoneLink
 from roverd.messages import ImuSample
 from roverd.protocol import sensorserver
 from roverd.protocol.sensorserver import LocationReading, SensorReading
-from roverd.sim.phone import PhoneTiming, SimPhone, SimPhoneParams
+from roverd.sim.phone import PhoneTiming, SensorTimeline, SimPhone, SimPhoneParams
 from roverd.sim.realtime import RealTimeRunner
 from roverd.sim.rover import RoverParams, SimRover, heading_from_rotation
+from roverd.sim.sensors import ImuReading
 from roverd.topics import PHONE_GPS, PHONE_IMU
 
 SPEED = 5.0
@@ -423,3 +425,23 @@ async def test_at_5_hz_each_orientation_reaches_fusion_at_its_own_time_within_on
     in_time = [s for at, s in with_q if s.angular_velocity_rps is not None and s.linear_accel_mps2 is not None
                and at - rv_arrivals[own(s) or 0.0] <= 0.2]
     assert len(in_time) >= 0.95 * len(sent), (len(in_time), len(sent))
+
+
+def test_the_game_rotation_vector_leaves_the_other_sensors_events_as_they_were() -> None:
+    # its jitter comes from a stream of its own: a seeded run's accelerometer, gyroscope and rotation vector
+    # are the same with it in the timing or not
+    full = PhoneTiming()
+    assert "game_rotation_vector" in dict(full.offsets_s)
+    without = PhoneTiming(offsets_s=tuple(o for o in full.offsets_s if o[0] != "game_rotation_vector"))
+
+    def events(timing: PhoneTiming) -> list[tuple[str, float]]:
+        timeline = SensorTimeline(timing, np.random.default_rng([3, 0x54494D45]))
+        out = []
+        for k in range(1000):  # 10 s
+            r = ImuReading(t_s=k * 0.01, boot_ns=k * 10_000_000, accel_mps2=(0.0, 0.0, 9.8),
+                           gyro_rps=(0.0, 0.0, 0.1), rotation_xyzw=(0.0, 0.0, 0.0, 1.0), heading_accuracy_rad=0.1)
+            out += [(kind, ev.t_s) for kind, ev in timeline.events(r) if kind != "game_rotation_vector"]
+        return out
+
+    with_game = events(full)
+    assert len(with_game) == 250 and with_game == events(without)  # 5 sensors at 5 Hz

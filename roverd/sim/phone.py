@@ -62,6 +62,10 @@ class PhoneTiming:
         return cls(rate_hz, tuple((k, 0.0) for k, _ in cls().offsets_s), 0.0)
 
 
+_SHARED_JITTER = frozenset({"accelerometer", "gyroscope", "rotation_vector", "magnetic_field",
+                            "geomagnetic_rotation_vector"})
+
+
 class SensorTimeline:
     """Turns the simulator's IMU readings into each sensor's own events: at its rate and phase, the values
     interpolated to its own time between the two readings around it, stamped with that time."""
@@ -70,6 +74,10 @@ class SensorTimeline:
         """Nothing scheduled until the first reading."""
         self.timing = timing
         self._rng = rng
+        # The accelerometer, gyroscope, magnetometer and both magnetic rotation vectors draw their jitter from
+        # one stream; every other sensor from a stream of its own, spawned from it, so that a sensor added to
+        # the timing leaves the others' jitter (and every seeded run's IMU) as it was.
+        self._rngs = {kind: rng.spawn(1)[0] for kind, _ in timing.offsets_s if kind not in _SHARED_JITTER}
         self._period = 1.0 / timing.rate_hz
         self._due: dict[SensorKind, float] = {}
         self._n: dict[SensorKind, int] = {}
@@ -79,7 +87,8 @@ class SensorTimeline:
     def _schedule(self, kind: SensorKind, offset_s: float) -> None:
         n = self._n[kind]
         j = self.timing.jitter_s
-        e = float(np.clip(self._rng.normal(0.0, j), -self._period / 4, self._period / 4)) if j > 0 else 0.0
+        rng = self._rngs.get(kind, self._rng)
+        e = float(np.clip(rng.normal(0.0, j), -self._period / 4, self._period / 4)) if j > 0 else 0.0
         self._due[kind] = self._base + offset_s + n * self._period + e
 
     def events(self, r: ImuReading) -> list[tuple[SensorKind, ImuReading]]:
