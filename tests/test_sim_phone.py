@@ -445,3 +445,15 @@ def test_the_game_rotation_vector_leaves_the_other_sensors_events_as_they_were()
 
     with_game = events(full)
     assert len(with_game) == 250 and with_game == events(without)  # 5 sensors at 5 Hz
+
+
+@pytest.mark.allow_blocking
+async def test_a_phone_without_an_accelerometer_streams_the_rest_and_says_so(rover: SimRover) -> None:
+    params = SimPhoneParams(missing_sensors=frozenset({"accelerometer"}), timing=AT_50_HZ)
+    link, phone, samples = await _link_against(rover, params, 1.5, FAST_RETRY)
+    assert phone.refused == {4001: 1}
+    assert len(samples) >= 40 and all(s.linear_accel_mps2 is None for s in samples)
+    assert sum(s.orientation_xyzw is not None and s.angular_velocity_rps is not None for s in samples) >= 40
+    assert (link["orientation_source"], link["problem"]) == (
+        "rotation_vector", "phone has no accelerometer: using gyroscope and rotation vector "
+                           "(no acceleration from the phone)")
