@@ -520,3 +520,21 @@ def test_core_values_carry_exactly_the_bus_messages_fields() -> None:
     # the link and the codecs build ImuSample / GpsFix from these by field name
     assert ImuParts._fields == tuple(f.name for f in fields(ImuSample))
     assert FixValues._fields == tuple(f.name for f in fields(GpsFix))
+
+
+def test_a_new_game_reference_is_aligned_afresh_after_a_reset() -> None:
+    # the app restarted: the game rotation vector comes back with another reference; without the reset the old
+    # alignment would point the heading 100 deg off until the low-pass caught up
+    conv = ImuConverter(ImuConfig())
+    conv.expected_parts = frozenset({"orientation"})
+    for offset, t0 in ((20.0, 1.0), (120.0, 5.0)):
+        q_game, mag, _ = _game_phone(60.0, 0.0, 0.0, offset)
+        if t0 > 1.0:
+            conv.reset_game_alignment()
+        out = conv.on_game_rotation_vector(t0, t0, q_game)
+        conv.on_game_magnetometer(t0 + 0.07, t0 + 0.07, mag)
+        out += conv.on_game_rotation_vector(t0 + 0.2, t0 + 0.2, q_game)
+        headed = [s for s in out if s.orientation_xyzw is not None]
+        assert len(headed) == 1 and headed[0].orientation_xyzw is not None
+        assert math.degrees(abs(math.remainder(yaw_of(headed[0].orientation_xyzw) - math.radians(30.0),
+                                               math.tau))) < 1e-6

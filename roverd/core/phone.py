@@ -82,7 +82,7 @@ R68_PER_SIGMA_2D = math.sqrt(-2.0 * math.log(1.0 - 0.68))
 R68_PER_SIGMA_1D = 0.994457883209753
 
 ALL_IMU_PARTS: frozenset[str] = frozenset({"orientation", "angular_velocity", "linear_accel"})
-# "magnetic" is a fourth part, expected only when it stands in for a missing rotation vector.
+# "magnetic" is a fourth part, expected only when the accelerometer + magnetometer compass is the heading.
 
 
 def _diag(a: float, b: float, c: float) -> Mat3:
@@ -356,6 +356,11 @@ class ImuConverter:
         self._game_mag = (key, (float(xyz[0]), float(xyz[1]), float(xyz[2])))
         self._align_game()
         return []
+
+    def reset_game_alignment(self) -> None:
+        """Forget the game rotation vector's yaw reference: Android starts a new one whenever the sensor is
+        enabled again (a new connection, the app restarted)."""
+        self._game_q, self._game_mag, self._game_yaw, self._game_yaw_key = [], None, None, -math.inf
 
     @property
     def game_yaw_rad(self) -> float | None:

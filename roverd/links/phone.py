@@ -407,6 +407,7 @@ class PhoneLink:
         if role == "imu":
             self._publish_imu(self.converter.flush())
             self.clock.reset()  # the phone app may have restarted: its clock offset is no longer known
+            self.converter.reset_game_alignment()  # and a re-enabled game rotation vector has a new reference
         self.stats.streams[text] = bool(up)
         self._export()
 
