@@ -517,7 +517,7 @@ def check_phone_app(health: dict[str, Any] | None, name: str = "phone app") -> C
     if problem.startswith("phone has no "):
         # The phone's hardware: nothing to fix, and roverd already streams what there is.
         return Check(name, Status.OK, problem)
-    return Check(name, Status.FAIL, problem, "docs/operations.md, 'Phone problems', says what each message means "
+    return Check(name, Status.FAIL, problem, "docs/operations.md, 'Problems' under 'The phone app', says what each message means "
                  "and what to change on the phone")
 
 
