@@ -517,8 +517,8 @@ def check_phone_app(health: dict[str, Any] | None, name: str = "phone app") -> C
     if problem.startswith("phone has no "):
         # The phone's hardware: nothing to fix, and roverd already streams what there is.
         return Check(name, Status.OK, problem)
-    return Check(name, Status.FAIL, problem, "docs/operations.md, 'Problems' under 'The phone app', says what each message means "
-                 "and what to change on the phone")
+    return Check(name, Status.FAIL, problem, "docs/operations.md, 'Problems' under 'The phone app', says what "
+                 "each message means and what to change on the phone")
 
 
 PHONE_PROBE_S = 2.5  # long enough for the app to refuse, for the link's fallbacks, and for data to flow
