@@ -133,6 +133,102 @@ class MotorCmd:
     right: float
 
 
+DriveMode = Literal["idle", "teleop", "auto", "estop"]
+DriveHold = Literal["estop", "stopping", "obstacle", "deadman", "odom_stale"]
+
+
+@dataclass(frozen=True, slots=True)
+class DriveStatus:
+    """`drive/status`: what the drive node selected in its last period, the limits in force and what holds it.
+
+    mode: "estop" while the e-stop stops the rover, else "teleop" or "auto" by the source in force, else "idle".
+    source: the `cmd/vel` source in force ("api", "ws", "auto", "sim"), "none" when no command is fresh.
+    holds: why motion is (partly) held: "estop"; "stopping" (the daemon refuses commands while it stops);
+    "obstacle" (the sonar forbids forward motion); "deadman" (the last teleop command timed out);
+    "odom_stale" (no wheel speeds: the output is zero).
+    max_forward_mps is max_linear_mps, or 0 under an obstacle hold.
+    """
+
+    t: float
+    mode: DriveMode
+    source: str
+    holds: tuple[DriveHold, ...]
+    linear_mps: float  # the request in force, before limits and holds
+    angular_rps: float
+    max_linear_mps: float
+    max_angular_rps: float
+    max_forward_mps: float
+
+
+@dataclass(frozen=True, slots=True)
+class SweepCmd:
+    """`sonar/sweep`: the sonar sweep the Arduino should run: servo angles min..max (deg) in steps of step_deg."""
+
+    t: float
+    min_deg: int
+    max_deg: int
+    step_deg: int
+
+
+# --- link health -------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class ArduinoHealth:
+    """`link/arduino`: the serial link's health; published on connect and disconnect and twice a second.
+
+    Counters are since the daemon started (crc_errors, decode_errors and lost_frames: of the current session);
+    rx_* and the watchdog fields are the firmware's own, from its last STATUS. last_motor: the last MOTOR frame
+    sent, permille per side.
+    """
+
+    t: float
+    connected: bool
+    port: str
+    frames: int = 0
+    crc_errors: int = 0
+    decode_errors: int = 0
+    lost_frames: int = 0
+    reconnects: int = 0
+    resets: int = 0
+    firmware: str = ""
+    build_id: int = 0
+    reset_cause: int = 0
+    rtt_ms: float | None = None
+    rx_crc_errors: int = 0
+    rx_overflows: int = 0
+    watchdog_stops: int = 0
+    loop_overruns: int = 0
+    watchdog_tripped: bool = False
+    last_motor: tuple[int, int] | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class PhoneHealth:
+    """`link/phone`: every phone stream's health together; published on changes of state and twice a second.
+
+    streams: (URL without credentials, up) per configured stream. problem: null, or one line saying what the
+    phone app refused or lacks and what roverd does instead. orientation_source: the heading source in use.
+    """
+
+    t: float
+    connected: bool
+    configured: bool
+    imu_samples: int = 0
+    gps_fixes: int = 0
+    rejected: int = 0
+    overrun: int = 0
+    refused_senders: int = 0
+    reconnects: int = 0
+    streams: tuple[tuple[str, bool], ...] = ()
+    clock_locked: bool = False
+    clock_jitter_p50_ms: float = math.nan
+    clock_jitter_p99_ms: float = math.nan
+    clock_skew_ppm: float = math.nan
+    problem: str | None = None
+    orientation_source: str | None = None
+
+
 # --- odom, sonar, fusion, safety ---------------------------------------------------------------------------
 
 

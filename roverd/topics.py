@@ -6,19 +6,23 @@ from dataclasses import dataclass
 from typing import Generic, TypeVar
 
 from roverd.messages import (
+    ArduinoHealth,
     ArduinoStatus,
     CmdVel,
+    DriveStatus,
     EncoderTicks,
     FusedState,
     FusionStatus,
     GpsFix,
     ImuSample,
     MotorCmd,
+    PhoneHealth,
     SafetyState,
     SimTruth,
     SonarEcho,
     SonarRange,
     SonarScan,
+    SweepCmd,
     WheelOdom,
     WheelTargets,
 )
@@ -42,14 +46,18 @@ PHONE_GPS = TopicName("phone/gps", GpsFix)
 CMD_VEL = TopicName("cmd/vel", CmdVel)
 WHEEL_TARGETS = TopicName("drive/wheel_targets", WheelTargets)
 MOTOR_CMD = TopicName("drive/motor_cmd", MotorCmd)
+DRIVE_STATUS = TopicName("drive/status", DriveStatus)
 ODOM_WHEEL = TopicName("odom/wheel", WheelOdom)
 SONAR_RANGE = TopicName("sonar/range", SonarRange)
 SONAR_SCAN = TopicName("sonar/scan", SonarScan)
+SONAR_SWEEP = TopicName("sonar/sweep", SweepCmd)
 FUSION_LOCAL = TopicName("fusion/local", FusedState)
 FUSION_GLOBAL = TopicName("fusion/global", FusedState)
 FUSION_STATUS = TopicName("fusion/status", FusionStatus)
 SAFETY_STATE = TopicName("safety/state", SafetyState)
 SIM_TRUTH = TopicName("sim/truth", SimTruth)
+LINK_ARDUINO = TopicName("link/arduino", ArduinoHealth)
+LINK_PHONE = TopicName("link/phone", PhoneHealth)
 
 ALL: tuple[TopicName[object], ...] = (
     ARDUINO_ENCODERS,
@@ -60,12 +68,16 @@ ALL: tuple[TopicName[object], ...] = (
     CMD_VEL,
     WHEEL_TARGETS,
     MOTOR_CMD,
+    DRIVE_STATUS,
     ODOM_WHEEL,
     SONAR_RANGE,
     SONAR_SCAN,
+    SONAR_SWEEP,
     FUSION_LOCAL,
     FUSION_GLOBAL,
     FUSION_STATUS,
     SAFETY_STATE,
     SIM_TRUTH,
+    LINK_ARDUINO,
+    LINK_PHONE,
 )  # type: ignore[assignment]

@@ -69,22 +69,20 @@ def build(host: ServiceHost, bus: Bus, cfg: Config, rt: Runtime, opts: RunOption
             # The simulated phone is at the simulated site: refer its compass to that site's declination.
             phone_cfg = phone_cfg.model_copy(update={"magnetic_declination_deg": site_declination_deg(cfg.sim)})
 
-    rt.links["arduino"] = {}
-    link = ArduinoLink(bus, cfg.arduino, stats=rt.links["arduino"], port=port)
+    link = ArduinoLink(bus, cfg.arduino, port=port)
     host.add_service("arduino_link", link.run)
     host.add_hook("stop_motors", "arduino_zero_ack", link.stop_motors)
     host.add_hook("close_ports", "arduino_port", link.close)
 
     if phone_urls:
-        rt.links["phone"] = {}
-        phone = PhoneLink(bus, phone_cfg, phone_urls, stats=rt.links["phone"])
+        phone = PhoneLink(bus, phone_cfg, phone_urls)
         host.add_service("phone_link", phone.run)
 
     odometry = OdometryNode(bus, params.odometry(cfg))
     host.add_service("odometry", odometry.run)
     drive = DriveNode(bus, cfg, safety, rt)
     host.add_service("drive", drive.run)
-    sonar = SonarNode(bus, cfg, safety, set_sweep=link.set_sweep)
+    sonar = SonarNode(bus, cfg, safety)
     host.add_service("sonar", sonar.run)
     fusion = FusionNode(bus, cfg)
     host.add_service("fusion", fusion.run)

@@ -48,8 +48,27 @@ async def test_cmd_vel_is_published_for_the_drive_node(rig: Rig) -> None:
     assert (await resp.json())["hold_s"] == 0.5
     [cmd] = rig.cmds.drain()
     assert (cmd.linear_mps, cmd.angular_rps, cmd.source) == (0.4, -0.2, "api")
+    # No drive node consumes it in this rig: the state document does not claim teleop on the API's word.
     state = await (await rig.client.get("/api/state", headers=AUTH)).json()
-    assert state["mode"] == "teleop"
+    assert state["mode"] == "idle" and state["drive"] is None
+
+
+async def test_mode_follows_what_the_drive_node_selected() -> None:
+    async for rig in make_rig(drive=True):
+        assert (await rig.client.post("/api/cmd_vel", json={"linear": 0.4, "angular": -0.2},
+                                      headers=AUTH)).status == 200
+        state = await (await rig.client.get("/api/state", headers=AUTH)).json()
+        assert state["mode"] == "teleop"
+        drive = state["drive"]
+        assert (drive["mode"], drive["source"]) == ("teleop", "api")
+        assert drive["request"] == {"linear_mps": 0.4, "angular_rps": -0.2}
+        # No wheel odometry in this rig: the drive node holds the output at zero and says why.
+        assert "odom_stale" in drive["holds"] and state["wheels"]["left"]["command"] == 0.0
+        # The deadman (0.5 s) runs out: the mode follows the drive node back to idle within a period or two.
+        await asyncio.sleep(0.5 + 0.1)
+        state = await (await rig.client.get("/api/state", headers=AUTH)).json()
+        assert state["mode"] == "idle" and state["drive"]["source"] == "none"
+        assert "deadman" in state["drive"]["holds"] and state["safety"]["deadman_expired"] is True
 
 
 @pytest.mark.parametrize(

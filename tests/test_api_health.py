@@ -7,9 +7,9 @@ from aiohttp.test_utils import TestClient, TestServer
 from roverd.api.server import create_app
 from roverd.bus import Bus
 from roverd.config import Config
-from roverd.messages import EncoderTicks
+from roverd.messages import ArduinoHealth, EncoderTicks, PhoneHealth
 from roverd.runtime import Runtime
-from roverd.topics import ARDUINO_ENCODERS
+from roverd.topics import ARDUINO_ENCODERS, LINK_ARDUINO, LINK_PHONE
 
 
 async def test_health_reports_links_and_degraded_when_one_is_down() -> None:
@@ -19,11 +19,12 @@ async def test_health_reports_links_and_degraded_when_one_is_down() -> None:
         resp = await client.get("/api/health")
         body = await resp.json()
         assert resp.status == 200 and body["status"] == "ok" and body["uptime_s"] >= 0
-        rt.links["arduino"] = {"connected": True, "frames": 10}
-        rt.links["phone"] = {"connected": False}
+        bus.get(LINK_ARDUINO).publish(ArduinoHealth(t=1.0, connected=True, port="/dev/arduino", frames=10))
+        bus.get(LINK_PHONE).publish(PhoneHealth(t=1.0, connected=False, configured=True))
         body = await (await client.get("/api/health")).json()
         assert body["status"] == "degraded"
-        assert body["links"]["arduino"] == {"connected": True, "frames": 10}
+        assert body["links"]["arduino"] == {"connected": True, "frames": 10, "crc_errors": 0, "decode_errors": 0,
+                                            "lost_frames": 0, "reconnects": 0, "resets": 0}
 
 
 async def test_metrics_expose_bus_counters_and_loop_lag() -> None:

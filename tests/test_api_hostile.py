@@ -25,8 +25,8 @@ from hypothesis import strategies as st
 from roverd.api.http import REFUSALS, MaskedFramesOnly
 from roverd.api.server import CLIENTS, LIMITS, MAX_ANGULAR_RPS, MAX_LINEAR_MPS
 from roverd.config import parse
-from roverd.messages import CmdVel, MotorCmd
-from roverd.topics import MOTOR_CMD
+from roverd.messages import ArduinoHealth, CmdVel, MotorCmd, PhoneHealth
+from roverd.topics import LINK_ARDUINO, LINK_PHONE, MOTOR_CMD
 from tests.helpers import api_rig
 from tests.helpers.api_rig import Rig
 from tests.test_api_security import SilentPeer, wait_until
@@ -209,11 +209,12 @@ async def test_bad_request_lines_and_headers_carrying_the_token_are_never_logged
 
 
 def _sensitive_links(rig: Rig) -> None:
-    rig.runtime.links["arduino"] = {"connected": True, "port": "/dev/ttyACM0", "frames": 120, "crc_errors": 1,
-                                    "last_motor": (300, -300), "firmware": "1.4.0", "rtt_ms": 3.2}
-    rig.runtime.links["phone"] = {"connected": True, "configured": True, "imu_samples": 50, "gps_fixes": 2,
-                                  "rejected": 0, "streams": {"ws://user:s3cret@10.0.0.7:8080": True},
-                                  "clock_jitter_p99_ms": 4.0}
+    rig.bus.get(LINK_ARDUINO).publish(ArduinoHealth(
+        t=1.0, connected=True, port="/dev/ttyACM0", frames=120, crc_errors=1, last_motor=(300, -300),
+        firmware="1.4.0", rtt_ms=3.2))
+    rig.bus.get(LINK_PHONE).publish(PhoneHealth(
+        t=1.0, connected=True, configured=True, imu_samples=50, gps_fixes=2, rejected=0,
+        streams=(("ws://user:s3cret@10.0.0.7:8080", True),), clock_jitter_p99_ms=4.0))
 
 
 async def test_public_health_shows_link_flags_and_counts_only(rig: Rig) -> None:
@@ -223,9 +224,10 @@ async def test_public_health_shows_link_flags_and_counts_only(rig: Rig) -> None:
     body = json.loads(text)
     assert resp.status == 200 and set(body) == {"status", "links", "uptime_s"}
     assert body["status"] == "ok"
-    assert body["links"] == {"arduino": {"connected": True, "frames": 120, "crc_errors": 1},
+    assert body["links"] == {"arduino": {"connected": True, "frames": 120, "crc_errors": 1, "decode_errors": 0,
+                                         "lost_frames": 0, "reconnects": 0, "resets": 0},
                              "phone": {"connected": True, "configured": True, "imu_samples": 50, "gps_fixes": 2,
-                                       "rejected": 0}}
+                                       "rejected": 0, "reconnects": 0}}
     for secret in ("s3cret", "user:", "/dev/ttyACM0", "last_motor", "1.4.0"):
         assert secret not in text
     # The details are in the state document, behind the token.
@@ -238,7 +240,7 @@ async def test_health_always_names_both_links_and_ignores_an_unconfigured_one(ri
     assert body["links"] == {"arduino": {"connected": False, "configured": False},
                              "phone": {"connected": False, "configured": False}}
     assert body["status"] == "ok"
-    rig.runtime.links["arduino"] = {"connected": False, "frames": 0}
+    rig.bus.get(LINK_ARDUINO).publish(ArduinoHealth(t=1.0, connected=False, port="/dev/arduino"))
     assert (await (await rig.client.get("/api/health")).json())["status"] == "degraded"
 
 

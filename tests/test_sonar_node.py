@@ -11,7 +11,7 @@ from roverd.config import Config
 from roverd.messages import SonarEcho, WheelOdom
 from roverd.nodes.safety import Safety
 from roverd.nodes.sonar import SonarNode
-from roverd.topics import ODOM_WHEEL, SONAR_SCAN
+from roverd.topics import ODOM_WHEEL, SONAR_SCAN, SONAR_SWEEP
 
 
 def echo_for(range_m: float, temperature_c: float = 20.0) -> int:
@@ -27,7 +27,8 @@ def make(speed: float = 0.0) -> tuple[Bus, SonarNode, Safety, list[tuple[int, in
     bus = Bus()
     safety = Safety(bus)
     sweeps: list[tuple[int, int, int]] = []
-    node = SonarNode(bus, Config(), safety, set_sweep=lambda a, b, c: sweeps.append((a, b, c)))
+    node = SonarNode(bus, Config(), safety)
+    bus.get(SONAR_SWEEP).listen("test", lambda c: sweeps.append((c.min_deg, c.max_deg, c.step_deg)))
     odom(bus, speed)
     return bus, node, safety, sweeps
 

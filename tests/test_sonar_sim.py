@@ -28,7 +28,7 @@ from roverd.sim.headless import run_headless
 from roverd.sim.physics import PhysicsParams
 from roverd.sim.scenarios import Scenario, Segment
 from roverd.sim.world import DEFAULT_WORLD, World, load_world
-from roverd.topics import CMD_VEL, SIM_TRUTH, SONAR_SCAN
+from roverd.topics import CMD_VEL, LINK_ARDUINO, SIM_TRUTH, SONAR_SCAN
 
 WALL_X = 5.0  # the wall's face
 BODY_RADIUS_M = 0.23  # the simulator's collision footprint
@@ -93,7 +93,8 @@ async def run_daemon(world: Path, speed: float = 1.0) -> AsyncIterator[Daemon]:
     try:
         for _ in range(200):
             await asyncio.sleep(0.05)
-            if daemon.runtime.links.get("arduino", {}).get("connected") and daemon.bus.get(SIM_TRUTH).last:
+            link = daemon.bus.get(LINK_ARDUINO).last
+            if link is not None and link.connected and daemon.bus.get(SIM_TRUTH).last:
                 break
         yield daemon
     finally:

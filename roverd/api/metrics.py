@@ -15,7 +15,7 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.registry import Collector
 
 from roverd.api.http import Refusals
-from roverd.api.state import PUBLIC_LINK_COUNTERS
+from roverd.api.state import PUBLIC_LINK_COUNTERS, link_view, links_by_name
 from roverd.runtime import Runtime
 from roverd.topics import CMD_VEL, MOTOR_CMD, WHEEL_TARGETS
 
@@ -65,7 +65,8 @@ class RoverdCollector(Collector):
 
         connected = GaugeMetricFamily("roverd_link_connected", "1 when the link is up", labels=["link"])
         numbers = GaugeMetricFamily("roverd_link_value", "Numeric link statistics", labels=["link", "name"])
-        for link, info in rt.links.items():
+        for link, health in links_by_name(rt.bus).items():
+            info = link_view(health)
             connected.add_metric([link], 1.0 if info.get("connected") else 0.0)
             for key, value in info.items():
                 if self.public and key not in PUBLIC_LINK_COUNTERS:

@@ -274,7 +274,7 @@ def set_estop(rt: Runtime, engaged: bool, source: str) -> None:
 async def health(request: web.Request) -> web.Response:
     """GET /api/health (public): ok when every configured link is connected; connected flags and counts only."""
     rt = request.app[RUNTIME]
-    links = public_links(rt)
+    links = public_links(rt.bus)
     ok = all(info["connected"] for info in links.values() if info.get("configured", True))
     return web.json_response(
         {"status": "ok" if ok else "degraded", "links": links, "uptime_s": round(rt.uptime_s(), 3)}

@@ -1,27 +1,33 @@
 """The state document (DESIGN.md contract) built from the latest message of each topic.
 
 Topics keep their last message (`Topic.last`), so building the document reads no queues and holds no state of
-its own beyond the short path of recent scan points. It is built at most once per push period and shared by
-every WebSocket client.
+its own. Every fact comes from a topic: the mode from what the drive node selected (`drive/status`), the safety
+flags from `safety/state`, link health from `link/arduino` and `link/phone`. So a recording's topics give the
+same document as the live bus. It is built at most once per push period and shared by every WebSocket client.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from typing import Any
 
 from roverd.bus import Bus
-from roverd.messages import FusedState, FusionStatus, WheelOdom
+from roverd.messages import ArduinoHealth, DriveStatus, FusedState, FusionStatus, PhoneHealth, SafetyState, WheelOdom
 from roverd.nodes.drive import ODOM_STALE_S
 from roverd.runtime import Runtime
 from roverd.topics import (
+    DRIVE_STATUS,
     FUSION_GLOBAL,
     FUSION_LOCAL,
     FUSION_STATUS,
+    LINK_ARDUINO,
+    LINK_PHONE,
     MOTOR_CMD,
     ODOM_WHEEL,
     PHONE_GPS,
+    SAFETY_STATE,
     SIM_TRUTH,
     SONAR_RANGE,
     SONAR_SCAN,
@@ -97,10 +103,46 @@ def public_link(info: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def public_links(runtime: Runtime) -> dict[str, dict[str, Any]]:
+def link_view(health: ArduinoHealth | PhoneHealth) -> dict[str, Any]:
+    """One link's health message as the state document's JSON-ready dict (everything but its stamp)."""
+    out = {f.name: getattr(health, f.name) for f in dataclasses.fields(health) if f.name != "t"}
+    if isinstance(health, PhoneHealth):
+        out["streams"] = dict(health.streams)
+        for key in ("clock_jitter_p50_ms", "clock_jitter_p99_ms", "clock_skew_ppm"):
+            out[key] = _num(out[key], 2)
+    elif health.last_motor is not None:
+        out["last_motor"] = list(health.last_motor)
+    return out
+
+
+def links_by_name(bus: Bus) -> dict[str, ArduinoHealth | PhoneHealth]:
+    """The last health message of each link that has published one (the links this daemon runs)."""
+    last: dict[str, ArduinoHealth | PhoneHealth | None] = {"arduino": bus.get(LINK_ARDUINO).last,
+                                                           "phone": bus.get(LINK_PHONE).last}
+    return {name: health for name, health in last.items() if health is not None}
+
+
+def public_links(bus: Bus) -> dict[str, dict[str, Any]]:
     """Both links of the health contract; one the daemon does not run is reported as not configured."""
-    return {name: public_link(runtime.links[name]) if name in runtime.links else
-            {"connected": False, "configured": False} for name in ("arduino", "phone")}
+    links = links_by_name(bus)
+    return {name: public_link(link_view(links[name])) if name in links else {"connected": False, "configured": False}
+            for name in ("arduino", "phone")}
+
+
+def mode(drive: DriveStatus | None, safety: SafetyState | None) -> str:
+    """The state document's mode: estop while the e-stop is latched or still stops the drive, else what it drives."""
+    if (safety is not None and safety.estop) or (drive is not None and drive.mode == "estop"):
+        return "estop"
+    return "teleop" if drive is not None and drive.mode == "teleop" else "idle"
+
+
+def _drive_block(drive: DriveStatus | None) -> dict[str, Any] | None:
+    if drive is None:
+        return None
+    return {"mode": drive.mode, "source": drive.source, "holds": list(drive.holds),
+            "request": {"linear_mps": _num(drive.linear_mps), "angular_rps": _num(drive.angular_rps)},
+            "limits": {"max_linear_mps": _num(drive.max_linear_mps), "max_angular_rps": _num(drive.max_angular_rps),
+                       "max_forward_mps": _num(drive.max_forward_mps)}}
 
 
 def build_state(bus: Bus, runtime: Runtime) -> dict[str, Any]:
@@ -114,14 +156,15 @@ def build_state(bus: Bus, runtime: Runtime) -> dict[str, Any]:
     scan = bus.get(SONAR_SCAN).last
     gps = bus.get(PHONE_GPS).last
     truth = bus.get(SIM_TRUTH).last
-    safety = runtime.safety
+    safety = bus.get(SAFETY_STATE).last
+    drive = bus.get(DRIVE_STATUS).last
+    links = links_by_name(bus)
+    arduino, phone = links.get("arduino"), links.get("phone")
 
-    estop = bool(safety and safety.estop)
-    teleop = runtime.teleop_active()
     now = time.monotonic()
     doc: dict[str, Any] = {
         "t": round(now, 4),
-        "mode": "estop" if estop else ("teleop" if teleop else "idle"),
+        "mode": mode(drive, safety),
         "odom": _odom_block(local, wheel, now),
         "map": None,
         "wheels": {
@@ -138,14 +181,16 @@ def build_state(bus: Bus, runtime: Runtime) -> dict[str, Any]:
             "scan": [[_num(b), _num(r)] for b, r, _t in scan.points if math.isfinite(r)] if scan else [],
         },
         "links": {
-            "arduino": {**ARDUINO_DEFAULTS, **runtime.links.get("arduino", {})},
-            "phone": {**PHONE_DEFAULTS, **runtime.links.get("phone", {})},
+            "arduino": {**ARDUINO_DEFAULTS, **(link_view(arduino) if arduino is not None else {})},
+            "phone": {**PHONE_DEFAULTS, **(link_view(phone) if phone is not None else {})},
         },
+        "drive": _drive_block(drive),
         "gps": None,
         "fusion": _fusion_block(bus.get(FUSION_STATUS).last, runtime.config.fusion.global_name,
                                 runtime.config.fusion.local),
+        # Before the safety node's first message: its initial flags (not engaged, nothing commanded yet).
         "safety": {
-            "estop": estop,
+            "estop": bool(safety.estop) if safety else False,
             "deadman_expired": bool(safety.deadman_expired) if safety else True,
             "obstacle_hold": bool(safety.obstacle_hold) if safety else False,
         },

@@ -9,6 +9,8 @@ Safety: the writer sends MOTOR at a steady rate so that the firmware watchdog ne
 healthy, but it only forwards a `drive/motor_cmd` younger than `MOTOR_CMD_STALE_S`; if the drive node stalls
 or dies, zeros go out. At shutdown `stop_motors()` sends zero and waits (bounded) for the firmware to
 acknowledge that exact frame's sequence number.
+
+It carries out the sonar sweeps asked for on `sonar/sweep`, and publishes its health on `link/arduino`.
 """
 
 from __future__ import annotations
@@ -24,10 +26,11 @@ from serial_asyncio_fast import open_serial_connection
 
 from roverd.bus import Bus
 from roverd.config import ArduinoConfig
-from roverd.messages import ArduinoStatus, EncoderTicks, MotorCmd, SonarEcho
+from roverd.links.health import HealthPublisher
+from roverd.messages import ArduinoHealth, ArduinoStatus, EncoderTicks, MotorCmd, SonarEcho, SweepCmd
 from roverd.protocol import wire
 from roverd.tasks import until_first_exits
-from roverd.topics import ARDUINO_ENCODERS, ARDUINO_SONAR, ARDUINO_STATUS, MOTOR_CMD
+from roverd.topics import ARDUINO_ENCODERS, ARDUINO_SONAR, ARDUINO_STATUS, LINK_ARDUINO, MOTOR_CMD, SONAR_SWEEP
 
 log = logging.getLogger(__name__)
 
@@ -46,19 +49,20 @@ class LinkDown(Exception):
 class ArduinoLink:
     """Owns the Arduino serial port and bridges it to the bus."""
 
-    def __init__(self, bus: Bus, config: ArduinoConfig, stats: dict[str, Any] | None = None,
-                 port: str | None = None) -> None:
+    def __init__(self, bus: Bus, config: ArduinoConfig, port: str | None = None) -> None:
         self.bus = bus
         self.config = config
         self.port = port or config.port
-        self.stats: dict[str, Any] = stats if stats is not None else {}
-        self.stats.update(connected=False, port=self.port, frames=0, crc_errors=0, decode_errors=0,
-                          reconnects=0, resets=0, lost_frames=0, firmware="", rtt_ms=None,
-                          watchdog_stops=0, rx_crc_errors=0)
+        # The link's own counters (the fields of ArduinoHealth); readers get them on link/arduino.
+        self.stats: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(ArduinoHealth)
+                                      if f.name not in ("t", "connected", "port")}
+        self.stats.update(connected=False, port=self.port)
+        self._health = HealthPublisher(bus.get(LINK_ARDUINO), _health_flags, lambda h: h.t)
         self._encoders = bus.get(ARDUINO_ENCODERS)
         self._sonar = bus.get(ARDUINO_SONAR)
         self._status = bus.get(ARDUINO_STATUS)
         self._unlisten_motor = bus.get(MOTOR_CMD).listen("arduino_link", self._on_motor_cmd)
+        self._unlisten_sweep = bus.get(SONAR_SWEEP).listen("arduino_link", self._on_sweep)
         self._latest_cmd: MotorCmd | None = None
         self._last_motor_sent = -1e9
         self._ready = False  # handshake done: MOTOR frames may go out
@@ -73,6 +77,7 @@ class ArduinoLink:
         self._heartbeat_sent: dict[int, float] = {}
         self._last_hello_request = -1e9
         self.connected = asyncio.Event()
+        self._offer_health(time.monotonic())
 
     # -- public --
 
@@ -97,6 +102,7 @@ class ArduinoLink:
             if time.monotonic() - started > 5.0:
                 delay = self.config.reconnect_min_s  # the session was healthy for a while: retry quickly
             self.stats["reconnects"] += 1
+            self._offer_health(time.monotonic())
             await asyncio.sleep(delay)
             delay = min(delay * 2, self.config.reconnect_max_s)
 
@@ -115,6 +121,16 @@ class ArduinoLink:
         except TimeoutError:
             log.warning("event=arduino_stop result=no_ack timeout_s=%.2f", self.config.stop_ack_timeout_s)
 
+    def health(self, t: float) -> ArduinoHealth:
+        """The link's health at laptop time t, s, as published on link/arduino."""
+        return ArduinoHealth(t=t, **self.stats)
+
+    def _offer_health(self, now: float) -> None:
+        self._health.offer(self.health(now))
+
+    def _on_sweep(self, cmd: SweepCmd) -> None:
+        self.set_sweep(cmd.min_deg, cmd.max_deg, cmd.step_deg)
+
     def set_sweep(self, min_deg: int, max_deg: int, step_deg: int) -> None:
         """Change the sonar sweep (e.g. narrow it to the forward cone while driving); kept across reconnects."""
         self._sweep = (min_deg, max_deg, step_deg)
@@ -131,6 +147,7 @@ class ArduinoLink:
     async def close(self) -> None:
         """Close the port (safe to call twice)."""
         self._unlisten_motor()
+        self._unlisten_sweep()
         await self._close()
 
     # -- session --
@@ -212,6 +229,7 @@ class ArduinoLink:
                 sent = self._heartbeat_sent.pop(frame.echoed_seq, None)
                 if sent is not None:
                     self.stats["rtt_ms"] = round((now - sent) * 1000, 2)
+        self._offer_health(now)
 
     def _on_hello(self, hello: wire.Hello, now: float, in_handshake: bool) -> None:
         if hello.protocol_version != wire.PROTOCOL_VERSION:
@@ -335,3 +353,8 @@ class ArduinoLink:
         with contextlib.suppress(Exception):
             async with asyncio.timeout(0.5):
                 await writer.wait_closed()
+
+
+def _health_flags(h: ArduinoHealth) -> tuple[bool, int, int, str]:
+    """What a reader of link/arduino acts on: published at once when it changes."""
+    return (h.connected, h.resets, h.reconnects, h.firmware)

@@ -36,10 +36,11 @@ from roverd.bus import Bus
 from roverd.config import PhoneConfig
 from roverd.core.clocksync import ClockSync
 from roverd.core.phone import FixGate, FixGateConfig, GpsConfig, ImuConfig, ImuConverter, PhoneMount
+from roverd.links.health import HealthPublisher, phone_flags, phone_health
 from roverd.messages import GpsFix, ImuSample
 from roverd.protocol import nmea, sensorserver
 from roverd.protocol.sensorserver import LocationReading, SensorReading
-from roverd.topics import PHONE_GPS, PHONE_IMU
+from roverd.topics import LINK_PHONE, PHONE_GPS, PHONE_IMU
 
 log = logging.getLogger(__name__)
 
@@ -240,6 +241,7 @@ class PhoneLink:
         self._fix_budget = RateBudget(config.max_gps_fixes_per_s)
         self._imu = bus.get(PHONE_IMU)
         self._gps = bus.get(PHONE_GPS)
+        self._health = HealthPublisher(bus.get(LINK_PHONE), phone_flags, lambda h: h.t)
         self._last_reading = -math.inf
         self._ws_up: dict[str, set[Role]] = {t: set() for t in self._url_text}
         self._app_refusal: dict[Role, str | None] = {}
@@ -254,6 +256,7 @@ class PhoneLink:
     def _export(self) -> None:
         self.stats.export(self.out, self.clock)
         self.out["problem"] = self.problem
+        self._health.offer(phone_health(time.monotonic(), self.out))
 
     def _publish_imu(self, samples: list[ImuSample]) -> None:
         for s in samples:

@@ -3,7 +3,9 @@
 Priority, highest first (twist_mux style): e-stop > safety > teleop (api, ws) > autonomous (auto, sim). Each
 source's command holds only for its timeout: teleop for `deadman_timeout_s` (0.5 s), autonomous for
 `auto_timeout_s`. When the deadman runs out the targets ramp to zero and the motor output is forced to zero at
-once, so a dropped phone stops the rover within the deadman plus one control period.
+once, so a dropped phone stops the rover within the deadman plus one control period. What the node selected,
+the limits in force and why motion is held go out on `drive/status` (the state document's mode reads it), on
+every change and at least every `STATUS_PERIOD_S`.
 
 The loop runs at `rate_hz`, and also right away when a new command arrives, so that a teleop message reaches
 the motors within a millisecond instead of waiting up to a period.
@@ -21,17 +23,18 @@ from roverd.config import Config
 from roverd.core.kinematics import scale_to_wheel_limit, twist_to_wheels
 from roverd.core.limits import SpeedLimiter
 from roverd.core.pid import WheelPid
-from roverd.messages import CmdVel, MotorCmd, WheelOdom, WheelTargets
+from roverd.messages import CmdVel, DriveHold, DriveMode, DriveStatus, MotorCmd, WheelOdom, WheelTargets
 from roverd.nodes.safety import Safety
 from roverd.params import angular_limits, drive_geometry, linear_limits, pid
 from roverd.runtime import Runtime
-from roverd.topics import CMD_VEL, MOTOR_CMD, ODOM_WHEEL, WHEEL_TARGETS
+from roverd.topics import CMD_VEL, DRIVE_STATUS, MOTOR_CMD, ODOM_WHEEL, WHEEL_TARGETS
 
 log = logging.getLogger(__name__)
 
 TELEOP = frozenset({"api", "ws"})
 AUTO = frozenset({"auto", "sim"})
 ODOM_STALE_S = 0.3  # no wheel speeds for this long: the loop cannot be closed, so command zero
+STATUS_PERIOD_S = 0.2  # drive/status is republished this often when nothing changes (late readers, recordings)
 
 
 @dataclass
@@ -64,6 +67,7 @@ class DriveNode:
         self._odom = bus.get(ODOM_WHEEL)
         self._targets = bus.get(WHEEL_TARGETS)
         self._motor = bus.get(MOTOR_CMD)
+        self._status = bus.get(DRIVE_STATUS)
         self._latest: dict[str, CmdVel] = {}
         self._last_step: float | None = None
         self._deadman_was_active = False
@@ -104,10 +108,21 @@ class DriveNode:
             del self._latest[source]  # given before the last e-stop release: never resumed
 
         sel = self.select(now)
+        requested = sel
+        holds: list[DriveHold] = []
         teleop_expired = sel.source == "none" and any(s in TELEOP for s in self._latest)
         self.safety.set_deadman_expired(sel.source == "none")
         force_zero = False
-        if estopped or (self.runtime is not None and not self.runtime.accepting_commands):
+        stopping = self.runtime is not None and not self.runtime.accepting_commands
+        if estopped:
+            holds.append("estop")
+        if stopping:
+            holds.append("stopping")
+        if self.safety.obstacle_hold:
+            holds.append("obstacle")
+        if teleop_expired:
+            holds.append("deadman")
+        if estopped or stopping:
             sel = Selected(0.0, 0.0, "estop")
             force_zero = True
             self.linear.reset(0.0)
@@ -133,6 +148,7 @@ class DriveNode:
         odom: WheelOdom | None = self._odom.last
         if odom is None or now - odom.t > ODOM_STALE_S:
             force_zero = True  # no wheel speeds: do not drive open-loop
+            holds.append("odom_stale")
         if force_zero:
             for p in self.pids:
                 p.reset()
@@ -143,7 +159,20 @@ class DriveNode:
             right = self.pids[1].step(right_t, odom.right_mps, dt)
             out = MotorCmd(t=now, left=left, right=right)
         self._motor.publish(out)
+        self._publish_status(now, requested, estopped, tuple(holds))
         return out
+
+    def _publish_status(self, now: float, requested: Selected, estopped: bool, holds: tuple[DriveHold, ...]) -> None:
+        mode: DriveMode = ("estop" if estopped else "teleop" if requested.source in TELEOP
+                           else "auto" if requested.source in AUTO else "idle")
+        d = self.config.drive
+        status = DriveStatus(t=now, mode=mode, source=requested.source, holds=holds,
+                             linear_mps=requested.linear_mps, angular_rps=requested.angular_rps,
+                             max_linear_mps=d.max_linear_mps, max_angular_rps=d.max_angular_rps,
+                             max_forward_mps=0.0 if "obstacle" in holds else d.max_linear_mps)
+        last: DriveStatus | None = self._status.last
+        if last is None or now - last.t >= STATUS_PERIOD_S or replace(last, t=now) != status:
+            self._status.publish(status)
 
     async def run(self) -> None:
         """The control loop: every 1/rate_hz, and at once when a command arrives."""

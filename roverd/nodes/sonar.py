@@ -10,14 +10,14 @@ distance and let the rover creep. A car's narrow end or a pole is seen only by t
 the memory is what keeps the hold while the sweep looks elsewhere.
 
 While the rover drives forward the sweep is narrowed to the cone (with a coarser step) so the cone is
-refreshed several times a second; it widens again when the rover stops.
+refreshed several times a second; it widens again when the rover stops. The node asks for a sweep on
+`sonar/sweep`; the Arduino link (or the headless simulator) carries it out, and recordings keep it.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
 
 from roverd.bus import Bus
 from roverd.config import Config
@@ -32,10 +32,10 @@ from roverd.core.sonar import (
     servo_to_bearing_rad,
     stop_distance_m,
 )
-from roverd.messages import SonarEcho, SonarRange, SonarScan, WheelOdom
+from roverd.messages import SonarEcho, SonarRange, SonarScan, SweepCmd, WheelOdom
 from roverd.nodes.safety import Safety
 from roverd.params import cone_half_angle_rad, sonar
-from roverd.topics import ARDUINO_SONAR, ODOM_WHEEL, SONAR_RANGE, SONAR_SCAN
+from roverd.topics import ARDUINO_SONAR, ODOM_WHEEL, SONAR_RANGE, SONAR_SCAN, SONAR_SWEEP
 
 log = logging.getLogger(__name__)
 
@@ -46,23 +46,21 @@ NARROW_STEP_DEG = 4
 # looked at again; the slack covers a bearing that falls exactly between two steps.
 LOOK_SLACK_DEG = 0.1
 
-SweepSetter = Callable[[int, int, int], None]  # (min_deg, max_deg, step_deg)
-
 
 class SonarNode:
     """Converts pings, assembles scans, places echoes in the odom frame and decides the obstacle hold."""
 
-    def __init__(self, bus: Bus, config: Config, safety: Safety, set_sweep: SweepSetter | None = None) -> None:
+    def __init__(self, bus: Bus, config: Config, safety: Safety) -> None:
         self.config = config
         self.params = sonar(config)
         self.safety = safety
-        self.set_sweep = set_sweep
         self.half_angle = cone_half_angle_rad(config)
         self.assembler = ScanAssembler(self.params)
         self._pings = bus.get(ARDUINO_SONAR).subscribe("sonar", policy="all", maxlen=512)
         self._odom = bus.get(ODOM_WHEEL)
         self._range = bus.get(SONAR_RANGE)
         self._scan = bus.get(SONAR_SCAN)
+        self._sweep = bus.get(SONAR_SWEEP)
         self.memory = ObstacleMemory(self.params, config.sonar.memory_timeout_s)
         self._held_stop_m: float | None = None  # the stop distance the hold engaged for; None: not held
         self._narrow = False
@@ -107,11 +105,11 @@ class SonarNode:
         self._held_stop_m = next_hold(nearest, self.stop_distance(speed_mps), self._held_stop_m, CLEAR_HYSTERESIS_M)
         hold = self._held_stop_m is not None
         self.safety.set_obstacle_hold(hold)
-        self._adapt_sweep(speed_mps)
+        self._adapt_sweep(now, speed_mps)
         return hold
 
-    def _adapt_sweep(self, speed_mps: float) -> None:
-        if self.set_sweep is None or not self.config.sonar.narrow_sweep_when_driving:
+    def _adapt_sweep(self, now: float, speed_mps: float) -> None:
+        if not self.config.sonar.narrow_sweep_when_driving:
             return
         narrow = speed_mps > DRIVING_MPS
         if narrow == self._narrow:
@@ -123,10 +121,11 @@ class SonarNode:
             ahead = self.params.servo_ahead_deg - self.params.servo_offset_deg
             lo, hi = max(0, int(ahead - half)), min(180, int(math.ceil(ahead + half)))
             self._step_deg = max(a.sweep_step_deg, NARROW_STEP_DEG)
-            self.set_sweep(lo, hi, self._step_deg)
+            self._sweep.publish(SweepCmd(t=now, min_deg=lo, max_deg=hi, step_deg=self._step_deg))
         else:
             self._step_deg = a.sweep_step_deg
-            self.set_sweep(a.sweep_min_deg, a.sweep_max_deg, a.sweep_step_deg)
+            self._sweep.publish(SweepCmd(t=now, min_deg=a.sweep_min_deg, max_deg=a.sweep_max_deg,
+                                         step_deg=a.sweep_step_deg))
 
     async def run(self) -> None:
         """Consume pings forever."""

@@ -42,7 +42,16 @@ from roverd.sim.phone import PhoneTiming, SensorTimeline, imu_event, location_of
 from roverd.sim.scenarios import SCENARIOS, Scenario
 from roverd.sim.sensors import EncoderReading, GpsReading, ImuReading, SonarReading
 from roverd.sim.service import build_rover, site_declination_deg
-from roverd.topics import ALL, ARDUINO_ENCODERS, ARDUINO_SONAR, ARDUINO_STATUS, CMD_VEL, MOTOR_CMD, SIM_TRUTH
+from roverd.topics import (
+    ALL,
+    ARDUINO_ENCODERS,
+    ARDUINO_SONAR,
+    ARDUINO_STATUS,
+    CMD_VEL,
+    MOTOR_CMD,
+    SIM_TRUTH,
+    SONAR_SWEEP,
+)
 
 log = logging.getLogger(__name__)
 
@@ -138,9 +147,9 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     safety = Safety(bus, clock=lambda: rover.t_s)  # safety/state on the simulator's clock, like every topic
     odometry = OdometryNode(bus, params.odometry(cfg))
     drive = DriveNode(bus, cfg, safety)
-    sonar = SonarNode(bus, cfg, safety,
-                      set_sweep=lambda lo, hi, step: rover.configure_sweep(
-                          lo, hi, step, cfg.arduino.sweep_step_delay_ms / 1000.0))
+    sonar = SonarNode(bus, cfg, safety)
+    bus.get(SONAR_SWEEP).listen("sim_sweep", lambda c: rover.configure_sweep(
+        c.min_deg, c.max_deg, c.step_deg, cfg.arduino.sweep_step_delay_ms / 1000.0))
     fusion = FusionNode(bus, cfg, compiled=True)  # as fast as the CPU allows, as replay
     # The nodes are called directly on the virtual clock below, not through their queues.
     odometry.close()
