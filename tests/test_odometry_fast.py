@@ -149,16 +149,16 @@ def test_standing_still_keeps_covariance_and_wraps_yaw_like_kinematics() -> None
     assert still[-1].vx_mps == 0.0
 
 
-def test_result_is_the_same_frozen_dataclass_as_the_constructor_builds() -> None:
+def test_result_is_an_immutable_record_equal_to_one_built_by_keyword() -> None:
     odom = WheelOdometry(PARAMS)
     odom.update(0.0, 100, 100)
     r = odom.update(DT, 110, 112)
-    built = OdometryResult(**{f.name: getattr(r, f.name) for f in dataclasses.fields(OdometryResult)})
+    built = OdometryResult(**r._asdict())
     assert r == built and hash(r) == hash(built) and repr(r) == repr(built)
     assert r.rebased is False and r.left_ticks_total == 10 and r.right_ticks_total == 12
     assert isinstance(r.pose_cov, tuple) and len(r.pose_cov) == 9
     assert all(type(v) is float for v in r.pose_cov)
-    with pytest.raises(dataclasses.FrozenInstanceError):
+    with pytest.raises(AttributeError):
         r.x_m = 1.0  # type: ignore[misc]
 
 
@@ -178,11 +178,11 @@ def test_assigning_params_takes_effect() -> None:
     assert odom.params.left_ticks_per_m == 100.0
 
 
-def test_to_message_fast_path_equals_constructor() -> None:
-    assert node.FAST_TO_MESSAGE
-    odom = WheelOdometry(PARAMS)
-    odom.update(0.0, 0, 0)
-    r = odom.update(DT, 7, 9)
+def test_to_message_fills_every_field_in_place() -> None:
+    # to_message builds WheelOdom positionally: a field added or reordered there must not shift values, so
+    # every field here has a value of its own.
+    cov = tuple(float(k) for k in range(20, 29))
+    r = OdometryResult(1.0, 2.0, 3.0, 0.4, 5.0, 0.6, 7.0, 8.0, 9.0, 10.0, cov, 11, 12)  # type: ignore[arg-type]
     m = node.to_message(r)
     want = WheelOdom(t=r.t, x_m=r.x_m, y_m=r.y_m, yaw_rad=r.yaw_rad, vx_mps=r.vx_mps, vyaw_rps=r.vyaw_rps,
                      var_vx=r.var_vx, var_vyaw=r.var_vyaw, left_mps=r.left_mps, right_mps=r.right_mps,

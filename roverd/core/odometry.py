@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
+from typing import NamedTuple
 
 from roverd.core.kinematics import DriveGeometry, sinc_half
 
@@ -59,9 +60,12 @@ class OdometryParams:
             raise ValueError("covariance floors must be > 0")
 
 
-@dataclass(frozen=True, slots=True)
-class OdometryResult:
-    """One odometry update; fields match messages.WheelOdom, plus the unwrapped tick totals for calibration."""
+class OdometryResult(NamedTuple):
+    """One odometry update; fields match messages.WheelOdom, plus the unwrapped tick totals for calibration.
+
+    A NamedTuple: built once per encoder sample, and a tuple is built in one step where a frozen dataclass
+    sets each field through object.__setattr__.
+    """
 
     t: float
     x_m: float
@@ -77,19 +81,6 @@ class OdometryResult:
     left_ticks_total: int  # unwrapped, continuous across wraps and resets
     right_ticks_total: int
     rebased: bool = False  # this sample started a new count baseline
-
-
-# The frozen dataclass __init__ goes through object.__setattr__ once per field, which was an eighth of an update:
-# update() fills the slots through their descriptors instead. Same object, same fields; the check below keeps
-# the setter list in step with the class.
-_RESULT_FIELDS = ("t", "x_m", "y_m", "yaw_rad", "vx_mps", "vyaw_rps", "var_vx", "var_vyaw", "left_mps",
-                  "right_mps", "pose_cov", "left_ticks_total", "right_ticks_total", "rebased")
-if tuple(f.name for f in fields(OdometryResult)) != _RESULT_FIELDS:  # pragma: no cover - edit-time guard
-    raise RuntimeError("OdometryResult fields changed: update _RESULT_FIELDS and WheelOdometry.update")
-(_set_t, _set_x, _set_y, _set_yaw, _set_vx, _set_vyaw, _set_var_vx, _set_var_vyaw, _set_left_mps, _set_right_mps,
- _set_pose_cov, _set_left_total, _set_right_total, _set_rebased) = (
-    getattr(OdometryResult, name).__set__ for name in _RESULT_FIELDS)
-_new_result = OdometryResult.__new__
 
 
 def _diag3(var: float) -> Mat3:
@@ -222,22 +213,10 @@ class WheelOdometry:
         vx = 0.5 * (left_mps + right_mps)
         vyaw = (right_mps - left_mps) / b
 
-        r = _new_result(OdometryResult)
-        _set_t(r, t)
-        _set_x(r, self._x)
-        _set_y(r, self._y)
-        _set_yaw(r, yaw)
-        _set_vx(r, vx)
-        _set_vyaw(r, vyaw)
-        _set_var_vx(r, self._var_vx_floor + self._var_vx_per_mps * abs(vx))
-        _set_var_vyaw(r, self._var_vyaw_floor + self._var_vyaw_per_rps * abs(vyaw))
-        _set_left_mps(r, left_mps)
-        _set_right_mps(r, right_mps)
-        _set_pose_cov(r, self._cov)
-        _set_left_total(r, left_total)
-        _set_right_total(r, right_total)
-        _set_rebased(r, rebased)
-        return r
+        return OdometryResult(t, self._x, self._y, yaw, vx, vyaw,
+                              self._var_vx_floor + self._var_vx_per_mps * abs(vx),
+                              self._var_vyaw_floor + self._var_vyaw_per_rps * abs(vyaw),
+                              left_mps, right_mps, self._cov, left_total, right_total, rebased)
 
     def _rebase_delta(self, left_ticks: int, right_ticks: int, may_continue: bool) -> tuple[int, int]:
         # A reset firmware counts up from zero (small counts are ticks since the reset); a board that kept

@@ -2,54 +2,16 @@
 
 from __future__ import annotations
 
-import dataclasses
-import types
-from typing import Any
-
 from roverd.bus import Bus
 from roverd.core.odometry import OdometryParams, OdometryResult, WheelOdometry
 from roverd.messages import ArduinoStatus, EncoderTicks, WheelOdom
 from roverd.topics import ARDUINO_ENCODERS, ARDUINO_STATUS, ODOM_WHEEL
 
-# WheelOdom is a frozen dataclass: its __init__ sets each field through object.__setattr__, which cost as much
-# as a whole odometry update. to_message fills the slots through their descriptors instead (the same object the
-# constructor builds), as long as WheelOdom still has exactly these slotted fields and no __post_init__;
-# otherwise it calls the constructor.
-_WHEEL_ODOM_FIELDS = ("t", "x_m", "y_m", "yaw_rad", "vx_mps", "vyaw_rps", "var_vx", "var_vyaw", "left_mps",
-                      "right_mps", "pose_cov")
-_SLOTS: list[Any] = [getattr(WheelOdom, name, None) for name in _WHEEL_ODOM_FIELDS]
-FAST_TO_MESSAGE = (tuple(f.name for f in dataclasses.fields(WheelOdom)) == _WHEEL_ODOM_FIELDS
-                   and not hasattr(WheelOdom, "__post_init__")
-                   and all(isinstance(d, types.MemberDescriptorType) for d in _SLOTS))
 
-if FAST_TO_MESSAGE:
-    (_set_t, _set_x, _set_y, _set_yaw, _set_vx, _set_vyaw, _set_var_vx, _set_var_vyaw, _set_left_mps,
-     _set_right_mps, _set_pose_cov) = (d.__set__ for d in _SLOTS)
-    _new_wheel_odom = WheelOdom.__new__
-
-    def to_message(r: OdometryResult) -> WheelOdom:
-        """The bus message of one odometry result."""
-        m = _new_wheel_odom(WheelOdom)
-        _set_t(m, r.t)
-        _set_x(m, r.x_m)
-        _set_y(m, r.y_m)
-        _set_yaw(m, r.yaw_rad)
-        _set_vx(m, r.vx_mps)
-        _set_vyaw(m, r.vyaw_rps)
-        _set_var_vx(m, r.var_vx)
-        _set_var_vyaw(m, r.var_vyaw)
-        _set_left_mps(m, r.left_mps)
-        _set_right_mps(m, r.right_mps)
-        _set_pose_cov(m, r.pose_cov)
-        return m
-
-else:  # pragma: no cover - only if messages.WheelOdom changes shape
-
-    def to_message(r: OdometryResult) -> WheelOdom:
-        """The bus message of one odometry result."""
-        return WheelOdom(t=r.t, x_m=r.x_m, y_m=r.y_m, yaw_rad=r.yaw_rad, vx_mps=r.vx_mps, vyaw_rps=r.vyaw_rps,
-                         var_vx=r.var_vx, var_vyaw=r.var_vyaw, left_mps=r.left_mps, right_mps=r.right_mps,
-                         pose_cov=r.pose_cov)
+def to_message(r: OdometryResult) -> WheelOdom:
+    """The bus message of one odometry result (positional: the fields in WheelOdom's order)."""
+    return WheelOdom(r.t, r.x_m, r.y_m, r.yaw_rad, r.vx_mps, r.vyaw_rps, r.var_vx, r.var_vyaw, r.left_mps,
+                     r.right_mps, r.pose_cov)
 
 
 class OdometryNode:
