@@ -11,14 +11,11 @@ import math
 import statistics
 import tempfile
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from roverd import topics
 from roverd.messages import CmdVel, EncoderTicks, FusedState, ImuSample, MotorCmd, SonarRange, WheelOdom
-from roverd.record import reader, schema
 from roverd.record.reader import read_log
 from roverd.record.rosbag import read_bag
 from roverd.record.schema import encode
@@ -66,17 +63,6 @@ def _stream(seconds: float) -> list[tuple[str, Any]]:
 REPLAY_TOPICS = ("arduino/encoders", "arduino/status", "phone/imu", "phone/gps", "sim/truth", "bag/odom")
 
 
-@contextmanager
-def _library_reader() -> Iterator[None]:
-    """The reference read: mcap's StreamReader for every record and the general JSON decode for every message."""
-    fast, codecs, fast_decoder = reader._FAST, schema._CODECS, schema._fast_decoder
-    reader._FAST, schema._CODECS, schema._fast_decoder = False, {}, lambda *args: None
-    try:
-        yield
-    finally:
-        reader._FAST, schema._CODECS, schema._fast_decoder = fast, codecs, fast_decoder
-
-
 def _seconds(fn: Any) -> float:
     start = time.perf_counter()
     fn()
@@ -120,6 +106,11 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
             count = sum(1 for _ in read_log(path, REPLAY_TOPICS))
             assert count == n_raw, count
 
+        def read_replay_topics_library() -> None:
+            """The reference read: mcap's StreamReader for every record, the general JSON decode for every message."""
+            count = sum(1 for _ in read_log(path, REPLAY_TOPICS, fast=False))
+            assert count == n_raw, count
+
         def recover_all() -> None:
             count = sum(1 for _ in read_log(cut))
             assert count > 0.99 * n, count
@@ -135,8 +126,7 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
                 sizes.append(path.stat().st_size)
                 rd.append(_rate(n, read_all))
                 raw_fast.append(_seconds(read_replay_topics))
-                with _library_reader():
-                    raw_library.append(_seconds(read_replay_topics))
+                raw_library.append(_seconds(read_replay_topics_library))
                 data = path.read_bytes()
                 cut.write_bytes(data[: int(len(data) * 0.999)])  # a killed writer: no summary, torn tail
                 rec.append(_rate(n, recover_all))

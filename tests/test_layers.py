@@ -294,16 +294,6 @@ def test_every_sim_module_stays_clear_of_app() -> None:
     assert not chains, "\n".join(" -> ".join(c) for c in chains)
 
 
-@pytest.mark.xfail(strict=True, reason="api/http.py's ApiServer reads aiohttp's web.Server._kwargs and ._loop "
-                   "(aiohttp has no parameter for the protocol class: ask upstream for one, or build the "
-                   "RequestHandler arguments ourselves)")
 def test_no_module_reads_another_modules_private_names() -> None:
     found = _private_reads()
     assert not found, "\n".join(found)
-
-
-def test_no_private_reads_but_the_known_ones() -> None:
-    # what holds today (the xfail above names what remains), so that no new one slips in meanwhile
-    known = ("roverd/api/http.py:",)
-    new = [f for f in _private_reads() if not f.startswith(known)]
-    assert not new, "\n".join(new)

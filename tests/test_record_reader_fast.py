@@ -9,7 +9,6 @@ import math
 import struct
 import typing
 from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -30,8 +29,10 @@ from roverd.messages import (
     SonarScan,
 )
 from roverd.record import reader, schema
+from roverd.record.fast_scan import FastFileScan, fast_chunk_start_times
 from roverd.record.reader import ReadReport, read_log, read_raw
 from roverd.record.rosbag import BAG_ODOM, BagOdometry
+from roverd.record.scan import chunk_start_times
 from roverd.record.writer import McapLogWriter, WriterSettings
 
 MESSAGE_TYPES = sorted({spec.msg_type for spec in topics.ALL} | {BagOdometry}, key=lambda tp: tp.__name__)
@@ -48,22 +49,11 @@ def _quiet_reader() -> Iterator[None]:
     logger.setLevel(level)
 
 
-@contextmanager
-def reference_path() -> Iterator[None]:
-    """Read with the mcap library alone and decode with the general codec path only."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(reader, "_FAST", False)
-        mp.setattr(schema, "_CODECS", {})  # fresh codecs, built without their fast path
-        mp.setattr(schema, "_fast_decoder", lambda *args: None)
-        yield
-
-
 def read_both(path: Any, wanted: Any = None) -> tuple[tuple[str, ReadReport], tuple[str, ReadReport]]:
     """(messages as repr, report) of the fast reader and of the reference; repr tells -0.0, NaN, 1 from 1.0."""
     fast_rep, ref_rep = ReadReport(), ReadReport()
     fast = repr(list(read_log(path, wanted, report=fast_rep, types={BAG_ODOM.name: BagOdometry})))
-    with reference_path():
-        ref = repr(list(read_log(path, wanted, report=ref_rep, types={BAG_ODOM.name: BagOdometry})))
+    ref = repr(list(read_log(path, wanted, report=ref_rep, types={BAG_ODOM.name: BagOdometry}, fast=False)))
     return (fast, fast_rep), (ref, ref_rep)
 
 
@@ -162,9 +152,27 @@ def test_a_roverd_file_reads_the_same_all_topics_and_raw_topics(written: Path) -
 
 def test_read_raw_is_unchanged(written: Path) -> None:
     fast = list(read_raw(written, ReadReport()))
-    with reference_path():
-        ref = list(read_raw(written, ReadReport()))
+    ref = list(read_raw(written, ReadReport(), fast=False))
     assert fast == ref and len(fast) == 1016
+
+
+def test_the_fast_parser_reads_a_whole_file_itself_and_leaves_only_the_footer(written: Path) -> None:
+    # Equality with the reference would hold trivially if the fast parser handed everything over: it must not.
+    with open(written, "rb") as fp:
+        starts = fast_chunk_start_times(fp)
+        assert starts == chunk_start_times(fp) and starts and len(starts) > 1
+        scan = FastFileScan(fp, written, ReadReport(), starts, None)
+        parsed = scan.fast()
+        batches: list[Any] = []
+        while True:
+            try:
+                batches.append(next(parsed))
+            except StopIteration as stop:
+                resume = stop.value
+                break
+    footer_offset = written.stat().st_size - 8 - (9 + 20)  # the closing magic, the footer record
+    assert resume == footer_offset
+    assert sum(len(b) for b in batches) + len(scan.pending) == 1016
 
 
 @pytest.mark.parametrize("compression", ["lz4", "none"])

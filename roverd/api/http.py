@@ -11,11 +11,12 @@ the same behaviour.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable, Mapping
 from http import HTTPStatus
 from typing import Any, cast
 
@@ -222,14 +223,24 @@ def _payload_len(head: bytes | bytearray) -> int:
     return length
 
 
-class ApiServer(web.Server):
-    """aiohttp's low-level server, making `ApiRequestHandler` protocols (aiohttp has no parameter for that)."""
+PROTOCOL_ARGS = web.AppKey("protocol_args", dict[str, Any])  # RequestHandler arguments the app asks for
 
-    def __init__(self, plain: web.Server, refusals: Refusals) -> None:
-        # The same handler, request factory and protocol arguments aiohttp's AppRunner chose.
-        super().__init__(self._json_errors, request_factory=plain.request_factory,
-                         handler_cancellation=plain.handler_cancellation, **plain._kwargs)
-        self._app_handler = plain.request_handler
+
+class ApiServer(web.Server):
+    """aiohttp's low-level server, making `ApiRequestHandler` protocols from arguments it is given.
+
+    aiohttp's Server has no parameter for the protocol class, so `__call__` builds ours; the RequestHandler
+    arguments (timeouts, access log) are the ones passed here, not read back from aiohttp.
+    """
+
+    def __init__(self, app_handler: Callable[[web.BaseRequest], Awaitable[web.StreamResponse]], *,
+                 request_factory: Any, refusals: Refusals, protocol_args: Mapping[str, Any],
+                 handler_cancellation: bool = False) -> None:
+        super().__init__(self._json_errors, request_factory=request_factory,
+                         handler_cancellation=handler_cancellation, **protocol_args)
+        self._app_handler = app_handler
+        self._protocol_args = dict(protocol_args)
+        self._protocol_loop = asyncio.get_running_loop()
         self.refusals = refusals
 
     async def _json_errors(self, request: web.BaseRequest) -> web.StreamResponse:
@@ -260,17 +271,30 @@ class ApiServer(web.Server):
 
     def __call__(self) -> ApiRequestHandler:
         """A protocol for one new connection."""
-        return ApiRequestHandler(self, self.refusals, loop=self._loop, **self._kwargs)
+        return ApiRequestHandler(self, self.refusals, loop=self._protocol_loop, **self._protocol_args)
 
 
 REFUSALS = web.AppKey("refusals", Refusals)
 
 
 class ApiRunner(web.AppRunner):
-    """An AppRunner whose connections use ApiRequestHandler (the app must carry a `REFUSALS` entry)."""
+    """An AppRunner whose connections use ApiRequestHandler (the app must carry a `REFUSALS` entry).
+
+    AppRunner starts the app and makes aiohttp's own Server for it; its request handler and request factory
+    (public attributes) are served by an ApiServer made with `protocol_args`.
+    """
+
+    def __init__(self, app: web.Application, protocol_args: Mapping[str, Any], **kwargs: Any) -> None:
+        super().__init__(app, **kwargs)
+        self._protocol_args = dict(protocol_args)
 
     async def _make_server(self) -> web.Server:
-        return ApiServer(await super()._make_server(), self.app[REFUSALS])
+        plain = await super()._make_server()
+        return ApiServer(plain.request_handler, request_factory=plain.request_factory, refusals=self.app[REFUSALS],
+                         protocol_args=self._protocol_args, handler_cancellation=False)
+
+
+_RUNNER_ARGS = frozenset({"shutdown_timeout"})  # BaseRunner's own; every other argument is the protocol's
 
 
 def make_runner(app: web.Application, **kwargs: Any) -> ApiRunner:
@@ -278,6 +302,12 @@ def make_runner(app: web.Application, **kwargs: Any) -> ApiRunner:
 
     No access log: request lines carry the WebSocket token. No handler cancellation (aiohttp's default): a
     handler that started something (a recording) finishes it even if its client left; reads from a vanished
-    client fail at once and are answered without a traceback.
+    client fail at once and are answered without a traceback. Each connection's RequestHandler gets the app's
+    `PROTOCOL_ARGS` (its timeouts), then `kwargs` but `shutdown_timeout`, which is the runner's.
     """
-    return ApiRunner(app, handle_signals=False, access_log=None, handler_cancellation=False, **kwargs)
+    runner_args = {k: v for k, v in kwargs.items() if k in _RUNNER_ARGS}
+    kwargs.pop("handler_cancellation", None)  # never: see above
+    app_args: dict[str, Any] = app[PROTOCOL_ARGS] if PROTOCOL_ARGS in app else {}
+    protocol = {"access_log": None, "debug": False, **app_args,
+                **{k: v for k, v in kwargs.items() if k not in _RUNNER_ARGS}}
+    return ApiRunner(app, protocol, handle_signals=False, **runner_args)

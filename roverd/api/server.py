@@ -33,7 +33,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, TypeAdapter, ValidationError
 
 from roverd.api import metrics
-from roverd.api.http import REFUSALS, Refusals
+from roverd.api.http import PROTOCOL_ARGS, REFUSALS, Refusals
 from roverd.api.limits import ClientLimits
 from roverd.api.state import build_state, public_links
 from roverd.bus import Bus
@@ -547,14 +547,12 @@ def create_app(bus: Bus, config: Config, runtime: Runtime | None = None) -> web.
     if not rt.token:
         rt.token = config.api.token or ""
     api = config.api
-    app = web.Application(
-        client_max_size=api.max_body_bytes,
-        middlewares=[json_errors],
-        # aiohttp's keep-alive timer runs from the connection's start and from each answer, and closes the
-        # connection if no complete request head has arrived by then: idle and stalled-header peers alike.
-        # An unread body of a refused request is drained for at most the body timeout, then the connection closes.
-        handler_args={"keepalive_timeout": api.idle_timeout_s, "lingering_time": api.body_timeout_s},
-    )
+    # aiohttp's keep-alive timer runs from the connection's start and from each answer, and closes the
+    # connection if no complete request head has arrived by then: idle and stalled-header peers alike.
+    # An unread body of a refused request is drained for at most the body timeout, then the connection closes.
+    protocol_args = {"keepalive_timeout": api.idle_timeout_s, "lingering_time": api.body_timeout_s}
+    app = web.Application(client_max_size=api.max_body_bytes, middlewares=[json_errors], handler_args=protocol_args)
+    app[PROTOCOL_ARGS] = protocol_args  # what make_runner gives each connection
     refusals = Refusals()
     app[RUNTIME] = rt
     app[REFUSALS] = refusals
