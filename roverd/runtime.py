@@ -1,6 +1,7 @@
-"""Shared run-time state of one daemon that the API reads: link health and lifecycle flags.
+"""Shared run-time state of one daemon that the API reads: lifecycle flags and the safety node it commands.
 
-Links write their own entry in `links`; the API and /metrics read it. Everything else travels on the bus.
+Facts about the rover travel on the bus: link health on `link/*`, what the drive node selected on
+`drive/status`, the safety flags on `safety/state`; the state document, /api/health and /metrics read those.
 """
 
 from __future__ import annotations

@@ -213,7 +213,7 @@ class PhoneStats:
     reconnects: int = 0
 
     def export(self, out: dict[str, Any], clock: ClockSync | None) -> None:
-        """Write the public view into `out` (runtime.links["phone"])."""
+        """Write the public view into `out` (PhoneLink.out, published as link/phone)."""
         out.update(connected=any(self.streams.values()), configured=bool(self.streams),
                    imu_samples=self.imu_samples, gps_fixes=self.gps_fixes, rejected=self.rejected,
                    overrun=self.overrun, refused_senders=self.refused_senders,
