@@ -175,7 +175,8 @@ class SweepCmd:
 
 @dataclass(frozen=True, slots=True)
 class ArduinoHealth:
-    """`link/arduino`: the serial link's health; published on connect and disconnect and twice a second.
+    """`link/arduino`: the serial link's health; published at once when it connects, disconnects, retries or
+    sees a reset, and at most twice a second while frames arrive.
 
     Counters are since the daemon started (crc_errors, decode_errors and lost_frames: of the current session);
     rx_* and the watchdog fields are the firmware's own, from its last STATUS. last_motor: the last MOTOR frame

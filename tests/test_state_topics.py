@@ -20,6 +20,7 @@ from roverd.api.state import build_state
 from roverd.bus import Bus
 from roverd.config import Config, parse
 from roverd.links.arduino import ArduinoLink
+from roverd.links.health import HealthPublisher, phone_flags, phone_health
 from roverd.messages import CmdVel, SonarEcho, SweepCmd, WheelOdom
 from roverd.nodes.drive import DriveNode
 from roverd.nodes.safety import Safety
@@ -165,3 +166,22 @@ async def test_the_recorded_mode_follows_teleop_the_deadman_and_the_estop(rover:
     modes = [(m.mode, m.source) for topic, m in read_log(rover.path) if topic == "drive/status"]
     # The period after the release drops the old command (source none) and is still stopped.
     assert modes == [("teleop", "api"), ("estop", "api"), ("estop", "none"), ("idle", "none")]
+
+
+def test_link_health_goes_out_at_once_on_a_flag_change_and_otherwise_twice_a_second() -> None:
+    bus = Bus()
+    sent = []
+    bus.get(topics.LINK_PHONE).listen("test", sent.append)
+    health = HealthPublisher(bus.get(topics.LINK_PHONE), phone_flags, lambda h: h.t)
+    stats: dict[str, Any] = {"connected": False, "configured": True, "imu_samples": 0,
+                             "streams": {"ws://phone:8080": False}}
+    for k in range(80):  # 5 s of exports every 1/16 s (exact in binary), counters moving
+        t = k / 16
+        stats["imu_samples"] = 10 * k
+        if k == 26:  # the stream comes up at 1.625 s, between two periodic messages
+            stats.update(connected=True, streams={"ws://phone:8080": True})
+        health.offer(phone_health(t, stats))
+    # The first, every 0.5 s, the connection at once, then every 0.5 s from it.
+    assert [m.t for m in sent] == [0.0, 0.5, 1.0, 1.5, 1.625, 2.125, 2.625, 3.125, 3.625, 4.125, 4.625]
+    assert [m.connected for m in sent] == [False] * 4 + [True] * 7
+    assert sent[-1].streams == (("ws://phone:8080", True),) and sent[-1].imu_samples == 740
