@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import aiohttp
+import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -20,9 +21,10 @@ from roverd.links.phone import PhoneLink
 from roverd.messages import ImuSample
 from roverd.protocol import sensorserver
 from roverd.protocol.sensorserver import LocationReading, SensorReading
-from roverd.sim.phone import PhoneTiming, SimPhone, SimPhoneParams
+from roverd.sim.phone import PhoneTiming, SensorTimeline, SimPhone, SimPhoneParams
 from roverd.sim.realtime import RealTimeRunner
 from roverd.sim.rover import RoverParams, SimRover, heading_from_rotation
+from roverd.sim.sensors import ImuReading
 from roverd.topics import PHONE_GPS, PHONE_IMU
 
 SPEED = 5.0
@@ -286,18 +288,27 @@ def _yaw(q: tuple[float, float, float, float]) -> float:
     return float(Rotation.from_quat(q).as_euler("xyz")[2])
 
 
-# A phone without a gyroscope has no rotation vector either (AOSP fuses it from the gyroscope); the app
+# Each fallback against the simulated phone configured without the sensors above it. A phone without a
+# gyroscope has no rotation vector or game rotation vector either (AOSP fuses both from the gyroscope); the app
 # refuses the first missing type it meets with 4001, and the link falls back step by step.
+NO_GYRO = {"gyroscope", "rotation_vector", "game_rotation_vector"}
+FALLBACKS = [
+    ({"rotation_vector"}, "game_rotation_vector+magnetometer",
+     "phone has no rotation vector: using accelerometer, gyroscope, game rotation vector and magnetic field "
+     "(heading from the game rotation vector, turned to north by the magnetometer)"),
+    (NO_GYRO, "geomagnetic_rotation_vector",
+     "phone has no gyroscope, rotation vector and game rotation vector: using accelerometer and geomagnetic "
+     "rotation vector (no yaw rate from the phone; heading from the geomagnetic rotation vector)"),
+    (NO_GYRO | {"geomagnetic_rotation_vector"}, "accelerometer+magnetometer",
+     "phone has no gyroscope, rotation vector, game rotation vector and geomagnetic rotation vector: using "
+     "accelerometer and magnetic field (no yaw rate from the phone; heading from the accelerometer and "
+     "magnetometer)"),
+]
+
+
 @pytest.mark.allow_blocking
-@pytest.mark.parametrize(("missing", "source", "problem"), [
-    ({"gyroscope", "rotation_vector"}, "geomagnetic_rotation_vector",
-     "phone has no gyroscope and rotation vector: using accelerometer and geomagnetic rotation vector "
-     "(no yaw rate from the phone; heading from the geomagnetic rotation vector)"),
-    ({"gyroscope", "rotation_vector", "geomagnetic_rotation_vector"}, "accelerometer+magnetometer",
-     "phone has no gyroscope, rotation vector and geomagnetic rotation vector: using accelerometer and "
-     "magnetic field (no yaw rate from the phone; heading from the accelerometer and magnetometer)"),
-])
-async def test_a_phone_without_a_gyroscope_still_gives_fusion_a_heading(
+@pytest.mark.parametrize(("missing", "source", "problem"), FALLBACKS)
+async def test_a_phone_without_the_rotation_vector_still_gives_fusion_a_heading(
         rover: SimRover, missing: set[str], source: str, problem: str) -> None:
     decl_deg = math.degrees(rover.world.datum.declination_rad)
     config = PhoneConfig(magnetic_declination_deg=decl_deg, reconnect_min_s=0.05, reconnect_max_s=0.2)
@@ -305,12 +316,34 @@ async def test_a_phone_without_a_gyroscope_still_gives_fusion_a_heading(
     link, phone, samples = await _link_against(rover, params, 2.0, config)
     assert phone.refused == {4001: len(missing)}  # one missing type at a time, as the app names them
     headed = [s for s in samples if s.orientation_xyzw is not None]
-    assert len(headed) >= 40 and all(s.angular_velocity_rps is None for s in samples)
+    assert len(headed) >= 40
+    # a yaw rate only from a gyroscope the phone has (the first few samples, before the link knows each
+    # sensor's period, may miss a part)
+    with_rate = [s for s in headed if s.angular_velocity_rps is not None]
+    if "gyroscope" in missing:
+        assert not with_rate
+    else:
+        assert len(with_rate) >= 0.95 * len(headed) - 3, (len(with_rate), len(headed))
     # facing west in truth, through the world's declination: the true heading, within the compass noise
-    # (0.5 uT on a 25 uT horizontal field: 1.1 deg sigma)
+    # (0.5 uT on a 25 uT horizontal field: 1.1 deg sigma), whatever the game rotation vector's own reference
     assert all(abs(math.remainder(_yaw(s.orientation_xyzw) - math.pi, math.tau)) < math.radians(5.0)
                for s in headed if s.orientation_xyzw is not None)
     assert (link["orientation_source"], link["problem"]) == (source, problem)
+
+
+@pytest.mark.allow_blocking
+async def test_a_phone_without_a_magnetometer_gives_no_heading_and_says_so(rover: SimRover) -> None:
+    # no magnetometer: no rotation vector, no geomagnetic one, nothing to turn the game rotation vector north
+    missing = {"magnetic_field", "rotation_vector", "geomagnetic_rotation_vector"}
+    params = SimPhoneParams(missing_sensors=frozenset(missing), timing=AT_50_HZ)
+    link, phone, samples = await _link_against(rover, params, 2.0, FAST_RETRY)
+    assert phone.refused == {4001: 3}
+    assert len(samples) >= 40 and all(s.orientation_xyzw is None for s in samples)
+    full = [s for s in samples if s.angular_velocity_rps is not None and s.linear_accel_mps2 is not None]
+    assert len(full) >= 0.95 * len(samples) - 3, (len(full), len(samples))
+    assert link["orientation_source"] is None
+    assert link["problem"] == ("phone has no rotation vector, magnetic field and geomagnetic rotation vector: "
+                               "using accelerometer and gyroscope (no heading from the phone)")
 
 
 @pytest.mark.allow_blocking
@@ -337,3 +370,90 @@ async def test_the_app_stopping_is_one_problem_line(rover: SimRover) -> None:
         await asyncio.gather(*tasks, return_exceptions=True)
     assert link.out["problem"] == ("the phone app's server was stopped (Stop pressed or the app closed): "
                                    "reconnecting when it runs")
+
+
+@pytest.mark.allow_blocking
+async def test_at_5_hz_each_orientation_reaches_fusion_at_its_own_time_within_one_period(rover: SimRover) -> None:
+    # The app's default 5 Hz, gyroscope 150 ms and rotation vector 140 ms after the accelerometer. What fusion
+    # reads on phone/imu: each orientation reading, stamped with its own time (not the accelerometer's, 140 ms
+    # earlier), complete with the other parts, published within one period of the reading's arrival (measured
+    # against a second client of the app, so a loaded machine's late simulator does not count against the link).
+    timing = PhoneTiming(rate_hz=5.0, offsets_s=(("accelerometer", 0.0), ("gyroscope", 0.150),
+                                                 ("rotation_vector", 0.140)))
+    runner = RealTimeRunner(rover, speed=1.0)
+    phone = SimPhone(runner, SimPhoneParams(timing=timing))
+    await phone.start()
+    bus = Bus()
+    imu = bus.get(PHONE_IMU).subscribe("t", policy="all", maxlen=10_000)
+    link = PhoneLink(bus, FAST_RETRY, [phone.url])
+    arrived: list[tuple[float, ImuSample]] = []
+    rv_arrivals: dict[float, float] = {}  # the app's rotation vector stamps (device s) -> arrival (monotonic s)
+
+    async def fusion_side() -> None:
+        loop = asyncio.get_running_loop()
+        async for s in imu:
+            arrived.append((loop.time(), s))
+
+    async def app_side(session: aiohttp.ClientSession) -> None:  # what the app sends, seen by a second client
+        async with session.ws_connect(phone.url + "/sensor/connect?type=android.sensor.rotation_vector") as ws:
+            loop = asyncio.get_running_loop()
+            async for msg in ws:
+                rv_arrivals[json.loads(msg.data)["timestamp"] * 1e-9] = loop.time()
+
+    async with aiohttp.ClientSession() as session:
+        tasks = [asyncio.create_task(c, name=n) for c, n in (
+            (runner.run(), "sim_runner"), (link.run(), "link"), (fusion_side(), "fusion"),
+            (app_side(session), "app"))]
+        try:
+            await asyncio.sleep(8.0)
+        finally:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            await phone.close()
+    with_q = [(at, s) for at, s in arrived if s.orientation_xyzw is not None]
+    assert with_q
+    first = with_q[0][1].device_t_s
+    sent = [d for d in rv_arrivals if first <= d <= with_q[-1][1].device_t_s]
+    assert len(sent) >= 35  # 8 s at 5 Hz, less the connection's start
+
+    def own(s: ImuSample) -> float | None:
+        return next((d for d in rv_arrivals if abs(s.device_t_s - d) < 1e-6), None)
+
+    # stamped at the orientation's own time: every orientation sample's device time is a rotation vector's
+    assert all(own(s) is not None for _, s in with_q)
+    in_time = [s for at, s in with_q if s.angular_velocity_rps is not None and s.linear_accel_mps2 is not None
+               and at - rv_arrivals[own(s) or 0.0] <= 0.2]
+    assert len(in_time) >= 0.95 * len(sent), (len(in_time), len(sent))
+
+
+def test_the_game_rotation_vector_leaves_the_other_sensors_events_as_they_were() -> None:
+    # its jitter comes from a stream of its own: a seeded run's accelerometer, gyroscope and rotation vector
+    # are the same with it in the timing or not
+    full = PhoneTiming()
+    assert "game_rotation_vector" in dict(full.offsets_s)
+    without = PhoneTiming(offsets_s=tuple(o for o in full.offsets_s if o[0] != "game_rotation_vector"))
+
+    def events(timing: PhoneTiming) -> list[tuple[str, float]]:
+        timeline = SensorTimeline(timing, np.random.default_rng([3, 0x54494D45]))
+        out = []
+        for k in range(1000):  # 10 s
+            r = ImuReading(t_s=k * 0.01, boot_ns=k * 10_000_000, accel_mps2=(0.0, 0.0, 9.8),
+                           gyro_rps=(0.0, 0.0, 0.1), rotation_xyzw=(0.0, 0.0, 0.0, 1.0), heading_accuracy_rad=0.1)
+            out += [(kind, ev.t_s) for kind, ev in timeline.events(r) if kind != "game_rotation_vector"]
+        return out
+
+    with_game = events(full)
+    assert len(with_game) == 250 and with_game == events(without)  # 5 sensors at 5 Hz
+
+
+@pytest.mark.allow_blocking
+async def test_a_phone_without_an_accelerometer_streams_the_rest_and_says_so(rover: SimRover) -> None:
+    params = SimPhoneParams(missing_sensors=frozenset({"accelerometer"}), timing=AT_50_HZ)
+    link, phone, samples = await _link_against(rover, params, 1.5, FAST_RETRY)
+    assert phone.refused == {4001: 1}
+    assert len(samples) >= 40 and all(s.linear_accel_mps2 is None for s in samples)
+    assert sum(s.orientation_xyzw is not None and s.angular_velocity_rps is not None for s in samples) >= 40
+    assert (link["orientation_source"], link["problem"]) == (
+        "rotation_vector", "phone has no accelerometer: using gyroscope and rotation vector "
+                           "(no acceleration from the phone)")
