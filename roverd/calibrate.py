@@ -49,6 +49,7 @@ from roverd.topics import (
     ARDUINO_ENCODERS,
     ARDUINO_STATUS,
     CMD_VEL,
+    LINK_ARDUINO,
     MOTOR_CMD,
     ODOM_WHEEL,
     PHONE_GPS,
@@ -869,7 +870,8 @@ async def calibrate_motors(daemon: CalibrationDaemon, probe: Probe, duty: float 
     def doubt() -> str | None:
         if runtime.safety is not None and runtime.safety.estop:
             return "the e-stop is engaged"
-        if not runtime.links.get("arduino", {}).get("connected", False):
+        health = daemon.bus.get(LINK_ARDUINO).last
+        if health is None or not health.connected:
             return "the Arduino link is down"
         return None
 
