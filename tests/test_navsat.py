@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from pyproj import Geod
+from pyproj import Geod, Transformer
 from pyproj.enums import TransformDirection
 
 from roverd.core.measurement import Mounting
@@ -165,16 +165,20 @@ def test_gps_through_navsat_corrects_drifting_wheel_odometry() -> None:
 @given(st.tuples(*(st.floats(-2000.0, 2000.0) for _ in range(3))), st.booleans(), st.floats(-3.2, 3.2))
 def test_map_to_geodetic_is_the_projection_of_map_to_enu(p: tuple[float, float, float], local: bool,
                                                           yaw: float) -> None:
-    # map_to_geodetic inlines map_to_enu on floats (it runs per published estimate): the same point
+    # map_to_geodetic inlines map_to_enu on floats (it runs per published estimate): the same point, as pyproj
+    # projects it back (UTM zone 19N there, or the tangent plane at the datum); 1e-11 deg is ~1 um
     nav = NavSat(NavSatParams(use_local_cartesian=local))
     nav.set_datum(42.2936, -71.2630, yaw, alt_m=50.0)
     nav.shift_map((0.4, -1.3, 0.2))
     e, n, u = nav.map_to_enu(p)
     lat, lon, alt = nav.map_to_geodetic(p)
-    assert nav._proj is not None
     if local:
-        lon2, lat2, alt2 = nav._proj.transform(e, n, u, direction=TransformDirection.INVERSE)
+        plane = Transformer.from_pipeline(
+            "+proj=pipeline +step +proj=unitconvert +xy_in=deg +xy_out=rad +step +proj=cart +ellps=WGS84 "
+            "+step +proj=topocentric +ellps=WGS84 +lat_0=42.2936 +lon_0=-71.263 +h_0=50.0")
+        lon2, lat2, alt2 = plane.transform(e, n, u, direction=TransformDirection.INVERSE)
     else:
-        (lon2, lat2), alt2 = nav._proj.transform(e, n, direction=TransformDirection.INVERSE), u
-    assert lat == pytest.approx(lat2, abs=1e-12) and lon == pytest.approx(lon2, abs=1e-12)
+        utm = Transformer.from_crs("EPSG:4326", "EPSG:32619", always_xy=True)
+        (lon2, lat2), alt2 = utm.transform(e, n, direction=TransformDirection.INVERSE), u
+    assert lat == pytest.approx(lat2, abs=1e-11) and lon == pytest.approx(lon2, abs=1e-11)
     assert alt == pytest.approx(alt2, abs=1e-6)

@@ -2,8 +2,8 @@
 
 The map frame is fixed by a datum: either the first good fix together with the robot's pose in the map frame
 and its IMU heading at that moment, or a configured (lat, lon, yaw) (navsat_transform's wait_for_datum +
-datum). Positions go through pyproj to UTM (navsat_transform's default) or to a local tangent plane (ENU) at
-the datum. The IMU heading is taken as ENU yaw (0 = east, CCW positive) and corrected by the magnetic
+datum). Positions go through core/geodesy.py to UTM (navsat_transform's default) or to a local tangent plane
+(ENU) at the datum. The IMU heading is taken as ENU yaw (0 = east, CCW positive) and corrected by the magnetic
 declination and a yaw offset, as navsat_transform does: heading = imu_yaw + declination + yaw_offset.
 """
 
@@ -14,10 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
-from pyproj import Transformer
-from pyproj.enums import TransformDirection
 
 from roverd.core.ekf import FloatArray
+from roverd.core.geodesy import LocalTangentPlane, Projection, Utm
 from roverd.core.measurement import Mounting, rpy_to_matrix
 
 
@@ -55,7 +54,7 @@ class NavSat:
 
     def __init__(self, params: NavSatParams) -> None:
         self._p = params
-        self._proj: Transformer | None = None
+        self._proj: Projection | None = None
         self._origin_enu = np.zeros(3)  # robot origin in projected coordinates at the datum (m)
         self._origin_map = np.zeros(3)  # robot position in the map frame at the datum (m)
         self._theta = 0.0  # rotation of the map frame from the projected (ENU) frame about z (rad)
@@ -73,23 +72,13 @@ class NavSat:
         """Yaw of the map frame's x axis relative to east (rad)."""
         return -self._theta
 
-    def _projection(self, lat_deg: float, lon_deg: float, alt_m: float) -> Transformer:
+    def _projection(self, lat_deg: float, lon_deg: float, alt_m: float) -> Projection:
         if self._p.use_local_cartesian:
-            return Transformer.from_pipeline(
-                "+proj=pipeline +step +proj=unitconvert +xy_in=deg +xy_out=rad "
-                "+step +proj=cart +ellps=WGS84 "
-                f"+step +proj=topocentric +ellps=WGS84 +lat_0={lat_deg!r} +lon_0={lon_deg!r} +h_0={alt_m!r}"
-            )
-        zone = utm_zone(lat_deg, lon_deg)
-        epsg = (32600 if lat_deg >= 0.0 else 32700) + zone
-        return Transformer.from_crs("EPSG:4326", f"EPSG:{epsg}", always_xy=True)
+            return LocalTangentPlane(lat_deg, lon_deg, alt_m)
+        return Utm(utm_zone(lat_deg, lon_deg), north=lat_deg >= 0.0)
 
-    def _forward(self, proj: Transformer, lat_deg: float, lon_deg: float, alt_m: float) -> FloatArray:
-        if self._p.use_local_cartesian:
-            e, n, u = proj.transform(lon_deg, lat_deg, alt_m)
-            return np.array([e, n, u], dtype=np.float64)
-        e, n = proj.transform(lon_deg, lat_deg)
-        return np.array([e, n, alt_m], dtype=np.float64)
+    def _forward(self, proj: Projection, lat_deg: float, lon_deg: float, alt_m: float) -> FloatArray:
+        return np.array(proj.to_local(lat_deg, lon_deg, alt_m), dtype=np.float64)
 
     def set_datum(self, lat_deg: float, lon_deg: float, yaw_rad: float, alt_m: float = 0.0) -> None:
         """Configured datum: the map origin at (lat, lon), facing yaw_rad + declination + yaw offset (as rl)."""
@@ -117,7 +106,7 @@ class NavSat:
         self._set(proj, origin, np.asarray(robot_position_map_m, dtype=np.float64).reshape(3),
                   robot_yaw_map_rad, heading)
 
-    def _set(self, proj: Transformer, origin_enu: FloatArray, origin_map: FloatArray, map_yaw: float,
+    def _set(self, proj: Projection, origin_enu: FloatArray, origin_map: FloatArray, map_yaw: float,
              heading: float) -> None:
         self._proj = proj
         self._origin_enu = origin_enu
@@ -130,7 +119,7 @@ class NavSat:
         self._require()
         self._origin_map = self._origin_map + np.asarray(delta_m, dtype=np.float64).reshape(3)
 
-    def _require(self) -> Transformer:
+    def _require(self) -> Projection:
         if self._proj is None:
             raise RuntimeError("NavSat has no datum yet")
         return self._proj
@@ -174,11 +163,7 @@ class NavSat:
         e = c * dx + s * dy + oe[0]
         n = -s * dx + c * dy + oe[1]
         u = z - om[2] + oe[2]
-        if self._p.use_local_cartesian:
-            lon, lat, alt = proj.transform(e, n, u, direction=TransformDirection.INVERSE)
-            return float(lat), float(lon), float(alt)
-        lon, lat = proj.transform(e, n, direction=TransformDirection.INVERSE)
-        return float(lat), float(lon), float(u)
+        return proj.to_geodetic(e, n, u)
 
     def covariance_to_map(self, enu_covariance: ArrayLike) -> FloatArray:
         """A fix's ENU position covariance (3x3, m^2, NavSatFix order) rotated into the map frame."""
