@@ -36,6 +36,7 @@ from roverd.core.autotune import RelayExperiment, RelayParams, RelayResult, tune
 from roverd.core.kinematics import sinc_half
 from roverd.core.odometry import OdometryParams, WheelOdometry
 from roverd.core.pid import PidGains
+from roverd.core.rotations import yaw_from_quat
 from roverd.host import RunOptions
 from roverd.messages import ArduinoStatus, CmdVel, EncoderTicks, GpsFix, ImuSample, MotorCmd, SimTruth, WheelOdom
 from roverd.nodes.drive import DriveNode
@@ -95,12 +96,6 @@ def skid_multiplier(left_m: float, right_m: float, yaw_change_rad: float, track_
     if abs(yaw_change_rad) < 1.0:
         raise CalibrationError(f"the rover turned only {yaw_change_rad:.2f} rad: spin at least one turn")
     return (right_m - left_m) / track_m / yaw_change_rad
-
-
-def yaw_from_quaternion(q_xyzw: tuple[float, float, float, float]) -> float:
-    """Yaw about z, rad, of an (x, y, z, w) quaternion."""
-    x, y, z, w = q_xyzw
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 @dataclass
@@ -288,7 +283,7 @@ class Probe:
 
     def _on_imu(self, msg: ImuSample) -> None:
         if msg.orientation_xyzw is not None:
-            self.yaw.update(yaw_from_quaternion(msg.orientation_xyzw))
+            self.yaw.update(yaw_from_quat(msg.orientation_xyzw))
             self.imu_samples += 1
         if msg.angular_velocity_rps is not None:
             if self._gyro_t is not None and 0.0 < msg.t - self._gyro_t < 0.5:

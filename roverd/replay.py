@@ -30,6 +30,7 @@ from roverd import params
 from roverd.config import Config
 from roverd.core.navsat import NavSat, NavSatParams
 from roverd.core.odometry import WheelOdometry
+from roverd.core.rotations import yaw_from_quat
 from roverd.messages import ArduinoStatus, BagOdometry, EncoderTicks, FusedState, GpsFix, ImuSample, SimTruth
 from roverd.nodes.fusion import FusionEngine, build_engines
 from roverd.nodes.odometry import to_message
@@ -386,8 +387,7 @@ def _replay(path: str, config: Config, names: list[str], progress: TextIO | None
                 fixes.append(msg)
             if topic == "phone/imu" and isinstance(msg, ImuSample) and first_imu_yaw is None \
                     and msg.orientation_xyzw is not None:
-                x, y, z, w = msg.orientation_xyzw
-                first_imu_yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+                first_imu_yaw = yaw_from_quat(msg.orientation_xyzw)
             if isinstance(msg, ImuSample | GpsFix | BagOdometry):
                 feed(topic, msg)
         if bar.enabled:

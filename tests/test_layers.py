@@ -271,8 +271,8 @@ def test_core_imports_nothing_above_it_but_the_phone_messages() -> None:
     # what holds today, so that no new upward import slips in while the one above waits
     banned = ("roverd.bus", "roverd.topics", "roverd.messages", "roverd.nodes", "roverd.links", "roverd.api",
               "roverd.sim", "roverd.record", "roverd.app", "roverd.wiring", "roverd.config")
-    bad = [b for b in _forbidden("roverd.core", banned) if not b.startswith("roverd/core/phone.py:25 imports "
-                                                                         "roverd.messages")]
+    bad = [b for b in _forbidden("roverd.core", banned)
+           if not (b.startswith("roverd/core/phone.py:") and b.endswith(" imports roverd.messages"))]
     assert not bad, "\n".join(bad)
 
 

@@ -32,6 +32,7 @@ from roverd.core.phone import (
     mount_rotation,
     rotation_vector_to_quat,
 )
+from roverd.core.rotations import matrix_from_quat
 from roverd.messages import GpsFix, ImuSample
 from roverd.protocol.sensorserver import LocationReading, SensorReading, decode
 
@@ -64,7 +65,7 @@ def test_upright_holder_facing_backward_mount() -> None:
     # Portrait in a holder, screen toward the rear, top edge up: phone y = up, phone z = -x, phone x = -y.
     mount = PhoneMount(rpy_rad=(math.pi / 2, 0.0, -math.pi / 2))
     expected = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # columns: phone x, y, z
-    assert np.allclose(mount_rotation(mount).as_matrix(), expected, atol=1e-12)
+    assert np.allclose(matrix_from_quat(mount_rotation(mount)), expected, atol=1e-12)
     conv = ImuConverter(ImuConfig(mount=mount))
     # At rest the accelerometer reads +g along the phone's y (top edge up): base_link z.
     assert conv.vector_to_base([0.0, 9.81, 0.0]) == pytest.approx((0.0, 0.0, 9.81), abs=1e-9)

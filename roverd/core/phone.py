@@ -20,8 +20,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from roverd.core.rotations import (
+    Quat,
+    matrix_from_quat,
+    quat_about_z,
+    quat_conjugate,
+    quat_from_matrix,
+    quat_from_rpy,
+    quat_multiply,
+)
 from roverd.messages import GpsFix, ImuSample, Mat3, Vec3
 
 # For a circular 2-D Gaussian, P(r <= R) = 1 - exp(-R^2 / (2 sigma^2)); at P = 0.68, R = 1.5096 sigma.
@@ -92,14 +100,14 @@ class GpsConfig:
     max_accuracy_m: float = math.inf  # fixes with a worse 68 % radius are dropped
 
 
-def mount_rotation(mount: PhoneMount) -> Rotation:
-    """R_base_phone: rotates phone-frame vectors into base_link."""
-    return Rotation.from_euler("xyz", mount.rpy_rad)
+def mount_rotation(mount: PhoneMount) -> Quat:
+    """R_base_phone as a quaternion (x, y, z, w): rotates phone-frame vectors into base_link."""
+    return quat_from_rpy(*mount.rpy_rad)
 
 
-def declination_rotation(declination_rad: float) -> Rotation:
-    """R_enu_mag: rotates Android's magnetic-north world frame into true-north ENU (declination east +)."""
-    return Rotation.from_euler("z", -declination_rad)
+def declination_rotation(declination_rad: float) -> Quat:
+    """R_enu_mag as a quaternion: rotates Android's magnetic-north world frame into true-north ENU (east +)."""
+    return quat_about_z(-declination_rad)
 
 
 def rotation_vector_to_quat(values: Sequence[float]) -> tuple[float, float, float, float]:
@@ -131,26 +139,7 @@ def accel_mag_quat(accel: Sequence[float], mag: Sequence[float]) -> tuple[float,
     hx, hy, hz = hx / nh, hy / nh, hz / nh
     mx, my, mz = ay * hz - az * hy, az * hx - ax * hz, ax * hy - ay * hx
     r = np.array([[hx, hy, hz], [mx, my, mz], [ax, ay, az]])
-    return _quat(Rotation.from_matrix(r))
-
-
-def _quat(r: Rotation) -> tuple[float, float, float, float]:
-    x, y, z, w = (float(c) for c in r.as_quat())
-    return (x, y, z, w)
-
-
-def _qmul(
-    a: tuple[float, float, float, float], b: tuple[float, float, float, float]
-) -> tuple[float, float, float, float]:
-    """Hamilton product a * b of (x, y, z, w) quaternions: rotation b first, then a."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return (
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    )
+    return quat_from_matrix(r)
 
 
 def _rotate_cov(r: np.ndarray, var_xyz: tuple[float, float, float]) -> Mat3:
@@ -165,12 +154,10 @@ class ImuConverter:
     def __init__(self, config: ImuConfig) -> None:
         """Precompute rotations from `config`."""
         self._cfg = config
-        self._r_bp = mount_rotation(config.mount)
-        self._r_bp_m = self._r_bp.as_matrix()
-        self._r_pb = self._r_bp.inv()
-        self._r_em = declination_rotation(config.declination_rad)
-        self._q_em = _quat(self._r_em)
-        self._q_pb = _quat(self._r_pb)
+        q_bp = mount_rotation(config.mount)
+        self._r_bp_m = matrix_from_quat(q_bp)
+        self._q_em = declination_rotation(config.declination_rad)
+        self._q_pb = quat_conjugate(q_bp)
         v = config.angular_velocity_var_rps2
         self._gyro_cov = _rotate_cov(self._r_bp_m, (v, v, v))
         a = config.linear_accel_var_mps2
@@ -201,7 +188,7 @@ class ImuConverter:
     def _enu_from_mag_phone(self, q_mag_phone: tuple[float, float, float, float]) -> tuple[
         float, float, float, float
     ]:
-        q = _qmul(_qmul(self._q_em, q_mag_phone), self._q_pb)
+        q = quat_multiply(quat_multiply(self._q_em, q_mag_phone), self._q_pb)
         n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
         sign = -1.0 if q[3] < 0.0 else 1.0  # one canonical sign keeps recorded logs diffable
         f = sign / n

@@ -49,6 +49,7 @@ from roverd.core.measurement import (
 )
 from roverd.core.navsat import NavSat, NavSatParams
 from roverd.core.rejections import Rejections, reseed_offset
+from roverd.core.rotations import yaw_from_quat
 from roverd.core.yaw_align import YawAligner, YawAlignParams
 from roverd.messages import BagOdometry, FusedState, FusionStatus, GpsFix, ImuSample, WheelOdom
 from roverd.topics import FUSION_GLOBAL, FUSION_LOCAL, FUSION_STATUS, ODOM_WHEEL, PHONE_GPS, PHONE_IMU
@@ -86,11 +87,6 @@ def correlated_variance_factor(dt_s: float | None, tau_s: float) -> float:
         return 1.0
     rho = math.exp(-max(dt_s, 0.0) / tau_s)
     return (1.0 + rho) / max(1.0 - rho, 1e-12)
-
-
-def _yaw_of(q: tuple[float, float, float, float]) -> float:
-    x, y, z, w = q
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 class SharedConversions:
@@ -283,7 +279,7 @@ class FusionEngine:
                                       source=name)]
         if s.kind == "imu" and isinstance(msg, ImuSample):
             if msg.orientation_xyzw is not None:
-                self._last_imu_yaw = _yaw_of(msg.orientation_xyzw)
+                self._last_imu_yaw = yaw_from_quat(msg.orientation_xyzw)
             sensor = self.imu[name]
             imu_key = self._conversion_keys[name] if sensor.stateless else None
             made = self._shared.get(msg, imu_key) if imu_key is not None else None

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from roverd.core.rotations import yaw_from_quat
 from roverd.messages import SimTruth
 from roverd.sim.physics import PhysicsParams, SkidSteerPhysics
 from roverd.sim.sensors import (
@@ -257,6 +258,5 @@ class SimRover:
 
 def heading_from_rotation(q_xyzw: tuple[float, float, float, float], declination_rad: float) -> float:
     """True ENU yaw of the rover (rad) from a simulated phone rotation vector (inverse of PhoneImu's mapping)."""
-    x, y, z, w = q_xyzw
-    theta = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    theta = yaw_from_quat(q_xyzw)
     return math.remainder(theta + math.pi / 2 - declination_rad, math.tau)

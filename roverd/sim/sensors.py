@@ -15,6 +15,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from roverd.core.rotations import quat_multiply
 from roverd.sim.physics import GRAVITY_MPS2, NormalBuffer
 from roverd.sim.world import World
 
@@ -319,19 +320,6 @@ class PhoneClock:
         return round((self.p.utc_start_s + t_s) * 1e3)
 
 
-def _quat_mul(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> tuple[
-    float, float, float, float
-]:
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return (
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    )
-
-
 class PhoneImu:
     """Accelerometer (specific force), gyroscope (drifting bias) and rotation vector (magnetic north)."""
 
@@ -377,8 +365,8 @@ class PhoneImu:
         q = (0.0, 0.0, math.sin(half), math.cos(half))
         if p.tilt_noise_std_rad:
             hr, hp = 0.5 * p.tilt_noise_std_rad * n.next(), 0.5 * p.tilt_noise_std_rad * n.next()
-            q = _quat_mul(q, (math.sin(hr), 0.0, 0.0, math.cos(hr)))
-            q = _quat_mul(q, (0.0, math.sin(hp), 0.0, math.cos(hp)))
+            q = quat_multiply(q, (math.sin(hr), 0.0, 0.0, math.cos(hr)))
+            q = quat_multiply(q, (0.0, math.sin(hp), 0.0, math.cos(hp)))
         if q[3] < 0:  # Android reports w >= 0
             q = (-q[0], -q[1], -q[2], -q[3])
         acc = math.hypot(p.heading_noise_std_rad, p.heading_bias_std_rad)
