@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 from roverd import __version__, logs
 from roverd.calibrate_cli import add_calibrate_parser
-from roverd.doctor import add_doctor_parser
+from roverd.doctor_cli import add_doctor_parser
 
 if TYPE_CHECKING:
     from roverd import config as config_mod

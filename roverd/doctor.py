@@ -30,13 +30,13 @@ from enum import StrEnum
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
+from roverd.doctor_cli import DEFAULT_CONFIG as DEFAULT_CONFIG
 from roverd.protocol import wire
 from roverd.protocol.cobs import CobsDecodeError, cobs_decode
 
 if TYPE_CHECKING:
     from roverd.config import Config, PhoneConfig
 
-DEFAULT_CONFIG = Path("/etc/roverd/roverd.toml")
 UDEV_RULE = "99-roverd.rules"
 UDEV_FIX = "sudo cp etc/99-roverd.rules /etc/udev/rules.d/ && sudo udevadm control --reload && sudo udevadm trigger"
 PROBE_TIMEOUT_S = 2.0  # the Uno's bootloader waits about 1 s after the reset that opening the port causes
@@ -757,18 +757,3 @@ def report(checks: Sequence[Check], as_json: bool, out: IO[str]) -> int:
 def cmd_doctor(args: argparse.Namespace) -> int:
     """roverd doctor: run every check against this machine; exit 1 when any failed."""
     return report(run_checks(args.config), args.json, sys.stdout)
-
-
-def add_doctor_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Register `roverd doctor [--config FILE] [--json]` on the CLI's subparsers."""
-    p = sub.add_parser(
-        "doctor",
-        help="check the serial device, permissions, firmware, phone, ports, config and service",
-        description="Check everything roverd needs on this machine; every failure comes with the command that "
-        "fixes it. Exit code 0 when all checks pass, 1 otherwise. Opening the Arduino's port resets the board, "
-        "so with roverd.service running the firmware is checked through the service instead.",
-    )
-    p.add_argument("--config", metavar="FILE",
-                   help=f"the config to check (default: {DEFAULT_CONFIG} if it exists, else the built-in defaults)")
-    p.add_argument("--json", action="store_true", help="print the results as JSON")
-    p.set_defaults(func=cmd_doctor)

@@ -26,7 +26,7 @@ from typing import Any
 
 import pytest
 
-from roverd import doctor
+from roverd import doctor, doctor_cli
 from roverd.doctor import Check, Machine, Status
 from roverd.protocol import wire
 from roverd.protocol.cobs import cobs_encode
@@ -436,11 +436,15 @@ def test_output_format_and_json(tmp_path: Path, fake: Machine) -> None:
     assert {c["status"] for c in doc["checks"]} <= {"ok", "FAIL", "skip"}
 
 
-def test_cli_parser() -> None:
+def test_cli_parser(monkeypatch: pytest.MonkeyPatch) -> None:
     parser = argparse.ArgumentParser(prog="roverd")
-    doctor.add_doctor_parser(parser.add_subparsers(dest="command", required=True))
+    doctor_cli.add_doctor_parser(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["doctor", "--config", "/etc/roverd/roverd.toml", "--json"])
-    assert args.func is doctor.cmd_doctor and args.config == "/etc/roverd/roverd.toml" and args.json
+    assert args.config == "/etc/roverd/roverd.toml" and args.json
+    # the parser's command runs doctor's (imported when it runs), with the parsed arguments
+    seen: list[argparse.Namespace] = []
+    monkeypatch.setattr(doctor, "cmd_doctor", lambda a: seen.append(a) or 7)
+    assert args.func(args) == 7 and seen == [args]
     with contextlib.redirect_stdout(io.StringIO()), pytest.raises(SystemExit):
         parser.parse_args(["doctor", "--help"])
 
