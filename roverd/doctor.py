@@ -30,13 +30,13 @@ from enum import StrEnum
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
-from roverd.doctor_cli import DEFAULT_CONFIG as DEFAULT_CONFIG
 from roverd.protocol import wire
 from roverd.protocol.cobs import CobsDecodeError, cobs_decode
 
 if TYPE_CHECKING:
     from roverd.config import Config, PhoneConfig
 
+DEFAULT_CONFIG = Path("/etc/roverd/roverd.toml")  # doctor_cli's help names it too
 UDEV_RULE = "99-roverd.rules"
 UDEV_FIX = "sudo cp etc/99-roverd.rules /etc/udev/rules.d/ && sudo udevadm control --reload && sudo udevadm trigger"
 PROBE_TIMEOUT_S = 2.0  # the Uno's bootloader waits about 1 s after the reset that opening the port causes

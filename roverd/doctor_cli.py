@@ -4,10 +4,9 @@ them (asyncio, subprocess and the wire protocol: ~70 ms)."""
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
-DEFAULT_CONFIG = Path("/etc/roverd/roverd.toml")
+DEFAULT_CONFIG = "/etc/roverd/roverd.toml"  # doctor.DEFAULT_CONFIG (tests/test_doctor.py holds them equal)
 
 
 def _run(args: argparse.Namespace) -> int:

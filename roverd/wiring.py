@@ -22,12 +22,12 @@ from roverd.nodes.odometry import OdometryNode
 from roverd.nodes.safety import Safety
 from roverd.nodes.sonar import SonarNode
 from roverd.record.writer import Recorder, WriterSettings
-from roverd.sim.service import Simulator, site_declination_deg, start_simulator
 
 if TYPE_CHECKING:
     from roverd.bus import Bus
     from roverd.host import RunOptions, ServiceHost
     from roverd.runtime import Runtime
+    from roverd.sim.service import Simulator
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +62,9 @@ def build(host: ServiceHost, bus: Bus, cfg: Config, rt: Runtime, opts: RunOption
     phone_urls = list(opts.phone_urls)
     phone_cfg = cfg.phone
     if opts.sim or opts.hil:
+        # imported here: a daemon on its own Arduino and phone never loads the simulator (nor pyproj, its world's)
+        from roverd.sim.service import site_declination_deg, start_simulator
+
         sim = start_simulator(host, bus, cfg.sim, hil=opts.hil)
         port = sim.serial_path
         if not phone_urls:

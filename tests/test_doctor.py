@@ -445,6 +445,7 @@ def test_cli_parser(monkeypatch: pytest.MonkeyPatch) -> None:
     seen: list[argparse.Namespace] = []
     monkeypatch.setattr(doctor, "cmd_doctor", lambda a: seen.append(a) or 7)
     assert args.func(args) == 7 and seen == [args]
+    assert doctor_cli.DEFAULT_CONFIG == str(doctor.DEFAULT_CONFIG)  # the default the help names is the one used
     with contextlib.redirect_stdout(io.StringIO()), pytest.raises(SystemExit):
         parser.parse_args(["doctor", "--help"])
 

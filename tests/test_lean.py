@@ -15,8 +15,26 @@ HEAVY = ("numba", "matplotlib", "scipy.stats")
 IMPORTED = re.compile(r"^import time:\s+\d+ \|\s+\d+ \|\s*(\S+)$")
 
 
+# What a daemon on the rover itself (its Arduino and phone, no simulator inside) adds to that: pyproj
+# (~11 MB; the simulator's world keeps it), scipy.special (~18 MB), scipy.spatial.
+LIVE_HEAVY = (*HEAVY, "pyproj", "scipy.special", "scipy.spatial")
+# The one part of scipy the live daemon keeps: LAPACK's Cholesky for the filter (numpy.linalg's costs ~5x more
+# per call at these sizes, ~0.4 % of a core at the filter's rate), and what scipy.linalg itself imports.
+SCIPY_KEPT = ("scipy.linalg", "scipy._lib", "scipy.__config__", "scipy._cyutility", "scipy._distributor_init",
+              "scipy._distributor_init_local", "scipy.version")
+
+
+def _within(module: str, packages: tuple[str, ...]) -> bool:
+    return any(module == p or module.startswith(p + ".") for p in packages)
+
+
 def _heavy(modules: set[str]) -> list[str]:
-    return sorted(m for m in modules if any(m == h or m.startswith(h + ".") for h in HEAVY))
+    return sorted(m for m in modules if _within(m, HEAVY))
+
+
+def _live_heavy(modules: set[str]) -> list[str]:
+    scipy_rest = {m for m in modules if _within(m, ("scipy",)) and m != "scipy" and not _within(m, SCIPY_KEPT)}
+    return sorted({m for m in modules if _within(m, LIVE_HEAVY)} | scipy_rest)
 
 
 def test_roverd_run_imports_no_numba_matplotlib_or_scipy_stats() -> None:
@@ -28,6 +46,23 @@ def test_roverd_run_imports_no_numba_matplotlib_or_scipy_stats() -> None:
         modules = {m.group(1) for line in list(d.lines) if (m := IMPORTED.match(line))}
     assert "roverd.nodes.fusion" in modules and "aiohttp" in modules  # the log really lists the imports
     assert not _heavy(modules), _heavy(modules)
+
+
+def test_live_daemon_imports_no_pyproj_and_no_scipy_beyond_lapack() -> None:
+    # `roverd run` on its serial link and phone stream, the simulator in a process of its own (as on the rover)
+    with DaemonProcess(["-m", "roverd", "sim"]) as sim:
+        serial = sim.wait_for(r"^serial (\S+)", 30.0).group(1)
+        phone = sim.wait_for(r"^phone (\S+)", 30.0).group(1)
+        with DaemonProcess(["-X", "importtime", "-m", "roverd", "run", "--port", "0", "--serial", serial,
+                            "--phone", phone]) as d:
+            d.url()
+            # phone fixes (navsat's projection), IMU samples (the phone rotations) and fusion steps have run
+            d.wait_for(r"event=phone_connected", 10.0)
+            time.sleep(2.5)
+            modules = {m.group(1) for line in list(d.lines) if (m := IMPORTED.match(line))}
+    assert {"roverd.core.navsat", "roverd.core.phone", "roverd.links.arduino"} <= modules  # the live path ran
+    assert "roverd.sim.world" not in modules
+    assert not _live_heavy(modules), _live_heavy(modules)
 
 
 def test_help_and_config_check_import_no_numeric_stack() -> None:
