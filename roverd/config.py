@@ -302,6 +302,15 @@ class NavsatConfig(Section):
     # simulator's Gauss-Markov bias; stationary receivers' error autocorrelation bends near a minute and
     # keeps a tail of several.
     gps_error_correlation_s: Annotated[float, Field(ge=0, le=3600)] = 100.0
+    # How each fused fix's variance is found. "learned" (core/gps_model.py): white + Gauss-Markov error whose
+    # sigmas and time constant a bank of filters over a grid of hypotheses learns online from the fixes
+    # against dead reckoning; the fix's own covariance is then used only to gate outliers.
+    # "fixed": the fix's own covariance scaled by gps_error_correlation_s as above, or, when
+    # gps_bias_sigma_m is set, gps_white_sigma_m^2 + gps_bias_sigma_m^2 (1 + rho) / (1 - rho) per axis
+    # (a known receiver: the benchmark's oracle).
+    gps_error_model: Literal["learned", "fixed"] = "learned"
+    gps_white_sigma_m: Annotated[float, Field(ge=0, le=100)] = 0.0
+    gps_bias_sigma_m: Annotated[float, Field(ge=0, le=100)] | None = None
     # GPS refused for this long in a row while the fixes of that time agree with one another on where the robot
     # is: the map filter dead reckons on a wrong position it is sure of (a wrong datum, a drift while GPS was
     # out), and its gate would refuse every fix forever. Its position is re-seeded from those fixes. 0: never.
@@ -417,6 +426,10 @@ class SimConfig(Section):
     compass_offset_deg: Annotated[float, Field(ge=-360, le=360)] = 0.0
     compass_drift_deg_per_min: Annotated[float, Field(ge=-60, le=60)] = 0.0
     gps_rate_hz: Annotated[float, Field(gt=0, le=20)] = 1.0  # phone GPS fixes per second
+    # The simulated GPS's error family (roverd.sim.sensors.GPS_PRESETS): "white" (2.5 m white, 0.3 m bias),
+    # "bias" (2 m white, a 1.5 m Gauss-Markov bias with tau 100 s) or "neo-m8n" (the stationary u-blox log's
+    # errors: 0.02 m white, 2.2 m wandering with tau 60 s).
+    gps_preset: Literal["white", "bias", "neo-m8n"] = "bias"
 
 
 class ShutdownConfig(Section):

@@ -215,6 +215,8 @@ class FusionStatus:
     rejected_streak_s: tuple[float, ...]
     warnings: tuple[str, ...] = ()
     reseeds: int = 0  # times GPS re-seeded a map position that it had refused for long
+    # per configuration with a learned GPS error model: (config, white sigma m, bias sigma m, tau s, fixes)
+    gps_models: tuple[tuple[str, float, float, float, int], ...] = ()
 
 
 @dataclass(frozen=True, slots=True)

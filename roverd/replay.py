@@ -50,6 +50,7 @@ class Track:
     sensors: dict[str, tuple[int, int]] = field(default_factory=dict)  # sensor -> (fused, rejected)
     fixes: list[tuple[float, float, float, bool]] = field(default_factory=list)  # (t, lat, lon, fused) per fix
     reseeds: int = 0  # times GPS re-seeded its map position
+    gps_model: dict[str, Any] | None = None  # the learned GPS error model at the end (LearnedGpsModel.as_dict)
 
     def gps_counts(self) -> tuple[int, int] | None:
         """(fused, rejected) fixes over its GPS sensors; None when it reads no GPS."""
@@ -176,6 +177,7 @@ class ReplayResult:
                 entry["gps_reseeds"] = track.reseeds
                 entry["aligned"] = bool(f.aligned)
                 entry["heading_offset_rad"] = f.heading_offset_rad
+                entry["gps_model"] = track.gps_model
             true_err = self.true_final_error_m(name)
             if true_err is not None:
                 entry["true_final_error_m"] = true_err
@@ -261,8 +263,9 @@ def replay(path: str, config: Config, names: list[str] | None = None,
         if isinstance(part, BaseException):
             raise part
         tracks, navsat = part
-        for name, (frame, rows, (sensors, fixes, reseeds)) in tracks.items():
-            result.tracks[name] = Track(name, frame, [FusedState(*row) for row in rows], sensors, fixes, reseeds)
+        for name, (frame, rows, (sensors, fixes, reseeds, gps_model)) in tracks.items():
+            result.tracks[name] = Track(name, frame, [FusedState(*row) for row in rows], sensors, fixes, reseeds,
+                                        gps_model)
         result.navsat.update(navsat)
     result.tracks = {n: result.tracks[n] for n in chosen}
     result.wall_s = time.perf_counter() - started
@@ -309,7 +312,7 @@ def _split(config: Config, names: list[str], jobs: int) -> list[list[str]]:
 
 
 _Rows = list[tuple[Any, ...]]
-_Extra = tuple[dict[str, tuple[int, int]], list[tuple[float, float, float, bool]], int]
+_Extra = tuple[dict[str, tuple[int, int]], list[tuple[float, float, float, bool]], int, dict[str, Any] | None]
 
 
 def _child(send: Any, path: str, config: Config, names: list[str]) -> None:
@@ -320,7 +323,7 @@ def _child(send: Any, path: str, config: Config, names: list[str]) -> None:
         # estimates as plain tuples: a third of the pickling cost of the dataclasses, both ways
         fields = [f.name for f in dataclasses.fields(FusedState)]
         tracks = {n: (t.frame, [tuple(getattr(s, f) for f in fields) for s in t.states],
-                      (t.sensors, t.fixes, t.reseeds)) for n, t in result.tracks.items()}
+                      (t.sensors, t.fixes, t.reseeds, t.gps_model)) for n, t in result.tracks.items()}
         part = (tracks, result.navsat)
     except BaseException as exc:  # noqa: BLE001 - whatever it is, the parent re-raises it
         part = exc
@@ -411,6 +414,8 @@ def _replay(path: str, config: Config, names: list[str], progress: TextIO | None
     for name, e in engines.items():
         tracks[name].sensors = {n: (t.fused, t.rejected) for n, t in e.rejections.tallies.items()}
         tracks[name].reseeds = e.reseeds
+        if e.gps_model is not None:
+            tracks[name].gps_model = e.gps_model.learned().as_dict()
     utc_offset_s, utc_source = _utc_offset(fixes, report)
     if count == 0:
         # Nothing to fuse is a failed replay, not an empty success (a damaged file reads as zero messages).

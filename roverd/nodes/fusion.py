@@ -38,6 +38,7 @@ from roverd.core.ekf import (
 )
 from roverd.core.ekf2d import Ekf2d
 from roverd.core.fusion_history import FusionHistory
+from roverd.core.gps_model import GpsErrorModel
 from roverd.core.measurement import (
     ImuParams,
     ImuSensor,
@@ -182,6 +183,15 @@ class FusionEngine:
             for n, s in self.sensors.items()}
         self.navsat: NavSat | None = None
         self.gps_correlation_s = nav.gps_error_correlation_s
+        # the fused fixes' variance: learned online, or a fixed model (white + Gauss-Markov, or the fix's own)
+        self.gps_model = GpsErrorModel() if has_gps and nav.gps_error_model == "learned" else None
+        self._fixed_gps: tuple[float, float] | None = (
+            (nav.gps_white_sigma_m, nav.gps_bias_sigma_m)
+            if nav.gps_error_model == "fixed" and nav.gps_bias_sigma_m is not None else None)
+        self._dr = [0.0, 0.0]  # dead reckoning in the map frame's axes (m), what the GPS model measures against
+        self._dr_t: float | None = None
+        self._dr_v = 0.0
+        self._dr_yaw: float | None = None
         self._last_fix_t: float | None = None
         self._datum_window_s = 0.0 if nav.datum is not None else nav.datum_window_s
         self._datum_t0: float | None = None  # time of the fix that set the datum, while it is being refined
@@ -272,10 +282,14 @@ class FusionEngine:
                     self._shared.put(msg, key, made)
             if self.aligner is not None and self._raw_yaw is not None:
                 self.aligner.add_motion(msg.t, msg.vx_mps, self._raw_yaw)
+            if self.gps_model is not None:
+                self._dead_reckon(msg.t, msg.vx_mps)
             return made
         if s.kind == "odometry" and isinstance(msg, BagOdometry):
             if self.aligner is not None and self._raw_yaw is not None:
                 self.aligner.add_motion(msg.t, msg.linear_mps[0], self._raw_yaw)
+            if self.gps_model is not None:
+                self._dead_reckon(msg.t, msg.linear_mps[0])
             # nav_msgs/Odometry: the twist in child_frame_id with its full 6x6 covariance.
             return [twist_measurement(msg.t, msg.linear_mps, msg.angular_rps, np.reshape(msg.twist_cov, (6, 6)),
                                       config, mounting=self._mountings[name], state_angular_rps=self._omega(name),
@@ -304,6 +318,39 @@ class FusionEngine:
         if s.kind == "gps" and isinstance(msg, GpsFix) and self.navsat is not None:
             return self._gps(name, s, msg, self.filter.state)
         return []
+
+    def _dead_reckon(self, t: float, v_forward_mps: float) -> None:
+        """Advance the GPS model's dead reckoning: the last forward speed along the map yaw of then."""
+        if self._dr_t is not None and self._dr_yaw is not None and t > self._dr_t:
+            d = self._dr_v * (t - self._dr_t)
+            self._dr[0] += d * math.cos(self._dr_yaw)
+            self._dr[1] += d * math.sin(self._dr_yaw)
+        if self._dr_t is None or t >= self._dr_t:
+            self._dr_t, self._dr_v = t, v_forward_mps
+            # the map yaw: the aligned IMU's (cheap), else the filter's (a configured heading)
+            if self.aligner is not None:
+                self._dr_yaw = None if self._raw_yaw is None else self._raw_yaw + self.aligner.offset_rad
+            elif self.filter.initialized:
+                self._dr_yaw = float(self.filter.state[S.YAW])
+
+    def _fix_covariance(self, t: float, pos: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        """The covariance a fused fix gets: its errors are correlated in time, by the learned or fixed model."""
+        dt = None if self._last_fix_t is None else t - self._last_fix_t
+        if self.gps_model is None and self._fixed_gps is None:
+            return cov * correlated_variance_factor(dt, self.gps_correlation_s)
+        if self.gps_model is not None:
+            var = self.gps_model.fix_variance(dt)
+            self.gps_model.update(t, (float(pos[0]) - self._dr[0], float(pos[1]) - self._dr[1]))
+        else:
+            assert self._fixed_gps is not None
+            white, bias = self._fixed_gps
+            var = white * white + bias * bias * correlated_variance_factor(dt, self.gps_correlation_s)
+        out = cov.copy()
+        horizontal = 0.5 * (cov[0, 0] + cov[1, 1])
+        out[:2, :2] = np.eye(2) * var
+        out[2, :2] = out[:2, 2] = 0.0
+        out[2, 2] = cov[2, 2] * var / max(horizontal, 1e-12)  # the vertical as much wider as the horizontal
+        return out
 
     def _corrected(self, made: list[Measurement]) -> list[Measurement]:
         """IMU measurements with the heading offset added to their yaw (the map frame is then ENU)."""
@@ -434,12 +481,11 @@ class FusionEngine:
                     self._refuse(name, fix)
                     return []
         self._refused_fixes.clear()  # this fix is fused: the streak, if any, is over
-        factor = correlated_variance_factor(
-            None if self._last_fix_t is None else fix.t - self._last_fix_t, self.gps_correlation_s)
+        fused_cov = self._fix_covariance(fix.t, pos, cov)
         self._last_fix_t = fix.t
         if self.fix_log is not None:
             self.fix_log.append((fix.t, fix.lat_deg, fix.lon_deg, True))
-        return [position_measurement(fix.t, pos, cov * factor, s.config, gate=self.gate, source=name)]
+        return [position_measurement(fix.t, pos, fused_cov, s.config, gate=self.gate, source=name)]
 
     def _refuse(self, name: str, fix: GpsFix) -> None:
         """Count a fix the gate refused."""
@@ -492,6 +538,8 @@ class FusionEngine:
         if self.history is not None:
             self.history = FusionHistory(self.filter, self.cfg.history_length_s)  # no rewinding past the re-seed
         self.reseeds += 1
+        if self.gps_model is not None:
+            self.gps_model.shift()
         window.clear()
         log.warning("event=gps_reseed config=%s fixes=%d shift_x=%.2f shift_y=%.2f: the map position was refused "
                     "by GPS for %.0f s; re-seeded from the fixes", self.name, n, median[0], median[1],
@@ -654,7 +702,9 @@ class FusionNode:
         self._out_status.publish(FusionStatus(
             now, tuple(r[0] for r in rows), tuple(r[1] for r in rows), tuple(r[2] for r in rows),
             tuple(r[3] for r in rows), tuple(r[4] for r in rows), warnings,
-            sum(e.reseeds for e in self.engines.values())))
+            sum(e.reseeds for e in self.engines.values()),
+            tuple((n, m.white_sigma_m, m.bias_sigma_m, m.tau_s, m.fixes) for n, e in self.engines.items()
+                  if e.gps_model is not None for m in (e.gps_model.learned(),))))
 
     async def run(self) -> None:
         """Step at the local configuration's frequency."""

@@ -100,6 +100,29 @@ class GpsParams:
     accuracy_jitter: float = 0.1  # relative jitter of the reported accuracy
 
 
+# Named GPS error families (`sim.gps_preset`), each a (white sigma, Gauss-Markov sigma and tau) point of the
+# space real receivers span; rate, outliers and the reported accuracy's form are GpsParams' own.
+#   white:   a receiver whose errors are mostly independent from fix to fix (open sky, no smoothing).
+#   bias:    the phone the simulator has always modelled: 2 m white, 1.5 m wandering over ~100 s.
+#   neo-m8n: the u-blox NEO-M8N standing still in ../shared/data/nmea/ublox-neo-m8n.log: 0.02 m white (its
+#            position's second differences) and a smooth wander whose 11 s structure function it holds
+#            (0.83 m^2 per axis); 22 s cannot show a time constant, so tau is the literature's ~1 minute
+#            bend (Sensors 20(21) 6050). Measured in docs/fusion.md ("GPS error families").
+GPS_PRESETS: dict[str, GpsParams] = {
+    "white": GpsParams(noise_std_m=2.5, bias_std_m=0.3, bias_tau_s=30.0),
+    "bias": GpsParams(),
+    "neo-m8n": GpsParams(noise_std_m=0.02, bias_std_m=2.2, bias_tau_s=60.0),
+}
+
+
+def gps_preset(name: str) -> GpsParams:
+    """The named GPS error family (GPS_PRESETS); a clear error for an unknown name."""
+    try:
+        return GPS_PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown GPS preset {name!r}; presets: {', '.join(GPS_PRESETS)}") from None
+
+
 @dataclass(frozen=True, slots=True)
 class PhoneClockParams:
     """The phone's boot clock (SystemClock.elapsedRealtimeNanos) and its UTC clock."""

@@ -27,7 +27,7 @@ from roverd.sim.physics import PhysicsParams
 from roverd.sim.realtime import RealTimeRunner
 from roverd.sim.rover import RoverParams, SimRover
 from roverd.sim.scenarios import SCENARIOS, Scenario, feed_forward
-from roverd.sim.sensors import SensorParams, SensorReading
+from roverd.sim.sensors import SensorParams, SensorReading, gps_preset
 from roverd.sim.world import WORLDS_DIR, Datum, World, load_world
 
 if TYPE_CHECKING:
@@ -88,7 +88,7 @@ def build_rover(cfg: SimConfig) -> SimRover:
             compass_offset_rad=math.radians(cfg.compass_offset_deg),
             compass_drift_rad_per_s=math.radians(cfg.compass_drift_deg_per_min) / 60.0,
         ),
-        gps=replace(sensors.gps, rate_hz=cfg.gps_rate_hz),
+        gps=replace(gps_preset(cfg.gps_preset), rate_hz=cfg.gps_rate_hz),
     )
     params = RoverParams(physics, sensors)
     return SimRover(world, params.noiseless() if not cfg.noise else params, seed=cfg.seed)
