@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -15,6 +16,7 @@ from scipy.spatial.transform import Rotation
 from roverd.sim.physics import PhysicsParams
 from roverd.sim.rover import RoverParams, SimRover, heading_from_rotation
 from roverd.sim.sensors import (
+    GPS_PRESETS,
     EncoderParams,
     EncoderReading,
     GpsParams,
@@ -27,6 +29,7 @@ from roverd.sim.sensors import (
     SonarParams,
     SonarReading,
     SonarSweep,
+    gps_preset,
     speed_of_sound_mps,
     wrap_int32,
 )
@@ -289,3 +292,75 @@ def test_gps_fixes_at_1_hz_with_phone_clock_and_truth_lat_lon() -> None:
     assert math.hypot(gx - truth.x_m, gy - truth.y_m) < 15.0
     assert 0 < fixes[-1].accuracy_m < 10
     assert fixes[-1].bearing_deg == pytest.approx(270.0, abs=20.0)  # driving west
+
+
+# --- named GPS error families ----------------------------------------------------------------------------
+
+
+def _preset_lags(p: GpsParams, runs: int, seed: int) -> np.ndarray:
+    """Errors (runs x 3 fixes x 2 axes) at t = 0, tau / 2 and tau of independent receivers, outliers off."""
+    p = replace(p, outlier_prob=0.0)
+    w = load_world()
+    out = np.empty((runs, 3, 2))
+    for r in range(runs):
+        gps = PhoneGps(p, np.random.default_rng([seed, r]))
+        for k, dt in enumerate((1.0, p.bias_tau_s / 2, p.bias_tau_s / 2)):
+            f = gps.fix(dt, w, 0.0, 0.0, 0.0, 0.0)
+            out[r, k] = w.from_geodetic(f[0], f[1])
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(GPS_PRESETS))
+def test_each_gps_preset_draws_errors_with_its_white_and_gauss_markov_parameters(name: str) -> None:
+    p = GPS_PRESETS[name]
+    e = _preset_lags(p, 1500, seed=7)  # 3000 samples per lag with both axes
+    e0, e_half, e_tau = (e[:, k].ravel() for k in range(3))
+    total = p.noise_std_m**2 + p.bias_std_m**2
+    assert float(np.mean(e0 * e0)) == pytest.approx(total, rel=0.08)
+    # the white part is independent between fixes: the covariance at a lag is the bias's alone
+    se = total / math.sqrt(e0.size)  # standard error of a lag covariance
+    assert float(np.mean(e0 * e_half)) == pytest.approx(p.bias_std_m**2 * math.exp(-0.5), abs=4 * se + 0.03 * total)
+    assert float(np.mean(e0 * e_tau)) == pytest.approx(p.bias_std_m**2 * math.exp(-1.0), abs=4 * se + 0.03 * total)
+
+
+def test_gps_presets_span_white_dominant_to_correlated_dominant() -> None:
+    white, bias, m8n = GPS_PRESETS["white"], GPS_PRESETS["bias"], GPS_PRESETS["neo-m8n"]
+    assert white.noise_std_m > 5 * white.bias_std_m
+    assert bias == GpsParams()  # the simulator's phone as before
+    assert m8n.bias_std_m > 50 * m8n.noise_std_m
+    assert gps_preset("white") is white
+    with pytest.raises(ValueError, match="unknown GPS preset 'gold'"):
+        gps_preset("gold")
+
+
+UBLOX_LOG = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "nmea" / "ublox-neo-m8n.log"
+
+
+@pytest.mark.skipif(not UBLOX_LOG.exists(), reason="../shared/data/nmea absent")
+def test_the_neo_m8n_preset_holds_the_stationary_logs_measured_errors() -> None:
+    from roverd.core.gps_model import second_difference_sigma, structure_function
+    from roverd.core.phone import GpsConfig
+    from roverd.protocol.nmea import NmeaConfig, NmeaStream
+
+    fixes = NmeaStream(NmeaConfig(gps=GpsConfig(uere_m=4.0))).feed(UBLOX_LOG.read_bytes(), 0.0)
+    assert len(fixes) == 23  # 1 Hz, 22 s standing still
+    lat0, lon0 = fixes[0].lat_deg, fixes[0].lon_deg
+    xy = np.array([((f.lon_deg - lon0) * 111_132.0 * math.cos(math.radians(lat0)), (f.lat_deg - lat0) * 111_132.0)
+                   for f in fixes])
+    log_white = second_difference_sigma(xy)
+    log_d11 = float(structure_function(xy, 11)[-1])
+    p = GPS_PRESETS["neo-m8n"]
+    assert 0.01 < log_white < 0.03  # centimetres: its position changes smoothly from fix to fix
+    assert p.noise_std_m == pytest.approx(log_white, rel=0.25)
+    # the preset's structure function at 11 s is the log's (0.83 m^2 per axis)
+    model_d11 = p.noise_std_m**2 + p.bias_std_m**2 * (1.0 - math.exp(-11.0 / p.bias_tau_s))
+    assert model_d11 == pytest.approx(log_d11, rel=0.1)
+    # and a sampled preset receiver's 11-s change has that size too (600 receivers x 2 axes)
+    w = load_world()
+    d = []
+    for r in range(600):
+        gps = PhoneGps(replace(p, outlier_prob=0.0), np.random.default_rng([11, r]))
+        a = gps.fix(1.0, w, 0.0, 0.0, 0.0, 0.0)
+        b = gps.fix(11.0, w, 0.0, 0.0, 0.0, 0.0)
+        d.append(np.subtract(w.from_geodetic(b[0], b[1]), w.from_geodetic(a[0], a[1])))
+    assert 0.5 * float(np.mean(np.square(d))) == pytest.approx(log_d11, rel=0.15)

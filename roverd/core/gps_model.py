@@ -14,11 +14,13 @@ series; each hypothesis is weighted by the likelihood of its innovations (multip
 estimation). The covariance of a hypothesis' filter does not depend on the data, so one covariance serves
 both axes, and the whole bank is a handful of numpy operations on arrays of the grid's size per fix.
 
-`fix_variance(dt)` gives the variance per axis a global filter should give a fix dt after the previous one,
-so that its running average of fixes is as uncertain as the learned error makes it: the white part as it is,
-the correlated part scaled by (1 + rho) / (1 - rho), rho = exp(-dt / tau) (the variance factor of the mean
-of a Gauss-Markov process), averaged over the hypotheses in the log (a geometric mean: the bank's spread is
-in orders of magnitude). Pure maths: no clock, no I/O.
+How a global filter uses it: the bank's estimate of the robot is dead reckoning + o, with the variance of
+o's error; on synthetic series its end error is within a few percent of the same bank told the true model (a
+bank of one). A global EKF fuses, per fix, the pseudo-measurement that moves its position (mean and
+variance) to the bank's (`pseudo_fix`). Nothing about the correlation is then approximated by widening the
+fix's covariance, a rule that fits one receiver: it overweights a slow, small bias, which the data cannot
+tell from odometry drift, by orders of magnitude, and the filter then ignores a white receiver's fixes.
+Pure maths: no clock, no I/O.
 
 Also here, for offline analysis of stationary logs: `structure_function` and `second_difference_sigma`.
 """
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -35,23 +38,26 @@ from roverd.core.ekf import FloatArray
 # The grid: white sigmas from a survey receiver's centimetres to a phone's metres, correlated sigmas from
 # none to a poor phone's, time constants from seconds to many minutes (Sensors 20(21) 6050 finds the bend of
 # civilian receivers' autocorrelation near a minute, with tails of several).
-WHITE_SIGMAS_M = (0.05, 0.2, 0.5, 1.0, 2.0, 3.0, 4.5)
-BIAS_SIGMAS_M = (0.3, 0.7, 1.5, 3.0)
+WHITE_SIGMAS_M = (0.05, 0.2, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.5)
+BIAS_SIGMAS_M = (0.0, 0.3, 0.7, 1.5, 3.0)
 TAUS_S = (10.0, 30.0, 100.0, 300.0)
 _UNKNOWN_OFFSET_VAR = 1e6  # dead reckoning's offset before the first fix: unknown (m^2)
 _WEIGHT_FLOOR = 1e-6  # no hypothesis' weight falls below this share: the bank stays able to change its mind
+MIN_GAIN = 0.02  # the least gain of a pseudo-fix: a filter surer than the bank is still moved to its mean
 
 
 @dataclass(frozen=True)
 class GpsModelParams:
-    """The hypothesis grid and dead reckoning's drift (m^2/s per axis, a random walk of its offset)."""
+    """The hypothesis grid and dead reckoning's drift (m^2/s per axis, a random walk of its offset).
+
+    A grid of one (white, bias, tau) is a known receiver (the benchmark's oracle); bias 0 has no tau.
+    """
 
     white_sigmas_m: tuple[float, ...] = WHITE_SIGMAS_M
     bias_sigmas_m: tuple[float, ...] = BIAS_SIGMAS_M
     taus_s: tuple[float, ...] = TAUS_S
     # wheels + IMU drift 0.003-0.009 m^2/s on the simulator's loop (docs/fusion.md); the middle of that
     odometry_drift_m2_per_s: float = 0.005
-    min_fixes: int = 20  # before this many, fix_variance gives the grid's prior (uniform weights)
 
 
 @dataclass(frozen=True)
@@ -60,26 +66,30 @@ class LearnedGpsModel:
 
     white_sigma_m: float
     bias_sigma_m: float
-    tau_s: float
+    tau_s: float  # inf when no correlated hypothesis carries weight
     best: tuple[float, float, float]  # (white sigma, bias sigma, tau) of the heaviest hypothesis
     best_weight: float
     fixes: int
 
-    def as_dict(self) -> dict[str, float | int | list[float]]:
-        """JSON-ready: the state document's and `replay --json`'s `gps_model`."""
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready: the state document's and `replay --json`'s `gps_model` (an infinite tau as null)."""
+        def num(v: float, nd: int) -> float | None:
+            return round(v, nd) if math.isfinite(v) else None
+
         return {"white_sigma_m": round(self.white_sigma_m, 3), "bias_sigma_m": round(self.bias_sigma_m, 3),
-                "tau_s": round(self.tau_s, 1), "best": [round(v, 3) for v in self.best],
+                "tau_s": num(self.tau_s, 1),
+                "best": [num(self.best[0], 3), num(self.best[1], 3), num(self.best[2], 1)],
                 "best_weight": round(self.best_weight, 3), "fixes": self.fixes}
 
 
 class GpsErrorModel:
-    """The multiple-model bank over (white sigma, bias sigma, tau); `update` once per fused fix."""
+    """The multiple-model bank over (white sigma, bias sigma, tau); `fuse` once per fused fix."""
 
     def __init__(self, params: GpsModelParams | None = None) -> None:
         p = params or GpsModelParams()
         self.p = p
-        rows = [(w, 0.0, math.inf) for w in p.white_sigmas_m]  # no correlated part: tau does not matter
-        rows += [(w, b, tau) for w in p.white_sigmas_m for b in p.bias_sigmas_m for tau in p.taus_s]
+        rows = [(w, b, tau) for w in p.white_sigmas_m for b in p.bias_sigmas_m
+                for tau in ((math.inf,) if b == 0.0 else p.taus_s)]
         grid = np.array(rows)
         self._sw2 = grid[:, 0] ** 2
         self._sb2 = grid[:, 1] ** 2
@@ -106,19 +116,23 @@ class GpsErrorModel:
         out: FloatArray = w / w.sum()
         return out
 
-    def update(self, t: float, d_xy: tuple[float, float]) -> None:
-        """One fix at time t (s): d = fix - dead-reckoned position (m, east and north or any ENU-parallel axes)."""
+    def _predict(self, t: float) -> bool:
         if self._t is not None:
             dt = t - self._t
             if dt < 0.0:
-                return  # out of order: the model is a time series
-            with np.errstate(divide="ignore", invalid="ignore"):
-                a = np.where(np.isfinite(self._tau), np.exp(-dt / self._tau), 1.0)
+                return False  # out of order: the model is a time series
+            a = np.exp(-dt / self._tau)  # tau inf: 1 (and no bias to carry)
             self._b *= a[:, None]
             self._pbb = a * a * self._pbb + self._sb2 * (1.0 - a * a)
             self._pob = a * self._pob
             self._poo = self._poo + self.p.odometry_drift_m2_per_s * dt
         self._t = t
+        return True
+
+    def update(self, t: float, d_xy: tuple[float, float]) -> bool:
+        """One fix at time t (s): d = fix - dead-reckoned position (m, ENU-parallel axes); False if out of order."""
+        if not self._predict(t):
+            return False
         d = np.asarray(d_xy, dtype=np.float64)
         y = d[None, :] - self._o - self._b  # (n, 2)
         s = self._poo + 2.0 * self._pob + self._pbb + self._sw2
@@ -126,7 +140,7 @@ class GpsErrorModel:
             ll = -0.5 * (np.einsum("ij,ij->i", y, y) / s + 2.0 * np.log(s))
             logw = self._logw + ll
             logw -= logw.max()
-            logw -= math.log(np.exp(logw).sum())
+            logw -= math.log(float(np.exp(logw).sum()))
             self._logw = np.maximum(logw, math.log(_WEIGHT_FLOOR / len(logw)))
         ko = (self._poo + self._pob) / s
         kb = (self._pob + self._pbb) / s
@@ -138,34 +152,56 @@ class GpsErrorModel:
         pbb = self._pbb - kb * kb * s
         self._poo, self._pob, self._pbb = poo, pob, pbb
         self.fixes += 1
+        return True
+
+    def fuse(self, t: float, d_xy: tuple[float, float]) -> tuple[float, float, float]:
+        """`update`, then the bank's offset of dead reckoning (m, per axis) and its variance (m^2 per axis).
+
+        Dead reckoning + that offset is the bank's estimate of where the robot is; `pseudo_fix` turns it into
+        what a global filter fuses. The variance mixes the hypotheses' (their spread included).
+        """
+        if not self.update(t, d_xy):
+            return math.nan, math.nan, math.inf
+        w = self._weights()
+        o = w @ self._o
+        spread = float(np.dot(w, np.einsum("ij,ij->i", self._o - o, self._o - o))) / 2.0
+        return float(o[0]), float(o[1]), float(np.dot(w, self._poo)) + spread
 
     def shift(self) -> None:
         """Dead reckoning's offset is unknown again (the map position was re-seeded)."""
         self._poo = np.full_like(self._poo, _UNKNOWN_OFFSET_VAR)
         self._pob = np.zeros_like(self._pob)
 
-    def fix_variance(self, dt_s: float | None) -> float:
-        """Variance per axis (m^2) for a fix dt_s after the previous fused one (None: the first)."""
-        w = self._weights() if self.fixes >= self.p.min_fixes else np.full(len(self._grid), 1.0 / len(self._grid))
-        if dt_s is None:
-            factor = np.ones(len(self._grid))
-        else:
-            with np.errstate(divide="ignore", invalid="ignore"):
-                rho = np.where(np.isfinite(self._tau), np.exp(-max(dt_s, 0.0) / self._tau), 0.0)
-            factor = (1.0 + rho) / np.maximum(1.0 - rho, 1e-12)
-        var = self._sw2 + self._sb2 * factor
-        return float(np.exp(np.dot(w, np.log(var))))
+    def offset_variance(self) -> float:
+        """The bank's variance of dead reckoning's offset per axis (m^2): the global position's."""
+        return float(np.dot(self._weights(), self._poo))
 
     def learned(self) -> LearnedGpsModel:
         """The weighted model (sigmas as RMS over the weights, tau as a geometric mean over correlated ones)."""
         w = self._weights()
         corr = self._sb2 > 0.0
         wc = w[corr]
-        tau = float(np.exp(np.dot(wc, np.log(self._tau[corr])) / wc.sum())) if wc.sum() > 0 else math.inf
+        tau = float(np.exp(np.dot(wc, np.log(self._tau[corr])) / wc.sum())) if wc.sum() > 1e-3 else math.inf
         i = int(np.argmax(w))
         g = self._grid[i]
         return LearnedGpsModel(math.sqrt(float(np.dot(w, self._sw2))), math.sqrt(float(np.dot(w, self._sb2))),
                                tau, (float(g[0]), float(g[1]), float(g[2])), float(w[i]), self.fixes)
+
+
+def pseudo_fix(prior_xy: tuple[float, float], prior_var_m2: float, target_xy: tuple[float, float],
+               target_var_m2: float) -> tuple[float, float, float, float]:
+    """(x, y, variance, prior variance) of the measurement that moves a filter at prior to target.
+
+    With gain K = 1 - target_var / prior_var a measurement z of variance prior_var (1 - K) / K takes the
+    filter's variance to target_var, and z = prior + (target - prior) / K its mean to target. A filter surer
+    than target_var / (1 - MIN_GAIN) must first have its position variance raised to that (the fourth value:
+    covariance inflation; a measurement cannot add uncertainty), then K = MIN_GAIN.
+    """
+    prior = max(prior_var_m2, target_var_m2 / (1.0 - MIN_GAIN))
+    gain = min(1.0 - target_var_m2 / prior, 1.0 - 1e-9)
+    px, py = prior_xy
+    tx, ty = target_xy
+    return px + (tx - px) / gain, py + (ty - py) / gain, prior * (1.0 - gain) / gain, prior
 
 
 def structure_function(xy: FloatArray, max_lag: int) -> FloatArray:

@@ -38,7 +38,7 @@ from roverd.core.ekf import (
 )
 from roverd.core.ekf2d import Ekf2d
 from roverd.core.fusion_history import FusionHistory
-from roverd.core.gps_model import GpsErrorModel
+from roverd.core.gps_model import GpsErrorModel, GpsModelParams, pseudo_fix
 from roverd.core.measurement import (
     ImuParams,
     ImuSensor,
@@ -184,10 +184,13 @@ class FusionEngine:
         self.navsat: NavSat | None = None
         self.gps_correlation_s = nav.gps_error_correlation_s
         # the fused fixes' variance: learned online, or a fixed model (white + Gauss-Markov, or the fix's own)
-        self.gps_model = GpsErrorModel() if has_gps and nav.gps_error_model == "learned" else None
-        self._fixed_gps: tuple[float, float] | None = (
-            (nav.gps_white_sigma_m, nav.gps_bias_sigma_m)
-            if nav.gps_error_model == "fixed" and nav.gps_bias_sigma_m is not None else None)
+        self.gps_model: GpsErrorModel | None = None
+        if has_gps and nav.gps_error_model == "learned":
+            self.gps_model = GpsErrorModel()
+        elif has_gps and nav.gps_bias_sigma_m is not None:  # a known receiver: a bank of one
+            self.gps_model = GpsErrorModel(GpsModelParams(
+                white_sigmas_m=(nav.gps_white_sigma_m,), bias_sigmas_m=(nav.gps_bias_sigma_m,),
+                taus_s=(max(nav.gps_error_correlation_s, 1e-3),)))
         self._dr = [0.0, 0.0]  # dead reckoning in the map frame's axes (m), what the GPS model measures against
         self._dr_t: float | None = None
         self._dr_v = 0.0
@@ -333,24 +336,38 @@ class FusionEngine:
             elif self.filter.initialized:
                 self._dr_yaw = float(self.filter.state[S.YAW])
 
-    def _fix_covariance(self, t: float, pos: np.ndarray, cov: np.ndarray) -> np.ndarray:
-        """The covariance a fused fix gets: its errors are correlated in time, by the learned or fixed model."""
-        dt = None if self._last_fix_t is None else t - self._last_fix_t
-        if self.gps_model is None and self._fixed_gps is None:
-            return cov * correlated_variance_factor(dt, self.gps_correlation_s)
-        if self.gps_model is not None:
-            var = self.gps_model.fix_variance(dt)
-            self.gps_model.update(t, (float(pos[0]) - self._dr[0], float(pos[1]) - self._dr[1]))
-        else:
-            assert self._fixed_gps is not None
-            white, bias = self._fixed_gps
-            var = white * white + bias * bias * correlated_variance_factor(dt, self.gps_correlation_s)
+    def _fused_fix(self, t: float, pos: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The position and covariance a fix is fused with: its errors are correlated in time.
+
+        Learned or known (white + Gauss-Markov) model: the pseudo-fix that puts the filter's position where
+        the model's bank has the robot (dead reckoning + its offset), as uncertain as the bank says. Else the
+        fix's own covariance widened by the correlation factor of gps_error_correlation_s.
+        """
+        if self.gps_model is None:
+            dt = None if self._last_fix_t is None else t - self._last_fix_t
+            return pos, cov * correlated_variance_factor(dt, self.gps_correlation_s)
+        ox, oy, target_var = self.gps_model.fuse(t, (float(pos[0]) - self._dr[0], float(pos[1]) - self._dr[1]))
+        if not math.isfinite(target_var):
+            return pos, cov * UNKNOWN_POSITION_VAR_M2  # out of order: as good as no fix
+        x, p = self.filter.state, self.filter.covariance
+        prior = 0.5 * float(p[S.X, S.X] + p[S.Y, S.Y])
+        zx, zy, var, raised = pseudo_fix((float(x[S.X]), float(x[S.Y])), prior,
+                                         (self._dr[0] + ox, self._dr[1] + oy), target_var)
+        if raised > prior:
+            # surer than the model allows (its process noise grew the variance less than the GPS error's
+            # correlation keeps it): inflate the position's rows and columns, correlations kept
+            k = math.sqrt(raised / max(prior, 1e-12))
+            p[[S.X, S.Y], :] *= k
+            p[:, [S.X, S.Y]] *= k
+            self.filter.set_state(x, p, self.filter.last_time if self.filter.last_time is not None else t)
         out = cov.copy()
         horizontal = 0.5 * (cov[0, 0] + cov[1, 1])
         out[:2, :2] = np.eye(2) * var
         out[2, :2] = out[:2, 2] = 0.0
         out[2, 2] = cov[2, 2] * var / max(horizontal, 1e-12)  # the vertical as much wider as the horizontal
-        return out
+        z = pos.copy()
+        z[0], z[1] = zx, zy
+        return z, out
 
     def _corrected(self, made: list[Measurement]) -> list[Measurement]:
         """IMU measurements with the heading offset added to their yaw (the map frame is then ENU)."""
@@ -481,11 +498,11 @@ class FusionEngine:
                     self._refuse(name, fix)
                     return []
         self._refused_fixes.clear()  # this fix is fused: the streak, if any, is over
-        fused_cov = self._fix_covariance(fix.t, pos, cov)
+        fused_pos, fused_cov = self._fused_fix(fix.t, pos, cov)
         self._last_fix_t = fix.t
         if self.fix_log is not None:
             self.fix_log.append((fix.t, fix.lat_deg, fix.lon_deg, True))
-        return [position_measurement(fix.t, pos, fused_cov, s.config, gate=self.gate, source=name)]
+        return [position_measurement(fix.t, fused_pos, fused_cov, s.config, gate=self.gate, source=name)]
 
     def _refuse(self, name: str, fix: GpsFix) -> None:
         """Count a fix the gate refused."""
