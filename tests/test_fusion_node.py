@@ -91,6 +91,7 @@ def test_gps_anchors_the_global_chain_and_gives_lat_lon() -> None:
     # navsat_transform's own semantics (no datum window): the first fix alone anchors the map. With r_l's
     # process noise and independent fixes the filter follows the fixes quickly despite the biased odometry.
     cfg = load(None, env={}, overrides={"fusion.navsat.datum_window_s": 0.0,
+                                        "fusion.navsat.gps_error_model": "fixed",
                                         "fusion.navsat.gps_error_correlation_s": 0.0,
                                         "fusion.navsat.align_heading": False})
     gps_cfg = cfg.fusion.configs["wheel+imu+gps"]

@@ -79,7 +79,8 @@ def test_robot_localization_semantics_are_overconfident_on_correlated_fixes(
     loop: tuple[HeadlessRun, Path, ReplayResult],
 ) -> None:
     _, path, _ = loop
-    rl = config_mod.load(None, overrides={"fusion.navsat.gps_error_correlation_s": 0.0,
+    rl = config_mod.load(None, overrides={"fusion.navsat.gps_error_model": "fixed",
+                                          "fusion.navsat.gps_error_correlation_s": 0.0,
                                           "fusion.navsat.uncertain_datum": False})
     result = replay(str(path), rl, [GPS])
     nees = np.array([e[3] for e in result.errors(GPS, every_s=1.0)])

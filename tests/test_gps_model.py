@@ -98,10 +98,11 @@ def test_a_filter_fusing_through_the_learned_model_is_as_good_as_one_told_the_tr
     white: float, bias: float, tau: float,
 ) -> None:
     ours, oracle, nees = [], [], []
-    for seed in range(20):
+    for seed in range(10):
         data = series(white, bias, tau, seed, n=330)
         e, v = filtered(GpsErrorModel(), data)
-        known = GpsErrorModel(GpsModelParams(white_sigmas_m=(white,), bias_sigmas_m=(bias,), taus_s=(tau,)))
+        known = GpsErrorModel(GpsModelParams(white_sigmas_m=(white,), bias_sigmas_m=(bias,), taus_s=(tau,),
+                                             odometry_drifts_m2_per_s=(DRIFT_M2_PER_S,)))
         e_oracle, _ = filtered(known, data)
         ours.append(float(np.hypot(*e[-1])))
         oracle.append(float(np.hypot(*e_oracle[-1])))

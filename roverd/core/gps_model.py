@@ -5,11 +5,11 @@ open-sky receiver's nearly white scatter, a u-blox's centimetre-smooth drift), a
 a NavSatFix covariance) says little about that. `GpsErrorModel` learns it from what the fixes do against
 dead reckoning: each fix gives d = fix - dead-reckoned position (ENU-parallel, m), per horizontal axis
 
-    d_k = o_k + b_k + w_k,   o: dead reckoning's offset, a random walk (odometry drift)
+    d_k = o_k + b_k + w_k,   o: dead reckoning's offset, a random walk (odometry drift, q)
                              b: the GPS's correlated error, Gauss-Markov (sigma_b, tau)
                              w: the GPS's white error (sigma_w)
 
-A bank of two-state Kalman filters over a fixed grid of (sigma_w, sigma_b, tau) hypotheses runs on that
+A bank of two-state Kalman filters over a fixed grid of (sigma_w, sigma_b, tau, q) hypotheses runs on that
 series; each hypothesis is weighted by the likelihood of its innovations (multiple-model adaptive
 estimation). The covariance of a hypothesis' filter does not depend on the data, so one covariance serves
 both axes, and the whole bank is a handful of numpy operations on arrays of the grid's size per fix.
@@ -41,6 +41,9 @@ from roverd.core.ekf import FloatArray
 WHITE_SIGMAS_M = (0.05, 0.2, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.5)
 BIAS_SIGMAS_M = (0.0, 0.3, 0.7, 1.5, 3.0)
 TAUS_S = (10.0, 30.0, 100.0, 300.0)
+# Dead reckoning's offset random walk: wheels + IMU drift 0.003-0.009 m^2/s on the simulator's loop
+# (docs/fusion.md); a better or worse phone and rover a factor of a few either way.
+ODOMETRY_DRIFTS_M2_PER_S = (0.001, 0.004, 0.016)
 _UNKNOWN_OFFSET_VAR = 1e6  # dead reckoning's offset before the first fix: unknown (m^2)
 _WEIGHT_FLOOR = 1e-6  # no hypothesis' weight falls below this share: the bank stays able to change its mind
 MIN_GAIN = 0.02  # the least gain of a pseudo-fix: a filter surer than the bank is still moved to its mean
@@ -48,16 +51,15 @@ MIN_GAIN = 0.02  # the least gain of a pseudo-fix: a filter surer than the bank 
 
 @dataclass(frozen=True)
 class GpsModelParams:
-    """The hypothesis grid and dead reckoning's drift (m^2/s per axis, a random walk of its offset).
+    """The hypothesis grid: GPS white and bias sigmas (m), tau (s), dead reckoning's drift (m^2/s per axis).
 
-    A grid of one (white, bias, tau) is a known receiver (the benchmark's oracle); bias 0 has no tau.
+    A grid of one is a known receiver and odometry (the benchmark's oracle); bias 0 has no tau.
     """
 
     white_sigmas_m: tuple[float, ...] = WHITE_SIGMAS_M
     bias_sigmas_m: tuple[float, ...] = BIAS_SIGMAS_M
     taus_s: tuple[float, ...] = TAUS_S
-    # wheels + IMU drift 0.003-0.009 m^2/s on the simulator's loop (docs/fusion.md); the middle of that
-    odometry_drift_m2_per_s: float = 0.005
+    odometry_drifts_m2_per_s: tuple[float, ...] = ODOMETRY_DRIFTS_M2_PER_S
 
 
 @dataclass(frozen=True)
@@ -67,6 +69,7 @@ class LearnedGpsModel:
     white_sigma_m: float
     bias_sigma_m: float
     tau_s: float  # inf when no correlated hypothesis carries weight
+    odometry_drift_m2_per_s: float
     best: tuple[float, float, float]  # (white sigma, bias sigma, tau) of the heaviest hypothesis
     best_weight: float
     fixes: int
@@ -77,7 +80,7 @@ class LearnedGpsModel:
             return round(v, nd) if math.isfinite(v) else None
 
         return {"white_sigma_m": round(self.white_sigma_m, 3), "bias_sigma_m": round(self.bias_sigma_m, 3),
-                "tau_s": num(self.tau_s, 1),
+                "tau_s": num(self.tau_s, 1), "odometry_drift_m2_per_s": round(self.odometry_drift_m2_per_s, 4),
                 "best": [num(self.best[0], 3), num(self.best[1], 3), num(self.best[2], 1)],
                 "best_weight": round(self.best_weight, 3), "fixes": self.fixes}
 
@@ -88,12 +91,13 @@ class GpsErrorModel:
     def __init__(self, params: GpsModelParams | None = None) -> None:
         p = params or GpsModelParams()
         self.p = p
-        rows = [(w, b, tau) for w in p.white_sigmas_m for b in p.bias_sigmas_m
-                for tau in ((math.inf,) if b == 0.0 else p.taus_s)]
+        rows = [(w, b, tau, q) for w in p.white_sigmas_m for b in p.bias_sigmas_m
+                for tau in ((math.inf,) if b == 0.0 else p.taus_s) for q in p.odometry_drifts_m2_per_s]
         grid = np.array(rows)
         self._sw2 = grid[:, 0] ** 2
         self._sb2 = grid[:, 1] ** 2
         self._tau = grid[:, 2]
+        self._q = grid[:, 3]
         self._grid = grid
         n = len(grid)
         self._logw = np.full(n, -math.log(n))
@@ -125,7 +129,7 @@ class GpsErrorModel:
             self._b *= a[:, None]
             self._pbb = a * a * self._pbb + self._sb2 * (1.0 - a * a)
             self._pob = a * self._pob
-            self._poo = self._poo + self.p.odometry_drift_m2_per_s * dt
+            self._poo = self._poo + self._q * dt
         self._t = t
         return True
 
@@ -185,7 +189,8 @@ class GpsErrorModel:
         i = int(np.argmax(w))
         g = self._grid[i]
         return LearnedGpsModel(math.sqrt(float(np.dot(w, self._sw2))), math.sqrt(float(np.dot(w, self._sb2))),
-                               tau, (float(g[0]), float(g[1]), float(g[2])), float(w[i]), self.fixes)
+                               tau, float(np.exp(np.dot(w, np.log(self._q)))),
+                               (float(g[0]), float(g[1]), float(g[2])), float(w[i]), self.fixes)
 
 
 def pseudo_fix(prior_xy: tuple[float, float], prior_var_m2: float, target_xy: tuple[float, float],

@@ -190,7 +190,8 @@ class FusionEngine:
         elif has_gps and nav.gps_bias_sigma_m is not None:  # a known receiver: a bank of one
             self.gps_model = GpsErrorModel(GpsModelParams(
                 white_sigmas_m=(nav.gps_white_sigma_m,), bias_sigmas_m=(nav.gps_bias_sigma_m,),
-                taus_s=(max(nav.gps_error_correlation_s, 1e-3),)))
+                taus_s=(max(nav.gps_error_correlation_s, 1e-3),),
+                odometry_drifts_m2_per_s=(nav.odometry_drift_m2_per_s,)))
         self._dr = [0.0, 0.0]  # dead reckoning in the map frame's axes (m), what the GPS model measures against
         self._dr_t: float | None = None
         self._dr_v = 0.0
@@ -353,13 +354,17 @@ class FusionEngine:
         prior = 0.5 * float(p[S.X, S.X] + p[S.Y, S.Y])
         zx, zy, var, raised = pseudo_fix((float(x[S.X]), float(x[S.Y])), prior,
                                          (self._dr[0] + ox, self._dr[1] + oy), target_var)
-        if raised > prior:
-            # surer than the model allows (its process noise grew the variance less than the GPS error's
-            # correlation keeps it): inflate the position's rows and columns, correlations kept
-            k = math.sqrt(raised / max(prior, 1e-12))
-            p[[S.X, S.Y], :] *= k
-            p[:, [S.X, S.Y]] *= k
-            self.filter.set_state(x, p, self.filter.last_time if self.filter.last_time is not None else t)
+        # The pseudo-fix places the position only: its covariance with the other states is cleared first (the
+        # map position does not enter the motion model, so nothing is lost for prediction), or the jump to the
+        # bank's estimate would also turn the velocity and yaw and the track would drift off between fixes.
+        # A filter surer than the bank (its process noise grew the variance less than the GPS error's
+        # correlation keeps it) has its position variance raised to `raised`.
+        k = math.sqrt(raised / max(prior, 1e-12)) if raised > prior else 1.0
+        xy = p[np.ix_([S.X, S.Y], [S.X, S.Y])] * (k * k)
+        p[[S.X, S.Y], :] = 0.0
+        p[:, [S.X, S.Y]] = 0.0
+        p[np.ix_([S.X, S.Y], [S.X, S.Y])] = xy
+        self.filter.set_state(x, p, self.filter.last_time if self.filter.last_time is not None else t)
         out = cov.copy()
         horizontal = 0.5 * (cov[0, 0] + cov[1, 1])
         out[:2, :2] = np.eye(2) * var
