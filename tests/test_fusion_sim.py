@@ -2,6 +2,8 @@
 
 One headless run of the loop (default simulator noise, seed 1) is recorded once per session and replayed; the
 assertions are the issue's goals: loop-closure errors and the global filter's covariance matching its error.
+Then the GPS error families (sim.gps_preset) on a short loop: the global estimate against an oracle, raw GPS
+and dead reckoning, all absolute end errors (bench/bench_fusion.py).
 """
 
 from __future__ import annotations
@@ -13,8 +15,10 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
+from bench.bench_fusion import FAMILIES, OFFSETS_DEG, RunResult, one_run, summarize
+from bench.bench_fusion import table as family_table
 from roverd import config as config_mod
-from roverd.replay import ReplayResult, nearest_truth, replay, table
+from roverd.replay import ReplayResult, replay, table
 from roverd.sim.headless import HeadlessRun, run_headless
 from roverd.sim.phone import PhoneTiming
 from roverd.sim.scenarios import field_loop
@@ -87,56 +91,36 @@ def test_robot_localization_semantics_are_overconfident_on_correlated_fixes(
     assert float(nees.mean()) > nees_band(2, INDEPENDENT_SAMPLES)[1]
 
 
-SEEDS = range(1, 7)
+# GPS error families x seeds x compass offsets, each run headless on a short loop (bench/bench_fusion.py at
+# a smaller size: `python -m bench fusion` runs 3 x 6 x 3 on the thesis loop, table in docs/fusion.md).
+SHORT_LOOP = {"long_leg_m": 20.0, "short_leg_m": 10.0, "duration_s": 120.0}
+SEEDS = (1, 2)
 
 
 @pytest.fixture(scope="module")
-def six_seeds(tmp_path_factory: pytest.TempPathFactory) -> dict[int, ReplayResult]:
-    """The loop under six noise draws: one seed says little about errors correlated over minutes."""
-    out = {}
-    for seed in SEEDS:
-        cfg = config_mod.load(None, overrides={"sim.seed": seed})
-        path = tmp_path_factory.mktemp(f"seed{seed}") / "loop.mcap"
-        run_headless(cfg, field_loop(), record=path)
-        out[seed] = replay(str(path), cfg, ["wheel+imu", GPS])
-    return out
+def families() -> list[RunResult]:
+    """Each family on two seeds, the compass 0, 90 and 180 degrees off in turn."""
+    runs = [(fam, seed, OFFSETS_DEG[k % len(OFFSETS_DEG)])
+            for k, (fam, seed) in enumerate((f, s) for f in FAMILIES for s in SEEDS)]
+    return [one_run(fam, seed, offset, field_loop(**SHORT_LOOP)) for fam, seed, offset in runs]
 
 
-def _raw_gps_drift(result: ReplayResult) -> float:
-    """|mean fix error over the last 30 s - over the first 10 s|, m: what the GPS alone says about closure."""
-    nav = result.navsat[GPS]
-    errs = []
-    for f in result.fixes:
-        tr = nearest_truth(result.truth, f.t)
-        assert tr.lat_deg is not None and tr.lon_deg is not None
-        fx, fy, _ = nav.geodetic_to_map(f.lat_deg, f.lon_deg, 0.0)
-        tx, ty, _ = nav.geodetic_to_map(tr.lat_deg, tr.lon_deg, 0.0)
-        errs.append((f.t, fx - tx, fy - ty))
-    e = np.array(errs)
-    start = e[e[:, 0] < e[0, 0] + 10.0, 1:].mean(axis=0)
-    end = e[e[:, 0] > e[-1, 0] - 30.0, 1:].mean(axis=0)
-    return float(np.hypot(*(end - start)))
-
-
-def test_gps_fusion_over_six_seeds_beats_gps_alone_and_dead_reckoning_on_average(
-    six_seeds: dict[int, ReplayResult],
+def test_gps_fusion_beats_raw_gps_and_dead_reckoning_and_nears_the_oracle_in_every_family(
+    families: list[RunResult],
 ) -> None:
-    gps = np.array([_closure(r, GPS) for r in six_seeds.values()])
-    dead = np.array([_closure(r, "wheel+imu") for r in six_seeds.values()])
-    raw = np.array([_raw_gps_drift(r) for r in six_seeds.values()])
-    print("\nseed  raw GPS drift  wheel+imu  wheel+imu+gps (m)\n" + "\n".join(
-        f"{s:4d}  {a:13.2f}  {b:9.2f}  {c:13.2f}" for s, a, b, c in zip(SEEDS, raw, dead, gps, strict=True)))
-    assert gps.mean() < dead.mean() and gps.mean() < raw.mean()
-    assert gps.mean() <= 1.5  # r_l's process noise and white fixes gave 2.4 m on these seeds
-    # never far worse than the better of the two information sources it combines
-    assert np.all(gps <= np.minimum(dead, raw) + 1.5)
+    summary = summarize(families)
+    print("\n" + family_table(summary))
+    assert set(summary) == set(FAMILIES)
+    for fam, row in summary.items():
+        assert row["ours_m"] < row["raw_gps_m"], fam
+        assert row["ours_m"] < row["dead_reckoning_m"], fam
+        assert row["ours_m"] <= 1.15 * row["oracle_m"] + 0.1, fam  # (+0.1 m: two short runs per family)
 
 
-@pytest.mark.xfail(strict=True, reason="the simulated GPS bias decorrelates over the loop (Gauss-Markov, tau "
-                   "100 s, 1.5 m): fixes at the end disagree with those at the start by 1.2-5 m, so on some seeds "
-                   "neither source closes to 0.5 m; see docs/fusion.md")
-def test_gps_loop_closure_goal_half_a_metre_on_every_seed(six_seeds: dict[int, ReplayResult]) -> None:
-    assert max(_closure(r, GPS) for r in six_seeds.values()) <= 0.5
+def test_gps_fusion_is_consistent_and_its_track_is_smooth_in_every_family(families: list[RunResult]) -> None:
+    for fam, row in summarize(families).items():
+        assert row["nees_lo"] < row["nees"] < row["nees_hi"], fam
+        assert row["path_ratio_worst"] <= 0.05, fam  # no jagged jumps: the map's path is the truth's
 
 
 @pytest.mark.slow

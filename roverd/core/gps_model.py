@@ -171,6 +171,19 @@ class GpsErrorModel:
         spread = float(np.dot(w, np.einsum("ij,ij->i", self._o - o, self._o - o))) / 2.0
         return float(o[0]), float(o[1]), float(np.dot(w, self._poo)) + spread
 
+    def begin(self, offset_xy: tuple[float, float], variance_m2: float) -> None:
+        """Before the first fix: where a mean of earlier fixes put dead reckoning (m; a datum window, a heading
+        fit) and that mean's white-noise variance (m^2), so that the bank does not start from nothing.
+
+        Those fixes carried the bias of their time, which the next fix shares: the mean estimates o + b, so
+        per hypothesis o gets variance + sigma_b^2 and a covariance of -sigma_b^2 with b.
+        """
+        if self.fixes == 0:
+            self._o[:] = offset_xy
+            self._poo = max(variance_m2, 1e-6) + self._sb2
+            self._pob = -self._sb2.copy()
+            self._pbb = self._sb2.copy()
+
     def shift(self) -> None:
         """Dead reckoning's offset is unknown again (the map position was re-seeded)."""
         self._poo = np.full_like(self._poo, _UNKNOWN_OFFSET_VAR)

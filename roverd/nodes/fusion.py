@@ -196,6 +196,7 @@ class FusionEngine:
         self._dr_t: float | None = None
         self._dr_v = 0.0
         self._dr_yaw: float | None = None
+        self._start_var: float | None = None  # white-noise variance of the fixes' mean that placed the map (m^2)
         self._last_fix_t: float | None = None
         self._datum_window_s = 0.0 if nav.datum is not None else nav.datum_window_s
         self._datum_t0: float | None = None  # time of the fix that set the datum, while it is being refined
@@ -347,11 +348,14 @@ class FusionEngine:
         if self.gps_model is None:
             dt = None if self._last_fix_t is None else t - self._last_fix_t
             return pos, cov * correlated_variance_factor(dt, self.gps_correlation_s)
+        x, p = self.filter.state, self.filter.covariance
+        prior = 0.5 * float(p[S.X, S.X] + p[S.Y, S.Y])
+        # the bank starts where the filter is (the datum or the heading fit placed it), not from nothing
+        start_var = self._start_var if self._start_var is not None else prior
+        self.gps_model.begin((float(x[S.X]) - self._dr[0], float(x[S.Y]) - self._dr[1]), start_var)
         ox, oy, target_var = self.gps_model.fuse(t, (float(pos[0]) - self._dr[0], float(pos[1]) - self._dr[1]))
         if not math.isfinite(target_var):
             return pos, cov * UNKNOWN_POSITION_VAR_M2  # out of order: as good as no fix
-        x, p = self.filter.state, self.filter.covariance
-        prior = 0.5 * float(p[S.X, S.X] + p[S.Y, S.Y])
         zx, zy, var, raised = pseudo_fix((float(x[S.X]), float(x[S.Y])), prior,
                                          (self._dr[0] + ox, self._dr[1] + oy), target_var)
         # The pseudo-fix places the position only: its covariance with the other states is cleared first (the
@@ -450,6 +454,8 @@ class FusionEngine:
                 self._last_fix_t = fix.t
                 if self.fix_log is not None:
                     self.fix_log.append((fix.t, fix.lat_deg, fix.lon_deg, True))
+                fit = self.aligner.fit
+                self._start_var = fit.residual_sigma_m**2 / max(fit.inliers, 1)  # the fit's translation
                 return [self._aligned_pose(name, fix, s, float(pos[2]), prior, state)]
         if self._datum_t0 is not None:
             # Refining the datum: where each fix lands relative to where odometry and IMU put the robot. Over
@@ -461,6 +467,8 @@ class FusionEngine:
                 return []
             residuals = np.array(self._datum_residuals)
             offset = np.median(residuals, axis=0)
+            # the median of n: pi/2 times the variance of their mean (the residuals' own spread)
+            self._start_var = 0.5 * math.pi * float(np.var(residuals[:, :2], axis=0).mean()) / len(residuals)
             self.navsat.shift_map(-offset)
             threshold = _threshold(s.pose_rejection_threshold)
             outlier = np.zeros(len(residuals), dtype=bool)
