@@ -64,11 +64,12 @@ class RunResult:
     duration_s: float
 
 
-def oracle_config(family: str, seed: int, offset_deg: float) -> config_mod.Config:
+def oracle_config(family: str, seed: int, offset_deg: float,
+                  extra: dict[str, Any] | None = None) -> config_mod.Config:
     """The configuration whose global chain knows the family's error model and the compass offset."""
     p = GPS_PRESETS[family]
     return config_mod.load(None, overrides={
-        "sim.seed": seed, "sim.gps_preset": family, "sim.compass_offset_deg": offset_deg,
+        **(extra or {}), "sim.seed": seed, "sim.gps_preset": family, "sim.compass_offset_deg": offset_deg,
         "fusion.navsat.gps_error_model": "fixed", "fusion.navsat.gps_white_sigma_m": p.noise_std_m,
         "fusion.navsat.gps_bias_sigma_m": p.bias_std_m, "fusion.navsat.gps_error_correlation_s": p.bias_tau_s,
         "fusion.navsat.yaw_offset_rad": -math.radians(offset_deg),
@@ -111,11 +112,12 @@ def _nearest(items: list[Any], t: float) -> Any:
     return items[k]
 
 
-def one_run(family: str, seed: int, offset_deg: float, scenario: Scenario | None = None) -> RunResult:
-    """One headless run of the loop (or `scenario`) and every column's end error."""
-    cfg = config_mod.load(None, overrides={"sim.seed": seed, "sim.gps_preset": family,
+def one_run(family: str, seed: int, offset_deg: float, scenario: Scenario | None = None,
+            extra: dict[str, Any] | None = None) -> RunResult:
+    """One headless run of the loop (or `scenario`; `extra` config overrides) and every column's end error."""
+    cfg = config_mod.load(None, overrides={**(extra or {}), "sim.seed": seed, "sim.gps_preset": family,
                                            "sim.compass_offset_deg": offset_deg})
-    oracle_cfg = oracle_config(family, seed, offset_deg)
+    oracle_cfg = oracle_config(family, seed, offset_deg, extra)
     oracle = build_engines(oracle_cfg, [GPS], compiled=True)[GPS]
     watch = _Watch(oracle)
     scenario = scenario or field_loop()

@@ -313,6 +313,10 @@ class NavsatConfig(Section):
     gps_bias_sigma_m: Annotated[float, Field(ge=0, le=100)] | None = None
     # "fixed" with gps_bias_sigma_m: the dead reckoning's drift (a random walk, m^2/s per axis) it assumes
     odometry_drift_m2_per_s: Annotated[float, Field(gt=0, le=10)] = 0.004
+    # The published map estimate takes each fused fix's correction in over this time constant instead of at
+    # once (the filter itself is not delayed): at 1 Hz a 2.5 m white receiver's corrections otherwise add a
+    # quarter to the map track's length in steps. 0: publish the filter's position as it is.
+    gps_smoothing_s: Annotated[float, Field(ge=0, le=60)] = 2.0
     # GPS refused for this long in a row while the fixes of that time agree with one another on where the robot
     # is: the map filter dead reckons on a wrong position it is sure of (a wrong datum, a drift while GPS was
     # out), and its gate would refuse every fix forever. Its position is re-seeded from those fixes. 0: never.

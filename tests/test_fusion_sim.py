@@ -93,7 +93,7 @@ def test_robot_localization_semantics_are_overconfident_on_correlated_fixes(
 
 # GPS error families x seeds x compass offsets, each run headless on a short loop (bench/bench_fusion.py at
 # a smaller size: `python -m bench fusion` runs 3 x 6 x 3 on the thesis loop, table in docs/fusion.md).
-SHORT_LOOP = {"long_leg_m": 20.0, "short_leg_m": 10.0, "duration_s": 120.0}
+SHORT_LOOP = {"long_leg_m": 30.0, "short_leg_m": 15.0, "duration_s": 200.0}
 SEEDS = (1, 2)
 
 

@@ -1,9 +1,11 @@
 """Heading alignment on the simulator: a compass 124 degrees off and drifting 1 degree a minute, GPS at 2.5 Hz.
 
-The default chain aligns the map from motion within the first 30 m, then fuses >= 90 % of the fixes; the map
-track stays as close to the fixes as the truth is (the simulator's fixes are 2.6-3.8 m from the truth by
-median over seeds 1-4: 2 m white per axis and a 1.5 m bias, so no track can be within 2 m of them) and closer
-to the truth than the fixes are (0.6-2.5 m by median on seeds 1-4).
+The GPS is the "neo-m8n" family (sim.gps_preset: the stationary u-blox log's errors, 0.02 m white and 2.2 m
+wandering with tau 60 s), a receiver like the SBAS one of the real robot's recording with a compass 120
+degrees off. The default chain aligns the map from motion within the first 30 m, then fuses >= 90 % of the
+fixes; the map track stays within 2 m of the fixes by median and closer to the truth than the fixes are.
+(Under the phone-like "bias" family the fixes are 2.6-3.8 m from the truth by median, so no track can be
+within 2 m of them; bench/bench_fusion.py covers every family at compass offsets of 0, 90 and 180 degrees.)
 """
 
 from __future__ import annotations
@@ -71,7 +73,7 @@ class Drive:
 def drive(tmp_path_factory: pytest.TempPathFactory) -> Drive:
     cfg = config_mod.load(None, overrides={
         "sim.compass_offset_deg": OFFSET_DEG, "sim.compass_drift_deg_per_min": DRIFT_DEG_PER_MIN,
-        "sim.gps_rate_hz": 2.5})
+        "sim.gps_rate_hz": 2.5, "sim.gps_preset": "neo-m8n"})
     path = tmp_path_factory.mktemp("align") / "loop.mcap"
     # a shorter loop than the thesis's: 200 s, 2 x (30 m + 15 m)
     run_headless(cfg, field_loop(long_leg_m=30.0, short_leg_m=15.0, duration_s=200.0), record=path)
@@ -121,4 +123,4 @@ def test_after_alignment_the_fixes_are_fused_and_the_map_follows_them(drive: Dri
     print(f"\nmedian distance map-fixes {np.median(to_fix):.2f} m, map-truth {np.median(to_truth):.2f} m, "
           f"truth-fixes {np.median(truth_to_fix):.2f} m; fused {drive.after - drive.rejected_after}/{drive.after}")
     assert np.median(to_truth) < np.median(truth_to_fix)
-    assert np.median(to_fix) <= np.median(truth_to_fix) + 0.5
+    assert np.median(to_fix) <= 2.0

@@ -197,6 +197,11 @@ class FusionEngine:
         self._dr_v = 0.0
         self._dr_yaw: float | None = None
         self._start_var: float | None = None  # white-noise variance of the fixes' mean that placed the map (m^2)
+        # Each fused fix moves the map position at once; the published estimate takes that step in over
+        # gps_smoothing_s (exponentially), so the track has no jumps. The filter itself is not delayed.
+        self._smoothing_s = nav.gps_smoothing_s
+        self._bleed = [0.0, 0.0]  # correction (m) still to be taken in at _bleed_t
+        self._bleed_t: float | None = None
         self._last_fix_t: float | None = None
         self._datum_window_s = 0.0 if nav.datum is not None else nav.datum_window_s
         self._datum_t0: float | None = None  # time of the fix that set the datum, while it is being refined
@@ -376,6 +381,11 @@ class FusionEngine:
         out[2, 2] = cov[2, 2] * var / max(horizontal, 1e-12)  # the vertical as much wider as the horizontal
         z = pos.copy()
         z[0], z[1] = zx, zy
+        if self._smoothing_s > 0.0:
+            k = 0.0 if self._bleed_t is None else math.exp(-max(t - self._bleed_t, 0.0) / self._smoothing_s)
+            jump = (self._dr[0] + ox - float(x[S.X]), self._dr[1] + oy - float(x[S.Y]))
+            self._bleed = [k * self._bleed[0] + jump[0], k * self._bleed[1] + jump[1]]
+            self._bleed_t = t
         return z, out
 
     def _corrected(self, made: list[Measurement]) -> list[Measurement]:
@@ -610,9 +620,15 @@ class FusionEngine:
             t = now
         else:
             xs, (p00, p01, p10, p11, pyaw) = self.filter.estimate(None)
+        px, py = float(xs[S.X]), float(xs[S.Y])
+        if self._smoothing_s > 0.0 and self._bleed_t is not None:
+            # the GPS corrections not yet bled in (see _fused_fix), so the published track has no steps
+            k = math.exp(-max(t - self._bleed_t, 0.0) / self._smoothing_s)
+            px -= k * self._bleed[0]
+            py -= k * self._bleed[1]
         lat = lon = None
         if self.navsat is not None and self.navsat.ready:
-            lat, lon, _ = self.navsat.map_to_geodetic((xs[S.X], xs[S.Y], 0.0))
+            lat, lon, _ = self.navsat.map_to_geodetic((px, py, 0.0))
         # positional: FusedState's field order (t, frame, config, x, y, z, yaw, vx, vy, vyaw, cov_xy, var_yaw,
         # roll, pitch, lat, lon); a third cheaper than keywords at 30 Hz per configuration
         silent = tuple(n for n, after_s in self._silence_s if not now - last_seen.get(n, -math.inf) <= after_s)
@@ -620,7 +636,7 @@ class FusionEngine:
             stale = stopped or all(n in silent for n in self._odometry)
         else:
             stale = len(silent) == len(self._silence_s)
-        return FusedState(t, self.frame, self.name, xs[S.X], xs[S.Y], xs[S.Z], xs[S.YAW], xs[S.VX], xs[S.VY],
+        return FusedState(t, self.frame, self.name, px, py, xs[S.Z], xs[S.YAW], xs[S.VX], xs[S.VY],
                           xs[S.VYAW], ((p00, p01), (p10, p11)), pyaw, xs[S.ROLL], xs[S.PITCH], lat, lon, stale,
                           silent, self.aligned, self.heading_offset_rad)
 
