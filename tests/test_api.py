@@ -241,6 +241,12 @@ async def test_state_has_the_fusion_counts_and_rejection_warnings(rig: Rig) -> N
         "odom": {"fused": 500, "rejected": 0, "rejected_streak_s": 0.0},
         "imu": {"fused": 480, "rejected": 1, "rejected_streak_s": 0.0}}}
     assert "gps_model" not in fusion  # nothing learned to report yet
+    rig.bus.get(FUSION_STATUS).publish(FusionStatus(
+        t=time.monotonic(), configs=("wheel+imu+gps",), sensors=("gps",), fused=(40,), rejected=(0,),
+        rejected_streak_s=(0.0,), gps_models=(("wheel+imu+gps", 2.04, 1.38, 97.3, 40),)))
+    await asyncio.sleep(0.1)
+    doc = await (await rig.client.get("/api/state", headers=AUTH)).json()
+    assert doc["fusion"]["gps_model"] == {"white_sigma_m": 2.04, "bias_sigma_m": 1.38, "tau_s": 97.3, "fixes": 40}
 
 
 async def test_record_toggle_starts_and_stops_a_recording(tmp_path) -> None:  # type: ignore[no-untyped-def]

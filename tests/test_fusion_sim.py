@@ -92,9 +92,11 @@ def test_robot_localization_semantics_are_overconfident_on_correlated_fixes(
 
 
 # GPS error families x seeds x compass offsets, each run headless on a short loop (bench/bench_fusion.py at
-# a smaller size: `python -m bench fusion` runs 3 x 6 x 3 on the thesis loop, table in docs/fusion.md).
-SHORT_LOOP = {"long_leg_m": 30.0, "short_leg_m": 15.0, "duration_s": 200.0}
+# a smaller size: `python -m bench fusion` runs 3 x 6 x 3 on the thesis loop, table in docs/fusion.md). The
+# phone's IMU at 10 Hz (SensorServer's default is 5) keeps the six runs cheap.
+SHORT_LOOP = {"long_leg_m": 25.0, "short_leg_m": 12.5, "duration_s": 160.0}
 SEEDS = (1, 2)
+CHEAP = {"sim.phone_rate_hz": 10.0}
 
 
 @pytest.fixture(scope="module")
@@ -102,7 +104,7 @@ def families() -> list[RunResult]:
     """Each family on two seeds, the compass 0, 90 and 180 degrees off in turn."""
     runs = [(fam, seed, OFFSETS_DEG[k % len(OFFSETS_DEG)])
             for k, (fam, seed) in enumerate((f, s) for f in FAMILIES for s in SEEDS)]
-    return [one_run(fam, seed, offset, field_loop(**SHORT_LOOP)) for fam, seed, offset in runs]
+    return [one_run(fam, seed, offset, field_loop(**SHORT_LOOP), CHEAP) for fam, seed, offset in runs]
 
 
 def test_gps_fusion_beats_raw_gps_and_dead_reckoning_and_nears_the_oracle_in_every_family(

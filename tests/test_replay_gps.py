@@ -74,6 +74,12 @@ def test_json_counts_each_sensor_of_each_configuration(outputs: tuple[dict[str, 
     # every fix is fused (the datum window's too) or rejected, but those before the first odometry
     assert n_fixes - 2 <= gps["fused"] + gps["rejected"] <= n_fixes
     assert gps["fused"] > 0.9 * n_fixes and fusion[GPS]["gps_reseeds"] == 0
+    # the GPS error model it learned: from the fixes it fused after the datum window (the simulator's
+    # default receiver: 2 m white, 1.5 m Gauss-Markov)
+    model = fusion[GPS]["gps_model"]
+    assert 0.5 * gps["fused"] < model["fixes"] <= gps["fused"]
+    assert 1.0 < model["white_sigma_m"] < 3.0
+    assert "gps_model" not in fusion["wheel+imu"]
     # the forked replay (the CLI's default) counts as one process does
     assert result.to_json()["fusion"][GPS]["sensors"] == fusion[GPS]["sensors"]
 

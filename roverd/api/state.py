@@ -81,11 +81,11 @@ def _fusion_block(status: FusionStatus | None, glob: str, local: str) -> dict[st
                            "reseeds": status.reseeds if status is not None else 0}
     if main != local:
         out["local"] = {"config": local, "sensors": per.get(local, {})}
-    # the learned GPS error model of the main configuration (null without one)
+    # the learned GPS error model of the main configuration, once it has one
     model = next((m for m in status.gps_models if m[0] == main), None) if status is not None else None
-    out["gps_model"] = None if model is None else {
-        "white_sigma_m": _num(model[1], 3), "bias_sigma_m": _num(model[2], 3),
-        "tau_s": _num(model[3], 1), "fixes": model[4]}
+    if model is not None:
+        out["gps_model"] = {"white_sigma_m": _num(model[1], 3), "bias_sigma_m": _num(model[2], 3),
+                            "tau_s": _num(model[3], 1) if math.isfinite(model[3]) else None, "fixes": model[4]}
     return out
 
 
