@@ -62,6 +62,7 @@ class RunResult:
     true_path_m: float
     closure_m: float
     duration_s: float
+    max_step_m: float = 0.0  # the largest move of ours between two published estimates (30 Hz), after alignment
 
 
 def oracle_config(family: str, seed: int, offset_deg: float,
@@ -149,13 +150,15 @@ def one_run(family: str, seed: int, offset_deg: float, scenario: Scenario | None
     dr_m = math.hypot(ex + de, ey + dn)
     # from the moment ours is aligned (it says so; before, its map is dead reckoning in the compass's frame):
     # NEES each second in ENU metres, path length against the truth's over the same time
-    nees, path, prev = [], 0.0, None
+    nees, path, prev, max_step = [], 0.0, None, 0.0
     next_t = -math.inf
     for st in watch.ours:
         if st.t < first.t or st.lat_deg is None or st.lon_deg is None:
             continue
         if prev is not None:
-            path += math.hypot(st.x_m - prev.x_m, st.y_m - prev.y_m)
+            step = math.hypot(st.x_m - prev.x_m, st.y_m - prev.y_m)
+            path += step
+            max_step = max(max_step, step)
         prev = st
         if st.t >= next_t:
             next_t = st.t + 1.0
@@ -171,7 +174,7 @@ def one_run(family: str, seed: int, offset_deg: float, scenario: Scenario | None
     start_e, start_n = ex - (tr_first.x_m - truth[0].x_m), ey - (tr_first.y_m - truth[0].y_m)
     closure = math.hypot(end_e - start_e, end_n - start_n)
     return RunResult(family, seed, offset_deg, ours_m, oracle_m, raw_m, dr_m, float(np.mean(nees)), path,
-                     true_path, closure, end.t)
+                     true_path, closure, end.t, max_step)
 
 
 _M_PER_DEG_LAT = 111_132.0
