@@ -119,7 +119,7 @@ def test_gps_fusion_is_consistent_and_its_track_is_smooth(families: list[RunResu
     nees = float(np.mean([r.nees for r in families]))
     assert chi2.ppf(0.025, 2 * samples) / samples < nees < chi2.ppf(0.975, 2 * samples) / samples
     # No jagged jumps: at 30 Hz the rover moves under 3 cm per estimate, and each fix's correction is taken in
-    # over gps_smoothing_s (without it the steps were 0.1-2.7 m). The path of the map track is the truth's
+    # over gps_smoothing_s (at once, each was a step of ~0.1 m, up to 0.45 m). The path of the map track is the truth's
     # within 5 % over the thesis loop (the bench); over this shorter loop the first minute after alignment,
     # while the GPS model still learns, is a larger share (measured 3.8-10.2 %).
     for r in families:
