@@ -10,7 +10,9 @@ The thesis's loop runs headless (the daemon's own nodes on the simulator's clock
 - raw GPS: the mean of the last 10 fixes' errors (each fix against the truth at its time);
 - dead reckoning: `wheel+imu` placed on the map where ours stood and faced when its heading became known;
 - NEES of ours (mean over the run, sampled each second), path length of ours against the truth's, and the
-  thesis's loop-closure error of ours (end minus start).
+  thesis's loop closure of ours (its end against where it puts the start): an error only where the true loop
+  closes, as the thesis loop does (to 0.03-0.13 m); the quick mode's 200 s loop ends 13 m from its start
+  in the parking lot, so there that column is mostly the truth's own.
 
 `python -m bench fusion` prints one row per family and the goals: ours <= 1.15 x oracle and below raw GPS and
 dead reckoning in every family, NEES inside the 95 % band, path length within 5 %.
