@@ -316,6 +316,21 @@ class NavsatConfig(Section):
     # simulator's Gauss-Markov bias; stationary receivers' error autocorrelation bends near a minute and
     # keeps a tail of several.
     gps_error_correlation_s: Annotated[float, Field(ge=0, le=3600)] = 100.0
+    # How each fused fix's variance is found. "learned" (core/gps_model.py): white + Gauss-Markov error whose
+    # sigmas and time constant a bank of filters over a grid of hypotheses learns online from the fixes
+    # against dead reckoning; the fix's own covariance is then used only to gate outliers.
+    # "fixed": the fix's own covariance scaled by gps_error_correlation_s as above, or, when
+    # gps_bias_sigma_m is set, gps_white_sigma_m^2 + gps_bias_sigma_m^2 (1 + rho) / (1 - rho) per axis
+    # (a known receiver: the benchmark's oracle).
+    gps_error_model: Literal["learned", "fixed"] = "learned"
+    gps_white_sigma_m: Annotated[float, Field(ge=0, le=100)] = 0.0
+    gps_bias_sigma_m: Annotated[float, Field(ge=0, le=100)] | None = None
+    # "fixed" with gps_bias_sigma_m: the dead reckoning's drift (a random walk, m^2/s per axis) it assumes
+    odometry_drift_m2_per_s: Annotated[float, Field(gt=0, le=10)] = 0.004
+    # The published map estimate takes each fused fix's correction in over this time constant instead of at
+    # once (the filter itself is not delayed): at 1 Hz a 2.5 m white receiver's corrections otherwise add a
+    # quarter to the map track's length in steps. 0: publish the filter's position as it is.
+    gps_smoothing_s: Annotated[float, Field(ge=0, le=60)] = 2.0
     # GPS refused for this long in a row while the fixes of that time agree with one another on where the robot
     # is: the map filter dead reckons on a wrong position it is sure of (a wrong datum, a drift while GPS was
     # out), and its gate would refuse every fix forever. Its position is re-seeded from those fixes. 0: never.
@@ -443,6 +458,10 @@ class SimConfig(Section):
     right_motor_reversed: bool = False
     left_encoder_reversed: bool = False
     right_encoder_reversed: bool = False
+    # The simulated GPS's error family (roverd.sim.sensors.GPS_PRESETS): "white" (2.5 m white, 0.3 m bias),
+    # "bias" (2 m white, a 1.5 m Gauss-Markov bias with tau 100 s) or "neo-m8n" (the stationary u-blox log's
+    # errors: 0.02 m white, 2.2 m wandering with tau 60 s).
+    gps_preset: Literal["white", "bias", "neo-m8n"] = "bias"
 
 
 class ShutdownConfig(Section):

@@ -2,6 +2,8 @@
 
 One headless run of the loop (default simulator noise, seed 1) is recorded once per session and replayed; the
 assertions are the issue's goals: loop-closure errors and the global filter's covariance matching its error.
+Then the GPS error families (sim.gps_preset) on a short loop: the global estimate against an oracle, raw GPS
+and dead reckoning, all absolute end errors (bench/bench_fusion.py).
 """
 
 from __future__ import annotations
@@ -13,8 +15,10 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
+from bench.bench_fusion import FAMILIES, OFFSETS_DEG, RunResult, one_run, summarize
+from bench.bench_fusion import table as family_table
 from roverd import config as config_mod
-from roverd.replay import ReplayResult, nearest_truth, replay, table
+from roverd.replay import ReplayResult, replay, table
 from roverd.sim.headless import HeadlessRun, run_headless
 from roverd.sim.phone import PhoneTiming
 from roverd.sim.scenarios import field_loop
@@ -79,63 +83,48 @@ def test_robot_localization_semantics_are_overconfident_on_correlated_fixes(
     loop: tuple[HeadlessRun, Path, ReplayResult],
 ) -> None:
     _, path, _ = loop
-    rl = config_mod.load(None, overrides={"fusion.navsat.gps_error_correlation_s": 0.0,
+    rl = config_mod.load(None, overrides={"fusion.navsat.gps_error_model": "fixed",
+                                          "fusion.navsat.gps_error_correlation_s": 0.0,
                                           "fusion.navsat.uncertain_datum": False})
     result = replay(str(path), rl, [GPS])
     nees = np.array([e[3] for e in result.errors(GPS, every_s=1.0)])
     assert float(nees.mean()) > nees_band(2, INDEPENDENT_SAMPLES)[1]
 
 
-SEEDS = range(1, 7)
+# The GPS error families headless on a shorter loop (200 s), one seed each and the compass 0, 90 and 180
+# degrees off in turn: bench/bench_fusion.py at a smaller size (`python -m bench fusion` runs 3 families x 6
+# seeds x 3 offsets on the thesis loop and holds each family to the goals; its table is in docs/fusion.md).
+# Three runs are too few to hold each family to its own goals (one run's end error is one draw of a bias that
+# wanders over minutes), so the goals are held over the three together, and per run what one run does show.
+SHORT_LOOP = {"long_leg_m": 30.0, "short_leg_m": 15.0, "duration_s": 200.0}
 
 
 @pytest.fixture(scope="module")
-def six_seeds(tmp_path_factory: pytest.TempPathFactory) -> dict[int, ReplayResult]:
-    """The loop under six noise draws: one seed says little about errors correlated over minutes."""
-    out = {}
-    for seed in SEEDS:
-        cfg = config_mod.load(None, overrides={"sim.seed": seed})
-        path = tmp_path_factory.mktemp(f"seed{seed}") / "loop.mcap"
-        run_headless(cfg, field_loop(), record=path)
-        out[seed] = replay(str(path), cfg, ["wheel+imu", GPS])
-    return out
+def families() -> list[RunResult]:
+    return [one_run(fam, k + 1, OFFSETS_DEG[k], field_loop(**SHORT_LOOP)) for k, fam in enumerate(FAMILIES)]
 
 
-def _raw_gps_drift(result: ReplayResult) -> float:
-    """|mean fix error over the last 30 s - over the first 10 s|, m: what the GPS alone says about closure."""
-    nav = result.navsat[GPS]
-    errs = []
-    for f in result.fixes:
-        tr = nearest_truth(result.truth, f.t)
-        assert tr.lat_deg is not None and tr.lon_deg is not None
-        fx, fy, _ = nav.geodetic_to_map(f.lat_deg, f.lon_deg, 0.0)
-        tx, ty, _ = nav.geodetic_to_map(tr.lat_deg, tr.lon_deg, 0.0)
-        errs.append((f.t, fx - tx, fy - ty))
-    e = np.array(errs)
-    start = e[e[:, 0] < e[0, 0] + 10.0, 1:].mean(axis=0)
-    end = e[e[:, 0] > e[-1, 0] - 30.0, 1:].mean(axis=0)
-    return float(np.hypot(*(end - start)))
+def test_gps_fusion_beats_raw_gps_and_dead_reckoning_and_nears_the_oracle(families: list[RunResult]) -> None:
+    print("\n" + family_table(summarize(families)))
+    print("largest steps of the map track (m):", [round(r.max_step_m, 3) for r in families])
+    ours = np.mean([r.ours_m for r in families])
+    assert ours <= 1.15 * np.mean([r.oracle_m for r in families])
+    assert ours < np.mean([r.raw_m for r in families])
+    assert ours < np.mean([r.dead_reckoning_m for r in families])
 
 
-def test_gps_fusion_over_six_seeds_beats_gps_alone_and_dead_reckoning_on_average(
-    six_seeds: dict[int, ReplayResult],
-) -> None:
-    gps = np.array([_closure(r, GPS) for r in six_seeds.values()])
-    dead = np.array([_closure(r, "wheel+imu") for r in six_seeds.values()])
-    raw = np.array([_raw_gps_drift(r) for r in six_seeds.values()])
-    print("\nseed  raw GPS drift  wheel+imu  wheel+imu+gps (m)\n" + "\n".join(
-        f"{s:4d}  {a:13.2f}  {b:9.2f}  {c:13.2f}" for s, a, b, c in zip(SEEDS, raw, dead, gps, strict=True)))
-    assert gps.mean() < dead.mean() and gps.mean() < raw.mean()
-    assert gps.mean() <= 1.5  # r_l's process noise and white fixes gave 2.4 m on these seeds
-    # never far worse than the better of the two information sources it combines
-    assert np.all(gps <= np.minimum(dead, raw) + 1.5)
-
-
-@pytest.mark.xfail(strict=True, reason="the simulated GPS bias decorrelates over the loop (Gauss-Markov, tau "
-                   "100 s, 1.5 m): fixes at the end disagree with those at the start by 1.2-5 m, so on some seeds "
-                   "neither source closes to 0.5 m; see docs/fusion.md")
-def test_gps_loop_closure_goal_half_a_metre_on_every_seed(six_seeds: dict[int, ReplayResult]) -> None:
-    assert max(_closure(r, GPS) for r in six_seeds.values()) <= 0.5
+def test_gps_fusion_is_consistent_and_its_track_is_smooth(families: list[RunResult]) -> None:
+    # the mean NEES of the three runs against the band of their independent looks (5 per 333 s)
+    samples = sum(max(1, round(5 * r.duration_s / 333.0)) for r in families)
+    nees = float(np.mean([r.nees for r in families]))
+    assert chi2.ppf(0.025, 2 * samples) / samples < nees < chi2.ppf(0.975, 2 * samples) / samples
+    # No jagged jumps: at 30 Hz the rover moves under 3 cm per estimate, and each fix's correction is taken in
+    # over gps_smoothing_s (at once, each was a step of ~0.1 m, up to 0.45 m). The path of the map track is the truth's
+    # within 5 % over the thesis loop (the bench); over this shorter loop the first minute after alignment,
+    # while the GPS model still learns, is a larger share (measured 3.8-10.2 %).
+    for r in families:
+        assert r.max_step_m <= 0.15, r
+    assert sum(r.path_m for r in families) <= 1.10 * sum(r.true_path_m for r in families)
 
 
 @pytest.mark.slow

@@ -39,6 +39,7 @@ from roverd.core.ekf import (
 )
 from roverd.core.ekf2d import Ekf2d
 from roverd.core.fusion_history import FusionHistory
+from roverd.core.gps_model import GpsErrorModel, GpsModelParams, pseudo_fix
 from roverd.core.measurement import (
     ImuParams,
     ImuSensor,
@@ -179,6 +180,25 @@ class FusionEngine:
             for n, s in self.sensors.items()}
         self.navsat: NavSat | None = None
         self.gps_correlation_s = nav.gps_error_correlation_s
+        # the fused fixes' variance: learned online, or a fixed model (white + Gauss-Markov, or the fix's own)
+        self.gps_model: GpsErrorModel | None = None
+        if has_gps and nav.gps_error_model == "learned":
+            self.gps_model = GpsErrorModel()
+        elif has_gps and nav.gps_bias_sigma_m is not None:  # a known receiver: a bank of one
+            self.gps_model = GpsErrorModel(GpsModelParams(
+                white_sigmas_m=(nav.gps_white_sigma_m,), bias_sigmas_m=(nav.gps_bias_sigma_m,),
+                taus_s=(max(nav.gps_error_correlation_s, 1e-3),),
+                odometry_drifts_m2_per_s=(nav.odometry_drift_m2_per_s,)))
+        self._dr = [0.0, 0.0]  # dead reckoning in the map frame's axes (m), what the GPS model measures against
+        self._dr_t: float | None = None
+        self._dr_v = 0.0
+        self._dr_yaw: float | None = None
+        self._start_var: float | None = None  # white-noise variance of the fixes' mean that placed the map (m^2)
+        # Each fused fix moves the map position at once; the published estimate takes that step in over
+        # gps_smoothing_s (exponentially), so the track has no jumps. The filter itself is not delayed.
+        self._smoothing_s = nav.gps_smoothing_s
+        self._bleed = [0.0, 0.0]  # correction (m) still to be taken in at _bleed_t
+        self._bleed_t: float | None = None
         self._last_fix_t: float | None = None
         self._datum_window_s = 0.0 if nav.datum is not None else nav.datum_window_s
         self._datum_t0: float | None = None  # time of the fix that set the datum, while it is being refined
@@ -269,10 +289,14 @@ class FusionEngine:
                     self._shared.put(msg, key, made)
             if self.aligner is not None and self._raw_yaw is not None:
                 self.aligner.add_motion(msg.t, msg.vx_mps, self._raw_yaw)
+            if self.gps_model is not None:
+                self._dead_reckon(msg.t, msg.vx_mps)
             return made
         if s.kind == "odometry" and isinstance(msg, BagOdometry):
             if self.aligner is not None and self._raw_yaw is not None:
                 self.aligner.add_motion(msg.t, msg.linear_mps[0], self._raw_yaw)
+            if self.gps_model is not None:
+                self._dead_reckon(msg.t, msg.linear_mps[0])
             # nav_msgs/Odometry: the twist in child_frame_id with its full 6x6 covariance.
             return [twist_measurement(msg.t, msg.linear_mps, msg.angular_rps, np.reshape(msg.twist_cov, (6, 6)),
                                       config, mounting=self._mountings[name], state_angular_rps=self._omega(name),
@@ -301,6 +325,65 @@ class FusionEngine:
         if s.kind == "gps" and isinstance(msg, GpsFix) and self.navsat is not None:
             return self._gps(name, s, msg, self.filter.state)
         return []
+
+    def _dead_reckon(self, t: float, v_forward_mps: float) -> None:
+        """Advance the GPS model's dead reckoning: the last forward speed along the map yaw of then."""
+        if self._dr_t is not None and self._dr_yaw is not None and t > self._dr_t:
+            d = self._dr_v * (t - self._dr_t)
+            self._dr[0] += d * math.cos(self._dr_yaw)
+            self._dr[1] += d * math.sin(self._dr_yaw)
+        if self._dr_t is None or t >= self._dr_t:
+            self._dr_t, self._dr_v = t, v_forward_mps
+            # the map yaw: the aligned IMU's (cheap), else the filter's (a configured heading)
+            if self.aligner is not None:
+                self._dr_yaw = None if self._raw_yaw is None else self._raw_yaw + self.aligner.offset_rad
+            elif self.filter.initialized:
+                self._dr_yaw = float(self.filter.state[S.YAW])
+
+    def _fused_fix(self, t: float, pos: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The position and covariance a fix is fused with: its errors are correlated in time.
+
+        Learned or known (white + Gauss-Markov) model: the pseudo-fix that puts the filter's position where
+        the model's bank has the robot (dead reckoning + its offset), as uncertain as the bank says. Else the
+        fix's own covariance widened by the correlation factor of gps_error_correlation_s.
+        """
+        if self.gps_model is None:
+            dt = None if self._last_fix_t is None else t - self._last_fix_t
+            return pos, cov * correlated_variance_factor(dt, self.gps_correlation_s)
+        x, p = self.filter.state, self.filter.covariance
+        prior = 0.5 * float(p[S.X, S.X] + p[S.Y, S.Y])
+        # the bank starts where the filter is (the datum or the heading fit placed it), not from nothing
+        start_var = self._start_var if self._start_var is not None else prior
+        self.gps_model.begin((float(x[S.X]) - self._dr[0], float(x[S.Y]) - self._dr[1]), start_var)
+        ox, oy, target_var = self.gps_model.fuse(t, (float(pos[0]) - self._dr[0], float(pos[1]) - self._dr[1]))
+        if not math.isfinite(target_var):
+            return pos, cov * UNKNOWN_POSITION_VAR_M2  # out of order: as good as no fix
+        zx, zy, var, raised = pseudo_fix((float(x[S.X]), float(x[S.Y])), prior,
+                                         (self._dr[0] + ox, self._dr[1] + oy), target_var)
+        # The pseudo-fix places the position only: its covariance with the other states is cleared first (the
+        # map position does not enter the motion model, so nothing is lost for prediction), or the jump to the
+        # bank's estimate would also turn the velocity and yaw and the track would drift off between fixes.
+        # A filter surer than the bank (its process noise grew the variance less than the GPS error's
+        # correlation keeps it) has its position variance raised to `raised`.
+        k = math.sqrt(raised / max(prior, 1e-12)) if raised > prior else 1.0
+        xy = p[np.ix_([S.X, S.Y], [S.X, S.Y])] * (k * k)
+        p[[S.X, S.Y], :] = 0.0
+        p[:, [S.X, S.Y]] = 0.0
+        p[np.ix_([S.X, S.Y], [S.X, S.Y])] = xy
+        self.filter.set_state(x, p, self.filter.last_time if self.filter.last_time is not None else t)
+        out = cov.copy()
+        horizontal = 0.5 * (cov[0, 0] + cov[1, 1])
+        out[:2, :2] = np.eye(2) * var
+        out[2, :2] = out[:2, 2] = 0.0
+        out[2, 2] = cov[2, 2] * var / max(horizontal, 1e-12)  # the vertical as much wider as the horizontal
+        z = pos.copy()
+        z[0], z[1] = zx, zy
+        if self._smoothing_s > 0.0:
+            k = 0.0 if self._bleed_t is None else math.exp(-max(t - self._bleed_t, 0.0) / self._smoothing_s)
+            jump = (self._dr[0] + ox - float(x[S.X]), self._dr[1] + oy - float(x[S.Y]))
+            self._bleed = [k * self._bleed[0] + jump[0], k * self._bleed[1] + jump[1]]
+            self._bleed_t = t
+        return z, out
 
     def _corrected(self, made: list[Measurement]) -> list[Measurement]:
         """IMU measurements with the heading offset added to their yaw (the map frame is then ENU)."""
@@ -385,6 +468,8 @@ class FusionEngine:
                 self._last_fix_t = fix.t
                 if self.fix_log is not None:
                     self.fix_log.append((fix.t, fix.lat_deg, fix.lon_deg, True))
+                fit = self.aligner.fit
+                self._start_var = fit.residual_sigma_m**2 / max(fit.inliers, 1)  # the fit's translation
                 return [self._aligned_pose(name, fix, config, float(pos[2]), prior, state)]
         if self._datum_t0 is not None:
             # Refining the datum: where each fix lands relative to where odometry and IMU put the robot. Over
@@ -396,6 +481,8 @@ class FusionEngine:
                 return []
             residuals = np.array(self._datum_residuals)
             offset = np.median(residuals, axis=0)
+            # the median of n: pi/2 times the variance of their mean (the residuals' own spread)
+            self._start_var = 0.5 * math.pi * float(np.var(residuals[:, :2], axis=0).mean()) / len(residuals)
             self.navsat.shift_map(-offset)
             threshold = _threshold(s.pose_rejection_threshold)
             outlier = np.zeros(len(residuals), dtype=bool)
@@ -438,12 +525,11 @@ class FusionEngine:
                     self._refuse(name, fix)
                     return []
         self._refused_fixes.clear()  # this fix is fused: the streak, if any, is over
-        factor = correlated_variance_factor(
-            None if self._last_fix_t is None else fix.t - self._last_fix_t, self.gps_correlation_s)
+        fused_pos, fused_cov = self._fused_fix(fix.t, pos, cov)
         self._last_fix_t = fix.t
         if self.fix_log is not None:
             self.fix_log.append((fix.t, fix.lat_deg, fix.lon_deg, True))
-        return [position_measurement(fix.t, pos, cov * factor, config, gate=self.gate, source=name)]
+        return [position_measurement(fix.t, fused_pos, fused_cov, config, gate=self.gate, source=name)]
 
     def _refuse(self, name: str, fix: GpsFix) -> None:
         """Count a fix the gate refused."""
@@ -496,6 +582,8 @@ class FusionEngine:
         if self.history is not None:
             self.history = FusionHistory(self.filter, self.cfg.history_length_s)  # no rewinding past the re-seed
         self.reseeds += 1
+        if self.gps_model is not None:
+            self.gps_model.shift()
         window.clear()
         log.warning("event=gps_reseed config=%s fixes=%d shift_x=%.2f shift_y=%.2f: the map position was refused "
                     "by GPS for %.0f s; re-seeded from the fixes", self.name, n, median[0], median[1],
@@ -536,9 +624,15 @@ class FusionEngine:
             t = now
         else:
             xs, (p00, p01, p10, p11, pyaw) = self.filter.estimate(None)
+        px, py = float(xs[S.X]), float(xs[S.Y])
+        if self._smoothing_s > 0.0 and self._bleed_t is not None:
+            # the GPS corrections not yet bled in (see _fused_fix), so the published track has no steps
+            k = math.exp(-max(t - self._bleed_t, 0.0) / self._smoothing_s)
+            px -= k * self._bleed[0]
+            py -= k * self._bleed[1]
         lat = lon = None
         if self.navsat is not None and self.navsat.ready:
-            lat, lon, _ = self.navsat.map_to_geodetic((xs[S.X], xs[S.Y], 0.0))
+            lat, lon, _ = self.navsat.map_to_geodetic((px, py, 0.0))
         # positional: FusedState's field order (t, frame, config, x, y, z, yaw, vx, vy, vyaw, cov_xy, var_yaw,
         # roll, pitch, lat, lon); a third cheaper than keywords at 30 Hz per configuration
         silent = tuple(n for n, after_s in self._silence_s if not now - last_seen.get(n, -math.inf) <= after_s)
@@ -546,7 +640,7 @@ class FusionEngine:
             stale = stopped or all(n in silent for n in self._odometry)
         else:
             stale = len(silent) == len(self._silence_s)
-        return FusedState(t, self.frame, self.name, xs[S.X], xs[S.Y], xs[S.Z], xs[S.YAW], xs[S.VX], xs[S.VY],
+        return FusedState(t, self.frame, self.name, px, py, xs[S.Z], xs[S.YAW], xs[S.VX], xs[S.VY],
                           xs[S.VYAW], ((p00, p01), (p10, p11)), pyaw, xs[S.ROLL], xs[S.PITCH], lat, lon, stale,
                           silent, self.aligned, self.heading_offset_rad)
 
@@ -658,7 +752,9 @@ class FusionNode:
         self._out_status.publish(FusionStatus(
             now, tuple(r[0] for r in rows), tuple(r[1] for r in rows), tuple(r[2] for r in rows),
             tuple(r[3] for r in rows), tuple(r[4] for r in rows), warnings,
-            sum(e.reseeds for e in self.engines.values())))
+            sum(e.reseeds for e in self.engines.values()),
+            tuple((n, m.white_sigma_m, m.bias_sigma_m, m.tau_s, m.fixes) for n, e in self.engines.items()
+                  if e.gps_model is not None for m in (e.gps_model.learned(),))))
 
     async def run(self) -> None:
         """Step at the local configuration's frequency."""
