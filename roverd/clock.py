@@ -1,0 +1,202 @@
+"""The one clock of a daemon: live on the monotonic wall clock, headless and in tests on virtual time.
+
+Every component that reads the time for behaviour (stamps, deadlines, the deadman, rates) asks its `Clock`:
+`now()` (monotonic seconds) and `sleep(dt)`. `MonotonicClock` is the live one. `VirtualClock` keeps virtual
+seconds; the event loop it makes (`VirtualClock.run(coro)`, `new_loop()`) reads its `time()` from that clock,
+so `asyncio.sleep`, `loop.call_later`, `asyncio.timeout` and `asyncio.wait(timeout=)` all follow virtual time
+without any call site knowing. When nothing is ready to run the loop jumps virtual time to its next timer:
+a simulated minute takes as long as the CPU needs for the work in it, not a minute.
+
+Real I/O still works on the virtual loop (the simulated Arduino's pseudo-terminal, the phone's WebSocket, the
+HTTP API): before each jump the selector is polled at once and once more for `real_poll_s` of real time, so
+data already written by one side is read at the virtual instant it was sent. A pty hands bytes over through
+the kernel's workqueue: usually within 0.1 ms, but on a loaded machine tens of ms later, so a writer to a
+local peer calls `note_sent()`; then the next jump waits (real time, up to `FLIGHT_TIMEOUT_S`) until some
+descriptor is ready. The Arduino link and the simulated Arduino do. Loopback sockets deliver within the send
+call. Data slower than these windows is not lost, only read at a later virtual instant. While a job runs in an executor thread (`asyncio.to_thread`, `getaddrinfo`) virtual time does not
+jump at all: the loop waits in real time, so a thread's work never looks like a timeout. Child processes are
+not followed (HIL follows simavr's own clock instead). With nothing scheduled and no job out, the loop blocks
+on real I/O as an ordinary loop does.
+
+On a virtual loop asyncio's debug-mode slow-callback check measures virtual time, which callbacks never
+advance: a blocking call is not reported there.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import select
+import selectors
+import time
+from collections.abc import Callable, Coroutine
+from concurrent.futures import Executor
+from typing import Any, Protocol, TypeVar
+
+T = TypeVar("T")
+
+REAL_POLL_S = 0.0002  # real wait for data in flight before virtual time jumps (a pty delivers within ~0.1 ms)
+FLIGHT_TIMEOUT_S = 0.05  # real wait, after note_sent(), for the bytes to reach their reader before a jump
+EXECUTOR_POLL_S = 0.002  # real wait per loop pass while an executor job is out (virtual time stands still)
+
+
+class Clock(Protocol):
+    """Monotonic seconds and a sleep on the same time base."""
+
+    def now(self) -> float:
+        """Monotonic time, s."""
+        ...
+
+    async def sleep(self, dt_s: float) -> None:
+        """Wait dt_s seconds of this clock's time."""
+        ...
+
+
+class MonotonicClock:
+    """The live clock: `time.monotonic()`, which is also what a standard asyncio loop's `time()` reads."""
+
+    def now(self) -> float:
+        """time.monotonic(), s."""
+        return time.monotonic()
+
+    async def sleep(self, dt_s: float) -> None:
+        """asyncio.sleep(dt_s)."""
+        await asyncio.sleep(dt_s)
+
+    def __repr__(self) -> str:
+        return "MonotonicClock()"
+
+
+MONOTONIC = MonotonicClock()
+
+
+class VirtualClock:
+    """Virtual seconds, advanced by its event loop (or by hand with `advance_to` when no loop runs)."""
+
+    def __init__(self, start_s: float = 0.0, real_poll_s: float = REAL_POLL_S) -> None:
+        self._now_s = start_s
+        self.real_poll_s = real_poll_s
+        self.jumps = 0  # how many times the loop jumped to its next timer
+
+    def now(self) -> float:
+        """The virtual time, s."""
+        return self._now_s
+
+    async def sleep(self, dt_s: float) -> None:
+        """asyncio.sleep(dt_s) on the running loop, which must be this clock's."""
+        loop = asyncio.get_running_loop()
+        if not isinstance(loop, VirtualTimeLoop) or loop.clock is not self:
+            raise RuntimeError("VirtualClock.sleep outside the loop of that clock")
+        await asyncio.sleep(dt_s)
+
+    def advance_to(self, t_s: float) -> None:
+        """Move virtual time forward to t_s, s (a driver that steps time itself; never backwards)."""
+        if t_s < self._now_s:
+            raise ValueError(f"virtual time cannot go back from {self._now_s} to {t_s}")
+        self._now_s = t_s
+
+    def new_loop(self) -> VirtualTimeLoop:
+        """An event loop that runs on this clock."""
+        return VirtualTimeLoop(self)
+
+    def run(self, main: Coroutine[Any, Any, T], debug: bool | None = None) -> T:
+        """asyncio.run(main) on a loop of this clock."""
+        with asyncio.Runner(debug=debug, loop_factory=self.new_loop) as runner:
+            return runner.run(main)
+
+    def __repr__(self) -> str:
+        return f"VirtualClock(now={self._now_s:.6f})"
+
+
+def note_sent() -> None:
+    """Tell the running loop that bytes were just written to a reader in this process (a pty peer).
+
+    On a virtual loop the next jump of virtual time then waits until they have arrived; elsewhere a no-op.
+    """
+    loop = asyncio.get_running_loop()
+    if isinstance(loop, VirtualTimeLoop):
+        loop.in_flight = True
+
+
+class _VirtualSelector(selectors.BaseSelector):
+    """The loop's selector: real readiness first, then a jump of virtual time instead of a real wait."""
+
+    def __init__(self, clock: VirtualClock, busy: Callable[[], bool], in_flight: Callable[[], bool]) -> None:
+        self._inner = selectors.DefaultSelector()
+        self._clock = clock
+        self._busy = busy
+        self._in_flight = in_flight
+
+    def register(self, fileobj: Any, events: int, data: Any = None) -> selectors.SelectorKey:
+        return self._inner.register(fileobj, events, data)
+
+    def unregister(self, fileobj: Any) -> selectors.SelectorKey:
+        return self._inner.unregister(fileobj)
+
+    def modify(self, fileobj: Any, events: int, data: Any = None) -> selectors.SelectorKey:
+        return self._inner.modify(fileobj, events, data)
+
+    def get_key(self, fileobj: Any) -> selectors.SelectorKey:
+        return self._inner.get_key(fileobj)
+
+    def get_map(self) -> Any:
+        return self._inner.get_map()
+
+    def close(self) -> None:
+        self._inner.close()
+
+    def _wait_real(self, timeout_s: float) -> list[tuple[selectors.SelectorKey, int]]:
+        # epoll and poll count their timeout in whole milliseconds; the epoll descriptor itself is readable
+        # when an event is pending, so select() on it waits with microsecond resolution.
+        fileno = getattr(self._inner, "fileno", None)
+        if fileno is None:
+            return self._inner.select(timeout_s)
+        select.select([fileno()], [], [], timeout_s)
+        return self._inner.select(0)
+
+    def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
+        # timeout is how long asyncio would wait: 0 (work is ready), None (no timer), or until the next timer.
+        events = self._inner.select(0)
+        if events or timeout is not None and timeout <= 0:
+            if events:
+                self._in_flight()  # something arrived: the bytes noted in flight, as likely as not
+            return events
+        if self._busy():
+            # A thread is working for the loop: wait for it in real time, virtual time stands still.
+            return self._wait_real(EXECUTOR_POLL_S if timeout is None else min(timeout, EXECUTOR_POLL_S))
+        events = self._wait_real(FLIGHT_TIMEOUT_S if self._in_flight() else self._clock.real_poll_s)
+        if events:
+            return events
+        if timeout is None:
+            return self._inner.select(None)  # nothing will ever happen in virtual time: wait for real I/O
+        self._clock.advance_to(self._clock.now() + timeout)
+        self._clock.jumps += 1
+        return []
+
+
+class VirtualTimeLoop(asyncio.SelectorEventLoop):
+    """A selector event loop whose `time()` is a VirtualClock's, jumping to the next timer when idle."""
+
+    def __init__(self, clock: VirtualClock) -> None:
+        self.clock = clock
+        self._executor_jobs = 0
+        self.in_flight = False  # note_sent() was called since the last wait for I/O
+        super().__init__(_VirtualSelector(clock, lambda: self._executor_jobs > 0, self._take_in_flight))
+
+    def _take_in_flight(self) -> bool:
+        flight, self.in_flight = self.in_flight, False
+        return flight
+
+    def time(self) -> float:
+        """The virtual time, s."""
+        return self.clock.now()
+
+    def run_in_executor(self, executor: Executor | None, func: Callable[..., T], *args: Any) -> asyncio.Future[T]:
+        """As asyncio's, and virtual time does not jump until the job is done."""
+        fut = super().run_in_executor(executor, func, *args)
+        self._executor_jobs += 1
+
+        def done(_: asyncio.Future[T]) -> None:
+            self._executor_jobs -= 1
+
+        fut.add_done_callback(done)
+        return fut
