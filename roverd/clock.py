@@ -13,10 +13,12 @@ data already written by one side is read at the virtual instant it was sent. A p
 the kernel's workqueue: usually within 0.1 ms, but on a loaded machine tens of ms later, so a writer to a
 local peer calls `note_sent()`; then the next jump waits (real time, up to `FLIGHT_TIMEOUT_S`) until some
 descriptor is ready. The Arduino link and the simulated Arduino do. Loopback sockets deliver within the send
-call. Data slower than these windows is not lost, only read at a later virtual instant. While a job runs in an executor thread (`asyncio.to_thread`, `getaddrinfo`) virtual time does not
-jump at all: the loop waits in real time, so a thread's work never looks like a timeout. Child processes are
-not followed (HIL follows simavr's own clock instead). With nothing scheduled and no job out, the loop blocks
-on real I/O as an ordinary loop does.
+call. Data slower than these windows is not lost, only read at a later virtual instant.
+
+While a job runs in an executor thread (`asyncio.to_thread`, `getaddrinfo`) virtual time does not jump at all:
+the loop waits in real time, so a thread's work never looks like a timeout. Child processes are not followed
+(HIL follows simavr's own clock instead). With nothing scheduled and no job out, the loop blocks on real I/O
+as an ordinary loop does.
 
 On a virtual loop asyncio's debug-mode slow-callback check measures virtual time, which callbacks never
 advance: a blocking call is not reported there.
