@@ -16,7 +16,8 @@ import sys
 import time
 
 from roverd import config as config_mod
-from roverd.calibrate import CalibrationDaemon, Probe, run_in_daemon
+from roverd.app import Daemon
+from roverd.config import Config
 from roverd.host import RunOptions
 
 LOAD_SCRIPT = r"""
@@ -43,8 +44,8 @@ def _percentile(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, round(q * (len(ordered) - 1)))]
 
 
-async def _measure(daemon: CalibrationDaemon, probe: Probe, phase_s: float, clients: int) -> dict[str, list[float]]:
-    assert daemon.components is not None  # the procedure runs as a service of what build made
+async def _measure(daemon: Daemon, phase_s: float, clients: int) -> dict[str, list[float]]:
+    assert daemon.components is not None  # the measurement runs as a service of what build made
     drive = daemon.components.drive
     await asyncio.sleep(1.0)  # the link and the phone connect, the fusion starts
     out: dict[str, list[float]] = {}
@@ -71,16 +72,31 @@ async def _measure(daemon: CalibrationDaemon, probe: Probe, phase_s: float, clie
     return out
 
 
+async def _in_daemon(cfg: Config, phase_s: float, clients: int) -> dict[str, list[float]]:
+    """The whole daemon (HTTP API included) with the measurement as one more service; stopped when it ends."""
+    daemon = Daemon(cfg, RunOptions(sim=True))
+    out: dict[str, list[float]] = {}
+
+    async def measure() -> None:
+        try:
+            out.update(await _measure(daemon, phase_s, clients))
+        finally:
+            daemon.request_stop("bench_done")
+
+    daemon.add_service("bench_control", measure, restart=False)
+    await daemon.run()
+    if not out:
+        raise RuntimeError("the daemon stopped before the measurement finished")
+    return out
+
+
 def run(quick: bool = False) -> dict[str, float | int | str]:
     """Drive-loop period jitter p50/p99 (ms) idle and busy, and the busy/idle p99 ratio."""
     phase_s = 4.0 if quick else 15.0
     clients = 8
     cfg = config_mod.load(None, overrides={"api.port": 0, "log.level": "warning"})
 
-    async def proc(d: CalibrationDaemon, p: Probe) -> dict[str, list[float]]:
-        return await _measure(d, p, phase_s, clients)
-
-    periods = asyncio.run(run_in_daemon(cfg, RunOptions(sim=True), proc))
+    periods = asyncio.run(_in_daemon(cfg, phase_s, clients))
     nominal = 1.0 / cfg.drive.rate_hz
     result: dict[str, float | int | str] = {"rate_hz": cfg.drive.rate_hz, "busy_ws_clients": clients}
     for phase in ("idle", "busy"):

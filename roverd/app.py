@@ -19,7 +19,6 @@ import contextlib
 import gc
 import logging
 import signal
-import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 
@@ -30,13 +29,11 @@ from roverd.api.http import make_runner
 from roverd.api.server import create_app
 from roverd.bus import Bus
 from roverd.config import Config
-from roverd.host import Hook, RunOptions
+from roverd.host import STAGES, Hook, RunOptions
 from roverd.notify import Notifier
 from roverd.runtime import Runtime
 
 log = logging.getLogger(__name__)
-
-STAGES = ("refuse", "stop_motors", "close_websockets", "cancel", "close_ports")
 
 
 class FatalError(Exception):
@@ -64,7 +61,8 @@ class Daemon:
         self.config = config
         self.options = options or RunOptions()
         self.bus = bus or Bus()
-        self.runtime = Runtime(config=config, bus=self.bus)
+        self.clock = self.options.clock
+        self.runtime = Runtime(config=config, bus=self.bus, clock=self.clock)
         self.runtime.token = apitoken.resolve(config)
         self.notifier = Notifier()
         self.services: list[Service] = []
@@ -155,7 +153,7 @@ class Daemon:
                     self.exit_code = 1
                     self.request_stop(f"{service.name}_failed")
                     return
-            now = time.monotonic()
+            now = self.clock.now()
             service.failures = [t for t in service.failures if now - t < self.FAILURE_WINDOW_S] + [now]
             self.runtime.node_restarts[service.name] = self.runtime.node_restarts.get(service.name, 0) + 1
             if len(service.failures) >= self.MAX_FAILURES:
@@ -171,16 +169,16 @@ class Daemon:
             delay = min(0.1 * 2**attempt, self.BACKOFF_MAX_S)
             attempt += 1
             log.info("event=service_restart service=%s delay_s=%.1f", service.name, delay)
-            await asyncio.sleep(delay)
+            await self.clock.sleep(delay)
 
     async def _run_loop_monitor(self, period_s: float = 0.05) -> None:
         """Measure event-loop lag: how late a short sleep wakes up (a blocked loop shows here)."""
-        loop = asyncio.get_running_loop()
+        clock = self.clock
         worst = 0.0
         while True:
-            start = loop.time()
-            await asyncio.sleep(period_s)
-            lag = max(0.0, loop.time() - start - period_s)
+            start = clock.now()
+            await clock.sleep(period_s)
+            lag = max(0.0, clock.now() - start - period_s)
             worst = max(lag, worst * 0.9)  # decays over about a second
             self.runtime.loop_lag_s = worst
 
@@ -205,12 +203,12 @@ class Daemon:
         timeouts = self.config.shutdown
         for stage in STAGES:
             timeout = getattr(timeouts, f"{stage}_timeout_s")
-            started = time.monotonic()
+            started = self.clock.now()
             if stage == "cancel":
                 await self._cancel_tasks(timeout)
             else:
                 await self._run_hooks(stage, timeout)
-            log.info("event=stop_stage stage=%s took_s=%.3f", stage, time.monotonic() - started)
+            log.info("event=stop_stage stage=%s took_s=%.3f", stage, self.clock.now() - started)
 
     async def _run_hooks(self, stage: str, limit_s: float) -> None:
         hooks = self.hooks[stage]

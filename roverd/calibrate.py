@@ -1,8 +1,10 @@
 """`roverd calibrate ticks|track|pid`: measure the rover's odometry and wheel-loop constants, print TOML.
 
-Each command runs the whole daemon (the real serial link, odometry and drive nodes; the simulator behind a
-pseudo-terminal with --sim) plus one calibration procedure, then stops the daemon and prints the result with a
-config snippet. Nothing is written to the config file: paste the snippet in.
+Each command runs the daemon's components as `roverd run` assembles them (`wiring.build`: the real serial link,
+odometry, drive, sonar and fusion nodes; the simulator behind a pseudo-terminal with --sim; no HTTP API) in a
+`ServiceGroup` with one calibration procedure as its job, stops them in the daemon's stages (motors first) and
+prints the result with a config snippet. Nothing is written to the config file: paste the snippet in. The
+procedures read the time from the components' clock, so tests run them on virtual time.
 
 - ticks: drive straight about --distance-m under the drive node (cmd/vel source "auto"), stop, and divide each
   wheel's counts by the distance that wheel really rolled. The distance is the straight line between start and
@@ -22,25 +24,25 @@ import logging
 import math
 import statistics
 import sys
-import time
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal, TypeVar
+from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 from roverd import config as config_mod
-from roverd import logs
-from roverd.app import Daemon
+from roverd import logs, wiring
 from roverd.bus import Bus
+from roverd.clock import MONOTONIC, Clock
 from roverd.config import Config
 from roverd.core.autotune import RelayExperiment, RelayParams, RelayResult, tune_from_relay
 from roverd.core.kinematics import sinc_half
 from roverd.core.odometry import OdometryParams, WheelOdometry
 from roverd.core.pid import PidGains
-from roverd.host import RunOptions
+from roverd.host import RunOptions, ServiceFailed, ServiceGroup
 from roverd.messages import ArduinoStatus, CmdVel, EncoderTicks, GpsFix, ImuSample, MotorCmd, SimTruth, WheelOdom
 from roverd.nodes.drive import DriveNode
 from roverd.nodes.safety import Safety
 from roverd.progress import Progress, shown_at
+from roverd.runtime import Runtime
 from roverd.topics import (
     ARDUINO_ENCODERS,
     ARDUINO_STATUS,
@@ -51,6 +53,9 @@ from roverd.topics import (
     PHONE_IMU,
     SIM_TRUTH,
 )
+
+if TYPE_CHECKING:
+    from roverd.sim.service import Simulator
 
 log = logging.getLogger(__name__)
 
@@ -310,93 +315,93 @@ class Probe:
         return o is not None and abs(o.left_mps) < STOPPED_MPS and abs(o.right_mps) < STOPPED_MPS
 
 
-async def wait_for(pred: Callable[[], bool], timeout_s: float, what: str, poll_s: float = 0.02) -> None:
-    """Poll pred until it holds; CalibrationError naming `what` after timeout_s, s."""
-    deadline = time.monotonic() + timeout_s
+async def wait_for(pred: Callable[[], bool], timeout_s: float, what: str, poll_s: float = 0.02,
+                   clock: Clock = MONOTONIC) -> None:
+    """Poll pred until it holds; CalibrationError naming `what` after timeout_s, s of clock."""
+    deadline = clock.now() + timeout_s
     while not pred():
-        if time.monotonic() > deadline:
+        if clock.now() > deadline:
             raise CalibrationError(f"timed out after {timeout_s:.0f} s waiting for {what}")
-        await asyncio.sleep(poll_s)
+        await clock.sleep(poll_s)
 
 
-# --- running a procedure inside the daemon ----------------------------------------------------------------
+# --- running a procedure next to the daemon's components ----------------------------------------------------
 
 
-class CalibrationDaemon(Daemon):
-    """The daemon with some services left out (the drive node for `calibrate pid`) and its simulator kept."""
+@dataclass
+class CalibrationRun:
+    """What a procedure works with: the running components' bus, config, runtime and clock, and the components."""
 
-    def __init__(self, config: Config, options: RunOptions, disabled: Sequence[str] = ()) -> None:
-        super().__init__(config, options)
-        self.disabled = frozenset(disabled)
+    config: Config
+    bus: Bus
+    runtime: Runtime
+    components: wiring.Components
 
     @property
-    def simulator(self) -> Any:
-        """The roverd.sim.service.Simulator behind the pty (with --sim), else None."""
-        return None if self.components is None else self.components.simulator
+    def clock(self) -> Clock:
+        """The clock every component runs on (monotonic, or virtual in tests)."""
+        return self.runtime.clock
 
-    def add_service(self, name: str, factory: Callable[[], Awaitable[None]], restart: bool = True) -> None:
-        """As Daemon.add_service, except that disabled services are not started."""
-        if name in self.disabled:
-            log.info("event=calibrate_service_disabled service=%s", name)
-            return
-        super().add_service(name, factory, restart)
+    @property
+    def simulator(self) -> Simulator | None:
+        """The simulator behind the pty (with --sim), else None."""
+        return self.components.simulator
 
 
 async def run_in_daemon(
     config: Config,
     options: RunOptions,
-    procedure: Callable[[CalibrationDaemon, Probe], Awaitable[T]],
+    procedure: Callable[[CalibrationRun, Probe], Awaitable[T]],
     disabled: Sequence[str] = (),
     connect_timeout_s: float = 15.0,
 ) -> T:
-    """Run the daemon with `procedure` as one more service; stop the daemon when it ends; return its result."""
-    daemon = CalibrationDaemon(config, options, disabled)
-    probe = Probe(daemon.bus)
-    box: list[T] = []
-    errors: list[BaseException] = []
+    """Run the daemon's components (`wiring.build`, no HTTP API) with `procedure` as the job; its result.
 
-    async def service() -> None:
-        try:
-            await wait_for(lambda: probe.connected.is_set() and probe.odom is not None, connect_timeout_s,
-                           "the Arduino link and wheel odometry")
-            box.append(await procedure(daemon, probe))
-        except Exception as exc:  # reported after the daemon has stopped the motors
-            errors.append(exc)
-        finally:
-            daemon.request_stop("calibration_done")
-
-    daemon.add_service("calibration", service, restart=False)
+    The components run in a ServiceGroup on options.clock: when the procedure ends (or fails) they stop in the
+    daemon's stages, the motors first. Services named in `disabled` are not started.
+    """
+    bus = Bus()
+    runtime = Runtime(config=config, bus=bus, clock=options.clock)
+    host = ServiceGroup(config.shutdown, clock=options.clock, disabled=disabled)
+    probe = Probe(bus)
     try:
-        await daemon.run()
+        components = wiring.build(host, bus, config, runtime, options)
+        run = CalibrationRun(config, bus, runtime, components)
+
+        async def job() -> T:
+            await wait_for(lambda: probe.connected.is_set() and probe.odom is not None, connect_timeout_s,
+                           "the Arduino link and wheel odometry", clock=run.clock)
+            return await procedure(run, probe)
+
+        try:
+            return await host.run(job())
+        except ServiceFailed as exc:
+            raise CalibrationError(f"{exc}: the calibration needs every component running") from exc
     finally:
         probe.close()
-    if errors:
-        raise errors[0]
-    if not box:
-        raise CalibrationError("the daemon stopped before the calibration finished")
-    return box[0]
 
 
 async def drive_until(
-    bus: Bus, linear_mps: float, angular_rps: float, until: Callable[[], bool], timeout_s: float
+    bus: Bus, linear_mps: float, angular_rps: float, until: Callable[[], bool], timeout_s: float,
+    clock: Clock = MONOTONIC,
 ) -> None:
     """Send cmd/vel (source auto) at 20 Hz until `until()` holds; CalibrationError after timeout_s, s."""
     topic = bus.get(CMD_VEL)
-    deadline = time.monotonic() + timeout_s
+    deadline = clock.now() + timeout_s
     while not until():
-        if time.monotonic() > deadline:
-            topic.publish(CmdVel(t=time.monotonic(), linear_mps=0.0, angular_rps=0.0, source="auto"))
+        if clock.now() > deadline:
+            topic.publish(CmdVel(t=clock.now(), linear_mps=0.0, angular_rps=0.0, source="auto"))
             raise CalibrationError(f"the drive did not finish within {timeout_s:.0f} s")
-        topic.publish(CmdVel(t=time.monotonic(), linear_mps=linear_mps, angular_rps=angular_rps, source="auto"))
-        await asyncio.sleep(CMD_PERIOD_S)
+        topic.publish(CmdVel(t=clock.now(), linear_mps=linear_mps, angular_rps=angular_rps, source="auto"))
+        await clock.sleep(CMD_PERIOD_S)
 
 
-async def stop_and_settle(bus: Bus, probe: Probe, timeout_s: float = 10.0) -> None:
+async def stop_and_settle(bus: Bus, probe: Probe, timeout_s: float = 10.0, clock: Clock = MONOTONIC) -> None:
     """Command zero (source auto) until the wheels have stood still for STOPPED_HOLD_S, plus a truth refresh."""
     still_since: list[float] = []
 
     def settled() -> bool:
-        now = time.monotonic()
+        now = clock.now()
         if not probe.stopped():
             still_since.clear()
             return False
@@ -404,12 +409,12 @@ async def stop_and_settle(bus: Bus, probe: Probe, timeout_s: float = 10.0) -> No
             still_since.append(now)
         return now - still_since[0] >= STOPPED_HOLD_S
 
-    await drive_until(bus, 0.0, 0.0, settled, timeout_s)
+    await drive_until(bus, 0.0, 0.0, settled, timeout_s, clock)
 
 
 # --- ticks ------------------------------------------------------------------------------------------------
 
-MeasureFn = Callable[[CalibrationDaemon, Probe, Literal["start", "end"]], Awaitable[tuple[float, float] | None]]
+MeasureFn = Callable[[CalibrationRun, Probe, Literal["start", "end"]], Awaitable[tuple[float, float] | None]]
 
 
 @dataclass(frozen=True)
@@ -431,10 +436,10 @@ def truth_position(probe: Probe) -> tuple[float, float]:
     return probe.truth.x_m, probe.truth.y_m
 
 
-async def gps_position(probe: Probe, average_s: float) -> tuple[float, float]:
+async def gps_position(probe: Probe, average_s: float, clock: Clock = MONOTONIC) -> tuple[float, float]:
     """Mean of the GPS fixes over average_s, s, standing still, as (lat deg, lon deg)."""
     start = len(probe.fixes)
-    await asyncio.sleep(average_s)
+    await clock.sleep(average_s)
     fixes = probe.fixes[start:]
     if len(fixes) < 3:
         raise CalibrationError(f"only {len(fixes)} GPS fixes in {average_s:.0f} s")
@@ -461,7 +466,7 @@ class StraightRun:
 
 
 async def drive_straight(
-    daemon: CalibrationDaemon,
+    daemon: CalibrationRun,
     probe: Probe,
     distance_m: float = 10.0,
     speed_mps: float = 0.4,
@@ -473,13 +478,13 @@ async def drive_straight(
 
     progress, if given, follows the metres driven (of distance_m) and is closed when the rover stops.
     """
-    bus, cfg = daemon.bus, daemon.config
-    await stop_and_settle(bus, probe)
+    bus, cfg, clock = daemon.bus, daemon.config, daemon.clock
+    await stop_and_settle(bus, probe, clock=clock)
     start: tuple[float, float] | None = None
     if source == "sim":
         start = truth_position(probe)
     elif source == "gps":
-        start = await gps_position(probe, gps_average_s)
+        start = await gps_position(probe, gps_average_s, clock)
     yaw0, l0, r0 = probe.phone_yaw(), probe.left_ticks, probe.right_ticks
     assert probe.odom is not None
     o0 = probe.odom
@@ -493,11 +498,11 @@ async def drive_straight(
             progress.update(driven_m)
         return driven_m >= distance_m - braking_m
 
-    await drive_until(bus, speed_mps, 0.0, far_enough, timeout_s=5.0 * distance_m / speed_mps + 10.0)
-    await stop_and_settle(bus, probe)
+    await drive_until(bus, speed_mps, 0.0, far_enough, timeout_s=5.0 * distance_m / speed_mps + 10.0, clock=clock)
+    await stop_and_settle(bus, probe, clock=clock)
     if progress is not None:
         progress.close()
-    await asyncio.sleep(0.25)  # the truth is published at 10 Hz: let it catch up with the stop
+    await clock.sleep(0.25)  # the truth is published at 10 Hz: let it catch up with the stop
     yaw1 = probe.phone_yaw()
     dyaw = 0.0 if yaw0 is None or yaw1 is None else yaw1 - yaw0
     if yaw0 is None:
@@ -507,7 +512,7 @@ async def drive_straight(
         x, y = truth_position(probe)
         chord = math.hypot(x - start[0], y - start[1])
     elif source == "gps" and start is not None:
-        chord = geodesic_m(start, await gps_position(probe, gps_average_s))
+        chord = geodesic_m(start, await gps_position(probe, gps_average_s, clock))
     o1 = probe.odom
     return StraightRun(probe.left_ticks - l0, probe.right_ticks - r0, dyaw, chord,
                        math.hypot(o1.x_m - o0.x_m, o1.y_m - o0.y_m))
@@ -532,12 +537,12 @@ class TrackResult:
     wheel_yaw_rad: float  # (R - L) / geometric track
 
 
-async def calibrate_track(daemon: CalibrationDaemon, probe: Probe, turns: float = 3.0,
+async def calibrate_track(daemon: CalibrationRun, probe: Probe, turns: float = 3.0,
                           rate_rps: float = 1.0) -> TrackResult:
     """Spin in place `turns` times at rate_rps, rad/s (as commanded); phone yaw vs wheels -> multiplier."""
-    bus, cfg = daemon.bus, daemon.config
-    await wait_for(lambda: probe.phone_yaw() is not None, 10.0, "the phone's orientation (phone/imu)")
-    await stop_and_settle(bus, probe)
+    bus, cfg, clock = daemon.bus, daemon.config, daemon.clock
+    await wait_for(lambda: probe.phone_yaw() is not None, 10.0, "the phone's orientation (phone/imu)", clock=clock)
+    await stop_and_settle(bus, probe, clock=clock)
     yaw0 = probe.phone_yaw()
     l0, r0 = probe.left_ticks, probe.right_ticks
     assert yaw0 is not None
@@ -549,8 +554,8 @@ async def calibrate_track(daemon: CalibrationDaemon, probe: Probe, turns: float 
         y = probe.phone_yaw()
         return y is not None and abs(y - yaw0) >= goal - coast
 
-    await drive_until(bus, 0.0, rate_rps, turned, timeout_s=4.0 * goal / rate_rps + 10.0)
-    await stop_and_settle(bus, probe)
+    await drive_until(bus, 0.0, rate_rps, turned, timeout_s=4.0 * goal / rate_rps + 10.0, clock=clock)
+    await stop_and_settle(bus, probe, clock=clock)
     yaw1 = probe.phone_yaw()
     assert yaw1 is not None
     g = cfg.geometry
@@ -582,7 +587,7 @@ class PidResult:
 
 
 async def relay_autotune(
-    daemon: CalibrationDaemon, probe: Probe, wheels: Sequence[str] = ("left", "right"),
+    daemon: CalibrationRun, probe: Probe, wheels: Sequence[str] = ("left", "right"),
     relay: RelayParams | None = None,
 ) -> dict[str, RelayResult]:
     """Relay experiments on the given wheels at once, publishing drive/motor_cmd directly (drive node off)."""
@@ -593,12 +598,12 @@ async def relay_autotune(
     period = 1.0 / cfg.drive.rate_hz
     held: dict[str, float] = {}
     recent: dict[str, list[float]] = {w: [] for w in wheels}
-    loop = asyncio.get_running_loop()
-    last = time.monotonic()
-    next_tick = loop.time()
+    clock = daemon.clock
+    last = clock.now()
+    next_tick = last
     try:
         while not all(e.done for e in experiments.values()):
-            now = time.monotonic()
+            now = clock.now()
             dt, last = max(now - last, 1e-4), now
             o = probe.odom
             if o is None or now - o.t > 0.3:
@@ -613,41 +618,41 @@ async def relay_autotune(
                     recent[w].append(cmd[w])
             motor.publish(MotorCmd(t=now, left=cmd["left"], right=cmd["right"]))
             next_tick += period
-            await asyncio.sleep(max(next_tick - loop.time(), 0.0))
+            await clock.sleep(max(next_tick - clock.now(), 0.0))
     finally:
-        motor.publish(MotorCmd(t=time.monotonic(), left=0.0, right=0.0))
+        motor.publish(MotorCmd(t=clock.now(), left=0.0, right=0.0))
     # Let the wheels stop with zeros flowing (the link repeats the last command only while it is fresh).
-    deadline = time.monotonic() + 5.0
-    while not probe.stopped() and time.monotonic() < deadline:
-        motor.publish(MotorCmd(t=time.monotonic(), left=0.0, right=0.0))
-        await asyncio.sleep(period)
+    deadline = clock.now() + 5.0
+    while not probe.stopped() and clock.now() < deadline:
+        motor.publish(MotorCmd(t=clock.now(), left=0.0, right=0.0))
+        await clock.sleep(period)
     return {w: e.result(deadband=cfg.drive.pid.deadband, measurement_window_s=cfg.odometry.velocity_window_s)
             for w, e in experiments.items()}
 
 
 async def step_response(
-    daemon: CalibrationDaemon, probe: Probe, target_mps: float = STEP_TARGET_MPS, hold_s: float = 2.0,
+    daemon: CalibrationRun, probe: Probe, target_mps: float = STEP_TARGET_MPS, hold_s: float = 2.0,
     config: Config | None = None,
 ) -> dict[str, StepMetrics]:
     """Step cmd/vel 0 -> target_mps, m/s, for hold_s, s; settling and overshoot of each measured wheel speed.
 
     With `config`, a drive node with that config runs for the step (the daemon's own must be disabled).
     """
-    bus = daemon.bus
+    bus, clock = daemon.bus, daemon.clock
     node_task: asyncio.Task[None] | None = None
     if config is not None:
-        safety = daemon.runtime.safety or Safety(bus)
-        node = DriveNode(bus, config, safety, daemon.runtime)
+        safety = daemon.runtime.safety or Safety(bus, clock=clock)
+        node = DriveNode(bus, config, safety, daemon.runtime, clock=clock)
         node_task = asyncio.create_task(node.run(), name="calibrate_drive")
     try:
-        await stop_and_settle(bus, probe)
+        await stop_and_settle(bus, probe, clock=clock)
         probe.odom_log.clear()
         probe.count_log.clear()
         probe.recording = True
-        t0 = time.monotonic()
-        await drive_until(bus, target_mps, 0.0, lambda: time.monotonic() - t0 >= hold_s, hold_s + 5.0)
+        t0 = clock.now()
+        await drive_until(bus, target_mps, 0.0, lambda: clock.now() - t0 >= hold_s, hold_s + 5.0, clock)
         probe.recording = False
-        await stop_and_settle(bus, probe)
+        await stop_and_settle(bus, probe, clock=clock)
     finally:
         probe.recording = False
         if node_task is not None:
@@ -667,7 +672,7 @@ async def step_response(
     return out
 
 
-async def calibrate_pid(daemon: CalibrationDaemon, probe: Probe, wheel: str = "both",
+async def calibrate_pid(daemon: CalibrationRun, probe: Probe, wheel: str = "both",
                         verify: bool = True) -> PidResult:
     """Relay auto-tune, SIMC gains, and (verify) a step with them; run with the drive node disabled."""
     wheels = ("left", "right") if wheel == "both" else (wheel,)
@@ -692,7 +697,7 @@ def _options(args: argparse.Namespace, cfg: Config) -> RunOptions:
 
 
 def _load(args: argparse.Namespace, realtime: bool = False) -> Config:
-    overrides: dict[str, Any] = {"api.port": 0}  # never collide with a running daemon's API
+    overrides: dict[str, Any] = {}
     if args.phone:
         overrides["phone.urls"] = list(args.phone)
     if realtime:
@@ -732,7 +737,7 @@ def cmd_ticks(args: argparse.Namespace) -> int:
 
     bar = Progress("calibrate ticks: driving", args.distance_m, unit=" m", enabled=shown_at(args.log_level))
 
-    async def proc(d: CalibrationDaemon, p: Probe) -> StraightRun:
+    async def proc(d: CalibrationRun, p: Probe) -> StraightRun:
         return await drive_straight(d, p, args.distance_m, args.speed_mps, source, args.gps_average_s, bar)
 
     run = asyncio.run(run_in_daemon(cfg, opts, proc))
@@ -752,7 +757,7 @@ def cmd_track(args: argparse.Namespace) -> int:
     """roverd calibrate track."""
     cfg = _load(args)
 
-    async def proc(d: CalibrationDaemon, p: Probe) -> TrackResult:
+    async def proc(d: CalibrationRun, p: Probe) -> TrackResult:
         return await calibrate_track(d, p, args.turns, args.rate_rps)
 
     r = asyncio.run(run_in_daemon(cfg, _options(args, cfg), proc))
@@ -767,7 +772,7 @@ def cmd_pid(args: argparse.Namespace) -> int:
     """roverd calibrate pid."""
     cfg = _load(args, realtime=True)
 
-    async def proc(d: CalibrationDaemon, p: Probe) -> PidResult:
+    async def proc(d: CalibrationRun, p: Probe) -> PidResult:
         return await calibrate_pid(d, p, args.wheel, verify=not args.no_verify)
 
     r = asyncio.run(run_in_daemon(cfg, _options(args, cfg), proc, disabled=("drive",)))

@@ -8,12 +8,15 @@ without any call site knowing. When nothing is ready to run the loop jumps virtu
 a simulated minute takes as long as the CPU needs for the work in it, not a minute.
 
 Real I/O still works on the virtual loop (the simulated Arduino's pseudo-terminal, the phone's WebSocket, the
-HTTP API): before each jump the selector is polled at once and once more for `real_poll_s` of real time, so
-data already written by one side is read at the virtual instant it was sent. A pty hands bytes over through
-the kernel's workqueue: usually within 0.1 ms, but on a loaded machine tens of ms later, so a writer to a
-local peer calls `note_sent()`; then the next jump waits (real time, up to `FLIGHT_TIMEOUT_S`) until some
-descriptor is ready. The Arduino link and the simulated Arduino do. Loopback sockets deliver within the send
-call. Data slower than these windows is not lost, only read at a later virtual instant.
+HTTP API): before each jump the selector is polled without waiting (and for `real_poll_s` of real time, when
+set), so data already delivered is read at the virtual instant it was sent. Loopback sockets deliver within the
+send call. A pty does not: it hands bytes over through the kernel's workqueue, within 0.1 ms on an idle machine
+but 5-10 ms later on a loaded one, and a real wait before every jump would cost that much each time. So the
+two ends of a pty in this process count what they move: the writer calls `note_sent(n)`, the reader
+`note_received(n)` (the Arduino link and the simulated Arduino do), and while bytes are in flight the loop
+waits for them in real time (up to `FLIGHT_TIMEOUT_S`, after which the count is dropped: a reader that went
+away) instead of jumping. Every frame is therefore read at the virtual instant it was written, however loaded
+the machine.
 
 While a job runs in an executor thread (`asyncio.to_thread`, `getaddrinfo`) virtual time does not jump at all:
 the loop waits in real time, so a thread's work never looks like a timeout. Child processes are not followed
@@ -32,12 +35,13 @@ import selectors
 import time
 from collections.abc import Callable, Coroutine
 from concurrent.futures import Executor
-from typing import Any, Protocol, TypeVar
+from typing import Any, Protocol, TypeVar, TypeVarTuple
 
 T = TypeVar("T")
+Ts = TypeVarTuple("Ts")
 
-REAL_POLL_S = 0.0002  # real wait for data in flight before virtual time jumps (a pty delivers within ~0.1 ms)
-FLIGHT_TIMEOUT_S = 0.05  # real wait, after note_sent(), for the bytes to reach their reader before a jump
+REAL_POLL_S = 0.0  # real wait before each jump; 0: only what has arrived (a real wait costs ms when loaded)
+FLIGHT_TIMEOUT_S = 0.1  # most real time to wait for bytes counted in flight before giving up on them
 EXECUTOR_POLL_S = 0.002  # real wait per loop pass while an executor job is out (virtual time stands still)
 
 
@@ -109,24 +113,28 @@ class VirtualClock:
         return f"VirtualClock(now={self._now_s:.6f})"
 
 
-def note_sent() -> None:
-    """Tell the running loop that bytes were just written to a reader in this process (a pty peer).
-
-    On a virtual loop the next jump of virtual time then waits until they have arrived; elsewhere a no-op.
-    """
+def note_sent(nbytes: int) -> None:
+    """Tell the running loop that nbytes were written to a reader in this process (a pty peer) that will call
+    note_received: a virtual loop does not jump while they are on their way. Elsewhere a no-op."""
     loop = asyncio.get_running_loop()
     if isinstance(loop, VirtualTimeLoop):
-        loop.in_flight = True
+        loop.bytes_in_flight += nbytes
+
+
+def note_received(nbytes: int) -> None:
+    """Tell the running loop that nbytes noted by note_sent have been read."""
+    loop = asyncio.get_running_loop()
+    if isinstance(loop, VirtualTimeLoop):
+        loop.bytes_in_flight = max(0, loop.bytes_in_flight - nbytes)
 
 
 class _VirtualSelector(selectors.BaseSelector):
     """The loop's selector: real readiness first, then a jump of virtual time instead of a real wait."""
 
-    def __init__(self, clock: VirtualClock, busy: Callable[[], bool], in_flight: Callable[[], bool]) -> None:
+    def __init__(self, clock: VirtualClock, loop: VirtualTimeLoop) -> None:
         self._inner = selectors.DefaultSelector()
         self._clock = clock
-        self._busy = busy
-        self._in_flight = in_flight
+        self._loop = loop
 
     def register(self, fileobj: Any, events: int, data: Any = None) -> selectors.SelectorKey:
         return self._inner.register(fileobj, events, data)
@@ -159,15 +167,20 @@ class _VirtualSelector(selectors.BaseSelector):
         # timeout is how long asyncio would wait: 0 (work is ready), None (no timer), or until the next timer.
         events = self._inner.select(0)
         if events or timeout is not None and timeout <= 0:
-            if events:
-                self._in_flight()  # something arrived: the bytes noted in flight, as likely as not
             return events
-        if self._busy():
+        loop = self._loop
+        if loop.executor_jobs:
             # A thread is working for the loop: wait for it in real time, virtual time stands still.
             return self._wait_real(EXECUTOR_POLL_S if timeout is None else min(timeout, EXECUTOR_POLL_S))
-        events = self._wait_real(FLIGHT_TIMEOUT_S if self._in_flight() else self._clock.real_poll_s)
-        if events:
+        if loop.bytes_in_flight:
+            events = self._wait_real(FLIGHT_TIMEOUT_S)
+            if not events:
+                loop.bytes_in_flight = 0  # their reader is gone (a closed port): stop waiting for them
             return events
+        if self._clock.real_poll_s > 0:
+            events = self._wait_real(self._clock.real_poll_s)
+            if events:
+                return events
         if timeout is None:
             return self._inner.select(None)  # nothing will ever happen in virtual time: wait for real I/O
         self._clock.advance_to(self._clock.now() + timeout)
@@ -180,25 +193,22 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
 
     def __init__(self, clock: VirtualClock) -> None:
         self.clock = clock
-        self._executor_jobs = 0
-        self.in_flight = False  # note_sent() was called since the last wait for I/O
-        super().__init__(_VirtualSelector(clock, lambda: self._executor_jobs > 0, self._take_in_flight))
-
-    def _take_in_flight(self) -> bool:
-        flight, self.in_flight = self.in_flight, False
-        return flight
+        self.executor_jobs = 0  # run_in_executor jobs not done yet
+        self.bytes_in_flight = 0  # note_sent less note_received
+        super().__init__(_VirtualSelector(clock, self))
 
     def time(self) -> float:
         """The virtual time, s."""
         return self.clock.now()
 
-    def run_in_executor(self, executor: Executor | None, func: Callable[..., T], *args: Any) -> asyncio.Future[T]:
+    def run_in_executor(self, executor: Executor | None, func: Callable[[*Ts], T],
+                        *args: *Ts) -> asyncio.Future[T]:
         """As asyncio's, and virtual time does not jump until the job is done."""
         fut = super().run_in_executor(executor, func, *args)
-        self._executor_jobs += 1
+        self.executor_jobs += 1
 
         def done(_: asyncio.Future[T]) -> None:
-            self._executor_jobs -= 1
+            self.executor_jobs -= 1
 
         fut.add_done_callback(done)
         return fut

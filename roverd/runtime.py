@@ -5,11 +5,12 @@ Links write their own entry in `links`; the API and /metrics read it. Everything
 
 from __future__ import annotations
 
-import time
+import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from roverd.bus import Bus
+from roverd.clock import MONOTONIC, Clock
 from roverd.config import Config
 
 if TYPE_CHECKING:
@@ -23,7 +24,8 @@ class Runtime:
 
     config: Config
     bus: Bus
-    started_at: float = field(default_factory=time.monotonic)
+    clock: Clock = MONOTONIC  # the daemon's one clock: monotonic live, virtual in headless runs and tests
+    started_at: float = math.nan  # clock time at start (set from the clock when not given)
     links: dict[str, dict[str, Any]] = field(default_factory=dict)
     token: str = ""
     accepting_commands: bool = True
@@ -31,14 +33,18 @@ class Runtime:
     node_restarts: dict[str, int] = field(default_factory=dict)
     safety: Safety | None = None
     recorder: Recorder | None = None
-    last_teleop_t: float = -1e9  # monotonic time of the last accepted teleop command
+    last_teleop_t: float = -1e9  # clock time of the last accepted teleop command
+
+    def __post_init__(self) -> None:
+        if math.isnan(self.started_at):
+            self.started_at = self.clock.now()
 
     def teleop_active(self) -> bool:
         """True while the last teleop command is younger than the deadman and newer than any e-stop release."""
         if self.safety is not None and self.last_teleop_t < self.safety.released_t:
             return False
-        return time.monotonic() - self.last_teleop_t < self.config.drive.deadman_timeout_s
+        return self.clock.now() - self.last_teleop_t < self.config.drive.deadman_timeout_s
 
     def uptime_s(self) -> float:
         """Seconds since the daemon started."""
-        return time.monotonic() - self.started_at
+        return self.clock.now() - self.started_at

@@ -52,7 +52,8 @@ def build(host: ServiceHost, bus: Bus, cfg: Config, rt: Runtime, opts: RunOption
     source = "hil" if opts.hil else ("sim" if opts.sim else f"serial:{opts.serial or cfg.arduino.port}")
     log.info("event=build source=%s phones=%d", source, len(opts.phone_urls))
 
-    safety = Safety(bus)
+    clock = rt.clock
+    safety = Safety(bus, clock=clock)
     rt.safety = safety
     host.add_service("safety", safety.run)
 
@@ -62,7 +63,7 @@ def build(host: ServiceHost, bus: Bus, cfg: Config, rt: Runtime, opts: RunOption
     phone_urls = list(opts.phone_urls)
     phone_cfg = cfg.phone
     if opts.sim or opts.hil:
-        sim = start_simulator(host, bus, cfg.sim, hil=opts.hil)
+        sim = start_simulator(host, bus, cfg.sim, hil=opts.hil, clock=clock)
         port = sim.serial_path
         if not phone_urls:
             phone_urls = [sim.phone_url]
@@ -70,26 +71,27 @@ def build(host: ServiceHost, bus: Bus, cfg: Config, rt: Runtime, opts: RunOption
             phone_cfg = phone_cfg.model_copy(update={"magnetic_declination_deg": site_declination_deg(cfg.sim)})
 
     rt.links["arduino"] = {}
-    link = ArduinoLink(bus, cfg.arduino, stats=rt.links["arduino"], port=port)
+    link = ArduinoLink(bus, cfg.arduino, stats=rt.links["arduino"], port=port, clock=clock)
     host.add_service("arduino_link", link.run)
     host.add_hook("stop_motors", "arduino_zero_ack", link.stop_motors)
     host.add_hook("close_ports", "arduino_port", link.close)
 
     if phone_urls:
         rt.links["phone"] = {}
-        phone = PhoneLink(bus, phone_cfg, phone_urls, stats=rt.links["phone"])
+        phone = PhoneLink(bus, phone_cfg, phone_urls, stats=rt.links["phone"], clock=clock)
         host.add_service("phone_link", phone.run)
 
     odometry = OdometryNode(bus, params.odometry(cfg))
     host.add_service("odometry", odometry.run)
-    drive = DriveNode(bus, cfg, safety, rt)
+    drive = DriveNode(bus, cfg, safety, rt, clock=clock)
     host.add_service("drive", drive.run)
     sonar = SonarNode(bus, cfg, safety, set_sweep=link.set_sweep)
     host.add_service("sonar", sonar.run)
-    fusion = FusionNode(bus, cfg)
+    fusion = FusionNode(bus, cfg, clock=clock)
     host.add_service("fusion", fusion.run)
 
-    recorder = Recorder(bus, list(topics.ALL), recorder_settings(cfg), config_toml=config_mod.to_toml(cfg))
+    recorder = Recorder(bus, list(topics.ALL), recorder_settings(cfg), config_toml=config_mod.to_toml(cfg),
+                        clock=clock)
     rt.recorder = recorder
     host.add_service("recorder", recorder.run)
     host.add_hook("close_ports", "recorder", _closer(recorder))

@@ -1,10 +1,17 @@
-"""`roverd calibrate`: its maths, and ticks / track / pid against the simulator over the real serial path."""
+"""`roverd calibrate`: its maths, and ticks / track / pid against the simulator over the real serial path.
+
+The procedures run on virtual time (`roverd.clock.VirtualClock`): the components, the simulator and the
+procedure share one clock that jumps whenever every one of them waits, so a 30 s drive takes what the CPU
+needs for it, and the loop timings they measure carry no scheduling noise of a loaded machine.
+"""
 
 from __future__ import annotations
 
 import argparse
 import io
 import math
+from collections.abc import Awaitable, Callable, Sequence
+from typing import TypeVar
 
 import pytest
 from hypothesis import given
@@ -14,8 +21,8 @@ from roverd import config as config_mod
 from roverd.calibrate import (
     STEP_OVERSHOOT_MAX,
     STEP_SETTLE_MAX_S,
-    CalibrationDaemon,
     CalibrationError,
+    CalibrationRun,
     PidResult,
     Probe,
     StraightRun,
@@ -33,18 +40,25 @@ from roverd.calibrate import (
     with_ticks,
 )
 from roverd.calibrate_cli import add_calibrate_parser
+from roverd.clock import VirtualClock
 from roverd.config import Config
 from roverd.host import RunOptions
 from roverd.progress import Progress
 
-SIM = RunOptions(sim=True)
-WALL_CLOCK_SLACK = 1.2  # see test_pid_autotune_gains_meet_the_step_spec
+T = TypeVar("T")
 CAL_SPEED_MPS = 0.4  # the command's default: 25 s of driving averages the simulated wheel slip (1 %, 3 s)
 TEST_SPEED_MPS = 0.8  # the check drive: twice as fast, to halve its time
 
 
 def sim_config(**overrides: object) -> Config:
     return config_mod.load(None, overrides={"api.port": 0, **overrides})
+
+
+def on_virtual_time(cfg: Config, procedure: Callable[[CalibrationRun, Probe], Awaitable[T]],
+                    disabled: Sequence[str] = ()) -> T:
+    """run_in_daemon against the simulator, everything on one VirtualClock."""
+    clock = VirtualClock()
+    return clock.run(run_in_daemon(cfg, RunOptions(sim=True, clock=clock), procedure, disabled=disabled))
 
 
 def true_ticks_per_m(cfg: Config) -> tuple[float, float]:
@@ -134,17 +148,16 @@ def test_cli_parses_the_three_commands() -> None:
 # --- against the simulator over the pty ---------------------------------------------------------------------
 
 
-@pytest.mark.allow_blocking  # seconds of the whole daemon on a loaded machine: measured, not a unit test
-async def test_ticks_then_odometry_and_track_with_the_calibration() -> None:
+def test_ticks_then_odometry_and_track_with_the_calibration() -> None:
     cfg = sim_config()
     true_l, true_r = true_ticks_per_m(cfg)
 
     shown = io.StringIO()
 
-    async def ticks(d: CalibrationDaemon, p: Probe) -> StraightRun:
+    async def ticks(d: CalibrationRun, p: Probe) -> StraightRun:
         return await drive_straight(d, p, 10.0, CAL_SPEED_MPS, "sim", progress=Progress("ticks", 10.0, out=shown))
 
-    run = await run_in_daemon(cfg, SIM, ticks)
+    run = on_virtual_time(cfg, ticks)
     assert run.chord_m is not None
     # Not a terminal: a line every 10 % of the distance, the last one when the rover has stopped.
     assert shown.getvalue().splitlines() == [f"ticks: {p}%" for p in range(0, 101, 10)]
@@ -159,12 +172,12 @@ async def test_ticks_then_odometry_and_track_with_the_calibration() -> None:
 
     calibrated = with_ticks(cfg, cal.left_ticks_per_m, cal.right_ticks_per_m)
 
-    async def straight_then_spin(d: CalibrationDaemon, p: Probe) -> tuple[StraightRun, float]:
+    async def straight_then_spin(d: CalibrationRun, p: Probe) -> tuple[StraightRun, float]:
         straight = await drive_straight(d, p, 10.0, TEST_SPEED_MPS, "sim")
         track = await calibrate_track(d, p, turns=3.0, rate_rps=2.0)
         return straight, track.skid_multiplier
 
-    straight, multiplier = await run_in_daemon(calibrated, SIM, straight_then_spin)
+    straight, multiplier = on_virtual_time(calibrated, straight_then_spin)
     assert straight.chord_m is not None and straight.chord_m > 9.5
     error = abs(straight.odom_chord_m / straight.chord_m - 1.0)
     print(f"10 m straight: odometry {straight.odom_chord_m:.3f} m, true {straight.chord_m:.3f} m ({error:.2%}); "
@@ -174,25 +187,19 @@ async def test_ticks_then_odometry_and_track_with_the_calibration() -> None:
     assert multiplier == pytest.approx(cfg.sim.true_skid_multiplier, rel=0.05)
 
 
-@pytest.mark.allow_blocking
-async def test_pid_autotune_gains_meet_the_step_spec() -> None:
+def test_pid_autotune_gains_meet_the_step_spec() -> None:
     cfg = sim_config()
 
-    async def tune(d: CalibrationDaemon, p: Probe) -> PidResult:
+    async def tune(d: CalibrationRun, p: Probe) -> PidResult:
         return await calibrate_pid(d, p, "both")
 
-    r = await run_in_daemon(cfg, SIM, tune, disabled=("drive",))
+    r = on_virtual_time(cfg, tune, disabled=("drive",))
     for w in ("left", "right"):
         rel, g, m = r.relays[w], r.wheel_gains[w], r.step[w]
         print(f"{w}: Tu {rel.period_s:.3f} s Ku {rel.ultimate_gain:.2f} K {rel.static_gain_mps:.3f} -> kff {g.kff:.3f} "
               f"kp {g.kp:.3f} ki {g.ki:.3f}; step settles in {m.settle_s:.3f} s, overshoot {m.overshoot:.1%}")
         # The sim's motors: 1.264 m/s per unit command at a full battery, less the 0.03 deadband allowance
         assert rel.static_gain_mps == pytest.approx(1.264 * 0.396 / (0.396 - 0.03), rel=0.05)
-        # The relay test, the tuning and the step run on the wall clock (the daemon's real loop against the
-        # simulator), so Tu, and with it the settling time, carries the machine's scheduling noise: on an idle
-        # machine the step settled in 0.38-0.52 s against the 0.5 s spec in eight runs, one in four over it.
-        # The settling bound gets that noise as slack; the overshoot bound none. Virtual time would remove it.
-        assert m.settle_s <= STEP_SETTLE_MAX_S * WALL_CLOCK_SLACK and m.overshoot <= STEP_OVERSHOOT_MAX
-    # what calibrate reports is what it measured
-    assert r.meets_step_spec == all(r.step[w].settle_s <= STEP_SETTLE_MAX_S
-                                    and r.step[w].overshoot <= STEP_OVERSHOOT_MAX for w in ("left", "right"))
+        # On virtual time the relay's period and the step carry no scheduling noise: the spec holds as it is.
+        assert m.settle_s <= STEP_SETTLE_MAX_S and m.overshoot <= STEP_OVERSHOOT_MAX
+    assert r.meets_step_spec  # and calibrate says so

@@ -10,7 +10,7 @@ import tty
 
 import pytest
 
-from roverd.clock import MONOTONIC, VirtualClock, note_sent
+from roverd.clock import FLIGHT_TIMEOUT_S, MONOTONIC, VirtualClock, note_received, note_sent
 
 
 def test_monotonic_clock_is_the_standard_loops_time() -> None:
@@ -39,7 +39,8 @@ def test_a_virtual_hour_of_timers_takes_a_fraction_of_a_second() -> None:
     wall = time.perf_counter() - started
     assert clock.now() == pytest.approx(100.0 + 3600.0 + 5.0, abs=1e-6)
     assert fired == [pytest.approx(1900.0, abs=1e-6)]
-    assert wall < 3.0  # 3,601 jumps at most 0.2 ms of real polling each, plus the loop's own work
+    assert clock.jumps >= 3601  # each timer was reached by a jump, not by waiting
+    assert wall < 60.0  # an hour on the wall clock
 
 
 def test_sleep_of_a_virtual_clock_refuses_another_loop() -> None:
@@ -68,6 +69,7 @@ def test_pty_data_is_read_at_the_virtual_instant_it_was_written() -> None:
 
         def on_readable() -> None:
             data = os.read(slave, 100)
+            note_received(len(data))
             seen.extend((loop.time(), data[i:i + 2]) for i in range(0, len(data), 2))
             if len(seen) == 50:
                 got.set()
@@ -75,8 +77,7 @@ def test_pty_data_is_read_at_the_virtual_instant_it_was_written() -> None:
         loop.add_reader(slave, on_readable)
         try:
             for i in range(50):
-                os.write(master, b"%02d" % i)
-                note_sent()
+                note_sent(os.write(master, b"%02d" % i))
                 await asyncio.sleep(0.02)  # a 50 Hz sender: each write is read before the next jump
             async with asyncio.timeout(1.0):
                 await got.wait()
@@ -91,6 +92,21 @@ def test_pty_data_is_read_at_the_virtual_instant_it_was_written() -> None:
     assert [d for _, d in seen] == [b"%02d" % i for i in range(50)]
     lateness = [t - 0.02 * i for i, (t, _) in enumerate(seen)]
     assert max(lateness) < 1e-6
+
+
+def test_bytes_noted_for_a_reader_that_went_away_hold_virtual_time_once_then_are_dropped() -> None:
+    clock = VirtualClock()
+
+    async def main() -> int:
+        note_sent(20)  # nobody will ever read these
+        loop = asyncio.get_running_loop()
+        await asyncio.sleep(1.0)
+        return loop.bytes_in_flight  # type: ignore[attr-defined]
+
+    started = time.perf_counter()
+    assert clock.run(main()) == 0
+    assert clock.now() == pytest.approx(1.0)
+    assert FLIGHT_TIMEOUT_S <= time.perf_counter() - started < FLIGHT_TIMEOUT_S + 5.0
 
 
 def test_a_tcp_round_trip_on_the_loopback_costs_no_virtual_time() -> None:

@@ -1,10 +1,11 @@
-"""The drive node's arbitration and safety behaviour, stepped with explicit times (no clock)."""
+"""The drive node's arbitration and safety behaviour, stepped with explicit times on a VirtualClock moved by hand."""
 
 from __future__ import annotations
 
 import pytest
 
 from roverd.bus import Bus
+from roverd.clock import VirtualClock
 from roverd.config import Config, parse
 from roverd.messages import CmdVel, WheelOdom
 from roverd.nodes.drive import DriveNode
@@ -17,11 +18,19 @@ PERIOD = 0.02
 class Rig:
     def __init__(self, config: Config | None = None) -> None:
         self.bus = Bus()
-        self.safety = Safety(self.bus, clock=lambda: self.t)
-        self.node = DriveNode(self.bus, config or Config(), self.safety)
-        self.t = 100.0
+        self.clock = VirtualClock(start_s=100.0)
+        self.safety = Safety(self.bus, clock=self.clock)
+        self.node = DriveNode(self.bus, config or Config(), self.safety, clock=self.clock)
         self.targets = self.bus.get(WHEEL_TARGETS)
         self.wheels = [0.0, 0.0]
+
+    @property
+    def t(self) -> float:
+        return self.clock.now()
+
+    @t.setter
+    def t(self, t_s: float) -> None:
+        self.clock.advance_to(t_s)
 
     def odom(self, left: float = 0.0, right: float = 0.0) -> None:
         self.bus.get(ODOM_WHEEL).publish(WheelOdom(t=self.t, x_m=0, y_m=0, yaw_rad=0, vx_mps=(left + right) / 2,

@@ -2,14 +2,16 @@
 
 The step is judged on the wheel speeds the encoder counts give on the firmware's clock (see
 calibrate.speeds_from_counts); odom/wheel's own 0.1 s estimate carries the pty's delivery jitter.
-These run the daemon for seconds on a loaded machine, where other components (phone decoding, fusion) now and
-then hold the loop for a little over 50 ms; what matters here is measured, so they allow that.
+They run on virtual time (`roverd.clock.VirtualClock`): the components, the simulator and the test share one
+clock that jumps whenever all of them wait, so what is measured (settling, the deadman's delay) carries no
+scheduling noise of a loaded machine, and the seconds driven take what the CPU needs for them.
 """
 
 from __future__ import annotations
 
 import math
-import time
+from collections.abc import Awaitable, Callable
+from typing import TypeVar
 
 import pytest
 
@@ -17,7 +19,7 @@ from roverd import config as config_mod
 from roverd.calibrate import (
     STEP_OVERSHOOT_MAX,
     STEP_SETTLE_MAX_S,
-    CalibrationDaemon,
+    CalibrationRun,
     Probe,
     StepMetrics,
     as_step,
@@ -26,6 +28,7 @@ from roverd.calibrate import (
     stop_and_settle,
     wait_for,
 )
+from roverd.clock import VirtualClock
 from roverd.config import Config
 from roverd.core.odometry import WheelOdometry
 from roverd.host import RunOptions
@@ -34,24 +37,29 @@ from roverd.params import odometry
 from roverd.sim.sensors import SensorReading
 from roverd.topics import ARDUINO_ENCODERS, ARDUINO_STATUS, CMD_VEL, MOTOR_CMD
 
-pytestmark = pytest.mark.allow_blocking
-SIM = RunOptions(sim=True)
+T = TypeVar("T")
 
 
 def sim_config(**overrides: object) -> Config:
     return config_mod.load(None, overrides={"api.port": 0, **overrides})
 
 
+def on_virtual_time(cfg: Config, procedure: Callable[[CalibrationRun, Probe], Awaitable[T]]) -> T:
+    """run_in_daemon against the simulator, everything on one VirtualClock."""
+    clock = VirtualClock()
+    return clock.run(run_in_daemon(cfg, RunOptions(sim=True, clock=clock), procedure))
+
+
 @pytest.mark.parametrize("battery_v", [8.4, 7.0], ids=["full", "sagged"])
-async def test_step_to_half_a_metre_per_second_full_and_sagged_battery(battery_v: float) -> None:
+def test_step_to_half_a_metre_per_second_full_and_sagged_battery(battery_v: float) -> None:
     from roverd.calibrate import step_response
 
     cfg = as_step(sim_config(**{"sim.start_battery_v": battery_v}))
 
-    async def step(d: CalibrationDaemon, p: Probe) -> dict[str, StepMetrics]:
+    async def step(d: CalibrationRun, p: Probe) -> dict[str, StepMetrics]:
         return await step_response(d, p, 0.5, hold_s=1.5)
 
-    m = await run_in_daemon(cfg, SIM, step)
+    m = on_virtual_time(cfg, step)
     for w in ("left", "right"):
         print(f"{battery_v} V {w}: within 5 % after {m[w].settle_s:.3f} s, overshoot {m[w].overshoot:.1%} "
               f"(odom/wheel's estimate: {m['odom_' + w].settle_s:.3f} s, {m['odom_' + w].overshoot:.1%})")
@@ -60,29 +68,31 @@ async def test_step_to_half_a_metre_per_second_full_and_sagged_battery(battery_v
         assert m[w].final_mps == pytest.approx(0.5, rel=0.03)
 
 
-async def test_deadman_zeroes_the_motors_within_the_timeout_plus_one_period() -> None:
+def test_deadman_zeroes_the_motors_within_the_timeout_plus_one_period() -> None:
     cfg = sim_config()
     motor: list[MotorCmd] = []
 
-    async def teleop_then_silence(d: CalibrationDaemon, p: Probe) -> tuple[float, float]:
+    async def teleop_then_silence(d: CalibrationRun, p: Probe) -> tuple[float, float]:
         d.bus.get(MOTOR_CMD).listen("test", motor.append)
         cmd = d.bus.get(CMD_VEL)
         last = [0.0]
 
+        clock = d.clock
+
         def sent_for(duration_s: float) -> bool:
-            now = time.monotonic()
+            now = clock.now()
             cmd.publish(CmdVel(t=now, linear_mps=0.4, angular_rps=0.0, source="api"))
             last[0] = now
             return now - start >= duration_s
 
-        start = time.monotonic()
-        await wait_for(lambda: sent_for(1.0), 5.0, "teleop", poll_s=0.05)
-        await wait_for(lambda: time.monotonic() - last[0] > 1.5, 5.0, "the deadman")
+        start = clock.now()
+        await wait_for(lambda: sent_for(1.0), 5.0, "teleop", poll_s=0.05, clock=clock)
+        await wait_for(lambda: clock.now() - last[0] > 1.5, 5.0, "the deadman", clock=clock)
         stopped = next(m.t for m in motor if m.t > last[0] and m.left == 0.0 and m.right == 0.0)
-        await stop_and_settle(d.bus, p)
+        await stop_and_settle(d.bus, p, clock=clock)
         return last[0], stopped
 
-    last, stopped = await run_in_daemon(cfg, SIM, teleop_then_silence)
+    last, stopped = on_virtual_time(cfg, teleop_then_silence)
     period = 1.0 / cfg.drive.rate_hz
     driving = [m for m in motor if last - 0.5 < m.t <= last]
     assert driving and all(m.left > 0.1 and m.right > 0.1 for m in driving)
@@ -95,18 +105,19 @@ async def test_deadman_zeroes_the_motors_within_the_timeout_plus_one_period() ->
     assert all(m.left == 0.0 and m.right == 0.0 for m in motor if m.t >= stopped)
 
 
-async def test_int32_wrap_and_a_firmware_reset_mid_drive_leave_the_pose_continuous() -> None:
+def test_int32_wrap_and_a_firmware_reset_mid_drive_leave_the_pose_continuous() -> None:
     start_counts = 2**31 - 700  # about 1.3 m before both counters wrap
     cfg = sim_config(**{"sim.encoder_start_counts": start_counts})
     one_tick_m = 1.0 / cfg.geometry.ticks_per_m("left")
     seen: list[EncoderTicks] = []
     events: list[str] = []
 
-    async def drive(d: CalibrationDaemon, p: Probe) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    async def drive(d: CalibrationRun, p: Probe) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         d.bus.get(ARDUINO_ENCODERS).listen("test", seen.append)
         d.bus.get(ARDUINO_STATUS).listen("test", lambda s: events.append(s.event) if isinstance(s, ArduinoStatus)
                                          else None)
-        sim = d.simulator
+        sim, clock = d.simulator, d.clock
+        assert sim is not None and sim.arduino is not None and sim.rover is not None
         arduino, rover = sim.arduino, sim.rover
         # The physical truth: the wheels' own counts (never wrapped by the board, never reset), sampled with
         # every ENCODERS frame the board sends, integrated offline with the daemon's own odometry maths.
@@ -134,14 +145,14 @@ async def test_int32_wrap_and_a_firmware_reset_mid_drive_leave_the_pose_continuo
 
         remove = arduino.runner.add_hook(hook)
         try:
-            await stop_and_settle(d.bus, p)
+            await stop_and_settle(d.bus, p, clock=clock)
             o0 = p.odom
             tr0 = truth.update(rover.t_s, *rover.encoder_counts())
-            t0 = time.monotonic()
-            await drive_until(d.bus, 0.5, 0.0, lambda: time.monotonic() - t0 > 3.5, 10.0)
+            t0 = clock.now()
+            await drive_until(d.bus, 0.5, 0.0, lambda: clock.now() - t0 > 3.5, 10.0, clock)
             reset_at.append(rover.t_s)  # past the wrap (about 2.6 s in): reset the board while driving
-            await drive_until(d.bus, 0.5, 0.0, lambda: time.monotonic() - t0 > 5.0, 10.0)
-            await stop_and_settle(d.bus, p)
+            await drive_until(d.bus, 0.5, 0.0, lambda: clock.now() - t0 > 5.0, 10.0, clock)
+            await stop_and_settle(d.bus, p, clock=clock)
             o1 = p.odom
             tr1 = truth.update(rover.t_s, *rover.encoder_counts())
         finally:
@@ -151,7 +162,7 @@ async def test_int32_wrap_and_a_firmware_reset_mid_drive_leave_the_pose_continuo
         truth_delta = (tr1.x_m - tr0.x_m, tr1.y_m - tr0.y_m, tr1.yaw_rad - tr0.yaw_rad)
         return daemon_delta, truth_delta
 
-    (dx, dy, dyaw), (tx, ty, tyaw) = await run_in_daemon(cfg, SIM, drive)
+    (dx, dy, dyaw), (tx, ty, tyaw) = on_virtual_time(cfg, drive)
     lefts = [m.left_ticks for m in seen]
     assert any(v > 2**31 - 800 for v in lefts) and any(v < -(2**31) + 5000 for v in lefts)  # it wrapped
     assert "reset" in events  # and the board reset mid-drive

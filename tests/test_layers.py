@@ -280,10 +280,7 @@ def test_nodes_import_nothing_of_record() -> None:
     assert not (bad := _forbidden("roverd.nodes", ("roverd.record",))), "\n".join(bad)
 
 
-@pytest.mark.parametrize("tool", ["roverd.sim.service", "roverd.sim.headless", "roverd.replay", pytest.param(
-    "roverd.calibrate", marks=pytest.mark.xfail(strict=True, reason="CalibrationDaemon subclasses app.Daemon to "
-                                                "leave services out: calibrate should run wiring.build(host, ...) "
-                                                "on a ServiceHost of its own (or Daemon take the disabled set)"))])
+@pytest.mark.parametrize("tool", ["roverd.sim.service", "roverd.sim.headless", "roverd.replay", "roverd.calibrate"])
 def test_sim_and_tools_never_import_app(tool: str) -> None:
     chain = _reaches(tool, "roverd.app")
     assert chain is None, " -> ".join(chain or [])
@@ -307,3 +304,56 @@ def test_no_private_reads_but_the_known_ones() -> None:
     known = ("roverd/api/http.py:",)
     new = [f for f in _private_reads() if not f.startswith(known)]
     assert not new, "\n".join(new)
+
+
+# Modules that read the wall clock on purpose; every other one takes the daemon's `roverd.clock.Clock`, so the
+# same wiring runs live and on virtual time.
+WALL_CLOCK_READERS = {
+    "roverd.clock": "the clock itself",
+    "roverd.progress": "redraws a terminal progress bar: real seconds, for the person watching",
+    "roverd.doctor": "times real network answers",
+    "roverd.hil": "waits for the simavr child process, which runs in real time",
+    "roverd.api.http": "rate-limits log lines per client: the journal's size, not the rover's behaviour",
+}
+
+
+def _loop_expr(node: ast.expr) -> bool:
+    """`loop`, `self._loop`, `asyncio.get_running_loop()`: what `.time()` would be the event loop's clock of."""
+    if isinstance(node, ast.Name):
+        return node.id.endswith("loop")
+    if isinstance(node, ast.Attribute):
+        return node.attr.endswith("loop")
+    return (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute | ast.Name)
+            and getattr(node.func, "attr", getattr(node.func, "id", "")) in ("get_running_loop", "get_event_loop"))
+
+
+def _clock_reads(name: str) -> list[str]:
+    """`time.monotonic` (called or passed), `from time import monotonic`, `loop.time()` in module `name`."""
+    where = _modules()[name].relative_to(ROOT)
+    found = []
+    for node in ast.walk(_tree(name)):
+        if (isinstance(node, ast.Attribute) and node.attr in ("monotonic", "monotonic_ns")
+                and isinstance(node.value, ast.Name) and node.value.id == "time"):
+            found.append(f"{where}:{node.lineno} reads {ast.unparse(node)}")
+        elif isinstance(node, ast.ImportFrom) and node.module == "time":
+            found.extend(f"{where}:{node.lineno} imports time.{a.name}" for a in node.names
+                         if a.name in ("monotonic", "monotonic_ns"))
+        elif (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "time"
+              and not node.args and _loop_expr(node.func.value)):
+            found.append(f"{where}:{node.lineno} reads {ast.unparse(node)}")
+    return found
+
+
+def test_the_clock_analysis_sees_the_reads_it_must() -> None:
+    assert any(r.endswith("reads time.monotonic") for r in _clock_reads("roverd.progress"))  # called
+    assert any(r.endswith("reads time.monotonic") for r in _clock_reads("roverd.api.http"))  # a default argument
+    tree = ast.parse("import asyncio\nloop = asyncio.get_running_loop()\nloop.time()\n"
+                     "asyncio.get_running_loop().time()\nself._loop.time()\nx.time()\n")
+    calls = [n for n in ast.walk(tree) if isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute)
+             and n.func.attr == "time"]
+    assert [_loop_expr(c.func.value) for c in calls if isinstance(c.func, ast.Attribute)] == [True, True, True, False]
+
+
+def test_only_the_clock_and_the_wall_clock_tools_read_the_monotonic_clock() -> None:
+    found = sorted(r for m in _modules() if m not in WALL_CLOCK_READERS for r in _clock_reads(m))
+    assert not found, ("read the time from the daemon's Clock (roverd.clock) instead:\n" + "\n".join(found))

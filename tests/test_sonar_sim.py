@@ -3,7 +3,8 @@
 Five approaches to a wall inside the forward cone: the obstacle hold stops the rover with room to spare, and
 reversing away works during the hold. A standing rover's scan matches the simulator's own geometry. Forward
 held for 30 s towards obstacles that only some looks of the sweep see (a car's narrow end, a light pole, a
-0.3 m box), headless on virtual time: the rover stops short and stays stopped.
+0.3 m box), headless: the rover stops short and stays stopped. The daemon runs on virtual time
+(`roverd.clock.VirtualClock`), the headless runs on the simulator's: none of them waits for the wall clock.
 """
 
 from __future__ import annotations
@@ -11,9 +12,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import time
 import tomllib
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Awaitable, Callable
 from pathlib import Path
 
 import pytest
@@ -22,6 +22,7 @@ import tomli_w
 from roverd import config
 from roverd.app import Daemon
 from roverd.bus import Bus
+from roverd.clock import VirtualClock
 from roverd.host import RunOptions
 from roverd.messages import CmdVel, SimTruth
 from roverd.sim.headless import run_headless
@@ -85,10 +86,20 @@ points_m = [[1.0, 2.2], [2.0, 1.6], [2.6, 2.4], [1.4, 2.9]]
 """
 
 
+def on_virtual_time(main: Callable[[VirtualClock], Awaitable[None]]) -> None:
+    """Run main(clock) on a loop of a new VirtualClock."""
+    clock = VirtualClock()
+
+    async def run() -> None:
+        await main(clock)
+
+    clock.run(run())
+
+
 @contextlib.asynccontextmanager
-async def run_daemon(world: Path, speed: float = 1.0) -> AsyncIterator[Daemon]:
+async def run_daemon(world: Path, clock: VirtualClock, speed: float = 1.0) -> AsyncIterator[Daemon]:
     cfg = config.load(None, env={}, overrides={"api.port": 0, "sim.world": str(world), "sim.speed_factor": speed})
-    daemon = Daemon(cfg, RunOptions(sim=True))
+    daemon = Daemon(cfg, RunOptions(sim=True, clock=clock))
     task = asyncio.create_task(daemon.run(), name="daemon")
     try:
         for _ in range(200):
@@ -102,11 +113,11 @@ async def run_daemon(world: Path, speed: float = 1.0) -> AsyncIterator[Daemon]:
 
 
 async def drive_for(daemon: Daemon, v: float, seconds: float, until=None) -> None:  # type: ignore[no-untyped-def]
-    topic = daemon.bus.get(CMD_VEL)
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        topic.publish(CmdVel(t=time.monotonic(), linear_mps=v, angular_rps=0.0, source="auto"))
-        await asyncio.sleep(0.1)
+    topic, clock = daemon.bus.get(CMD_VEL), daemon.clock
+    end = clock.now() + seconds
+    while clock.now() < end:
+        topic.publish(CmdVel(t=clock.now(), linear_mps=v, angular_rps=0.0, source="auto"))
+        await clock.sleep(0.1)
         if until is not None and until():
             return
 
@@ -116,15 +127,16 @@ def wall_gap(t: SimTruth) -> float:
     return WALL_X - t.x_m - BODY_RADIUS_M
 
 
-# The daemon and the simulator share this test's event loop, on 2 cores: a 50 ms scheduling hiccup is not the
-# point here (tests/test_lifecycle.py and the unit tests police blocking); the obstacle behaviour is.
 @pytest.mark.slow
-@pytest.mark.allow_blocking
 @pytest.mark.parametrize("approach_deg", [-15, -7, 0, 7, 15])
-async def test_obstacle_hold_stops_before_the_wall_and_allows_reversing(tmp_path: Path, approach_deg: int) -> None:
+def test_obstacle_hold_stops_before_the_wall_and_allows_reversing(tmp_path: Path, approach_deg: int) -> None:
     world = tmp_path / "wall.toml"
     world.write_text(WORLD.format(x=2.0, yaw=approach_deg, wall_centre=WALL_X + 0.2))
-    async with run_daemon(world) as daemon:
+    on_virtual_time(lambda clock: _approach_the_wall(world, clock, approach_deg))
+
+
+async def _approach_the_wall(world: Path, clock: VirtualClock, approach_deg: int) -> None:
+    async with run_daemon(world, clock) as daemon:
         truth = daemon.bus.get(SIM_TRUTH)
         gaps: list[float] = []
         unsub = truth.listen("test", lambda m: gaps.append(wall_gap(m)))
@@ -142,11 +154,14 @@ async def test_obstacle_hold_stops_before_the_wall_and_allows_reversing(tmp_path
 
 
 @pytest.mark.slow
-@pytest.mark.allow_blocking
-async def test_scan_matches_the_simulators_geometry(tmp_path: Path) -> None:
+def test_scan_matches_the_simulators_geometry(tmp_path: Path) -> None:
     world_file = tmp_path / "clutter.toml"
     world_file.write_text(CLUTTER)
-    async with run_daemon(world_file, speed=3.0) as daemon:
+    on_virtual_time(lambda clock: _scan_a_standing_rover(world_file, clock))
+
+
+async def _scan_a_standing_rover(world_file: Path, clock: VirtualClock) -> None:
+    async with run_daemon(world_file, clock, speed=3.0) as daemon:
         scans = daemon.bus.get(SONAR_SCAN).subscribe("test", policy="all")
         truth = daemon.bus.get(SIM_TRUTH)
         scan = None

@@ -7,8 +7,7 @@ requests shares one command budget and one WebSocket quota. Commands beyond the 
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable
+from roverd.clock import MONOTONIC, Clock
 
 MAX_TRACKED_CLIENTS = 1024
 
@@ -39,7 +38,7 @@ class ClientLimits:
     """Command budgets and WebSocket counts per client, shared by every connection and request of that client."""
 
     def __init__(self, cmd_rate_hz: float, ws_per_client: int, ws_total: int,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Clock = MONOTONIC) -> None:
         self.cmd_rate_hz = cmd_rate_hz
         self.ws_per_client = ws_per_client
         self.ws_total = ws_total
@@ -49,7 +48,7 @@ class ClientLimits:
 
     def take_command(self, client: str) -> bool:
         """True when `client` may send one more motion command now; False: refuse it."""
-        now = self.clock()
+        now = self.clock.now()
         bucket = self._buckets.get(client)
         if bucket is None:
             if len(self._buckets) >= MAX_TRACKED_CLIENTS:

@@ -133,7 +133,7 @@ class StateCache:
 
     def text(self) -> str:
         """The current `{"type": "state", ...}` message, serialised."""
-        now = time.monotonic()
+        now = self.runtime.clock.now()
         if self._doc is None or now - self._built >= self.min_period_s:
             self._doc = build_state(self.bus, self.runtime)
             self._text = json.dumps({"type": "state", **self._doc}, separators=(",", ":"))
@@ -254,8 +254,9 @@ async def _read_body(request: web.Request, model: type[_Body]) -> _Body | web.Re
 
 def publish_cmd(rt: Runtime, linear: float, angular: float, source: Literal["api", "ws"]) -> None:
     """Publish a teleop command on cmd/vel and note it for the state document's mode."""
-    rt.bus.get(CMD_VEL).publish(CmdVel(t=time.monotonic(), linear_mps=linear, angular_rps=angular, source=source))
-    rt.last_teleop_t = time.monotonic()
+    now = rt.clock.now()
+    rt.bus.get(CMD_VEL).publish(CmdVel(t=now, linear_mps=linear, angular_rps=angular, source=source))
+    rt.last_teleop_t = now
 
 
 def set_estop(rt: Runtime, engaged: bool, source: str) -> None:
@@ -491,14 +492,14 @@ async def _run_state_sender(ws: web.WebSocketResponse, request: web.Request, cli
     cache = request.app[STATE_CACHE]
     period = 1.0 / min(rt.config.api.state_rate_hz, 30.0)
     lag_since: float | None = None
-    loop = asyncio.get_running_loop()
-    next_tick = loop.time()
+    clock = rt.clock
+    next_tick = clock.now()
     transport = request.transport
     while not ws.closed:
         buffered = transport.get_write_buffer_size() if transport is not None else 0
         if buffered > SLOW_CLIENT_BUFFER_BYTES:
-            lag_since = lag_since or time.monotonic()
-            if time.monotonic() - lag_since > rt.config.api.ws_lag_close_s:
+            lag_since = lag_since or clock.now()
+            if clock.now() - lag_since > rt.config.api.ws_lag_close_s:
                 log.warning("event=ws_slow_client_closed client=%s buffered=%d", client, buffered)
                 await ws.close(code=WSCloseCode.TRY_AGAIN_LATER, message=b"too slow")
                 return
@@ -509,10 +510,10 @@ async def _run_state_sender(ws: web.WebSocketResponse, request: web.Request, cli
             except (ConnectionError, RuntimeError):
                 return
         next_tick += period
-        delay = next_tick - loop.time()
+        delay = next_tick - clock.now()
         if delay < -period:
-            next_tick = loop.time()
-        await asyncio.sleep(max(delay, 0.0))
+            next_tick = clock.now()
+        await clock.sleep(max(delay, 0.0))
 
 
 async def page(request: web.Request) -> web.StreamResponse:
@@ -561,7 +562,7 @@ def create_app(bus: Bus, config: Config, runtime: Runtime | None = None) -> web.
     app[REGISTRY] = metrics.make_registry(rt, refusals, public=False)
     app[PUBLIC_REGISTRY] = metrics.make_registry(rt, refusals, public=True)
     app[CLIENTS] = set()
-    app[LIMITS] = ClientLimits(api.cmd_rate_limit_hz, api.ws_max_per_client, api.ws_max_total)
+    app[LIMITS] = ClientLimits(api.cmd_rate_limit_hz, api.ws_max_per_client, api.ws_max_total, clock=rt.clock)
     app[STATIC] = {p.name: p for p in WEB_DIR.iterdir() if p.is_file()}
     app[STATE_CACHE] = StateCache(bus, rt, min_period_s=1 / 30)
     app.on_shutdown.append(_close_websockets)

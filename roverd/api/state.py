@@ -8,7 +8,6 @@ every WebSocket client.
 from __future__ import annotations
 
 import math
-import time
 from typing import Any
 
 from roverd.bus import Bus
@@ -118,7 +117,7 @@ def build_state(bus: Bus, runtime: Runtime) -> dict[str, Any]:
 
     estop = bool(safety and safety.estop)
     teleop = runtime.teleop_active()
-    now = time.monotonic()
+    now = runtime.clock.now()
     doc: dict[str, Any] = {
         "t": round(now, 4),
         "mode": "estop" if estop else ("teleop" if teleop else "idle"),

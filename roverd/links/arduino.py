@@ -17,12 +17,12 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
-import time
 from typing import Any
 
 from serial_asyncio_fast import open_serial_connection
 
 from roverd.bus import Bus
+from roverd.clock import MONOTONIC, Clock, note_received, note_sent
 from roverd.config import ArduinoConfig
 from roverd.messages import ArduinoStatus, EncoderTicks, MotorCmd, SonarEcho
 from roverd.protocol import wire
@@ -47,8 +47,9 @@ class ArduinoLink:
     """Owns the Arduino serial port and bridges it to the bus."""
 
     def __init__(self, bus: Bus, config: ArduinoConfig, stats: dict[str, Any] | None = None,
-                 port: str | None = None) -> None:
+                 port: str | None = None, clock: Clock = MONOTONIC) -> None:
         self.bus = bus
+        self.clock = clock
         self.config = config
         self.port = port or config.port
         self.stats: dict[str, Any] = stats if stats is not None else {}
@@ -80,7 +81,7 @@ class ArduinoLink:
         """Connect and serve forever, reconnecting with backoff (reconnect_min_s doubling to reconnect_max_s)."""
         delay = self.config.reconnect_min_s
         while True:
-            started = time.monotonic()
+            started = self.clock.now()
             try:
                 await self._session()
             except (OSError, LinkDown, asyncio.IncompleteReadError, ConnectionError) as exc:
@@ -93,8 +94,8 @@ class ArduinoLink:
                 if self.stats["connected"]:
                     self.stats["connected"] = False
                     self.connected.clear()
-                    self._status.publish(ArduinoStatus(t=time.monotonic(), event="disconnected", connected=False))
-            if time.monotonic() - started > 5.0:
+                    self._status.publish(ArduinoStatus(t=self.clock.now(), event="disconnected", connected=False))
+            if self.clock.now() - started > 5.0:
                 delay = self.config.reconnect_min_s  # the session was healthy for a while: retry quickly
             self.stats["reconnects"] += 1
             await asyncio.sleep(delay)
@@ -150,12 +151,12 @@ class ArduinoLink:
         raise LinkDown("session ended")
 
     async def _handshake(self, reader: asyncio.StreamReader, decoder: wire.FrameDecoder) -> None:
-        deadline = time.monotonic() + self.config.handshake_timeout_s
+        deadline = self.clock.now() + self.config.handshake_timeout_s
         while self._hello is None:
             # The leading 0x00 ends whatever partial frame the firmware's receiver may hold.
             self._write(b"\x00" + wire.encode(wire.HelloRequest(), self._next_seq()))
-            self._last_hello_request = time.monotonic()
-            remaining = deadline - time.monotonic()
+            self._last_hello_request = self.clock.now()
+            remaining = deadline - self.clock.now()
             if remaining <= 0:
                 raise LinkDown(f"no HELLO within {self.config.handshake_timeout_s} s")
             try:
@@ -164,7 +165,8 @@ class ArduinoLink:
                         data = await reader.read(256)
                         if not data:
                             raise LinkDown("port closed during handshake")
-                        self._handle(decoder.feed(data), time.monotonic(), decoder, in_handshake=True)
+                        note_received(len(data))
+                        self._handle(decoder.feed(data), self.clock.now(), decoder, in_handshake=True)
             except TimeoutError:
                 continue
 
@@ -177,7 +179,8 @@ class ArduinoLink:
                 raise LinkDown(f"silent for {self.config.stale_timeout_s} s") from None
             if not data:
                 raise LinkDown("port closed")
-            self._handle(decoder.feed(data), time.monotonic(), decoder, in_handshake=False)
+            note_received(len(data))
+            self._handle(decoder.feed(data), self.clock.now(), decoder, in_handshake=False)
 
     def _handle(self, frames: list[wire.DecodedFrame], now: float, decoder: wire.FrameDecoder,
                 in_handshake: bool) -> None:
@@ -276,35 +279,34 @@ class ArduinoLink:
         A drive command older than MOTOR_CMD_STALE_S is not repeated: zeros go out instead.
         """
         period = 1.0 / self.config.motor_rate_hz
-        loop = asyncio.get_running_loop()
-        next_tick = loop.time()
+        next_tick = self.clock.now()
         next_heartbeat = next_tick
         while True:
-            now = time.monotonic()
+            now = self.clock.now()
             if now - self._last_motor_sent >= 0.9 * period:
                 cmd = self._latest_cmd
                 if self._stopping or cmd is None or now - cmd.t > MOTOR_CMD_STALE_S:
                     self._send_motor(0.0, 0.0)
                 else:
                     self._send_motor(cmd.left, cmd.right)
-            if loop.time() >= next_heartbeat:
+            if self.clock.now() >= next_heartbeat:
                 seq = self._send(wire.Heartbeat())
                 self._heartbeat_sent = {s: t for s, t in self._heartbeat_sent.items() if now - t < 5.0}
                 self._heartbeat_sent[seq] = now
                 next_heartbeat += HEARTBEAT_PERIOD_S
             next_tick += period
-            delay = next_tick - loop.time()
+            delay = next_tick - self.clock.now()
             if delay < -period:  # we fell far behind (loop stalled): do not burst to catch up
-                next_tick = loop.time()
+                next_tick = self.clock.now()
                 delay = 0.0
-            await asyncio.sleep(max(delay, 0.0))
+            await self.clock.sleep(max(delay, 0.0))
 
     # -- writing --
 
     def _send_motor(self, left: float, right: float) -> None:
         frame = wire.Motor.from_normalised(left, right)
         seq = self._send(frame)
-        self._last_motor_sent = time.monotonic()
+        self._last_motor_sent = self.clock.now()
         if frame.left_permille == 0 and frame.right_permille == 0:
             if self._stopping:
                 self._zero_seqs.add(seq)
@@ -325,6 +327,7 @@ class ArduinoLink:
         if writer is None or writer.is_closing():
             raise LinkDown("port closed")
         writer.write(data)
+        note_sent(len(data))
 
     async def _close(self) -> None:
         self._ready = False

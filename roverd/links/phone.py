@@ -24,7 +24,6 @@ import contextlib
 import ipaddress
 import logging
 import math
-import time
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -33,6 +32,7 @@ from urllib.parse import parse_qs, urlsplit, urlunsplit
 import aiohttp
 
 from roverd.bus import Bus
+from roverd.clock import MONOTONIC, Clock
 from roverd.config import PhoneConfig
 from roverd.core.clocksync import ClockSync
 from roverd.core.phone import FixGate, FixGateConfig, GpsConfig, ImuConfig, ImuConverter, PhoneMount
@@ -226,8 +226,10 @@ class PhoneStats:
 class PhoneLink:
     """Every configured phone stream, feeding one converter and one clock estimator."""
 
-    def __init__(self, bus: Bus, config: PhoneConfig, urls: list[str], stats: dict[str, Any] | None = None) -> None:
+    def __init__(self, bus: Bus, config: PhoneConfig, urls: list[str], stats: dict[str, Any] | None = None,
+                 clock: Clock = MONOTONIC) -> None:
         self.config = config
+        self.wall = clock  # the laptop's clock (self.clock is the phone's clock estimator)
         self.urls = [PhoneUrl.parse(u) for u in urls]
         self.out = stats if stats is not None else {}
         # URLs as logged and reported: credentials in a URL (ws://user:pass@phone) are never shown
@@ -312,14 +314,14 @@ class PhoneLink:
             await asyncio.sleep(FLUSH_PERIOD_S)
             # A sample still waiting for parts after the readings stopped is released as it is; at a slow
             # rate (5 Hz) the next reading is normal a whole period away, so wait that long first.
-            if time.monotonic() - self._last_reading > max(FLUSH_PERIOD_S, self.converter.hold_now_s()):
+            if self.wall.now() - self._last_reading > max(FLUSH_PERIOD_S, self.converter.hold_now_s()):
                 self._publish_imu(self.converter.flush())
             self._export()
 
     async def _supervise(self, url: PhoneUrl, text: str) -> None:
         delay = self.config.reconnect_min_s
         while True:
-            started = time.monotonic()
+            started = self.wall.now()
             try:
                 if url.scheme == "ws":
                     await self._run_sensorserver(url, text)
@@ -336,7 +338,7 @@ class PhoneLink:
                     self._publish_imu(self.converter.flush())
                     self.clock.reset()
                     self._export()
-            if time.monotonic() - started > 10.0:
+            if self.wall.now() - started > 10.0:
                 delay = self.config.reconnect_min_s
             self.stats.reconnects += 1
             await asyncio.sleep(delay)
@@ -359,7 +361,7 @@ class PhoneLink:
     async def _supervise_ws(self, url: PhoneUrl, text: str, role: Role) -> None:
         delay = self.config.reconnect_min_s
         while True:
-            started = time.monotonic()
+            started = self.wall.now()
             close: tuple[int, str] | None = None
             try:
                 close = await self._run_ws(url, text, role)
@@ -376,7 +378,7 @@ class PhoneLink:
                 level = logging.WARNING if self._app_refusal.get(role) != before else logging.DEBUG
                 log.log(level, "event=phone_closed url=%s socket=%s code=%d reason=%r", text, role, *close)
             self._export()
-            if time.monotonic() - started > 10.0 or retry_now:
+            if self.wall.now() - started > 10.0 or retry_now:
                 delay = self.config.reconnect_min_s
             self.stats.reconnects += 1
             await asyncio.sleep(0.0 if retry_now else delay)
@@ -492,7 +494,7 @@ class PhoneLink:
         handled = 0
         while True:
             msg = await ws.receive()
-            now = time.monotonic()
+            now = self.wall.now()
             if msg.type in (aiohttp.WSMsgType.TEXT, aiohttp.WSMsgType.BINARY):
                 self._accepted(text, role)  # data flows: the request was accepted
                 if budget.take(now, _json_cost(msg.data)):
@@ -538,7 +540,7 @@ class PhoneLink:
                     data = await reader.read(4096)
                 if not data:
                     raise ConnectionError("NMEA server closed the connection")
-                self._feed_nmea(stream, data, time.monotonic(), budget, datagram=False)
+                self._feed_nmea(stream, data, self.wall.now(), budget, datagram=False)
                 # read() returns buffered bytes without suspending: a fast sender would otherwise keep us here.
                 await asyncio.sleep(0)
         finally:
@@ -560,7 +562,7 @@ class PhoneLink:
 
     async def _run_udp(self, url: PhoneUrl, text: str) -> None:
         loop = asyncio.get_running_loop()
-        queue = DatagramQueue(url, self.stats)
+        queue = DatagramQueue(url, self.stats, clock=self.wall)
         transport, _ = await loop.create_datagram_endpoint(lambda: queue, local_addr=(url.bind_host, url.port))
         try:
             log.info("event=phone_listening url=%s bind=%s:%d from=%s", text, url.bind_host, url.port,
@@ -654,8 +656,9 @@ def _json_cost(data: str | bytes) -> int:
 class DatagramQueue(asyncio.DatagramProtocol):
     """The UDP socket's protocol: checks the sender, stamps and enqueues; all decoding is left to the consumer."""
 
-    def __init__(self, url: PhoneUrl, stats: PhoneStats, maxlen: int = UDP_QUEUE) -> None:
+    def __init__(self, url: PhoneUrl, stats: PhoneStats, maxlen: int = UDP_QUEUE, clock: Clock = MONOTONIC) -> None:
         """A bounded queue of (datagram, receipt time); drops are counted in `stats`."""
+        self.clock = clock
         self.url = url
         self.stats = stats
         self.items: deque[tuple[bytes, float]] = deque(maxlen=maxlen)
@@ -675,7 +678,7 @@ class DatagramQueue(asyncio.DatagramProtocol):
             return
         if len(self.items) == self.items.maxlen:
             self.stats.overrun += 1
-        self.items.append((data, time.monotonic()))
+        self.items.append((data, self.clock.now()))
         self._ready.set()
 
     def error_received(self, exc: Exception) -> None:

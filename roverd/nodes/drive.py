@@ -13,10 +13,10 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import time
 from dataclasses import dataclass, replace
 
 from roverd.bus import Bus
+from roverd.clock import MONOTONIC, Clock
 from roverd.config import Config
 from roverd.core.kinematics import scale_to_wheel_limit, twist_to_wheels
 from roverd.core.limits import SpeedLimiter
@@ -46,8 +46,10 @@ class Selected:
 class DriveNode:
     """cmd/vel -> limits -> wheel targets -> per-wheel PID -> drive/motor_cmd."""
 
-    def __init__(self, bus: Bus, config: Config, safety: Safety, runtime: Runtime | None = None) -> None:
+    def __init__(self, bus: Bus, config: Config, safety: Safety, runtime: Runtime | None = None,
+                 clock: Clock = MONOTONIC) -> None:
         self.config = config
+        self.clock = clock
         self.safety = safety
         self.runtime = runtime
         self.geometry = drive_geometry(config)
@@ -147,12 +149,12 @@ class DriveNode:
 
     async def run(self) -> None:
         """The control loop: every 1/rate_hz, and at once when a command arrives."""
-        loop = asyncio.get_running_loop()
+        clock = self.clock
         period = 1.0 / self.config.drive.rate_hz
-        next_tick = loop.time()
+        next_tick = clock.now()
         while True:
-            self.step(time.monotonic())
-            now = loop.time()
+            self.step(clock.now())
+            now = clock.now()
             # Only the scheduled step advances the schedule: a command-triggered step in between must not
             # use up the next tick, or the fixed-rate periods stretch under teleop.
             if now >= next_tick - 1e-4:
@@ -160,7 +162,7 @@ class DriveNode:
                 if next_tick < now - period:
                     next_tick = now  # we were stalled: resynchronise instead of bursting
             # Wake at the next tick, or earlier when a new command is queued (low teleop latency).
-            timeout = max(next_tick - loop.time(), 0.0)
+            timeout = max(next_tick - clock.now(), 0.0)
             if len(self._cmds) == 0:
                 try:
                     async with asyncio.timeout(timeout):

@@ -2,7 +2,7 @@
 
 `FusionEngine` is the whole of one configuration without asyncio or a clock: messages go in with `add()`,
 `step(now)` integrates what is queued in time order (late ones rewind through `FusionHistory`) and returns the
-estimate. The live node calls it at `frequency_hz` with the monotonic clock; `roverd replay` calls it with
+estimate. The live node calls it at `frequency_hz` with its clock; `roverd replay` calls it with
 the log's time, so a replay gives exactly what the daemon would have published.
 
 Messages are queued as they come and turned into measurements when they are fused, from the filter state at
@@ -14,18 +14,17 @@ two-stage setup.
 
 from __future__ import annotations
 
-import asyncio
 import heapq
 import itertools
 import logging
 import math
-import time
 from collections import deque
 from typing import Any
 
 import numpy as np
 
 from roverd.bus import Bus
+from roverd.clock import MONOTONIC, Clock
 from roverd.config import Config, FusionFilterConfig, FusionSensorConfig, MountingConfig
 from roverd.core.ekf import (
     RL_DEFAULT_INITIAL_COVARIANCE,
@@ -609,8 +608,9 @@ def build_engines(config: Config, names: list[str] | None = None,
 class FusionNode:
     """The live fusion: the local and the global configuration, stepped at their frequency."""
 
-    def __init__(self, bus: Bus, config: Config, compiled: bool = False) -> None:
+    def __init__(self, bus: Bus, config: Config, compiled: bool = False, clock: Clock = MONOTONIC) -> None:
         """compiled as FusionEngine's: the daemon runs numpy, a headless scenario asks for numba."""
+        self.clock = clock
         f = config.fusion
         names = [f.local] + ([f.global_name] if f.global_name and f.global_name != f.local else [])
         self.engines = build_engines(config, names, compiled)
@@ -659,14 +659,14 @@ class FusionNode:
     async def run(self) -> None:
         """Step at the local configuration's frequency."""
         period = 1.0 / self.local.cfg.frequency_hz
-        loop = asyncio.get_running_loop()
-        next_tick = loop.time()
+        clock = self.clock
+        next_tick = clock.now()
         while True:
-            self.step(time.monotonic())
+            self.step(clock.now())
             next_tick += period
-            if next_tick < loop.time() - period:
-                next_tick = loop.time()
-            await asyncio.sleep(max(next_tick - loop.time(), 0.0))
+            if next_tick < clock.now() - period:
+                next_tick = clock.now()
+            await clock.sleep(max(next_tick - clock.now(), 0.0))
 
     def close(self) -> None:
         """Stop listening."""

@@ -6,13 +6,11 @@ drive node reads this object on every control period; the API engages and releas
 
 from __future__ import annotations
 
-import asyncio
 import logging
 import math
-import time
-from collections.abc import Callable
 
 from roverd.bus import Bus
+from roverd.clock import MONOTONIC, Clock
 from roverd.messages import SafetyState
 from roverd.topics import SAFETY_STATE
 
@@ -22,7 +20,7 @@ log = logging.getLogger(__name__)
 class Safety:
     """The rover's safety flags; every change is published at once, and the state again at 5 Hz."""
 
-    def __init__(self, bus: Bus, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, bus: Bus, clock: Clock = MONOTONIC) -> None:
         self._topic = bus.get(SAFETY_STATE)
         self._clock = clock
         self.estop = False
@@ -43,7 +41,7 @@ class Safety:
         """Release a latched e-stop; motion needs a command given after the release."""
         if self.estop:
             log.info("event=estop_released source=%s", source)
-            self.released_t = self._clock()
+            self.released_t = self._clock.now()
         self.estop = False
         self.publish()
 
@@ -62,7 +60,7 @@ class Safety:
 
     def state(self) -> SafetyState:
         """The current flags as a message."""
-        return SafetyState(t=self._clock(), estop=self.estop, deadman_expired=self.deadman_expired,
+        return SafetyState(t=self._clock.now(), estop=self.estop, deadman_expired=self.deadman_expired,
                            obstacle_hold=self.obstacle_hold)
 
     def publish(self) -> None:
@@ -73,4 +71,4 @@ class Safety:
         """Republish periodically so late subscribers and recordings always have the state."""
         while True:
             self.publish()
-            await asyncio.sleep(period_s)
+            await self._clock.sleep(period_s)

@@ -30,6 +30,7 @@ from mcap.writer import CompressionType, Writer
 
 import roverd
 from roverd.bus import Bus, Subscription
+from roverd.clock import MONOTONIC, Clock
 from roverd.record.schema import codec
 from roverd.topics import TopicName
 
@@ -116,7 +117,7 @@ class McapLogWriter:
         *,
         topics: Sequence[TopicName[Any]] = (),
         config_toml: str = "",
-        clock: Callable[[], float] = time.monotonic,
+        clock: Clock = MONOTONIC,
         wall_clock: Callable[[], float] = time.time,
         unique: bool = False,
     ) -> None:
@@ -173,7 +174,7 @@ class McapLogWriter:
             )
             writer.start(profile="", library=f"roverd {roverd.__version__}")
             # The wall-clock anchor: both clocks read back to back, so wall = wall_time + (t - monotonic).
-            mono, wall = self._clock(), self._wall_clock()
+            mono, wall = self._clock.now(), self._wall_clock()
             writer.add_metadata(
                 METADATA_NAME,
                 {
@@ -261,7 +262,7 @@ class McapLogWriter:
 
     def maybe_flush(self) -> bool:
         """Close the open chunk and hand it to the OS if flush_interval_s has passed; True if it flushed."""
-        if self._mcap is None or self._clock() - self._last_flush_s < self.settings.flush_interval_s:
+        if self._mcap is None or self._clock.now() - self._last_flush_s < self.settings.flush_interval_s:
             return False
         self._flush_now()
         return True
@@ -276,7 +277,7 @@ class McapLogWriter:
         self._mcap.flush()  # type: ignore[no-untyped-call]  # finishes the chunk in progress and flushes the stream
         if self.settings.fsync:
             os.fsync(self._fp.fileno())
-        self._last_flush_s = self._clock()
+        self._last_flush_s = self._clock.now()
 
     @property
     def bytes_written(self) -> int:
@@ -333,8 +334,10 @@ class Recorder:
         queue_len: int = 20_000,
         max_batch: int = 1000,
         name: str = "recorder",
+        clock: Clock = MONOTONIC,
     ) -> None:
         self._bus = bus
+        self._clock = clock
         self._topics = list(topics)
         self.settings = settings or WriterSettings()
         self._config_toml = config_toml
@@ -375,7 +378,7 @@ class Recorder:
         ]
         try:
             self._writer = McapLogWriter(path, self.settings, topics=self._topics, config_toml=self._config_toml,
-                                         unique=unique)
+                                         clock=self._clock, unique=unique)
         except OSError as exc:
             self._unsubscribe()
             self.error = f"cannot open {path}: {exc.strerror or exc}"

@@ -19,6 +19,7 @@ import tty
 from dataclasses import dataclass
 from pathlib import Path
 
+from roverd.clock import note_received, note_sent
 from roverd.protocol import wire
 from roverd.sim.realtime import RealTimeRunner
 from roverd.sim.sensors import SensorReading, SonarReading, wrap_int32
@@ -237,6 +238,7 @@ class SimArduino:
             return
         except OSError:
             return  # EIO while nobody holds the slave: nothing to read
+        note_received(len(data))
         for decoded in self._decoder.feed(data):
             self.frames_received += 1
             self._on_frame(decoded)
@@ -291,6 +293,8 @@ class SimArduino:
             self._tx.clear()
             return
         del self._tx[:n]
+        if n:
+            note_sent(n)
         loop = asyncio.get_running_loop()
         if self._tx and not self._writer_added:
             loop.add_writer(self._master, self._flush)

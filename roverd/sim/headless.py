@@ -3,8 +3,9 @@
 `roverd sim --scenario NAME --record FILE.mcap` runs this: the simulated rover's readings pass through the
 real codecs (the Arduino wire format, SensorServer JSON), the phone conversion and clock estimator, odometry,
 the drive node's limits and wheel PID, the sonar node and both fusion chains, exactly as `roverd run` wires
-them, but stepped on the simulator's clock instead of the event loop's. Every topic is recorded, so
-`roverd replay` can re-run the fusion configurations on the raw inputs.
+them, but stepped by hand on one `VirtualClock` that follows the simulator's time (no event loop runs): every
+message, and the recording's clock anchor, is stamped on it. Every topic is recorded, so `roverd replay` can
+re-run the fusion configurations on the raw inputs.
 
 The driver follows the scenario's speed and turn-rate profile and, like the person with the joystick in the
 thesis's field test, steers to keep the heading the route intends (it sees the truth heading); it does not
@@ -26,6 +27,7 @@ import numpy as np
 from roverd import config as config_mod
 from roverd import params
 from roverd.bus import Bus
+from roverd.clock import VirtualClock
 from roverd.config import Config
 from roverd.links.phone import PhoneLink
 from roverd.messages import ArduinoStatus, CmdVel, EncoderTicks, SonarEcho
@@ -134,19 +136,20 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     """
     started = time.perf_counter()
     rover = build_rover(cfg.sim)
+    clock = VirtualClock(start_s=rover.t_s)  # every stamp of the run, whoever takes it, is on this clock
     bus = Bus()
-    safety = Safety(bus, clock=lambda: rover.t_s)  # safety/state on the simulator's clock, like every topic
+    safety = Safety(bus, clock=clock)
     odometry = OdometryNode(bus, params.odometry(cfg))
-    drive = DriveNode(bus, cfg, safety)
+    drive = DriveNode(bus, cfg, safety, clock=clock)
     sonar = SonarNode(bus, cfg, safety,
                       set_sweep=lambda lo, hi, step: rover.configure_sweep(
                           lo, hi, step, cfg.arduino.sweep_step_delay_ms / 1000.0))
-    fusion = FusionNode(bus, cfg, compiled=True)  # as fast as the CPU allows, as replay
+    fusion = FusionNode(bus, cfg, compiled=True, clock=clock)  # as fast as the CPU allows, as replay
     # The nodes are called directly on the virtual clock below, not through their queues.
     odometry.close()
     sonar.close()
     phone_cfg = cfg.phone.model_copy(update={"magnetic_declination_deg": site_declination_deg(cfg.sim)})
-    phone = PhoneLink(bus, phone_cfg, [])  # no sockets: its conversion and clock, fed directly below
+    phone = PhoneLink(bus, phone_cfg, [], clock=clock)  # no sockets: its conversion and clock, fed directly below
     decoder = wire.FrameDecoder(accept=wire.DEVICE_TO_HOST)
     imu_decoder = sensorserver.SensorServerDecoder()
     timeline = SensorTimeline(phone_timing or PhoneTiming(rate_hz=cfg.sim.phone_rate_hz),
@@ -155,7 +158,8 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
 
     writer: McapLogWriter | None = None
     if record is not None:
-        log_writer = McapLogWriter(Path(record), WriterSettings(), topics=ALL, config_toml=config_mod.to_toml(cfg))
+        log_writer = McapLogWriter(Path(record), WriterSettings(), topics=ALL, config_toml=config_mod.to_toml(cfg),
+                                   clock=clock)
         writer = log_writer
         for spec in ALL:
             bus.topic(spec.name, spec.msg_type).listen("recorder", _writer_for(log_writer, spec.name))
@@ -190,9 +194,10 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     end = scenario.duration_s + END_HOLD_S
     while rover.t_s < end:
         readings = rover.step()
+        clock.advance_to(rover.t_s)
         if progress is not None:
             progress(rover.t_s)
-        t = rover.t_s
+        t = clock.now()
         yaw_ref += scenario.request(t_prev)[1] * (t - t_prev) if t_prev < scenario.duration_s else 0.0
         t_prev = t
         if silence is not None:

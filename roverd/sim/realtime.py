@@ -1,17 +1,17 @@
-"""Step a SimRover against the wall clock (times a speed factor) and hand each step to the interfaces.
+"""Step a SimRover against the host's clock (times a speed factor) and hand each step to the interfaces.
 
 The simulated Arduino and phone attach step hooks; after every physics step each hook gets the readings that
-fell due, so all of them share one simulated clock. Simulated time never runs ahead of the wall clock
+fell due, so all of them share one simulated clock. The host's clock is the daemon's (`roverd.clock`): the
+monotonic wall clock live, virtual time in headless runs and tests. Simulated time never runs ahead of it
 (x speed); if the machine falls behind it catches up in bounded bursts instead of stalling the event loop.
 """
 
 from __future__ import annotations
 
-import asyncio
 import logging
-import time
 from collections.abc import Callable
 
+from roverd.clock import MONOTONIC, Clock
 from roverd.sim.rover import SimRover
 from roverd.sim.sensors import SensorReading
 
@@ -29,11 +29,14 @@ class RealTimeRunner:
         speed: float = 1.0,
         tick_s: float = 0.005,
         max_burst_s: float = 0.05,  # 10 physics steps: a catch-up never holds the daemon's loop for long
-        clock: Callable[[], float] | None = None,
+        follow: Callable[[], float] | None = None,
+        clock: Clock = MONOTONIC,
     ) -> None:
-        """clock: an external simulated clock (s) to follow instead of the wall clock x speed (HIL: simavr's)."""
+        """clock: the host's clock, followed x speed; follow: an external simulated clock (s) to follow instead
+        (HIL: simavr's)."""
         if speed <= 0:
             raise ValueError("speed must be > 0")
+        self.follow = follow
         self.clock = clock
         self.rover = rover
         self.speed = speed
@@ -72,9 +75,9 @@ class RealTimeRunner:
         return n
 
     def _now_s(self) -> float:
-        if self.clock is not None:
-            return self.clock()
-        return time.monotonic() * self.speed
+        if self.follow is not None:
+            return self.follow()
+        return self.clock.now() * self.speed
 
     async def run(self) -> None:
         """Step in real time x speed (or after the external clock) forever."""
@@ -87,4 +90,4 @@ class RealTimeRunner:
                 self.behind_s += target - self.rover.t_s - self.max_burst_s
                 target = self.rover.t_s + self.max_burst_s
             self.advance_to(target)
-            await asyncio.sleep(self.tick_s)
+            await self.clock.sleep(self.tick_s)

@@ -11,12 +11,12 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-import time
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from roverd.clock import MONOTONIC, Clock
 from roverd.config import SimConfig
 from roverd.hil import HarnessError, HilHarness
 from roverd.messages import SimTruth
@@ -108,8 +108,10 @@ class Simulator:
         on_truth: Callable[[SimTruth], None] | None = None,
         scenario: Scenario | None = None,
         hil: bool = False,
+        clock: Clock = MONOTONIC,
     ) -> None:
         self.cfg = cfg
+        self.clock = clock
         self.speed = speed if speed is not None else cfg.speed_factor
         self.on_truth = on_truth
         self.scenario = scenario
@@ -143,8 +145,8 @@ class Simulator:
             self.rover = await asyncio.to_thread(build_rover, self.cfg)
             # In HIL the physics follows simavr's clock, so a lagging simulation cannot desynchronise them.
             harness = self._harness
-            clock = harness.sim_time_s if harness is not None else None
-            runner = RealTimeRunner(self.rover, speed=self.speed, clock=clock)
+            follow = harness.sim_time_s if harness is not None else None
+            runner = RealTimeRunner(self.rover, speed=self.speed, follow=follow, clock=self.clock)
             if self._harness is not None:
                 self.bridge = HilBridge(runner, self._harness)
             else:
@@ -156,7 +158,7 @@ class Simulator:
                                   sock=self._sock)
             await self.phone.start()
             if self.on_truth is not None:
-                runner.add_hook(self._truth_hook(self.rover, self.on_truth))
+                runner.add_hook(self._truth_hook(self.rover, self.on_truth, self.clock))
             if self.scenario is not None:
                 runner.add_hook(self._scenario_hook(self.rover, self.scenario))
             log.info("event=sim_started serial=%s phone=%s speed=%g", self.serial_path, self.phone_url, self.speed)
@@ -180,12 +182,13 @@ class Simulator:
             close_pty(self._pty)
 
     @staticmethod
-    def _truth_hook(rover: SimRover, sink: Callable[[SimTruth], None]) -> Callable[[float, list[SensorReading]], None]:
+    def _truth_hook(rover: SimRover, sink: Callable[[SimTruth], None],
+                    clock: Clock) -> Callable[[float, list[SensorReading]], None]:
         every = max(1, round(rover.params.physics.step_hz / TRUTH_RATE_HZ))
 
         def hook(t_s: float, _: list[SensorReading]) -> None:
             if rover.physics.steps % every == 0:
-                sink(rover.truth().to_message(time.monotonic()))
+                sink(rover.truth().to_message(clock.now()))
 
         return hook
 
@@ -214,7 +217,8 @@ def site_declination_deg(cfg: SimConfig) -> float:
     return math.degrees(load_world(world_path(cfg.world)).datum.declination_rad)
 
 
-def start_simulator(host: ServiceHost, bus: Bus, cfg: SimConfig, hil: bool = False) -> Simulator:
+def start_simulator(host: ServiceHost, bus: Bus, cfg: SimConfig, hil: bool = False,
+                    clock: Clock = MONOTONIC) -> Simulator:
     """Add the simulator to a host: its service, `sim/truth` publishing on bus and closing at close_ports.
 
     hil=True puts the real firmware in simavr between the physics and the serial link (HilBridge).
@@ -222,7 +226,7 @@ def start_simulator(host: ServiceHost, bus: Bus, cfg: SimConfig, hil: bool = Fal
     from roverd.topics import SIM_TRUTH
 
     truth = bus.get(SIM_TRUTH)
-    sim = Simulator(cfg, on_truth=truth.publish, hil=hil)
+    sim = Simulator(cfg, on_truth=truth.publish, hil=hil, clock=clock)
     host.add_service("simulator", sim.run, restart=False)
     host.add_hook("close_ports", "simulator", sim.aclose)
     return sim
