@@ -15,7 +15,7 @@ import pytest
 
 from roverd import config as config_mod
 from roverd.messages import FusedState
-from roverd.record.reader import ReadReport, read_log
+from roverd.record.reader import ReadReport, log_span_s, read_log, read_metadata
 from roverd.replay import replay
 from roverd.sim.headless import HeadlessRun, run_headless
 from roverd.sim.scenarios import field_loop
@@ -35,15 +35,18 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[HeadlessRun, Pat
     return run, path
 
 
-def test_every_topic_of_a_headless_recording_is_on_the_simulators_clock(recorded: tuple[HeadlessRun, Path]) -> None:
-    _, path = recorded
+def test_every_topic_of_a_headless_recording_is_on_the_one_virtual_clock(recorded: tuple[HeadlessRun, Path]) -> None:
+    run, path = recorded
     spans: dict[str, list[float]] = {}
     for topic, msg in read_log(path):
         lo_hi = spans.setdefault(topic, [math.inf, -math.inf])
         lo_hi[0], lo_hi[1] = min(lo_hi[0], msg.t), max(lo_hi[1], msg.t)
-    assert "safety/state" in spans
+    assert {"safety/state", "cmd/vel", "drive/motor_cmd", "fusion/local", "phone/imu", "sim/truth"} <= set(spans)
     for topic, (lo, hi) in spans.items():  # 60 s of scenario and 3 s standing still, from t = 0
-        assert -0.01 <= lo and hi <= 63.5, (topic, lo, hi)
+        assert -0.01 <= lo and hi <= run.duration_s + 0.01, (topic, lo, hi)
+    # what the file claims: a 63 s log (its summary), its clock anchor taken on the same clock at the start
+    assert log_span_s(path) == pytest.approx(run.duration_s, abs=0.1)
+    assert float(read_metadata(path)["monotonic_s"]) == pytest.approx(0.0, abs=0.01)
 
 
 def test_two_replays_are_identical(recorded: tuple[HeadlessRun, Path]) -> None:
