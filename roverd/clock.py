@@ -30,7 +30,6 @@ advance: a blocking call is not reported there.
 from __future__ import annotations
 
 import asyncio
-import select
 import selectors
 import time
 from collections.abc import Callable, Coroutine
@@ -40,7 +39,7 @@ from typing import Any, Protocol, TypeVar, TypeVarTuple
 T = TypeVar("T")
 Ts = TypeVarTuple("Ts")
 
-REAL_POLL_S = 0.0  # real wait before each jump; 0: only what has arrived (a real wait costs ms when loaded)
+REAL_POLL_S = 0.0  # real wait before each jump (epoll rounds it up to whole ms); 0: only what has arrived
 FLIGHT_TIMEOUT_S = 0.1  # most real time to wait for bytes counted in flight before giving up on them
 EXECUTOR_POLL_S = 0.002  # real wait per loop pass while an executor job is out (virtual time stands still)
 
@@ -154,15 +153,6 @@ class _VirtualSelector(selectors.BaseSelector):
     def close(self) -> None:
         self._inner.close()
 
-    def _wait_real(self, timeout_s: float) -> list[tuple[selectors.SelectorKey, int]]:
-        # epoll and poll count their timeout in whole milliseconds; the epoll descriptor itself is readable
-        # when an event is pending, so select() on it waits with microsecond resolution.
-        fileno = getattr(self._inner, "fileno", None)
-        if fileno is None:
-            return self._inner.select(timeout_s)
-        select.select([fileno()], [], [], timeout_s)
-        return self._inner.select(0)
-
     def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
         # timeout is how long asyncio would wait: 0 (work is ready), None (no timer), or until the next timer.
         events = self._inner.select(0)
@@ -171,14 +161,14 @@ class _VirtualSelector(selectors.BaseSelector):
         loop = self._loop
         if loop.executor_jobs:
             # A thread is working for the loop: wait for it in real time, virtual time stands still.
-            return self._wait_real(EXECUTOR_POLL_S if timeout is None else min(timeout, EXECUTOR_POLL_S))
+            return self._inner.select(EXECUTOR_POLL_S if timeout is None else min(timeout, EXECUTOR_POLL_S))
         if loop.bytes_in_flight:
-            events = self._wait_real(FLIGHT_TIMEOUT_S)
+            events = self._inner.select(FLIGHT_TIMEOUT_S)
             if not events:
                 loop.bytes_in_flight = 0  # their reader is gone (a closed port): stop waiting for them
             return events
         if self._clock.real_poll_s > 0:
-            events = self._wait_real(self._clock.real_poll_s)
+            events = self._inner.select(self._clock.real_poll_s)
             if events:
                 return events
         if timeout is None:
