@@ -24,6 +24,7 @@ from hypothesis import strategies as st
 
 from roverd.api.http import REFUSALS, MaskedFramesOnly
 from roverd.api.server import CLIENTS, LIMITS, MAX_ANGULAR_RPS, MAX_LINEAR_MPS
+from roverd.clock import VirtualClock
 from roverd.config import parse
 from roverd.messages import CmdVel, MotorCmd
 from roverd.topics import MOTOR_CMD
@@ -302,7 +303,8 @@ async def _next_error(ws: aiohttp.ClientWebSocketResponse) -> dict[str, Any]:
 
 async def test_the_command_budget_is_per_client_across_connections_and_http(rig: Rig) -> None:
     limits = rig.app[LIMITS]
-    limits.clock = lambda: 1000.0  # time stands still: the budget is exactly one burst, rate_hz commands
+    clock = VirtualClock(start_s=1000.0)  # time stands still: the budget is exactly one burst, rate_hz commands
+    limits.clock = clock
     budget = int(rig.runtime.config.api.cmd_rate_limit_hz)
     sockets = [await rig.client.ws_connect(f"/api/ws?token={TOKEN}") for _ in range(3)]
     per_socket = budget  # each socket alone would fit in a per-connection budget
@@ -322,7 +324,7 @@ async def test_the_command_budget_is_per_client_across_connections_and_http(rig:
     resp = await rig.client.post("/api/cmd_vel", json={"linear": 0.2, "angular": 0.0}, headers=AUTH)
     assert resp.status == 429 and (await resp.json())["error"] == "rate_limited"
     assert rig.cmds.drain() == []  # refused, not queued: nothing arrives later either
-    limits.clock = lambda: 1001.0  # one second on: one more burst
+    clock.advance_to(1001.0)  # one second on: one more burst
     resp = await rig.client.post("/api/cmd_vel", json={"linear": 0.2, "angular": 0.0}, headers=AUTH)
     assert resp.status == 200
     for ws in sockets:
