@@ -44,7 +44,16 @@ from roverd.sim.phone import PhoneTiming, SensorTimeline, imu_event, location_of
 from roverd.sim.scenarios import SCENARIOS, Scenario
 from roverd.sim.sensors import EncoderReading, GpsReading, ImuReading, SonarReading
 from roverd.sim.service import build_rover, site_declination_deg
-from roverd.topics import ALL, ARDUINO_ENCODERS, ARDUINO_SONAR, ARDUINO_STATUS, CMD_VEL, MOTOR_CMD, SIM_TRUTH
+from roverd.topics import (
+    ALL,
+    ARDUINO_ENCODERS,
+    ARDUINO_SONAR,
+    ARDUINO_STATUS,
+    CMD_VEL,
+    MOTOR_CMD,
+    SIM_TRUTH,
+    SONAR_SWEEP,
+)
 
 log = logging.getLogger(__name__)
 
@@ -141,9 +150,9 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     safety = Safety(bus, clock=clock)
     odometry = OdometryNode(bus, params.odometry(cfg))
     drive = DriveNode(bus, cfg, safety, clock=clock)
-    sonar = SonarNode(bus, cfg, safety,
-                      set_sweep=lambda lo, hi, step: rover.configure_sweep(
-                          lo, hi, step, cfg.arduino.sweep_step_delay_ms / 1000.0))
+    sonar = SonarNode(bus, cfg, safety)
+    bus.get(SONAR_SWEEP).listen("sim_sweep", lambda c: rover.configure_sweep(
+        c.min_deg, c.max_deg, c.step_deg, cfg.arduino.sweep_step_delay_ms / 1000.0))
     fusion = FusionNode(bus, cfg, compiled=True, clock=clock)  # as fast as the CPU allows, as replay
     # The nodes are called directly on the virtual clock below, not through their queues.
     odometry.close()
@@ -173,10 +182,14 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     last_motor_s = 0.0
     motor_timeout_s = cfg.arduino.motor_timeout_ms / 1000.0
 
+    # The link's wiring fixes (arduino.invert_*), as links.arduino applies them between the bus and the board.
+    motor_sl, motor_sr = cfg.arduino.motor_signs()
+    enc_sl, enc_sr = cfg.arduino.encoder_signs()
+
     def on_motor(m: Any) -> None:
         nonlocal last_motor_s
         if silence is None or not silence.silent("arduino", rover.t_s):
-            rover.set_motors(m.left, m.right)
+            rover.set_motors(motor_sl * m.left, motor_sr * m.right)
             last_motor_s = rover.t_s
 
     motor.listen("sim", on_motor)
@@ -221,6 +234,7 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
         for r in readings:
             if isinstance(r, EncoderReading):
                 left, right = _int32(r.left_ticks - count_offset[0]), _int32(r.right_ticks - count_offset[1])
+                left, right = _int32(enc_sl * left), _int32(enc_sr * right)
                 frame = wire.Encoders(int(t * 1000) & 0xFFFFFFFF, left, right, 0)
                 for d in decoder.feed(wire.encode(frame, seq)):
                     assert isinstance(d.frame, wire.Encoders)
@@ -231,8 +245,8 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
                 seq = (seq + 1) & 0xFF
             elif isinstance(r, SonarReading):
                 ping = SonarEcho(t=t, device_ms=int(t * 1000), angle_deg=r.angle_deg, echo_us=r.echo_us,
-                                 left_ticks=_int32(r.left_ticks - count_offset[0]),
-                                 right_ticks=_int32(r.right_ticks - count_offset[1]))
+                                 left_ticks=_int32(enc_sl * (r.left_ticks - count_offset[0])),
+                                 right_ticks=_int32(enc_sr * (r.right_ticks - count_offset[1])))
                 pings.publish(ping)
                 sonar.on_ping(ping)
             elif isinstance(r, ImuReading):
