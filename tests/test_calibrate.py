@@ -349,7 +349,9 @@ def test_motors_spin_stops_at_zero_when_the_encoders_fall_silent() -> None:
     clock = VirtualClock()
     probe = Probe(bus)
     cmds: list[tuple[float, float, float]] = []
+    odom_t: list[float] = []
     bus.get(MOTOR_CMD).listen("test", lambda m: cmds.append((clock.now(), m.left, m.right)))
+    bus.get(ODOM_WHEEL).listen("test", lambda m: odom_t.append(m.t))
 
     async def encoders_until_the_motor_runs() -> None:
         while not any(left for _, left, _ in cmds):
@@ -369,9 +371,10 @@ def test_motors_spin_stops_at_zero_when_the_encoders_fall_silent() -> None:
     clock.run(main())
     running = [t for t, left, _ in cmds if left]
     assert running and cmds[-1][1:] == (0.0, 0.0)
-    # Commanded for the staleness limit and at most a command period more (virtual time: no scheduling noise),
-    # not the 3 s asked for.
-    assert MOTOR_STALE_S <= running[-1] - running[0] <= MOTOR_STALE_S + 0.02 + 1e-6
+    # Stopped at the first command period past the staleness limit after the last count (virtual time: no
+    # scheduling noise), not after the 3 s asked for.
+    assert MOTOR_STALE_S - 0.02 - 1e-6 <= running[-1] - odom_t[-1] <= MOTOR_STALE_S + 1e-6
+    assert running[-1] - running[0] <= MOTOR_STALE_S + 1e-6
     assert all(left <= 0.25 and right == 0.0 for _, left, right in cmds)
 
 
