@@ -15,7 +15,7 @@ but 5-10 ms later on a loaded one, and a real wait before every jump would cost 
 two ends of a pty in this process count what they move: the writer calls `note_sent(n)`, the reader
 `note_received(n)` (the Arduino link and the simulated Arduino do), and while bytes are in flight the loop
 waits for them in real time (up to `FLIGHT_TIMEOUT_S`, after which the count is dropped: a reader that went
-away) instead of jumping. Every frame is therefore read at the virtual instant it was written, however loaded
+away) instead of jumping. Every frame is therefore read before virtual time moves on, however loaded
 the machine.
 
 While a job runs in an executor thread (`asyncio.to_thread`, `getaddrinfo`) virtual time does not jump at all:
