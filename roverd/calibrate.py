@@ -41,6 +41,7 @@ from roverd.core.autotune import RelayExperiment, RelayParams, RelayResult, tune
 from roverd.core.kinematics import sinc_half
 from roverd.core.odometry import OdometryParams, WheelOdometry
 from roverd.core.pid import PidGains
+from roverd.core.rotations import yaw_from_quat
 from roverd.host import RunOptions, ServiceFailed, ServiceGroup
 from roverd.messages import ArduinoStatus, CmdVel, EncoderTicks, GpsFix, ImuSample, MotorCmd, SimTruth, WheelOdom
 from roverd.nodes.drive import DriveNode
@@ -51,6 +52,7 @@ from roverd.topics import (
     ARDUINO_ENCODERS,
     ARDUINO_STATUS,
     CMD_VEL,
+    LINK_ARDUINO,
     MOTOR_CMD,
     ODOM_WHEEL,
     PHONE_GPS,
@@ -104,12 +106,6 @@ def skid_multiplier(left_m: float, right_m: float, yaw_change_rad: float, track_
     if abs(yaw_change_rad) < 1.0:
         raise CalibrationError(f"the rover turned only {yaw_change_rad:.2f} rad: spin at least one turn")
     return (right_m - left_m) / track_m / yaw_change_rad
-
-
-def yaw_from_quaternion(q_xyzw: tuple[float, float, float, float]) -> float:
-    """Yaw about z, rad, of an (x, y, z, w) quaternion."""
-    x, y, z, w = q_xyzw
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 @dataclass
@@ -297,7 +293,7 @@ class Probe:
 
     def _on_imu(self, msg: ImuSample) -> None:
         if msg.orientation_xyzw is not None:
-            self.yaw.update(yaw_from_quaternion(msg.orientation_xyzw))
+            self.yaw.update(yaw_from_quat(msg.orientation_xyzw))
             self.imu_samples += 1
         if msg.angular_velocity_rps is not None:
             if self._gyro_t is not None and 0.0 < msg.t - self._gyro_t < 0.5:
@@ -875,7 +871,8 @@ async def calibrate_motors(daemon: CalibrationRun, probe: Probe, duty: float = 0
     def doubt() -> str | None:
         if runtime.safety is not None and runtime.safety.estop:
             return "the e-stop is engaged"
-        if not daemon.components.arduino.connected.is_set():
+        health = daemon.bus.get(LINK_ARDUINO).last
+        if health is None or not health.connected:
             return "the Arduino link is down"
         return None
 

@@ -29,11 +29,21 @@ from dataclasses import dataclass, field
 from typing import NamedTuple, Protocol
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+
+from roverd.core.rotations import (
+    Quat,
+    matrix_from_quat,
+    quat_about_z,
+    quat_conjugate,
+    quat_from_matrix,
+    quat_from_rpy,
+    quat_multiply,
+    quat_slerp,
+    rotate,
+)
 
 Vec3 = tuple[float, float, float]
 Mat3 = tuple[float, float, float, float, float, float, float, float, float]
-Quat = tuple[float, float, float, float]
 
 
 class ImuParts(NamedTuple):
@@ -149,14 +159,14 @@ class GpsConfig:
     max_accuracy_m: float = math.inf  # fixes with a worse 68 % radius are dropped
 
 
-def mount_rotation(mount: PhoneMount) -> Rotation:
-    """R_base_phone: rotates phone-frame vectors into base_link."""
-    return Rotation.from_euler("xyz", mount.rpy_rad)
+def mount_rotation(mount: PhoneMount) -> Quat:
+    """R_base_phone as a quaternion (x, y, z, w): rotates phone-frame vectors into base_link."""
+    return quat_from_rpy(*mount.rpy_rad)
 
 
-def declination_rotation(declination_rad: float) -> Rotation:
-    """R_enu_mag: rotates Android's magnetic-north world frame into true-north ENU (declination east +)."""
-    return Rotation.from_euler("z", -declination_rad)
+def declination_rotation(declination_rad: float) -> Quat:
+    """R_enu_mag as a quaternion: rotates Android's magnetic-north world frame into true-north ENU (east +)."""
+    return quat_about_z(-declination_rad)
 
 
 def rotation_vector_to_quat(values: Sequence[float]) -> tuple[float, float, float, float]:
@@ -188,26 +198,7 @@ def accel_mag_quat(accel: Sequence[float], mag: Sequence[float]) -> tuple[float,
     hx, hy, hz = hx / nh, hy / nh, hz / nh
     mx, my, mz = ay * hz - az * hy, az * hx - ax * hz, ax * hy - ay * hx
     r = np.array([[hx, hy, hz], [mx, my, mz], [ax, ay, az]])
-    return _quat(Rotation.from_matrix(r))
-
-
-def _quat(r: Rotation) -> tuple[float, float, float, float]:
-    x, y, z, w = (float(c) for c in r.as_quat())
-    return (x, y, z, w)
-
-
-def _qmul(
-    a: tuple[float, float, float, float], b: tuple[float, float, float, float]
-) -> tuple[float, float, float, float]:
-    """Hamilton product a * b of (x, y, z, w) quaternions: rotation b first, then a."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return (
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    )
+    return quat_from_matrix(r)
 
 
 def _rotate_cov(r: np.ndarray, var_xyz: tuple[float, float, float]) -> Mat3:
@@ -222,12 +213,10 @@ class ImuConverter:
     def __init__(self, config: ImuConfig) -> None:
         """Precompute rotations from `config`."""
         self._cfg = config
-        self._r_bp = mount_rotation(config.mount)
-        self._r_bp_m = self._r_bp.as_matrix()
-        self._r_pb = self._r_bp.inv()
-        self._r_em = declination_rotation(config.declination_rad)
-        self._q_em = _quat(self._r_em)
-        self._q_pb = _quat(self._r_pb)
+        q_bp = mount_rotation(config.mount)
+        self._r_bp_m = matrix_from_quat(q_bp)
+        self._q_em = declination_rotation(config.declination_rad)
+        self._q_pb = quat_conjugate(q_bp)
         v = config.angular_velocity_var_rps2
         self._gyro_cov = _rotate_cov(self._r_bp_m, (v, v, v))
         a = config.linear_accel_var_mps2
@@ -265,7 +254,7 @@ class ImuConverter:
     def _enu_from_mag_phone(self, q_mag_phone: tuple[float, float, float, float]) -> tuple[
         float, float, float, float
     ]:
-        q = _qmul(_qmul(self._q_em, q_mag_phone), self._q_pb)
+        q = quat_multiply(quat_multiply(self._q_em, q_mag_phone), self._q_pb)
         n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
         sign = -1.0 if q[3] < 0.0 else 1.0  # one canonical sign keeps recorded logs diffable
         f = sign / n
@@ -341,8 +330,7 @@ class ImuConverter:
         self._align_game()
         g = self._group(t, device_t_s, "orientation")
         if self._game_yaw is not None:
-            half = self._game_yaw / 2.0
-            g.q = self._enu_from_mag_phone(_qmul((0.0, 0.0, math.sin(half), math.cos(half)), q_game))
+            g.q = self._enu_from_mag_phone(quat_multiply(quat_about_z(self._game_yaw), q_game))
             vr, vp, vy = self._cfg.orientation_var_rad2
             if status is not None and status <= 0:
                 vy = max(vy, self._cfg.unreliable_yaw_var_rad2)
@@ -382,14 +370,14 @@ class ImuConverter:
             return  # from before the game vector started
         k0, q0 = self._game_q[0]
         if k0 <= km and kq - k0 <= 2.0 * self._cfg.max_pair_s:
-            q_at = q if kq == k0 else _quat(Slerp([k0, kq], Rotation.from_quat([q0, q]))([km])[0])
+            q_at = q if kq == k0 else quat_slerp(q0, q, (km - k0) / (kq - k0))
         elif km < k0 and k0 - km <= self._cfg.max_pair_s:
             q_at = q0  # a late magnetometer reading (older than both): the nearest game reading
         else:
             return  # no game orientation near it
         # b_game = R_game_phone b_phone: tilt-compensated by the game vector's gravity-referenced roll and
         # pitch (not by the accelerometer, which feels the rover's own accelerations).
-        bx, by, _ = Rotation.from_quat(q_at).apply(b)
+        bx, by, _ = rotate(q_at, b)
         if math.hypot(bx, by) < 1.0:
             return  # no horizontal field to speak of (near a magnetic pole, or a saturated sensor)
         # magnetic north lies along (bx, by) in the game frame and along +y in the magnetic one:

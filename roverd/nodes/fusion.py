@@ -49,6 +49,7 @@ from roverd.core.measurement import (
 )
 from roverd.core.navsat import NavSat, NavSatParams
 from roverd.core.rejections import Rejections, reseed_offset
+from roverd.core.rotations import yaw_from_quat
 from roverd.core.yaw_align import YawAligner, YawAlignParams
 from roverd.messages import BagOdometry, FusedState, FusionStatus, GpsFix, ImuSample, WheelOdom
 from roverd.topics import FUSION_GLOBAL, FUSION_LOCAL, FUSION_STATUS, ODOM_WHEEL, PHONE_GPS, PHONE_IMU
@@ -86,11 +87,6 @@ def correlated_variance_factor(dt_s: float | None, tau_s: float) -> float:
         return 1.0
     rho = math.exp(-max(dt_s, 0.0) / tau_s)
     return (1.0 + rho) / max(1.0 - rho, 1e-12)
-
-
-def _yaw_of(q: tuple[float, float, float, float]) -> float:
-    x, y, z, w = q
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 class SharedConversions:
@@ -132,7 +128,7 @@ class FusionEngine:
 
     def __init__(self, name: str, cfg: FusionFilterConfig, config: Config,
                  shared: SharedConversions | None = None, compiled: bool = False) -> None:
-        """compiled: the planar filter through numba (replay's choice), else numpy (the live daemon's)."""
+        """compiled: the filter (15-state or planar) through numba (replay's choice), else numpy (the live daemon's)."""
         self.name = name
         self._shared = shared if shared is not None else SharedConversions()
         self.cfg = cfg
@@ -153,7 +149,7 @@ class FusionEngine:
             p0[S.X] = p0[S.Y] = UNKNOWN_POSITION_VAR_M2
             kwargs["initial_estimate_covariance"] = tuple(p0)
         params = EkfParams(**kwargs)
-        self.filter: Ekf | Ekf2d = Ekf2d(params, compiled) if cfg.two_d_mode else Ekf(params)
+        self.filter: Ekf | Ekf2d = Ekf2d(params, compiled) if cfg.two_d_mode else Ekf(params, compiled)
         self.history = FusionHistory(self.filter, cfg.history_length_s) if cfg.smooth_lagged_data else None
         self.sensors: dict[str, FusionSensorConfig] = dict(cfg.sensors)
         self._mountings = {n: mounting(sc.mounting) for n, sc in self.sensors.items()}
@@ -283,7 +279,7 @@ class FusionEngine:
                                       source=name)]
         if s.kind == "imu" and isinstance(msg, ImuSample):
             if msg.orientation_xyzw is not None:
-                self._last_imu_yaw = _yaw_of(msg.orientation_xyzw)
+                self._last_imu_yaw = yaw_from_quat(msg.orientation_xyzw)
             sensor = self.imu[name]
             imu_key = self._conversion_keys[name] if sensor.stateless else None
             made = self._shared.get(msg, imu_key) if imu_key is not None else None
