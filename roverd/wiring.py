@@ -52,7 +52,8 @@ def build(host: ServiceHost, bus: Bus, cfg: Config, rt: Runtime, opts: RunOption
     source = "hil" if opts.hil else ("sim" if opts.sim else f"serial:{opts.serial or cfg.arduino.port}")
     log.info("event=build source=%s phones=%d", source, len(opts.phone_urls))
 
-    safety = Safety(bus)
+    clock = rt.clock
+    safety = Safety(bus, clock=clock)
     rt.safety = safety
     host.add_service("safety", safety.run)
 
@@ -65,32 +66,33 @@ def build(host: ServiceHost, bus: Bus, cfg: Config, rt: Runtime, opts: RunOption
         # imported here: a daemon on its own Arduino and phone never loads the simulator (nor pyproj, its world's)
         from roverd.sim.service import site_declination_deg, start_simulator
 
-        sim = start_simulator(host, bus, cfg.sim, hil=opts.hil)
+        sim = start_simulator(host, bus, cfg.sim, hil=opts.hil, clock=clock)
         port = sim.serial_path
         if not phone_urls:
             phone_urls = [sim.phone_url]
             # The simulated phone is at the simulated site: refer its compass to that site's declination.
             phone_cfg = phone_cfg.model_copy(update={"magnetic_declination_deg": site_declination_deg(cfg.sim)})
 
-    link = ArduinoLink(bus, cfg.arduino, port=port)
+    link = ArduinoLink(bus, cfg.arduino, port=port, clock=clock)
     host.add_service("arduino_link", link.run)
     host.add_hook("stop_motors", "arduino_zero_ack", link.stop_motors)
     host.add_hook("close_ports", "arduino_port", link.close)
 
     if phone_urls:
-        phone = PhoneLink(bus, phone_cfg, phone_urls)
+        phone = PhoneLink(bus, phone_cfg, phone_urls, clock=clock)
         host.add_service("phone_link", phone.run)
 
     odometry = OdometryNode(bus, params.odometry(cfg))
     host.add_service("odometry", odometry.run)
-    drive = DriveNode(bus, cfg, safety, rt)
+    drive = DriveNode(bus, cfg, safety, rt, clock=clock)
     host.add_service("drive", drive.run)
     sonar = SonarNode(bus, cfg, safety)
     host.add_service("sonar", sonar.run)
-    fusion = FusionNode(bus, cfg)
+    fusion = FusionNode(bus, cfg, clock=clock)
     host.add_service("fusion", fusion.run)
 
-    recorder = Recorder(bus, list(topics.ALL), recorder_settings(cfg), config_toml=config_mod.to_toml(cfg))
+    recorder = Recorder(bus, list(topics.ALL), recorder_settings(cfg), config_toml=config_mod.to_toml(cfg),
+                        clock=clock)
     rt.recorder = recorder
     host.add_service("recorder", recorder.run)
     host.add_hook("close_ports", "recorder", _closer(recorder))

@@ -1,4 +1,9 @@
-"""`roverd calibrate`: its maths, and ticks / track / pid against the simulator over the real serial path."""
+"""`roverd calibrate`: its maths, and ticks / track / pid against the simulator over the real serial path.
+
+The procedures run on virtual time (`roverd.clock.VirtualClock`): the components, the simulator and the
+procedure share one clock that jumps whenever every one of them waits, so a 30 s drive takes what the CPU
+needs for it, and the loop timings they measure carry no scheduling noise of a loaded machine.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +11,8 @@ import argparse
 import asyncio
 import io
 import math
+from collections.abc import Awaitable, Callable, Sequence
+from typing import TypeVar
 
 import pytest
 from hypothesis import given
@@ -15,8 +22,8 @@ from roverd import config as config_mod
 from roverd.calibrate import (
     STEP_OVERSHOOT_MAX,
     STEP_SETTLE_MAX_S,
-    CalibrationDaemon,
     CalibrationError,
+    CalibrationRun,
     PidResult,
     Probe,
     StraightRun,
@@ -34,18 +41,25 @@ from roverd.calibrate import (
     with_ticks,
 )
 from roverd.calibrate_cli import add_calibrate_parser
+from roverd.clock import VirtualClock
 from roverd.config import Config
 from roverd.host import RunOptions
 from roverd.progress import Progress
 
-SIM = RunOptions(sim=True)
-WALL_CLOCK_SLACK = 1.2  # see test_pid_autotune_gains_meet_the_step_spec
+T = TypeVar("T")
 CAL_SPEED_MPS = 0.4  # the command's default: 25 s of driving averages the simulated wheel slip (1 %, 3 s)
 TEST_SPEED_MPS = 0.8  # the check drive: twice as fast, to halve its time
 
 
 def sim_config(**overrides: object) -> Config:
     return config_mod.load(None, overrides={"api.port": 0, **overrides})
+
+
+def on_virtual_time(cfg: Config, procedure: Callable[[CalibrationRun, Probe], Awaitable[T]],
+                    disabled: Sequence[str] = ()) -> T:
+    """run_in_daemon against the simulator, everything on one VirtualClock."""
+    clock = VirtualClock()
+    return clock.run(run_in_daemon(cfg, RunOptions(sim=True, clock=clock), procedure, disabled=disabled))
 
 
 def true_ticks_per_m(cfg: Config) -> tuple[float, float]:
@@ -135,17 +149,16 @@ def test_cli_parses_the_three_commands() -> None:
 # --- against the simulator over the pty ---------------------------------------------------------------------
 
 
-@pytest.mark.allow_blocking  # seconds of the whole daemon on a loaded machine: measured, not a unit test
-async def test_ticks_then_odometry_and_track_with_the_calibration() -> None:
+def test_ticks_then_odometry_and_track_with_the_calibration() -> None:
     cfg = sim_config()
     true_l, true_r = true_ticks_per_m(cfg)
 
     shown = io.StringIO()
 
-    async def ticks(d: CalibrationDaemon, p: Probe) -> StraightRun:
+    async def ticks(d: CalibrationRun, p: Probe) -> StraightRun:
         return await drive_straight(d, p, 10.0, CAL_SPEED_MPS, "sim", progress=Progress("ticks", 10.0, out=shown))
 
-    run = await run_in_daemon(cfg, SIM, ticks)
+    run = on_virtual_time(cfg, ticks)
     assert run.chord_m is not None
     # Not a terminal: a line every 10 % of the distance, the last one when the rover has stopped.
     assert shown.getvalue().splitlines() == [f"ticks: {p}%" for p in range(0, 101, 10)]
@@ -160,12 +173,12 @@ async def test_ticks_then_odometry_and_track_with_the_calibration() -> None:
 
     calibrated = with_ticks(cfg, cal.left_ticks_per_m, cal.right_ticks_per_m)
 
-    async def straight_then_spin(d: CalibrationDaemon, p: Probe) -> tuple[StraightRun, float]:
+    async def straight_then_spin(d: CalibrationRun, p: Probe) -> tuple[StraightRun, float]:
         straight = await drive_straight(d, p, 10.0, TEST_SPEED_MPS, "sim")
         track = await calibrate_track(d, p, turns=3.0, rate_rps=2.0)
         return straight, track.skid_multiplier
 
-    straight, multiplier = await run_in_daemon(calibrated, SIM, straight_then_spin)
+    straight, multiplier = on_virtual_time(calibrated, straight_then_spin)
     assert straight.chord_m is not None and straight.chord_m > 9.5
     error = abs(straight.odom_chord_m / straight.chord_m - 1.0)
     print(f"10 m straight: odometry {straight.odom_chord_m:.3f} m, true {straight.chord_m:.3f} m ({error:.2%}); "
@@ -175,28 +188,22 @@ async def test_ticks_then_odometry_and_track_with_the_calibration() -> None:
     assert multiplier == pytest.approx(cfg.sim.true_skid_multiplier, rel=0.05)
 
 
-@pytest.mark.allow_blocking
-async def test_pid_autotune_gains_meet_the_step_spec() -> None:
+def test_pid_autotune_gains_meet_the_step_spec() -> None:
     cfg = sim_config()
 
-    async def tune(d: CalibrationDaemon, p: Probe) -> PidResult:
+    async def tune(d: CalibrationRun, p: Probe) -> PidResult:
         return await calibrate_pid(d, p, "both")
 
-    r = await run_in_daemon(cfg, SIM, tune, disabled=("drive",))
+    r = on_virtual_time(cfg, tune, disabled=("drive",))
     for w in ("left", "right"):
         rel, g, m = r.relays[w], r.wheel_gains[w], r.step[w]
         print(f"{w}: Tu {rel.period_s:.3f} s Ku {rel.ultimate_gain:.2f} K {rel.static_gain_mps:.3f} -> kff {g.kff:.3f} "
               f"kp {g.kp:.3f} ki {g.ki:.3f}; step settles in {m.settle_s:.3f} s, overshoot {m.overshoot:.1%}")
         # The sim's motors: 1.264 m/s per unit command at a full battery, less the 0.03 deadband allowance
         assert rel.static_gain_mps == pytest.approx(1.264 * 0.396 / (0.396 - 0.03), rel=0.05)
-        # The relay test, the tuning and the step run on the wall clock (the daemon's real loop against the
-        # simulator), so Tu, and with it the settling time, carries the machine's scheduling noise: on an idle
-        # machine the step settled in 0.38-0.52 s against the 0.5 s spec in eight runs, one in four over it.
-        # The settling bound gets that noise as slack; the overshoot bound none. Virtual time would remove it.
-        assert m.settle_s <= STEP_SETTLE_MAX_S * WALL_CLOCK_SLACK and m.overshoot <= STEP_OVERSHOOT_MAX
-    # what calibrate reports is what it measured
-    assert r.meets_step_spec == all(r.step[w].settle_s <= STEP_SETTLE_MAX_S
-                                    and r.step[w].overshoot <= STEP_OVERSHOOT_MAX for w in ("left", "right"))
+        # On virtual time the relay's period and the step carry no scheduling noise: the spec holds as it is.
+        assert m.settle_s <= STEP_SETTLE_MAX_S and m.overshoot <= STEP_OVERSHOOT_MAX
+    assert r.meets_step_spec  # and calibrate says so
 
 
 # --- motors: the first power-on check ----------------------------------------------------------------------
@@ -247,14 +254,15 @@ def test_motors_verdict_without_a_witness_and_for_faults_no_key_fixes() -> None:
     assert "Sabertooth" in (still.problem or "") and "pin 6" in (still.problem or "")
 
 
-async def _run_motors_check(cfg: Config, spin_s: float = 0.8, during: object = None) -> tuple[object, dict]:
-    """calibrate_motors in the daemon against the simulator; what the motors were told and did at its end."""
+def _run_motors_check(cfg: Config, spin_s: float = 0.8, during: object = None) -> tuple[object, dict]:
+    """calibrate_motors in the daemon against the simulator (virtual time); what the motors were told and did at
+    its end."""
     from roverd.calibrate import calibrate_motors
     from roverd.topics import MOTOR_CMD
 
     seen: dict = {"cmds": []}
 
-    async def proc(d: CalibrationDaemon, p: Probe) -> object:
+    async def proc(d: CalibrationRun, p: Probe) -> object:
         d.bus.get(MOTOR_CMD).listen("test", lambda m: seen["cmds"].append((m.left, m.right)))
         task = asyncio.create_task(during(d)) if callable(during) else None  # type: ignore[operator]
         try:
@@ -270,7 +278,7 @@ async def _run_motors_check(cfg: Config, spin_s: float = 0.8, during: object = N
                 await asyncio.gather(task, return_exceptions=True)
 
     try:
-        result = await run_in_daemon(cfg, SIM, proc, disabled=("drive",))
+        result = on_virtual_time(cfg, proc, disabled=("drive",))
     except CalibrationError as exc:
         result = exc
     return result, seen
@@ -282,7 +290,6 @@ def _truth_wheels(p: Probe) -> tuple[float, float]:
 
 
 @pytest.mark.slow
-@pytest.mark.allow_blocking  # the whole daemon (fusion included) on a loaded machine, as the drives above
 @pytest.mark.parametrize(("sim_wiring", "changes"), [
     ({}, {}),
     ({"sim.right_motor_reversed": True, "sim.left_encoder_reversed": True},
@@ -290,13 +297,13 @@ def _truth_wheels(p: Probe) -> tuple[float, float]:
     ({"sim.left_motor_reversed": True, "sim.left_encoder_reversed": True},  # counts up, yet the wheel goes back
      {"invert_left_motor": True, "invert_left_encoder": True}),
 ], ids=["wired-right", "right-motor-and-left-encoder-reversed", "left-motor-and-encoder-reversed"])
-async def test_motors_check_on_the_simulator_finds_the_miswiring_and_ends_at_zero(
+def test_motors_check_on_the_simulator_finds_the_miswiring_and_ends_at_zero(
     sim_wiring: dict[str, bool], changes: dict[str, bool],
 ) -> None:
     from roverd.calibrate import motors_snippet, report_motors
 
     cfg = sim_config(**sim_wiring)
-    spins, seen = await _run_motors_check(cfg)
+    spins, seen = _run_motors_check(cfg)
     assert not isinstance(spins, BaseException), spins
     verdicts, text = report_motors(cfg, spins, "simulator")  # type: ignore[arg-type]
     got = {k: v for vd in verdicts for k, v in vd.changes.items()}
@@ -314,55 +321,60 @@ async def test_motors_check_on_the_simulator_finds_the_miswiring_and_ends_at_zer
     for k, v in changes.items():
         assert f"{k} = {str(v).lower()}" in snippet
     if changes:
-        spins2, _ = await _run_motors_check(fixed)
+        spins2, _ = _run_motors_check(fixed)
         assert not isinstance(spins2, BaseException), spins2
         verdicts2, text2 = report_motors(fixed, spins2, "simulator")  # type: ignore[arg-type]
         assert all(v.ok for v in verdicts2), text2
 
 
 @pytest.mark.slow
-@pytest.mark.allow_blocking
-async def test_motors_check_stops_at_zero_when_the_estop_is_engaged_mid_spin() -> None:
-    async def engage(d: CalibrationDaemon) -> None:
+def test_motors_check_stops_at_zero_when_the_estop_is_engaged_mid_spin() -> None:
+    async def engage(d: CalibrationRun) -> None:
         await asyncio.sleep(2.0)  # mid-way through the left side's 3 s spin (it starts after a ~0.5 s settle)
         d.runtime.safety.engage_estop("test")
 
-    result, seen = await _run_motors_check(sim_config(), spin_s=3.0, during=engage)
+    result, seen = _run_motors_check(sim_config(), spin_s=3.0, during=engage)
     assert isinstance(result, CalibrationError) and "e-stop" in str(result)
     assert sum(1 for a, _ in seen["cmds"] if a) < 2.2 * 50  # stopped early: well under the 3 s at 50 Hz
     assert seen["last_cmd"] == (0.0, 0.0) and seen["rover_motors"] == (0.0, 0.0)
 
 
-async def test_motors_spin_stops_at_zero_when_the_encoders_fall_silent() -> None:
-    import time
-
+def test_motors_spin_stops_at_zero_when_the_encoders_fall_silent() -> None:
     from roverd.bus import Bus
     from roverd.calibrate import MOTOR_STALE_S, spin_side
     from roverd.messages import WheelOdom
     from roverd.topics import MOTOR_CMD, ODOM_WHEEL
 
     bus = Bus()
+    clock = VirtualClock()
     probe = Probe(bus)
     cmds: list[tuple[float, float, float]] = []
-    bus.get(MOTOR_CMD).listen("test", lambda m: cmds.append((time.monotonic(), m.left, m.right)))
+    odom_t: list[float] = []
+    bus.get(MOTOR_CMD).listen("test", lambda m: cmds.append((clock.now(), m.left, m.right)))
+    bus.get(ODOM_WHEEL).listen("test", lambda m: odom_t.append(m.t))
 
     async def encoders_until_the_motor_runs() -> None:
         while not any(left for _, left, _ in cmds):
-            bus.get(ODOM_WHEEL).publish(WheelOdom(t=time.monotonic(), x_m=0.0, y_m=0.0, yaw_rad=0.0, vx_mps=0.0,
+            bus.get(ODOM_WHEEL).publish(WheelOdom(t=clock.now(), x_m=0.0, y_m=0.0, yaw_rad=0.0, vx_mps=0.0,
                                                   vyaw_rps=0.0, var_vx=1e-4, var_vyaw=1e-3))
-            await asyncio.sleep(0.02)
+            await clock.sleep(0.02)
 
-    feeder = asyncio.create_task(encoders_until_the_motor_runs())
-    try:
-        with pytest.raises(CalibrationError, match="no encoder counts"):
-            await spin_side(bus, probe, "left", 0.25, 3.0, 50.0, lambda: None, 2.5)
-    finally:
-        await asyncio.gather(feeder, return_exceptions=True)
-        probe.close()
+    async def main() -> None:
+        feeder = asyncio.create_task(encoders_until_the_motor_runs())
+        try:
+            with pytest.raises(CalibrationError, match="no encoder counts"):
+                await spin_side(bus, probe, "left", 0.25, 3.0, 50.0, lambda: None, 2.5, clock)
+        finally:
+            await asyncio.gather(feeder, return_exceptions=True)
+            probe.close()
+
+    clock.run(main())
     running = [t for t, left, _ in cmds if left]
     assert running and cmds[-1][1:] == (0.0, 0.0)
-    # Commanded for the staleness limit and at most a command period or two more, not the 3 s asked for.
-    assert MOTOR_STALE_S - 0.05 <= running[-1] - running[0] <= MOTOR_STALE_S + 0.1
+    # Stopped at the first command period past the staleness limit after the last count (virtual time: no
+    # scheduling noise), not after the 3 s asked for.
+    assert MOTOR_STALE_S - 0.02 - 1e-6 <= running[-1] - odom_t[-1] <= MOTOR_STALE_S + 1e-6
+    assert running[-1] - running[0] <= MOTOR_STALE_S + 1e-6
     assert all(left <= 0.25 and right == 0.0 for _, left, right in cmds)
 
 

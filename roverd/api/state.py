@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from typing import Any
 
 from roverd.bus import Bus
@@ -166,7 +165,7 @@ def build_state(bus: Bus, runtime: Runtime) -> dict[str, Any]:
     links = links_by_name(bus)
     arduino, phone = links.get("arduino"), links.get("phone")
 
-    now = time.monotonic()
+    now = runtime.clock.now()
     doc: dict[str, Any] = {
         "t": round(now, 4),
         "mode": mode(drive, safety),
