@@ -157,7 +157,9 @@ async def test_the_recorded_mode_follows_teleop_the_deadman_and_the_estop(rover:
     rover.drive.step(time.monotonic())
     rover.safety.release_estop("test")
     rover.drive.step(time.monotonic())  # released since the last period: still stopped in this one
-    assert build_state(bus, rover.runtime)["mode"] == "estop"
+    held = build_state(bus, rover.runtime)
+    # the mode follows the latch (released: idle, as the rover is); the drive block says it still holds
+    assert held["mode"] == "idle" and "estop" in held["drive"]["holds"]
     rover.drive.step(time.monotonic())
     after = build_state(bus, rover.runtime)
     # The command given before the release never resumes: the drive node selects nothing.

@@ -134,8 +134,16 @@ def public_links(bus: Bus) -> dict[str, dict[str, Any]]:
 
 
 def mode(drive: DriveStatus | None, safety: SafetyState | None) -> str:
-    """The state document's mode: estop while the e-stop is latched or still stops the drive, else what it drives."""
-    if (safety is not None and safety.estop) or (drive is not None and drive.mode == "estop"):
+    """The state document's mode: estop while the e-stop is latched, else what the drive node drives.
+
+    The drive node still holds the rover for the one period in which a release happens (`drive.holds` says
+    "estop" then); the mode follows the latch, so a released e-stop reads idle at once, as the rover is.
+    Without a `safety/state` (a recording made without one) the drive node's own word is taken.
+    """
+    if safety is not None:
+        if safety.estop:
+            return "estop"
+    elif drive is not None and drive.mode == "estop":
         return "estop"
     return "teleop" if drive is not None and drive.mode == "teleop" else "idle"
 
