@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from roverd.bus import Bus
 from roverd.clock import MONOTONIC, Clock
@@ -27,24 +27,16 @@ class Runtime:
     bus: Bus
     clock: Clock = MONOTONIC  # the daemon's one clock: monotonic live, virtual in headless runs and tests
     started_at: float = math.nan  # clock time at start (set from the clock when not given)
-    links: dict[str, dict[str, Any]] = field(default_factory=dict)
     token: str = ""
     accepting_commands: bool = True
     loop_lag_s: float = 0.0
     node_restarts: dict[str, int] = field(default_factory=dict)
     safety: Safety | None = None
     recorder: Recorder | None = None
-    last_teleop_t: float = -1e9  # clock time of the last accepted teleop command
 
     def __post_init__(self) -> None:
         if math.isnan(self.started_at):
             self.started_at = self.clock.now()
-
-    def teleop_active(self) -> bool:
-        """True while the last teleop command is younger than the deadman and newer than any e-stop release."""
-        if self.safety is not None and self.last_teleop_t < self.safety.released_t:
-            return False
-        return self.clock.now() - self.last_teleop_t < self.config.drive.deadman_timeout_s
 
     def uptime_s(self) -> float:
         """Seconds since the daemon started."""

@@ -253,10 +253,9 @@ async def _read_body(request: web.Request, model: type[_Body]) -> _Body | web.Re
 
 
 def publish_cmd(rt: Runtime, linear: float, angular: float, source: Literal["api", "ws"]) -> None:
-    """Publish a teleop command on cmd/vel and note it for the state document's mode."""
+    """Publish a teleop command on cmd/vel, stamped on the daemon's clock (the drive node decides the mode)."""
     now = rt.clock.now()
     rt.bus.get(CMD_VEL).publish(CmdVel(t=now, linear_mps=linear, angular_rps=angular, source=source))
-    rt.last_teleop_t = now
 
 
 def set_estop(rt: Runtime, engaged: bool, source: str) -> None:
