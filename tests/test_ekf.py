@@ -17,6 +17,7 @@ from roverd.core.ekf import (
     Gate,
     StateMember,
     chi2_threshold,
+    inv_spd,
     motion_model,
     wrap_angle,
 )
@@ -538,3 +539,17 @@ def test_variance_cap_keeps_p_symmetric_psd_and_its_correlations() -> None:
         np.testing.assert_allclose(corr(c), corr(p), atol=1e-9)
     small = np.eye(STATE_SIZE)
     assert cap_variances(small, 1e6) is small  # nothing to cap: untouched, no copy
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(1, 6), st.integers(0, 2**32 - 1))
+def test_inv_spd_inverts_well_and_badly_scaled_innovations(n: int, seed: int) -> None:
+    # innovation covariances as the filter builds them: H P H' + R, variances from 1e-9 to 1e6
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(n, n)) * 10.0 ** rng.uniform(-4.5, 3.0, size=n)[:, None]
+    s = a @ a.T + np.diag(10.0 ** rng.uniform(-9.0, 0.0, size=n))
+    inv = inv_spd(s)
+    # as exact as the matrix allows: the residual of S S^-1 = I within machine epsilon times S's condition
+    cond = float(np.linalg.cond(s))
+    assert float(np.abs(s @ inv - np.eye(n)).max()) <= 1e-13 * n * cond
+    assert np.array_equal(inv, inv.T) or n > 3

@@ -16,12 +16,8 @@ IMPORTED = re.compile(r"^import time:\s+\d+ \|\s+\d+ \|\s*(\S+)$")
 
 
 # What a daemon on the rover itself (its Arduino and phone, no simulator inside) adds to that: pyproj
-# (~11 MB; the simulator's world keeps it), scipy.special (~18 MB), scipy.spatial.
-LIVE_HEAVY = (*HEAVY, "pyproj", "scipy.special", "scipy.spatial")
-# The one part of scipy the live daemon keeps: LAPACK's Cholesky for the filter (numpy.linalg's costs ~5x more
-# per call at these sizes, ~0.4 % of a core at the filter's rate), and what scipy.linalg itself imports.
-SCIPY_KEPT = ("scipy.linalg", "scipy._lib", "scipy.__config__", "scipy._cyutility", "scipy._distributor_init",
-              "scipy._distributor_init_local", "scipy.version")
+# (~11 MB; the simulator's world keeps it) and any of scipy (scipy.special ~18 MB, scipy.linalg ~7 MB).
+LIVE_HEAVY = (*HEAVY, "pyproj", "scipy")
 
 
 def _within(module: str, packages: tuple[str, ...]) -> bool:
@@ -33,8 +29,7 @@ def _heavy(modules: set[str]) -> list[str]:
 
 
 def _live_heavy(modules: set[str]) -> list[str]:
-    scipy_rest = {m for m in modules if _within(m, ("scipy",)) and m != "scipy" and not _within(m, SCIPY_KEPT)}
-    return sorted({m for m in modules if _within(m, LIVE_HEAVY)} | scipy_rest)
+    return sorted(m for m in modules if _within(m, LIVE_HEAVY))
 
 
 def test_roverd_run_imports_no_numba_matplotlib_or_scipy_stats() -> None:
@@ -48,7 +43,7 @@ def test_roverd_run_imports_no_numba_matplotlib_or_scipy_stats() -> None:
     assert not _heavy(modules), _heavy(modules)
 
 
-def test_live_daemon_imports_no_pyproj_and_no_scipy_beyond_lapack() -> None:
+def test_live_daemon_imports_no_pyproj_and_no_scipy() -> None:
     # `roverd run` on its serial link and phone stream, the simulator in a process of its own (as on the rover)
     with DaemonProcess(["-m", "roverd", "sim"]) as sim:
         serial = sim.wait_for(r"^serial (\S+)", 30.0).group(1)

@@ -18,7 +18,6 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import lapack
 
 # Re-exported: the filter's callers name these from here; measurement.py takes them from the leaf directly.
 from roverd.core.chi2 import chi2_ppf
@@ -89,10 +88,13 @@ def ensure_psd(p: FloatArray, floor: float) -> FloatArray:
     variances next to measured ones at the floor) rounding can leave an eigenvalue below zero. A Cholesky
     factorisation (a few microseconds at 15x15) detects it; the eigen-repair then runs only in that case.
     """
-    # LAPACK's dpotrf directly: numpy's cholesky costs ~5x more at this size, all of it call overhead.
-    _, info = lapack.dpotrf(p + _EYES[p.shape[0]] * floor, lower=1, clean=0)
-    if info == 0:
+    # numpy's cholesky (~20 us here, ~8x scipy's raw LAPACK call) keeps scipy.linalg (~20 MB resident) out of
+    # the live daemon; replay and headless runs take the compiled paths, which factor in numba.
+    try:
+        np.linalg.cholesky(p + _EYES[p.shape[0]] * floor)
         return p
+    except np.linalg.LinAlgError:
+        pass
     w, v = np.linalg.eigh(p)
     repaired: FloatArray = (v * np.maximum(w, 0.0)) @ v.T
     return 0.5 * (repaired + repaired.T)
@@ -115,13 +117,30 @@ def cap_variances(p: FloatArray, cap: float = MAX_VARIANCE) -> FloatArray:
 
 
 def inv_spd(s: FloatArray) -> FloatArray:
-    """Inverse of a symmetric positive-definite matrix (Cholesky; LU if it is not positive definite)."""
-    # LAPACK's dposv directly: numpy's inv costs ~4x more for these small matrices, per call overhead.
-    _, inv, info = lapack.dposv(s, _EYES[s.shape[0]])
-    if info != 0:
-        return np.asarray(np.linalg.inv(s), dtype=np.float64)
-    out: FloatArray = inv
-    return out
+    """Inverse of a symmetric positive-definite innovation covariance.
+
+    Most measurements have 1-3 values (a speed, a yaw rate, a position): those are inverted in closed form
+    (the adjugate over the determinant of the symmetric matrix), since numpy's inv costs ~4x more in call
+    overhead at these sizes; larger ones go through numpy's LU.
+    """
+    n = s.shape[0]
+    if n == 1:
+        return np.array([[1.0 / s[0, 0]]])
+    if n == 2:
+        a, b, d = s[0, 0], 0.5 * (s[0, 1] + s[1, 0]), s[1, 1]
+        det = a * d - b * b
+        if det > 0.0:
+            return np.array([[d, -b], [-b, a]]) / det
+    elif n == 3:
+        a, b, c = s[0, 0], 0.5 * (s[0, 1] + s[1, 0]), 0.5 * (s[0, 2] + s[2, 0])
+        d, e, f = s[1, 1], 0.5 * (s[1, 2] + s[2, 1]), s[2, 2]
+        c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+        det = a * c00 + b * c01 + c * c02
+        if det > 0.0:
+            return np.array([[c00, c01, c02],
+                             [c01, a * f - c * c, b * c - a * e],
+                             [c02, b * c - a * e, a * d - b * b]]) / det
+    return np.asarray(np.linalg.inv(s), dtype=np.float64)
 
 
 def measured_covariance(r: FloatArray, idx: NDArray[np.intp], variance_floor: float) -> FloatArray:
