@@ -130,16 +130,18 @@ def inv_spd(s: FloatArray) -> FloatArray:
         a, b, d = s[0, 0], 0.5 * (s[0, 1] + s[1, 0]), s[1, 1]
         det = a * d - b * b
         if det > 0.0:
-            return np.array([[d, -b], [-b, a]]) / det
+            inv2: FloatArray = np.array([[d, -b], [-b, a]]) / det
+            return inv2
     elif n == 3:
         a, b, c = s[0, 0], 0.5 * (s[0, 1] + s[1, 0]), 0.5 * (s[0, 2] + s[2, 0])
         d, e, f = s[1, 1], 0.5 * (s[1, 2] + s[2, 1]), s[2, 2]
         c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
         det = a * c00 + b * c01 + c * c02
         if det > 0.0:
-            return np.array([[c00, c01, c02],
-                             [c01, a * f - c * c, b * c - a * e],
-                             [c02, b * c - a * e, a * d - b * b]]) / det
+            inv3: FloatArray = np.array([[c00, c01, c02],
+                                         [c01, a * f - c * c, b * c - a * e],
+                                         [c02, b * c - a * e, a * d - b * b]]) / det
+            return inv3
     return np.asarray(np.linalg.inv(s), dtype=np.float64)
 
 
