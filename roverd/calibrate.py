@@ -39,12 +39,13 @@ from roverd.clock import MONOTONIC, Clock
 from roverd.config import Config
 from roverd.core.autotune import RelayExperiment, RelayParams, RelayResult, tune_from_relay
 from roverd.core.kinematics import sinc_half
-from roverd.core.odometry import OdometryParams, WheelOdometry
+from roverd.core.odometry import OdometryParams
 from roverd.core.pid import PidGains
 from roverd.core.rotations import yaw_from_quat
 from roverd.host import RunOptions, ServiceFailed, ServiceGroup
 from roverd.messages import ArduinoStatus, CmdVel, EncoderTicks, GpsFix, ImuSample, MotorCmd, SimTruth, WheelOdom
 from roverd.nodes.drive import DriveNode
+from roverd.nodes.odometry import RawOdometry
 from roverd.nodes.safety import Safety
 from roverd.progress import Progress, shown_at
 from roverd.runtime import Runtime
@@ -243,8 +244,9 @@ class Probe:
 
     def __init__(self, bus: Bus) -> None:
         self.bus = bus
-        # Our own unwrapping of the raw counts (wraps and firmware resets handled as the odometry node does).
-        self._counter = WheelOdometry(OdometryParams())
+        # Our own unwrapping of the raw counts, by the odometry node's rule (wraps and firmware resets), with
+        # default parameters: only the tick totals are read, and they do not depend on the calibration.
+        self._counter = RawOdometry(OdometryParams())
         self.left_ticks = 0
         self.right_ticks = 0
         self.encoder_samples = 0
@@ -274,15 +276,14 @@ class Probe:
             u()
 
     def _on_encoders(self, msg: EncoderTicks) -> None:
-        r = self._counter.update(msg.t, msg.left_ticks, msg.right_ticks)
+        r = self._counter.on_encoders(msg)
         self.left_ticks, self.right_ticks = r.left_ticks_total, r.right_ticks_total
         self.encoder_samples += 1
         if self.recording:
             self.count_log.append((msg.t, msg.device_ms, self.left_ticks, self.right_ticks))
 
     def _on_status(self, msg: ArduinoStatus) -> None:
-        if msg.event in ("hello", "reset", "disconnected"):
-            self._counter.rebase()
+        self._counter.on_status(msg)
         if msg.connected:
             self.connected.set()
 

@@ -29,11 +29,10 @@ from mcap.writer import MCAP0_MAGIC
 from roverd import params
 from roverd.config import Config
 from roverd.core.navsat import NavSat, NavSatParams
-from roverd.core.odometry import WheelOdometry
 from roverd.core.rotations import yaw_from_quat
 from roverd.messages import ArduinoStatus, BagOdometry, EncoderTicks, FusedState, GpsFix, ImuSample, SimTruth
 from roverd.nodes.fusion import FusionEngine, build_engines
-from roverd.nodes.odometry import to_message
+from roverd.nodes.odometry import RawOdometry, to_message
 from roverd.progress import Progress, shown_at
 from roverd.record.reader import ReadReport, log_files, log_span_s, read_log
 from roverd.record.rosbag import BAG_TOPIC_TYPES, BagReport, is_rosbag, read_bag
@@ -347,7 +346,7 @@ def _replay(path: str, config: Config, names: list[str], progress: TextIO | None
             e.fix_log = tracks[e.name].fixes  # each fix's fate, for the plot and the table
     periods = {n: 1.0 / e.cfg.frequency_hz for n, e in engines.items()}
     next_tick: dict[str, float] = {}
-    odometry = WheelOdometry(params.odometry(config))
+    odometry = RawOdometry(params.odometry(config))  # the odometry node's rule, in the log's order
     fixes: list[GpsFix] = []
     truth: list[SimTruth] = []
     first_imu_yaw: float | None = None
@@ -383,10 +382,9 @@ def _replay(path: str, config: Config, names: list[str], progress: TextIO | None
         t_last = max(t_last, t)
         count += 1
         if topic == "arduino/encoders" and isinstance(msg, EncoderTicks):
-            feed("odom/wheel", to_message(odometry.update(msg.t, msg.left_ticks, msg.right_ticks)))
+            feed("odom/wheel", to_message(odometry.on_encoders(msg)))
         elif topic == "arduino/status" and isinstance(msg, ArduinoStatus):
-            if msg.event in ("hello", "reset", "disconnected"):
-                odometry.rebase()
+            odometry.on_status(msg)
         elif topic == "sim/truth" and isinstance(msg, SimTruth):
             truth.append(msg)
         else:

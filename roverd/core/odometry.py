@@ -26,6 +26,16 @@ _TAU = 2.0 * math.pi  # the same double kinematics.wrap_angle uses, so yaw wraps
 _WINDOW_SLACK_S = 1e-9
 
 
+# The Arduino link's events after which the firmware's counts may restart near zero (a new session, a firmware
+# reset, a lost link): the next sample starts a new count baseline (WheelOdometry.rebase).
+REBASE_EVENTS: frozenset[str] = frozenset({"hello", "reset", "disconnected"})
+
+
+def starts_new_baseline(event: str) -> bool:
+    """True if an `arduino/status` event means the next encoder counts start a new baseline."""
+    return event in REBASE_EVENTS
+
+
 def unwrap_delta(prev_count: int, count: int) -> int:
     """Signed tick difference count - prev_count of two int32 readings, across the +-2^31 wrap either way."""
     return (count - prev_count + _HALF) % _WRAP - _HALF
