@@ -127,6 +127,13 @@ class SonarNode:
             self._sweep.publish(SweepCmd(t=now, min_deg=a.sweep_min_deg, max_deg=a.sweep_max_deg,
                                          step_deg=a.sweep_step_deg))
 
+    def pump(self) -> int:
+        """Handle every ping queued so far (on_ping); returns how many."""
+        pending = self._pings.drain()
+        for ping in pending:
+            self.on_ping(ping)
+        return len(pending)
+
     async def run(self) -> None:
         """Consume pings forever."""
         async for ping in self._pings:

@@ -154,9 +154,8 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     bus.get(SONAR_SWEEP).listen("sim_sweep", lambda c: rover.configure_sweep(
         c.min_deg, c.max_deg, c.step_deg, cfg.arduino.sweep_step_delay_ms / 1000.0))
     fusion = FusionNode(bus, cfg, compiled=True, clock=clock)  # as fast as the CPU allows, as replay
-    # The nodes are called directly on the virtual clock below, not through their queues.
-    odometry.close()
-    sonar.close()
+    # Raw messages go through the bus; no event loop runs, so each node's queue is pumped right after a publish
+    # (the order the live tasks would handle them in), and drive and fusion are stepped on their schedules.
     phone_cfg = cfg.phone.model_copy(update={"magnetic_declination_deg": site_declination_deg(cfg.sim)})
     phone = PhoneLink(bus, phone_cfg, [], clock=clock)  # no sockets: its conversion and clock, fed directly below
     decoder = wire.FrameDecoder(accept=wire.DEVICE_TO_HOST)
@@ -226,8 +225,7 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
                     count_offset = rover.encoder_counts()
             if event is not None:
                 st = ArduinoStatus(t=t, event=event, connected=not link_down)
-                status.publish(st)
-                odometry.on_status(st)
+                status.publish(st)  # the odometry node rebases through its own listener
             readings = [r for r in readings if not (
                 silence.silent("arduino", t) and isinstance(r, EncoderReading | SonarReading)
                 or silence.silent("phone", t) and isinstance(r, ImuReading | GpsReading))]
@@ -241,14 +239,14 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
                     msg = EncoderTicks(t=t, device_ms=d.frame.device_ms, left_ticks=d.frame.left_ticks,
                                        right_ticks=d.frame.right_ticks)
                     encoders.publish(msg)
-                    odometry.on_encoders(msg)
+                    odometry.pump()
                 seq = (seq + 1) & 0xFF
             elif isinstance(r, SonarReading):
                 ping = SonarEcho(t=t, device_ms=int(t * 1000), angle_deg=r.angle_deg, echo_us=r.echo_us,
                                  left_ticks=_int32(enc_sl * (r.left_ticks - count_offset[0])),
                                  right_ticks=_int32(enc_sr * (r.right_ticks - count_offset[1])))
                 pings.publish(ping)
-                sonar.on_ping(ping)
+                sonar.pump()
             elif isinstance(r, ImuReading):
                 for kind, ev in timeline.events(r):
                     if kind not in IMU_KINDS:
