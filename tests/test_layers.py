@@ -9,6 +9,7 @@ package's own `__init__` are not edges: `from roverd.core import ekf` depends on
 from __future__ import annotations
 
 import ast
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import cache
@@ -335,3 +336,27 @@ def test_the_clock_analysis_sees_the_reads_it_must() -> None:
 def test_only_the_clock_and_the_wall_clock_tools_read_the_monotonic_clock() -> None:
     found = sorted(r for m in _modules() if m not in WALL_CLOCK_READERS for r in _clock_reads(m))
     assert not found, ("read the time from the daemon's Clock (roverd.clock) instead:\n" + "\n".join(found))
+
+
+# A quaternion's yaw, atan2(2 (w z + x y), 1 - 2 (y^2 + z^2)), with any names and spacing, math or numpy.
+_QUAT_YAW = re.compile(r"(?:atan2|arctan2)\(\s*2(?:\.0*)?\s*\*\s*\(\s*\w+\s*\*\s*\w+\s*\+\s*\w+\s*\*\s*\w+\s*\)")
+
+
+def _python_sources() -> dict[str, str]:
+    return {name: path.read_text() for name, path in _modules().items()}
+
+
+def test_yaw_from_a_quaternion_is_written_once() -> None:
+    found = {name for name, text in _python_sources().items() if _QUAT_YAW.search(text)}
+    # The pattern sees the one definition (so it would see a copy), and nothing else has one.
+    assert found == {"roverd.core.rotations"}, f"quaternion-to-yaw outside core/rotations.py: {sorted(found)}"
+
+
+def test_the_rebase_on_reset_rule_is_applied_in_one_place() -> None:
+    # WheelOdometry.rebase() is called by nodes.odometry.RawOdometry only; the events that call for it are
+    # named once, in core.odometry (replay, calibrate and the node all go through RawOdometry).
+    callers = {name for name, text in _python_sources().items() if re.search(r"\.rebase\(\)", text)}
+    assert callers == {"roverd.nodes.odometry"}, sorted(callers)
+    event_lists = {name for name, text in _python_sources().items()
+                   if re.search(r"""["']hello["']\s*,\s*["']reset["']""", text)}
+    assert event_lists == {"roverd.core.odometry"}, sorted(event_lists)
