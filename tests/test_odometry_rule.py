@@ -36,6 +36,9 @@ def _script() -> list[tuple[str, Any]]:
         t = i * DT
         if i == 150:  # the firmware resets: counts restart at 0, its event arrives after the first new sample
             left, right = 0, 0
+        if i == 165:  # it resets again so soon that the drop (~100 ticks) looks like motion: only the event tells
+            left, right = 0, 0
+            out.append(("arduino/status", ArduinoStatus(t=t, event="reset", connected=True)))
         if i == 300:  # the link drops and comes back; the board kept counting
             out.append(("arduino/status", ArduinoStatus(t=t, event="disconnected", connected=False)))
             out.append(("arduino/status", ArduinoStatus(t=t, event="hello", connected=True)))
@@ -64,7 +67,7 @@ async def _live(script: list[tuple[str, Any]], record: Path) -> tuple[list[Wheel
     topics = {"arduino/encoders": bus.get(ARDUINO_ENCODERS), "arduino/status": bus.get(ARDUINO_STATUS)}
     for i, (topic, msg) in enumerate(script):
         topics[topic].publish(msg)
-        if i % 7 == 0:  # the task runs now and then: some samples are still queued when a status arrives
+        if i % 50 == 25:  # the task runs now and then: samples are still queued when each status arrives
             await asyncio.sleep(0)
     node.pump()  # what the task has not taken yet
     task.cancel()
@@ -94,7 +97,7 @@ def test_a_reset_mid_recording_replays_the_live_pose(tmp_path: Path) -> None:
     assert live == replayed  # bit for bit: every pose, twist and covariance
 
     # No jump at any reset: the first sample is the baseline, then 599 steps of (6, 8) ticks, every one counted
-    # once (a reset taken as motion would add a whole count, ~900 ticks).
+    # once (a reset taken as motion would add a whole count, ~900 ticks, or take away ~100).
     n_left = 599 * TICKS_PER_STEP[0]
     n_right = 599 * TICKS_PER_STEP[1]
     assert (probe.left_ticks, probe.right_ticks) == (n_left, n_right)
