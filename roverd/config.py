@@ -363,6 +363,10 @@ class FusionConfig(Section):
     # A sensor refused for longer than this in a row (from its last fused measurement to its last refused one)
     # is reported once per streak: a warning in the log and a line in the state document.
     rejected_warning_s: Annotated[float, Field(gt=0, le=3600)] = 10.0
+    # The live daemon holds measurements back by the sensors' observed arrival latency (their 95th
+    # percentile), at most this long, so late ones are fused in time order instead of rewinding the filter;
+    # the published estimate is predicted to now. 0: fuse on arrival (rewind every late measurement).
+    live_lag_max_s: Annotated[float, Field(ge=0, le=1)] = 0.25
     navsat: NavsatConfig = NavsatConfig()
     configs: dict[str, FusionFilterConfig] = Field(default_factory=_default_fusion_configs)
 

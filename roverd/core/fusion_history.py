@@ -46,6 +46,7 @@ class FusionHistory:
         self._measurements: deque[tuple[float, int, Measurement]] = deque()
         self.rewinds = 0  # times a late measurement was replayed into the history
         self.uncovered = 0  # late measurements older than the history (fused without rewinding)
+        self.replayed = 0  # earlier-fused measurements run through the filter again by the rewinds
         if history_length_s > 0.0:
             start = ekf.last_time if ekf.last_time is not None and ekf.initialized else -math.inf
             self._states.append((start, ekf.snapshot()))
@@ -84,6 +85,7 @@ class FusionHistory:
         while self._measurements and self._measurements[-1][0] > state_t:
             replay.append(self._measurements.pop())
         replay.sort(key=lambda item: (item[0], item[1]))
+        self.replayed += len(replay) - 1
         accepted = False
         for _, seq, meas in replay:
             ok = self._run(meas, seq, expire=False)

@@ -18,6 +18,7 @@ import heapq
 import itertools
 import logging
 import math
+import time
 from collections import deque
 from collections.abc import Sequence
 from typing import Any
@@ -25,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from roverd.bus import Bus
-from roverd.clock import MONOTONIC, Clock
+from roverd.clock import MONOTONIC, Clock, VirtualClock
 from roverd.config import Config, FusionFilterConfig, FusionSensorConfig, MountingConfig
 from roverd.core.ekf import (
     RL_DEFAULT_INITIAL_COVARIANCE,
@@ -55,6 +56,7 @@ from roverd.core.yaw_align import YawAligner, YawAlignParams
 from roverd.messages import BagOdometry, FusedState, FusionStatus, GpsFix, ImuSample, WheelOdom
 from roverd.topics import FUSION_GLOBAL, FUSION_LOCAL, FUSION_STATUS, ODOM_WHEEL, PHONE_GPS, PHONE_IMU
 
+COUNTS_LOG_PERIOD_S = 30.0  # the fusion's work (measurements, rewinds, CPU) logged this often
 STATUS_PERIOD_S = 1.0  # fusion/status at most this often (and whenever its warnings change): counts for a person
 STANDSTILL = "standstill"  # the source named on the zero-velocity measurements of a rover whose wheels are silent
 
@@ -261,10 +263,17 @@ class FusionEngine:
         """The bus topics this configuration reads."""
         return self._sources
 
-    def add(self, topic: str, msg: Message) -> None:
-        """Queue one message for every sensor that reads its topic (nothing is fused until step)."""
+    def add(self, topic: str, msg: Message, seen: bool = False) -> None:
+        """Queue one message for every sensor that reads its topic (nothing is fused until step).
+
+        seen: the sensor counts as heard from at msg.t now (silence, staleness), not when step fuses it; a
+        step that holds measurements back (step's lag_s) needs that so its silence does not lag too.
+        """
+        last_seen = self._last_seen
         for name in self._readers.get(topic, ()):
             heapq.heappush(self._queue, (msg.t, next(self._seq), name, msg))
+            if seen and msg.t > last_seen.get(name, -math.inf):
+                last_seen[name] = msg.t
 
     def _omega(self, name: str) -> tuple[float, float, float] | np.ndarray:
         """The filter's angular velocity, for a lever arm (identity mountings need none: skip the copy)."""
@@ -591,11 +600,17 @@ class FusionEngine:
 
     # -- integration --
 
-    def step(self, now: float) -> FusedState | None:
-        """Fuse everything queued up to `now` in time order; the estimate at `now` (None before any data)."""
+    def step(self, now: float, lag_s: float = 0.0) -> FusedState | None:
+        """Fuse everything queued up to `now - lag_s` in time order; the estimate at `now` (None before any data).
+
+        lag_s > 0 (with predict_to_current_time) holds the newest measurements back that long, so ones that
+        arrive a little late still come before them in time order instead of rewinding the filter; the
+        estimate is the filter predicted from there to now. 0: everything queued up to now is fused.
+        """
         last_seen = self._last_seen
         tallies = self.rejections.tallies
-        while self._queue and self._queue[0][0] <= now:
+        horizon = now - lag_s if lag_s > 0.0 and self.cfg.predict_to_current_time else now
+        while self._queue and self._queue[0][0] <= horizon:
             t_msg, _, name, msg = heapq.heappop(self._queue)
             if t_msg > last_seen.get(name, -math.inf):
                 last_seen[name] = t_msg
@@ -613,9 +628,9 @@ class FusionEngine:
                     self._count(name, m.t, ok)
         if not self.filter.initialized:
             return None
-        stopped = self._stop_if_wheels_silent(now)
+        stopped = self._stop_if_wheels_silent(horizon)
         t = self.filter.last_time or now
-        stale = self._last_measurement_t is None or now - self._last_measurement_t > self.cfg.sensor_timeout_s
+        stale = self._last_measurement_t is None or horizon - self._last_measurement_t > self.cfg.sensor_timeout_s
         if (self.cfg.predict_to_current_time or stale) and now > t:
             # Predict a copy to now so the published estimate is current, without disturbing the filter's
             # own time (late measurements then rewind from where the data really is).
@@ -703,13 +718,70 @@ def build_engines(config: Config, names: list[str] | None = None,
     return {n: FusionEngine(n, config.fusion.configs[n], config, shared, compiled) for n in chosen}
 
 
-class FusionNode:
-    """The live fusion: the local and the global configuration, stepped at their frequency."""
+class ArrivalLag:
+    """How long to hold measurements back so that most arrive before the filter passes their time.
 
-    def __init__(self, bus: Bus, config: Config, compiled: bool = False, clock: Clock = MONOTONIC) -> None:
-        """compiled as FusionEngine's: the daemon runs numpy, a headless scenario asks for numba."""
+    Per topic, the latest LATENCY_SAMPLES arrival latencies (clock time at arrival - the message's stamp);
+    `lag_s` is the largest per-topic LATENCY_QUANTILE of them that is within max_s. A topic later than
+    max_s is left out: waiting for it would delay every estimate, so its data rewinds the filter instead.
+    Recomputed every `update` (the node's status period); 0 until a topic has enough samples.
+    """
+
+    LATENCY_SAMPLES = 256  # ~5 s of a 50 Hz sensor
+    LATENCY_QUANTILE = 0.95
+    MIN_SAMPLES = 20
+
+    def __init__(self, max_s: float) -> None:
+        self.max_s = max_s
+        self.lag_s = 0.0
+        self._latencies: dict[str, deque[float]] = {}
+        self.quantiles: dict[str, float] = {}  # topic -> its latest latency quantile (s), for a person
+        self.medians: dict[str, float] = {}  # topic -> its latest median latency (s), for a person
+
+    def arrived(self, topic: str, latency_s: float) -> None:
+        """One message of topic arrived latency_s after its stamp."""
+        window = self._latencies.get(topic)
+        if window is None:
+            window = self._latencies[topic] = deque(maxlen=self.LATENCY_SAMPLES)
+        window.append(latency_s)
+
+    def update(self) -> float:
+        """Recompute and return lag_s from the samples so far."""
+        lag = 0.0
+        for topic, window in self._latencies.items():
+            if len(window) < self.MIN_SAMPLES:
+                continue
+            ordered = sorted(window)
+            q = ordered[min(int(self.LATENCY_QUANTILE * len(ordered)), len(ordered) - 1)]
+            self.quantiles[topic] = q
+            self.medians[topic] = ordered[len(ordered) // 2]
+            if q <= self.max_s:
+                lag = max(lag, q)
+        self.lag_s = max(lag, 0.0)
+        return self.lag_s
+
+
+class FusionNode:
+    """The live fusion: the local and the global configuration, stepped at their frequency.
+
+    On the wall clock the engines fuse with a lag (ArrivalLag, at most fusion.live_lag_max_s): measurements
+    are held back until the other sensors' data of the same time has arrived, fused in time order, and the
+    published estimate is the filter predicted to now. On a virtual clock (a headless scenario) messages
+    arrive at their stamps and nothing is held back, so the run equals a replay of its recording.
+    """
+
+    def __init__(self, bus: Bus, config: Config, compiled: bool = False, clock: Clock = MONOTONIC,
+                 lagged: bool | None = None) -> None:
+        """compiled as FusionEngine's: the daemon runs numpy, a headless scenario asks for numba.
+
+        lagged: fuse with the arrival lag; None: when the clock is not a VirtualClock.
+        """
         self.clock = clock
         f = config.fusion
+        self._live = not isinstance(clock, VirtualClock)
+        if lagged is None:
+            lagged = self._live
+        self.lag = ArrivalLag(f.live_lag_max_s) if lagged and f.live_lag_max_s > 0.0 else None
         names = [f.local] + ([f.global_name] if f.global_name and f.global_name != f.local else [])
         self.engines = build_engines(config, names, compiled)
         self.local = self.engines[f.local]
@@ -718,6 +790,9 @@ class FusionNode:
         self._out_global = bus.get(FUSION_GLOBAL)
         self._out_status = bus.get(FUSION_STATUS)
         self._status_t = -math.inf
+        self.cpu_s = 0.0  # this thread's CPU time spent in step (s)
+        self._counts_t: float | None = None
+        self._counts: tuple[int, int, int, int, float] = (0, 0, 0, 0, 0.0)
         self._warned: tuple[tuple[str, str], ...] = ()  # (configuration, sensor) of the streaks reported
         self._unlisten = [
             bus.get(ODOM_WHEEL).listen("fusion", lambda m: self._add(ODOM_WHEEL.name, m)),
@@ -726,17 +801,64 @@ class FusionNode:
         ]
 
     def _add(self, topic: str, msg: Message) -> None:
+        lag = self.lag
+        if lag is not None:
+            lag.arrived(topic, self.clock.now() - msg.t)
         for engine in self.engines.values():
             if topic in engine.sources():
-                engine.add(topic, msg)
+                engine.add(topic, msg, seen=lag is not None)
+
+    @property
+    def lag_s(self) -> float:
+        """How long (s) the engines currently hold measurements back (0: not lagged)."""
+        return self.lag.lag_s if self.lag is not None else 0.0
+
+    def counts(self) -> tuple[int, int, int, int]:
+        """(measurements fused or refused, filter corrections incl. rewinds' replays, rewinds, measurements
+        older than the history) over the live configurations."""
+        measurements = corrections = rewinds = uncovered = 0
+        for e in self.engines.values():
+            measurements += e.accepted + e.rejected
+            corrections += e.accepted + e.rejected
+            if e.history is not None:
+                corrections += e.history.replayed
+                rewinds += e.history.rewinds
+                uncovered += e.history.uncovered
+        return measurements, corrections, rewinds, uncovered
+
+    def _log_counts(self, now: float) -> None:
+        """Every COUNTS_LOG_PERIOD_S: the fusion's work over the period, for a person tuning the lag."""
+        if self._counts_t is None:
+            self._counts_t, self._counts = now, (*self.counts(), self.cpu_s)
+            return
+        dt = now - self._counts_t
+        if dt < COUNTS_LOG_PERIOD_S:
+            return
+        counts = (*self.counts(), self.cpu_s)
+        m, c, r, u, cpu = (b - a for a, b in zip(self._counts, counts, strict=True))
+        self._counts_t, self._counts = now, counts
+        lag = self.lag
+        p95 = ",".join(f"{k}:{v:.3f}" for k, v in lag.quantiles.items()) if lag else ""
+        p50 = ",".join(f"{k}:{v:.3f}" for k, v in lag.medians.items()) if lag else ""
+        log.info("event=fusion_counts period_s=%.1f lag_s=%.3f measurements=%d corrections=%d rewinds=%d "
+                 "uncovered=%d cpu_pct=%.2f latency_p50_s=%s latency_p95_s=%s", dt, self.lag_s, m, c, r, u,
+                 100.0 * cpu / dt, p50 or "-", p95 or "-")
 
     def step(self, now: float) -> None:
         """Integrate and publish both chains at time `now`."""
-        est = self.local.step(now)
+        cpu0 = time.thread_time()
+        self._step(now)
+        self.cpu_s += time.thread_time() - cpu0
+        if self._live:
+            self._log_counts(now)
+
+    def _step(self, now: float) -> None:
+        lag_s = self.lag_s
+        est = self.local.step(now, lag_s)
         if est is not None:
             self._out_local.publish(est)
         if self.global_ is not None:
-            g = self.global_.step(now)
+            g = self.global_.step(now, lag_s)
             if g is not None:
                 self._out_global.publish(g)
         self._publish_status(now)
@@ -747,6 +869,8 @@ class FusionNode:
         if now - self._status_t < STATUS_PERIOD_S and warned == self._warned:
             return
         self._status_t, self._warned = now, warned
+        if self.lag is not None:
+            self.lag.update()
         warnings = tuple(w for e in self.engines.values() for w in e.rejections.warnings())
         rows = [(name, *row) for name, e in self.engines.items() for row in e.status_rows()]
         self._out_status.publish(FusionStatus(
