@@ -790,7 +790,7 @@ class FusionNode:
         self._out_global = bus.get(FUSION_GLOBAL)
         self._out_status = bus.get(FUSION_STATUS)
         self._status_t = -math.inf
-        self.cpu_s = 0.0  # this thread's CPU time spent in step (s)
+        self.cpu_s = 0.0  # this thread's CPU time in step (s), the bus listeners of its publications included
         self._counts_t: float | None = None
         self._counts: tuple[int, int, int, int, float] = (0, 0, 0, 0, 0.0)
         self._warned: tuple[tuple[str, str], ...] = ()  # (configuration, sensor) of the streaks reported
