@@ -38,8 +38,12 @@ lint: venv
 typecheck: venv
 	$(BIN)/mypy
 
+# One pytest worker per core (pytest-xdist). Whole files go to one worker (--dist loadfile): a module's
+# fixtures (a recorded simulator run, a built firmware) are computed once, not once per worker.
+PYTEST_WORKERS ?= auto
+
 pytest: venv
-	$(BIN)/python -m pytest -q -p no:cacheprovider
+	$(BIN)/python -m pytest -q -p no:cacheprovider -n $(PYTEST_WORKERS) --dist loadfile
 
 test: apt venv lint typecheck pytest
 

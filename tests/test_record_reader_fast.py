@@ -218,15 +218,47 @@ def _cut_points(size: int) -> list[int]:
     return sorted({*range(0, size, step), *range(max(0, size - 300), size), 1, 7, 8, 9, 30, 100})
 
 
+def _records(data: bytes) -> list[tuple[int, int, int]]:
+    """(opcode, start, end) of every top-level record from the leading magic to the footer."""
+    out, off = [], 8
+    while off + 9 <= len(data) - 8:
+        opcode, length = struct.unpack_from("<BQ", data, off)
+        out.append((opcode, off, off + 9 + length))
+        off += 9 + length
+    return out
+
+
+def _record_cuts(data: bytes) -> list[int]:
+    """Offsets that end a file at every kind of place in every kind of record.
+
+    Each record kind (header, schema, channel, chunk, message index, metadata, data end, the summary's chunk
+    indexes, statistics, metadata index, summary offsets, footer) is cut at its first and last instance (for
+    schemas and channels: one in the data section, one in the summary): at its start (a clean boundary), inside
+    the opcode+length head, right after it, mid-content and one byte short. The magic at both ends is cut
+    inside and at its edge.
+    """
+    records = _records(data)
+    cuts = {0, 1, 7, 8, len(data) - 8, len(data) - 4, len(data) - 1}
+    for opcode in {op for op, _, _ in records}:
+        kind = [(start, end) for op, start, end in records if op == opcode]
+        for start, end in {kind[0], kind[-1]}:
+            cuts |= {start, start + 1, start + 9, (start + 9 + end) // 2, end - 1}
+    return sorted(c for c in cuts if 0 <= c < len(data))
+
+
 def test_truncated_at_many_offsets_reads_the_same(written: Path, tmp_path: Path) -> None:
     data = written.read_bytes()
+    records = _records(data)
+    assert {op for op, _, _ in records} == {0x01, 0x02, 0x03, 0x04, 0x06, 0x07, 0x08, 0x0B, 0x0C, 0x0D, 0x0E, 0x0F}
+    assert records[-1][0] == 0x02 and records[-1][2] == len(data) - 8  # the walk reached the footer
     cut = tmp_path / "cut.mcap"
-    truncated = 0
-    for n in _cut_points(len(data)):
+    truncated = []
+    cuts = _record_cuts(data)
+    for n in cuts:
         cut.write_bytes(data[:n])
         _, report = assert_same_read(cut, RAW)
-        truncated += bool(report.truncated)
-    assert truncated > 90  # nearly every cut ends in damage, which both readers report alike
+        truncated.append(bool(report.truncated))
+    assert sum(truncated) > 0.9 * len(cuts)  # nearly every cut ends in damage, which both readers report alike
 
 
 def test_truncated_unchunked_file_reads_the_same(tmp_path: Path) -> None:
