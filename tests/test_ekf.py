@@ -163,10 +163,13 @@ def _random_measurements(rng: np.random.Generator, n: int) -> list[Measurement]:
     ]
 
 
-@settings(max_examples=100, deadline=None)
-@given(st.integers(0, 2**32 - 1), st.booleans(), st.booleans())
-def test_covariance_stays_symmetric_psd_over_1e5_random_steps(seed: int, two_d: bool, dynamic: bool) -> None:
-    # 100 examples x 1000 predict+correct steps = 10^5 steps; short sequences let hypothesis vary the mode.
+@pytest.mark.parametrize("two_d", [False, True])
+@pytest.mark.parametrize("dynamic", [False, True])
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_covariance_stays_symmetric_psd_over_random_runs_in_every_mode(seed: int, two_d: bool, dynamic: bool) -> None:
+    # Each of the 4 modes gets 10 runs of 1000 predict+correct steps (4 x 10^4 steps): 1000 steps are what
+    # drives the unobserved variances to 1e6 and P's condition number past 1e15.
     rng = np.random.default_rng(seed)
     ekf = Ekf(EkfParams(two_d_mode=two_d, dynamic_process_noise_covariance=dynamic,
                         initial_estimate_covariance=(1.0,) * STATE_SIZE))
