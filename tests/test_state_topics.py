@@ -109,9 +109,10 @@ async def test_a_sweep_the_sonar_node_asks_for_reaches_the_arduino_and_the_recor
     assert narrow is not None and (narrow.min_deg, narrow.max_deg, narrow.step_deg) == (70, 110, 4)
     for _ in range(200):  # the CONFIG frame crosses the pty: up to 2 s
         configs = [d.frame for d in rover.device.received if isinstance(d.frame, wire.Config)]
-        if configs[-1].sweep_min_deg == 70:
+        if configs and configs[-1].sweep_min_deg == 70:  # (the start-up CONFIG may still be on its way)
             break
         await asyncio.sleep(0.01)
+    assert configs, "no CONFIG frame reached the Arduino"
     config = configs[-1]
     assert (config.sweep_min_deg, config.sweep_max_deg, config.step_deg) == (70, 110, 4)
     odom(rover.bus, now + 0.1, 0.0)  # stopped: the full sweep again
