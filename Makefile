@@ -39,11 +39,14 @@ typecheck: venv
 	$(BIN)/mypy
 
 # One pytest worker per core (pytest-xdist). Whole files go to one worker (--dist loadfile): a module's
-# fixtures (a recorded simulator run, a built firmware) are computed once, not once per worker.
+# fixtures (a recorded simulator run, a built firmware) are computed once, not once per worker. Schemathesis
+# runs only the first API operation of a test inside an xdist worker: its file runs in a pytest of its own.
 PYTEST_WORKERS ?= auto
+SERIAL_TESTS := tests/test_api_schemathesis.py
 
 pytest: venv
-	$(BIN)/python -m pytest -q -p no:cacheprovider -n $(PYTEST_WORKERS) --dist loadfile
+	$(BIN)/python -m pytest -q -p no:cacheprovider -n $(PYTEST_WORKERS) --dist loadfile $(SERIAL_TESTS:%=--ignore=%)
+	$(BIN)/python -m pytest -q -p no:cacheprovider $(SERIAL_TESTS)
 
 test: apt venv lint typecheck pytest
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -32,6 +33,11 @@ from roverd.nodes.safety import Safety
 from roverd.record.writer import Recorder
 from roverd.runtime import Runtime
 from roverd.topics import CMD_VEL
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # In a pytest-xdist worker, schemathesis runs the first API operation of each test and reports a pass.
+    pytest.fail("tests/test_api_schemathesis.py runs without -n (make test runs it in a pytest of its own)",
+                pytrace=False)
 
 TOKEN = "schemathesis-token-7f3a"
 MAX_EXAMPLES = 30
