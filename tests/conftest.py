@@ -3,7 +3,9 @@
 - Every asyncio loop runs in debug mode with slow_callback_duration = 50 ms, and any task or callback that
   held the loop longer fails the test: a blocking call inside a coroutine would make the PID loop jitter on
   the rover. Steps of the test coroutine itself are not counted (they are the test's own code).
-  Tests that block on purpose (the watchdog test) mark themselves `allow_blocking`.
+  Tests that block on purpose (the watchdog test) mark themselves `allow_blocking`. A callback that was
+  preempted (the thread lost its core: another worker or a simulator had it) and spent less CPU than the limit
+  did not block the loop and is not counted; one that waited on its own (a sleep, a synchronous read) is.
 - An async test that leaves tasks running fails: every coroutine must have an owner that ends it.
 - `require_tool()` skips when a Debian tool is missing, except under CI=true where it fails.
 """
@@ -16,8 +18,10 @@ import logging
 import math
 import os
 import re
+import resource
 import shutil
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -55,15 +59,36 @@ def pytest_asyncio_loop_factories(config: pytest.Config, item: pytest.Item) -> d
     return {"debug": _debug_loop}
 
 
+_last_run = threading.local()  # the CPU time and involuntary switches of the handle that just ran
+_handle_run = asyncio.events.Handle._run
+
+
+def _measured_run(self: asyncio.Handle) -> None:
+    # asyncio's debug check times a callback on the wall clock, so a thread that lost its core to another
+    # process looks blocked. What the callback itself cost: its thread's CPU time, and whether the kernel
+    # preempted it (an involuntary context switch) rather than it waiting on its own.
+    before = resource.getrusage(resource.RUSAGE_THREAD).ru_nivcsw
+    cpu0 = time.thread_time()
+    try:
+        _handle_run(self)
+    finally:
+        _last_run.cpu_s = time.thread_time() - cpu0
+        _last_run.preempted = resource.getrusage(resource.RUSAGE_THREAD).ru_nivcsw > before
+
+
+asyncio.events.Handle._run = _measured_run  # type: ignore[method-assign]
+
+
 class _SlowCallbacks(logging.Handler):
     def __init__(self) -> None:
         super().__init__(logging.WARNING)
-        self.hits: list[str] = []
+        self.hits: list[tuple[str, float, bool]] = []  # (asyncio's message, CPU s, preempted)
 
     def emit(self, record: logging.LogRecord) -> None:
+        # asyncio logs right after the handle returns, on the loop's thread: _last_run is that handle's
         msg = record.getMessage()
         if msg.startswith("Executing") and " took " in msg and not _asyncio_internal(msg):
-            self.hits.append(msg)
+            self.hits.append((msg, getattr(_last_run, "cpu_s", math.inf), getattr(_last_run, "preempted", False)))
 
 
 def _asyncio_internal(message: str) -> bool:
@@ -98,7 +123,9 @@ def _fail_on_blocked_loop(request: pytest.FixtureRequest) -> Iterator[None]:
     # (simavr): a preempted step is allowed, a truly blocking call (say a synchronous read) still is not.
     marker = request.node.get_closest_marker("blocking_limit_s")
     limit = float(marker.args[0]) if marker is not None else BLOCK_LIMIT_S
-    hits = [h for h in handler.hits if (own is None or own not in h) and _took_s(h) > limit]
+    # preempted and under the limit in CPU: the machine was busy, the callback was not blocking
+    hits = [h for h, cpu_s, preempted in handler.hits
+            if (own is None or own not in h) and _took_s(h) > limit and not (preempted and cpu_s <= limit)]
     if hits and request.node.get_closest_marker("allow_blocking") is None:
         pytest.fail(f"event loop blocked for more than {limit * 1000:.0f} ms:\n" + "\n".join(hits))
 

@@ -74,12 +74,20 @@ def test_compiled_filter_equals_the_numpy_path(seed: int, dynamic: bool) -> None
             fast.set_state(ref.state, ref.covariance, ref.last_time or 0.0)
         # rounding is relative to the largest entry the step works with (a predicted 1e6 that the
         # correction brings back to 0.3 leaves 1e-10 of it)
-        scale = max(1.0, float(np.abs(ref.predicted(m.t)[1]).max()))
+        p_pred = ref.predicted(m.t)[1]
+        scale = max(1.0, float(np.abs(p_pred).max()))
+        # The gain K = P H' S^-1 solves with S = P + R on the measured values: two summation orders agree to
+        # about machine epsilon x cond(S) x the largest covariance entry (a step with cond(S) 1.4e6 after
+        # predicted variances of 6e4 parted the two by 4e-8)
+        idx = np.flatnonzero(m.update_mask & np.isfinite(m.vector) & np.isfinite(np.diag(m.covariance)))
+        s_cov = p_pred[np.ix_(idx, idx)] + m.covariance[np.ix_(idx, idx)]
+        cond = float(np.linalg.cond(s_cov)) if idx.size and np.isfinite(s_cov).all() else 1.0
+        state_tol = max(1e-9, 1e-16 * cond * scale)
         ok = fast.process(m)
         assert ok == ref.process(m)
         accepted += ok
         assert fast.last_time == ref.last_time
-        np.testing.assert_allclose(fast.state, ref.state, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(fast.state, ref.state, rtol=state_tol, atol=state_tol)
         scale = max(scale, float(np.abs(ref.covariance).max()))
         np.testing.assert_allclose(fast.covariance, ref.covariance, rtol=1e-8, atol=1e-12 * scale)
     for t in (fast.last_time + 0.7, None):
