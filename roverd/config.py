@@ -366,7 +366,7 @@ class FusionConfig(Section):
     # The live daemon holds measurements back by the sensors' observed arrival latency (their 95th
     # percentile), at most this long, so late ones are fused in time order instead of rewinding the filter;
     # the published estimate is predicted to now. 0: fuse on arrival (rewind every late measurement).
-    live_lag_max_s: Annotated[float, Field(ge=0, le=1)] = 0.25
+    live_lag_max_s: Annotated[float, Field(ge=0, le=1)] = 0.0
     navsat: NavsatConfig = NavsatConfig()
     configs: dict[str, FusionFilterConfig] = Field(default_factory=_default_fusion_configs)
 

@@ -64,7 +64,8 @@ def _run(lagged: bool, extra_late: dict[int, float] | None = None,
     """
     bus = Bus()
     clock = StepClock()
-    node = FusionNode(bus, Config(), clock=clock, lagged=lagged)
+    # the lag is off by default (it delays the speed the estimate shows); here it is what is tested
+    node = FusionNode(bus, Config.model_validate({"fusion": {"live_lag_max_s": 0.25}}), clock=clock, lagged=lagged)
     published: list[tuple[float, float, FusedState]] = []
     now = [0.0]
     bus.get(FUSION_LOCAL).listen("test", lambda m: published.append((now[0], node.lag_s, m)))

@@ -254,7 +254,8 @@ def drive_page(
     page.wait_for_function("() => roverdPage.connection() === 'live' && roverdPage.state() !== null", timeout=10_000)
     assert "token" not in page.evaluate("location.href"), "the token must leave the address bar"
     page.evaluate("""() => { window.__drive = [];
-        roverdPage.onState(s => window.__drive.push({at: performance.now(), vx: s?.odom?.vx, x: s?.odom?.x})); }""")
+        roverdPage.onState(s => window.__drive.push({at: performance.now(), vx: s?.odom?.vx, x: s?.odom?.x,
+                                                     t: s?.t, req: s?.drive?.request?.linear_mps})); }""")
     max_speed = float(page.evaluate("roverdPage.settings().maxSpeed"))
     _wait_stopped(page)
     cx, cy, radius = _joy_geometry(page)
@@ -282,9 +283,19 @@ def drive_page(
     assert zeros, "releasing the joystick sent no zero cmd_vel"
     released_ms = zeros[0]["at_ms"]
     log = page.evaluate("window.__drive")
-    stopped_ms = next(e["at"] for e in log if e["at"] >= released_ms and abs(e["vx"]) < STOPPED_MPS)
-    stop_s = (stopped_ms - released_ms) / 1000
-    assert stop_s <= 0.5, f"stopped {stop_s:.2f} s after release"
+    stopped = next(i for i, e in enumerate(log) if e["at"] >= released_ms and abs(e["vx"]) < STOPPED_MPS)
+    stop_s = (log[stopped]["at"] - released_ms) / 1000
+    # The rover's own stop, on the daemon's clock: from the last state before the one that carries the zero
+    # request (the zero arrived after it) to the first one at rest. The page's view adds the WebSocket both
+    # ways, which a machine whose other core runs another test stretches; that end-to-end stop gets 1 s.
+    zero = next((i for i, e in enumerate(log) if e["at"] >= released_ms and e.get("req") == 0), None)
+    if zero is not None and zero > 0 and log[stopped].get("t") is not None:
+        daemon_stop_s = log[stopped]["t"] - log[zero - 1]["t"]
+        assert daemon_stop_s <= 0.5, (f"stopped {daemon_stop_s:.2f} s after the daemon had the zero",
+                                      log[zero - 1:stopped + 1])
+        assert stop_s <= 1.0, f"the page saw the stop {stop_s:.2f} s after release"
+    else:  # a rover without the drive block: the page's view alone
+        assert stop_s <= 0.5, f"stopped {stop_s:.2f} s after release"
     page.wait_for_timeout(300)
     assert not [m for m in _sent(page, "cmd_vel", released_ms + 1) if m["linear"] or m["angular"]], \
         "motion commands after release"
