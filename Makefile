@@ -40,9 +40,11 @@ typecheck: venv
 
 # One pytest worker per core (pytest-xdist). Whole files go to one worker (--dist loadfile): a module's
 # fixtures (a recorded simulator run, a built firmware) are computed once, not once per worker. Schemathesis
-# runs only the first API operation of a test inside an xdist worker: its file runs in a pytest of its own.
+# runs only the first API operation of a test inside an xdist worker: its file runs in a pytest of its own,
+# with the simulated phone's, whose latency bounds (each reading within one 5 Hz period) are wall-clock times
+# that a neighbour on the other core stretches.
 PYTEST_WORKERS ?= auto
-SERIAL_TESTS := tests/test_api_schemathesis.py
+SERIAL_TESTS := tests/test_api_schemathesis.py tests/test_sim_phone.py
 
 pytest: venv
 	$(BIN)/python -m pytest -q -p no:cacheprovider -n $(PYTEST_WORKERS) --dist loadfile $(SERIAL_TESTS:%=--ignore=%)
