@@ -21,18 +21,25 @@ from typing import Any
 
 import numpy as np
 
+from roverd.core.jit_kernels import AVAILABLE as AVAILABLE
+from roverd.core.jit_kernels import (  # the shared loops the kernels below call
+    OPTS,
+    _ab,
+    _abt,
+    _cap_variances,
+    _cholesky_ok,
+    _inv_spd,
+    _mv,
+    _store_symmetric,
+    _wrap,
+    numba,
+)
+
 ACCEPTED, GATED, REPAIR, SINGULAR = 1, 0, 2, -1
 N = 8  # planar state size
 # Index of each planar state entry (core/ekf2d.py's order), as plain ints numba folds into the code
 PX, PY, YAW, VX, VY, VYAW, AX, AY = range(N)
 
-numba: Any
-try:
-    import numba
-except ImportError:  # no wheel for this platform: Ekf2d runs its numpy path
-    numba = None
-
-AVAILABLE = numba is not None
 
 
 def _predict(x: Any, p: Any, q: Any, dt: float, dynamic: bool, cap: float) -> None:
@@ -63,118 +70,6 @@ def _predict(x: Any, p: Any, q: Any, dt: float, dynamic: bool, cap: float) -> No
         x[r] = new[r]
     x[YAW] = _wrap(x[YAW])
 
-
-def _wrap(angle: float) -> float:
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def _ab(a: Any, b: Any) -> Any:
-    """a @ b, skipping a's zeros (the Jacobian and I - KH are mostly zeros)."""
-    out = np.zeros((a.shape[0], b.shape[1]))
-    for r in range(a.shape[0]):
-        for k in range(a.shape[1]):
-            v = a[r, k]
-            if v != 0.0:
-                for c in range(b.shape[1]):
-                    out[r, c] += v * b[k, c]
-    return out
-
-
-def _abt(a: Any, b: Any) -> Any:
-    """a @ b'."""
-    out = np.empty((a.shape[0], b.shape[0]))
-    for r in range(a.shape[0]):
-        for c in range(b.shape[0]):
-            acc = 0.0
-            for k in range(a.shape[1]):
-                acc += a[r, k] * b[c, k]
-            out[r, c] = acc
-    return out
-
-
-def _mv(a: Any, v: Any) -> Any:
-    """a @ v."""
-    out = np.zeros(a.shape[0])
-    for r in range(a.shape[0]):
-        for k in range(a.shape[1]):
-            out[r] += a[r, k] * v[k]
-    return out
-
-
-def _store_symmetric(p: Any, out: Any) -> None:
-    """p = (out + out') / 2: exact symmetry against rounding."""
-    for r in range(N):
-        for c in range(N):
-            p[r, c] = 0.5 * (out[r, c] + out[c, r])
-
-
-def _cap_variances(p: Any, cap: float) -> None:
-    """core/ekf.py cap_variances in place: P <- S P S, S = diag(min(1, sqrt(cap / P_ii))), when some P_ii > cap."""
-    big = False
-    for i in range(N):
-        if p[i, i] > cap:
-            big = True
-    if not big:
-        return
-    s = np.empty(N)
-    for i in range(N):
-        s[i] = math.sqrt(min(1.0, cap / max(p[i, i], cap * 1e-300)))
-    capped = np.empty((N, N))
-    for r in range(N):
-        for c in range(N):
-            capped[r, c] = p[r, c] * s[r] * s[c]
-    _store_symmetric(p, capped)
-
-
-def _cholesky_ok(a: Any, n: int, floor: float) -> bool:
-    """True if a + floor I (n x n) has a Cholesky factor (is positive definite to rounding)."""
-    low = np.zeros((n, n))
-    for i in range(n):
-        for k in range(i + 1):
-            s = a[i, k] + (floor if i == k else 0.0)
-            for m in range(k):
-                s -= low[i, m] * low[k, m]
-            if i == k:
-                if not s > 0.0:
-                    return False
-                low[i, i] = math.sqrt(s)
-            else:
-                low[i, k] = s / low[k, k]
-    return True
-
-
-def _inv_spd(s: Any, n: int) -> tuple[Any, bool]:
-    """Inverse of a symmetric positive-definite n x n matrix by Cholesky; (inverse, ok)."""
-    low = np.zeros((n, n))
-    for i in range(n):
-        for k in range(i + 1):
-            acc = s[i, k]
-            for m in range(k):
-                acc -= low[i, m] * low[k, m]
-            if i == k:
-                if not acc > 0.0:
-                    return low, False
-                low[i, i] = math.sqrt(acc)
-            else:
-                low[i, k] = acc / low[k, k]
-    # inverse of L by forward substitution, then S^-1 = L^-T L^-1
-    linv = np.zeros((n, n))
-    for c in range(n):
-        linv[c, c] = 1.0 / low[c, c]
-        for i in range(c + 1, n):
-            acc = 0.0
-            for m in range(c, i):
-                acc -= low[i, m] * linv[m, c]
-            linv[i, c] = acc / low[i, i]
-    inv = np.zeros((n, n))
-    for i in range(n):
-        for k in range(i, n):
-            acc = 0.0
-            for m in range(k, n):
-                acc += linv[m, i] * linv[m, k]
-            inv[i, k] = acc
-            inv[k, i] = acc
-    return inv, True
 
 
 def _correct(x: Any, p: Any, keep: Any, full: Any, vec: Any, cov: Any, floor: float, gate_by_dim: Any) -> int:
@@ -243,18 +138,7 @@ predict: Any = None
 correct: Any = None
 process: Any = None
 if numba is not None:
-    _opts: dict[str, Any] = {"cache": True, "nogil": True, "fastmath": False, "boundscheck": False}
-    try:
-        _wrap = numba.njit(**_opts)(_wrap)
-    except RuntimeError:
-        # nowhere writable to cache (a read-only install without NUMBA_CACHE_DIR): compile at every start
-        _opts["cache"] = False
-        _wrap = numba.njit(**_opts)(_wrap)
-    # helpers without signatures: typed and compiled with the kernels that call them, below
-    _ab, _abt, _mv, _store_symmetric, _cap_variances = (
-        numba.njit(**_opts)(f) for f in (_ab, _abt, _mv, _store_symmetric, _cap_variances))
-    _cholesky_ok = numba.njit("boolean(float64[:, ::1], int64, float64)", **_opts)(_cholesky_ok)
-    _inv_spd = numba.njit("Tuple((float64[:, ::1], boolean))(float64[:, ::1], int64)", **_opts)(_inv_spd)
+    _opts = OPTS
     predict = numba.njit(
         "void(float64[::1], float64[:, ::1], float64[:, ::1], float64, boolean, float64)", **_opts)(_predict)
     correct = numba.njit(
