@@ -27,16 +27,16 @@ import numpy as np
 from roverd.core.jit_kernels import AVAILABLE as AVAILABLE
 from roverd.core.jit_kernels import (  # the shared loops the kernels below call
     OPTS,
-    _ab,
-    _abt,
-    _cap_variances,
-    _cholesky_ok,
-    _inv_spd,
-    _mv,
-    _store_symmetric,
-    _wrap,
     numba,
 )
+from roverd.core.jit_kernels import ab as _ab
+from roverd.core.jit_kernels import abt as _abt
+from roverd.core.jit_kernels import cap_variances as _cap_variances
+from roverd.core.jit_kernels import cholesky_ok as _cholesky_ok
+from roverd.core.jit_kernels import inv_spd as _inv_spd
+from roverd.core.jit_kernels import mv as _mv
+from roverd.core.jit_kernels import store_symmetric as _store_symmetric
+from roverd.core.jit_kernels import wrap as _wrap
 
 ACCEPTED, GATED, REPAIR, SINGULAR = 1, 0, 2, -1
 N = 15  # state size

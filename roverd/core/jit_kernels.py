@@ -22,13 +22,13 @@ AVAILABLE = numba is not None
 OPTS: dict[str, Any] = {"cache": True, "nogil": True, "fastmath": False, "boundscheck": False}
 
 
-def _wrap(angle: float) -> float:
+def wrap(angle: float) -> float:
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 
 
-def _ab(a: Any, b: Any) -> Any:
+def ab(a: Any, b: Any) -> Any:
     """a @ b, skipping a's zeros (the Jacobian and I - KH are mostly zeros)."""
     out = np.zeros((a.shape[0], b.shape[1]))
     for r in range(a.shape[0]):
@@ -40,7 +40,7 @@ def _ab(a: Any, b: Any) -> Any:
     return out
 
 
-def _abt(a: Any, b: Any) -> Any:
+def abt(a: Any, b: Any) -> Any:
     """a @ b', skipping b's zeros."""
     out = np.zeros((a.shape[0], b.shape[0]))
     for c in range(b.shape[0]):
@@ -52,7 +52,7 @@ def _abt(a: Any, b: Any) -> Any:
     return out
 
 
-def _mv(a: Any, v: Any) -> Any:
+def mv(a: Any, v: Any) -> Any:
     """a @ v."""
     out = np.zeros(a.shape[0])
     for r in range(a.shape[0]):
@@ -63,7 +63,7 @@ def _mv(a: Any, v: Any) -> Any:
     return out
 
 
-def _store_symmetric(p: Any, out: Any) -> None:
+def store_symmetric(p: Any, out: Any) -> None:
     """p = (out + out') / 2: exact symmetry against rounding."""
     n = p.shape[0]
     for r in range(n):
@@ -71,7 +71,7 @@ def _store_symmetric(p: Any, out: Any) -> None:
             p[r, c] = 0.5 * (out[r, c] + out[c, r])
 
 
-def _cap_variances(p: Any, cap: float) -> None:
+def cap_variances(p: Any, cap: float) -> None:
     """core/ekf.py cap_variances in place: P <- S P S, S = diag(min(1, sqrt(cap / P_ii))), when some P_ii > cap."""
     n = p.shape[0]
     big = False
@@ -87,10 +87,10 @@ def _cap_variances(p: Any, cap: float) -> None:
     for r in range(n):
         for c in range(n):
             capped[r, c] = p[r, c] * s[r] * s[c]
-    _store_symmetric(p, capped)
+    store_symmetric(p, capped)
 
 
-def _cholesky_ok(a: Any, n: int, floor: float) -> bool:
+def cholesky_ok(a: Any, n: int, floor: float) -> bool:
     """True if a + floor I (n x n) has a Cholesky factor (is positive definite to rounding)."""
     low = np.zeros((n, n))
     for i in range(n):
@@ -107,7 +107,7 @@ def _cholesky_ok(a: Any, n: int, floor: float) -> bool:
     return True
 
 
-def _inv_spd(s: Any, n: int) -> tuple[Any, bool]:
+def inv_spd(s: Any, n: int) -> tuple[Any, bool]:
     """Inverse of a symmetric positive-definite n x n matrix by Cholesky; (inverse, ok)."""
     low = np.zeros((n, n))
     for i in range(n):
@@ -143,13 +143,13 @@ def _inv_spd(s: Any, n: int) -> tuple[Any, bool]:
 
 if numba is not None:
     try:
-        _wrap = numba.njit(**OPTS)(_wrap)
+        wrap = numba.njit(**OPTS)(wrap)
     except RuntimeError:
         # nowhere writable to cache (a read-only install without NUMBA_CACHE_DIR): compile at every start
         OPTS["cache"] = False
-        _wrap = numba.njit(**OPTS)(_wrap)
+        wrap = numba.njit(**OPTS)(wrap)
     # helpers without signatures: typed and compiled with the kernels that call them
-    _ab, _abt, _mv, _store_symmetric, _cap_variances = (
-        numba.njit(**OPTS)(fn) for fn in (_ab, _abt, _mv, _store_symmetric, _cap_variances))
-    _cholesky_ok = numba.njit("boolean(float64[:, ::1], int64, float64)", **OPTS)(_cholesky_ok)
-    _inv_spd = numba.njit("Tuple((float64[:, ::1], boolean))(float64[:, ::1], int64)", **OPTS)(_inv_spd)
+    ab, abt, mv, store_symmetric, cap_variances = (
+        numba.njit(**OPTS)(fn) for fn in (ab, abt, mv, store_symmetric, cap_variances))
+    cholesky_ok = numba.njit("boolean(float64[:, ::1], int64, float64)", **OPTS)(cholesky_ok)
+    inv_spd = numba.njit("Tuple((float64[:, ::1], boolean))(float64[:, ::1], int64)", **OPTS)(inv_spd)
