@@ -119,13 +119,19 @@ def _fail_on_blocked_loop(request: pytest.FixtureRequest) -> Iterator[None]:
     # A step of the test coroutine itself (its own synchronous set-up, pytest.raises formatting a traceback
     # on a loaded machine) is not a blocking call in the daemon: only other tasks and callbacks count.
     own = f"coro=<{request.node.originalname}()" if hasattr(request.node, "originalname") else None
+    # Likewise the synchronous part of an async fixture's set-up or tear-down (building the app under test before
+    # it serves): the tasks that fixture starts are separate tasks and still count.
+    harness = ("_wrap_asyncgen_fixture.<locals>._asyncgen_fixture_wrapper.<locals>.setup()",
+               "_wrap_asyncgen_fixture.<locals>._asyncgen_fixture_wrapper.<locals>.finalizer.<locals>.async_finalizer()",
+               "_wrap_async_fixture.<locals>._async_fixture_wrapper.<locals>.setup()")
     # `blocking_limit_s(x)`: a looser bound for tests that share the machine with a simulator running flat out
     # (simavr): a preempted step is allowed, a truly blocking call (say a synchronous read) still is not.
     marker = request.node.get_closest_marker("blocking_limit_s")
     limit = float(marker.args[0]) if marker is not None else BLOCK_LIMIT_S
     # preempted and under the limit in CPU: the machine was busy, the callback was not blocking
     hits = [h for h, cpu_s, preempted in handler.hits
-            if (own is None or own not in h) and _took_s(h) > limit and not (preempted and cpu_s <= limit)]
+            if (own is None or own not in h) and not any(f"coro=<{name}" in h for name in harness)
+            and _took_s(h) > limit and not (preempted and cpu_s <= limit)]
     if hits and request.node.get_closest_marker("allow_blocking") is None:
         pytest.fail(f"event loop blocked for more than {limit * 1000:.0f} ms:\n" + "\n".join(hits))
 

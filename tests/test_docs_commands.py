@@ -10,6 +10,8 @@ import re
 import shlex
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -144,6 +146,31 @@ def _bash(script: str, env: dict[str, str], cwd: Path, timeout_s: float = 60.0) 
                           timeout=timeout_s, check=False, stdin=subprocess.DEVNULL)
 
 
+STATE_MESSAGE = re.compile(r'"type":\s*"state"')
+
+
+def _interactive(script: str, env: dict[str, str], cwd: Path, until: re.Pattern[str],
+                 timeout_s: float = 30.0) -> tuple[int, str]:
+    """Run an interactive command with its input open until its output matches `until`, then end its input."""
+    proc = subprocess.Popen(["bash", "-c", script], cwd=cwd, env=env, stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    assert proc.stdin is not None and proc.stdout is not None
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True)
+    reader.start()
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not until.search("".join(lines)) and proc.poll() is None:
+        time.sleep(0.05)
+    proc.stdin.close()
+    try:
+        returncode = proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        returncode = proc.wait()
+    reader.join(timeout=5)
+    return returncode, "".join(lines)
+
+
 def test_the_readme_shell_session_against_a_live_daemon(tmp_path: Path) -> None:
     require_tool("curl")
     env = _shell_env(tmp_path)
@@ -165,13 +192,15 @@ def test_the_readme_shell_session_against_a_live_daemon(tmp_path: Path) -> None:
             # The docs' 8080 is the default port; this daemon has a free one.
             command = line.replace("http://127.0.0.1:8080", base).replace("ws://127.0.0.1:8080",
                                                                           base.replace("http", "ws", 1))
-            done = _bash(command, env, ROOT)
-            assert done.returncode == 0, f"{line}\n{done.stdout}\n{done.stderr}"
             if line.startswith("curl"):
+                done = _bash(command, env, ROOT)
+                assert done.returncode == 0, f"{line}\n{done.stdout}\n{done.stderr}"
                 answer = json.loads(done.stdout)
                 assert not answer.get("error"), f"{line}: {done.stdout}"
             else:
-                assert '"type": "state"' in done.stdout.replace('"type":"state"', '"type": "state"'), done.stdout
+                # An interactive client: it runs until its input ends, as it does for a user at a terminal.
+                returncode, out = _interactive(command, env, ROOT, until=STATE_MESSAGE)
+                assert returncode == 0 and STATE_MESSAGE.search(out), f"{line}\n{out}"
     finally:
         assert daemon.stop() == 0
 
