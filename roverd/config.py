@@ -5,8 +5,6 @@ Unknown keys are errors: a typo must never fall back silently to a default. Secr
 environment (ROVERD_TOKEN) so that they stay out of the file.
 """
 
-from __future__ import annotations
-
 import math
 import os
 import re
@@ -15,7 +13,7 @@ import tomllib
 import types
 import typing
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Self
 
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -32,6 +30,11 @@ def _takes_tuple(annotation: Any) -> bool:
         _takes_tuple(arg) for arg in typing.get_args(annotation))
 
 
+def _table() -> Any:
+    """A section's default: an empty table, which the enclosing model's validator turns into the defaults."""
+    return {}
+
+
 class Section(BaseModel):
     """Base of every config section: immutable, strictly typed, unknown keys rejected, every float finite."""
 
@@ -39,7 +42,12 @@ class Section(BaseModel):
     # into NaN). Strict: `port = "8080"` is a mistake to report, not a number to guess at; an integer where a
     # float is expected (`gain = 1`) still is a float, and TOML's booleans are not numbers. Subclasses'
     # model_config merges with this one, and it reaches values inside tuples, lists and dicts.
-    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True, allow_inf_nan=False, strict=True)
+    #
+    # No model is built at import (defer_build): Config's validator, built on first use, holds every section,
+    # and a section default is an empty table that validator fills in (_table). `config check` then builds
+    # one validator instead of one per section as well, and `--help` builds none.
+    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True, allow_inf_nan=False, strict=True,
+                              defer_build=True)
 
     @model_validator(mode="before")
     @classmethod
@@ -83,7 +91,7 @@ class ArduinoConfig(Section):
         return (-1 if self.invert_left_encoder else 1, -1 if self.invert_right_encoder else 1)
 
     @model_validator(mode="after")
-    def _sweep_order(self) -> ArduinoConfig:
+    def _sweep_order(self) -> Self:
         if self.sweep_min_deg > self.sweep_max_deg:
             raise ValueError(
                 f"sweep_min_deg ({self.sweep_min_deg}) must be <= sweep_max_deg ({self.sweep_max_deg})"
@@ -94,7 +102,7 @@ class ArduinoConfig(Section):
 
 
 class PhoneConfig(Section):
-    urls: list[str] = Field(default_factory=list)
+    urls: list[str] = []  # pydantic copies a mutable default for each instance
     magnetic_declination_deg: Annotated[float, Field(ge=-180, le=180)] = 0.0
     mount_rpy_deg: tuple[float, float, float] = (0.0, 0.0, -90.0)
     orientation_var_rad2: Positive = 0.0025
@@ -159,7 +167,7 @@ class DriveConfig(Section):
     max_linear_jerk_mps3: Positive | None = None
     max_angular_jerk_rps3: Positive | None = None
     stop_decel_mps2: Positive = 3.0
-    pid: PidConfig = PidConfig()
+    pid: PidConfig = Field(default_factory=_table)
 
 
 class SonarConfig(Section):
@@ -213,7 +221,7 @@ class FusionSensorConfig(Section):
     twist_rejection_threshold: Positive | None = None
     linear_acceleration_rejection_threshold: Positive | None = None
     remove_gravitational_acceleration: bool = True
-    mounting: MountingConfig = MountingConfig()
+    mounting: MountingConfig = Field(default_factory=_table)
     # No message for this long: the sensor is silent (the state document lists it). None: by kind (SILENT_AFTER_S).
     silent_after_s: Annotated[float, Field(gt=0, le=60)] | None = None
 
@@ -223,7 +231,7 @@ class FusionSensorConfig(Section):
         return SILENT_AFTER_S[self.kind] if self.silent_after_s is None else self.silent_after_s
 
     @model_validator(mode="after")
-    def _kind_matches_source(self) -> FusionSensorConfig:
+    def _kind_matches_source(self) -> Self:
         expected = {"odometry": ("odom/wheel", "bag/odom"), "imu": ("phone/imu",), "gps": ("phone/gps",)}[self.kind]
         if self.source not in expected:
             raise ValueError(f"a {self.kind} sensor reads {' or '.join(expected)}, not {self.source}")
@@ -249,7 +257,7 @@ class FusionFilterConfig(Section):
     sensors: dict[str, FusionSensorConfig]
 
     @model_validator(mode="after")
-    def _shapes(self) -> FusionFilterConfig:
+    def _shapes(self) -> Self:
         for name in ("process_noise_covariance", "initial_estimate_covariance"):
             values = getattr(self, name)
             if values is not None and len(values) not in (15, 225):
@@ -261,17 +269,18 @@ class FusionFilterConfig(Section):
         return self
 
 
-def _odom_sensor() -> FusionSensorConfig:
-    return FusionSensorConfig(source="odom/wheel", kind="odometry", config=_mask(VX, VY, VYAW))
+# The defaults below are tables, as a file would give them: the validator of the model holding them checks them.
+def _odom_sensor() -> dict[str, Any]:
+    return {"source": "odom/wheel", "kind": "odometry", "config": _mask(VX, VY, VYAW)}
 
 
-def _imu_sensor() -> FusionSensorConfig:
-    return FusionSensorConfig(source="phone/imu", kind="imu", config=_mask(YAW, VYAW))
+def _imu_sensor() -> dict[str, Any]:
+    return {"source": "phone/imu", "kind": "imu", "config": _mask(YAW, VYAW)}
 
 
-def _gps_sensor() -> FusionSensorConfig:
+def _gps_sensor() -> dict[str, Any]:
     # 0.999 chi-square gate on the 2D position: the simulator's (and real phones') GPS outliers are refused.
-    return FusionSensorConfig(source="phone/gps", kind="gps", config=_mask(X, Y), pose_rejection_threshold=0.999)
+    return {"source": "phone/gps", "kind": "gps", "config": _mask(X, Y), "pose_rejection_threshold": 0.999}
 
 
 # The map-frame filter weighs dead reckoning against GPS by its position process noise. robot_localization's
@@ -281,15 +290,15 @@ def _gps_sensor() -> FusionSensorConfig:
 MAP_PROCESS_NOISE = [0.01, 0.01, 0.06, 0.03, 0.03, 0.06, 0.025, 0.025, 0.04, 0.01, 0.01, 0.02, 0.01, 0.01, 0.015]
 
 
-def _default_fusion_configs() -> dict[str, FusionFilterConfig]:
+def _default_fusion_configs() -> dict[str, Any]:
     """The thesis's three configurations (Table 6.1)."""
     return {
-        "wheel": FusionFilterConfig(sensors={"odom": _odom_sensor()}),
-        "wheel+imu": FusionFilterConfig(sensors={"odom": _odom_sensor(), "imu": _imu_sensor()}),
-        "wheel+imu+gps": FusionFilterConfig(
-            world_frame="map", sensors={"odom": _odom_sensor(), "imu": _imu_sensor(), "gps": _gps_sensor()},
-            process_noise_covariance=list(MAP_PROCESS_NOISE),
-        ),
+        "wheel": {"sensors": {"odom": _odom_sensor()}},
+        "wheel+imu": {"sensors": {"odom": _odom_sensor(), "imu": _imu_sensor()}},
+        "wheel+imu+gps": {
+            "world_frame": "map", "sensors": {"odom": _odom_sensor(), "imu": _imu_sensor(), "gps": _gps_sensor()},
+            "process_noise_covariance": list(MAP_PROCESS_NOISE),
+        },
     }
 
 
@@ -301,7 +310,7 @@ class NavsatConfig(Section):
     zero_altitude: bool = True
     use_local_cartesian: bool = True
     datum: tuple[float, float, float] | None = None  # (lat_deg, lon_deg, yaw_rad); None: the first good fix
-    antenna: MountingConfig = MountingConfig()
+    antenna: MountingConfig = Field(default_factory=_table)
     # A datum from a fix puts the robot at that fix, whose error is metres: keep that error as the robot's
     # position variance in the map frame (navsat_transform pins it to zero: the filter is then overconfident).
     uncertain_datum: bool = True
@@ -367,14 +376,14 @@ class FusionConfig(Section):
     # percentile), at most this long, so late ones are fused in time order instead of rewinding the filter;
     # the published estimate is predicted to now. 0: fuse on arrival (rewind every late measurement).
     live_lag_max_s: Annotated[float, Field(ge=0, le=1)] = 0.0
-    navsat: NavsatConfig = NavsatConfig()
+    navsat: NavsatConfig = Field(default_factory=_table)
     configs: dict[str, FusionFilterConfig] = Field(default_factory=_default_fusion_configs)
 
     model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True, populate_by_name=True,
                               serialize_by_alias=True)
 
     @model_validator(mode="after")
-    def _names_exist(self) -> FusionConfig:
+    def _names_exist(self) -> Self:
         names = ", ".join(sorted(self.configs))
         if self.local not in self.configs:
             raise ValueError(f"local = {self.local!r} is not a configuration (have: {names})")
@@ -388,7 +397,7 @@ class FusionConfig(Section):
 class ReplayConfig(Section):
     # ROS bag topic -> roverd topic (bag/odom for nav_msgs/Odometry, phone/imu, phone/gps); empty: each
     # supported message type found on exactly one bag topic is taken.
-    topic_map: dict[str, Literal["bag/odom", "phone/imu", "phone/gps"]] = Field(default_factory=dict)
+    topic_map: dict[str, Literal["bag/odom", "phone/imu", "phone/gps"]] = {}
     # processes the fusion configurations are split over (0: one per CPU, at most one per configuration)
     jobs: Annotated[int, Field(ge=0, le=64)] = 0
 
@@ -407,7 +416,7 @@ class ApiConfig(Section):
     port: Annotated[int, Field(ge=0, le=65535)] = 8080
     token: str | None = None
     token_file: str | None = None  # None: roverd.apitoken.state_directory() / "token"
-    allowed_origins: list[str] = Field(default_factory=list)
+    allowed_origins: list[str] = []  # pydantic copies a mutable default for each instance
     state_rate_hz: Annotated[float, Field(gt=0, le=30)] = 20.0
     max_body_bytes: Annotated[int, Field(ge=64, le=1 << 20)] = 4096
     cmd_rate_limit_hz: Annotated[float, Field(gt=0, le=1000)] = 60.0
@@ -483,23 +492,23 @@ class LogConfig(Section):
 class Config(Section):
     """The whole configuration of one daemon."""
 
-    arduino: ArduinoConfig = ArduinoConfig()
-    phone: PhoneConfig = PhoneConfig()
-    geometry: GeometryConfig = GeometryConfig()
-    odometry: OdometryConfig = OdometryConfig()
-    drive: DriveConfig = DriveConfig()
-    sonar: SonarConfig = SonarConfig()
-    fusion: FusionConfig = FusionConfig()
-    record: RecordConfig = RecordConfig()
-    replay: ReplayConfig = ReplayConfig()
-    api: ApiConfig = ApiConfig()
-    mdns: MdnsConfig = MdnsConfig()
-    sim: SimConfig = SimConfig()
-    shutdown: ShutdownConfig = ShutdownConfig()
-    log: LogConfig = LogConfig()
+    arduino: ArduinoConfig = Field(default_factory=_table)
+    phone: PhoneConfig = Field(default_factory=_table)
+    geometry: GeometryConfig = Field(default_factory=_table)
+    odometry: OdometryConfig = Field(default_factory=_table)
+    drive: DriveConfig = Field(default_factory=_table)
+    sonar: SonarConfig = Field(default_factory=_table)
+    fusion: FusionConfig = Field(default_factory=_table)
+    record: RecordConfig = Field(default_factory=_table)
+    replay: ReplayConfig = Field(default_factory=_table)
+    api: ApiConfig = Field(default_factory=_table)
+    mdns: MdnsConfig = Field(default_factory=_table)
+    sim: SimConfig = Field(default_factory=_table)
+    shutdown: ShutdownConfig = Field(default_factory=_table)
+    log: LogConfig = Field(default_factory=_table)
 
     @model_validator(mode="after")
-    def _wheels_stop_after_the_watchdog(self) -> Config:
+    def _wheels_stop_after_the_watchdog(self) -> Self:
         # Taking the rover to be at rest while the firmware may still drive its motors would be wrong.
         watchdog_s = self.arduino.motor_timeout_ms / 1000.0
         for name, fc in self.fusion.configs.items():
