@@ -539,10 +539,16 @@ def _lookup(data: Any, loc: tuple[int | str, ...]) -> Any:
 
 
 def _allowed_keys(loc: tuple[int | str, ...]) -> list[str]:
+    """The keys the table at loc[:-1] may hold (a table of named tables, like fusion.configs, is stepped through)."""
     model: type[BaseModel] = Config
-    for part in loc[:-1]:
+    parts = iter(loc[:-1])
+    for part in parts:
         field = model.model_fields.get(str(part))
         ann = field.annotation if field else None
+        if typing.get_origin(ann) is dict:
+            ann = typing.get_args(ann)[1]
+            if next(parts, None) is None:  # the table of named tables itself: any name is allowed
+                return []
         if isinstance(ann, type) and issubclass(ann, BaseModel):
             model = ann
         else:

@@ -72,6 +72,18 @@ def test_three_errors_three_lines_each_naming_its_key(tmp_path: Path) -> None:
     assert "'fast'" in by_key["drive.rate_hz"] and "number" in by_key["drive.rate_hz"]
 
 
+def test_unknown_key_inside_a_named_table_lists_that_tables_keys() -> None:
+    # fusion.configs.NAME.sensors.NAME.mounting: the names of configurations and sensors are steps, not keys
+    text = ('[fusion.configs.wheel.sensors.odom]\nsource = "odom/wheel"\nkind = "odometry"\n'
+            f"config = [{', '.join(['false'] * 6 + ['true'] + ['false'] * 8)}]\n"
+            "[fusion.configs.wheel.sensors.odom.mounting]\nx_mm = 10\n")
+    with pytest.raises(config.ConfigError) as err:
+        config.parse(tomllib.loads(text), text)
+    (line,) = err.value.lines
+    assert line.startswith("fusion.configs.wheel.sensors.odom.mounting.x_mm = 10: unknown key"), line
+    assert "(allowed here: pitch_rad, roll_rad, x_m, y_m, yaw_rad, z_m) (line 6)" in line, line
+
+
 @pytest.mark.parametrize(
     ("data", "key"),
     [
