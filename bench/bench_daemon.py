@@ -9,16 +9,26 @@
   ratio is what the rover's code costs above the web stack it stands on;
 - start to READY: from spawning `roverd run` to its `event=serving` line (the HTTP server starts last);
 - `roverd --help` and `roverd config check etc/roverd.toml`: wall time of the whole process, as from a shell;
+  beside each start-up time the CPU seconds it took (`*_cpu_s`; READY's: what the daemon had used when its line
+  was read): on a shared machine the wall time follows the load, the CPU time much less. `python -m
+  bench.bench_daemon --startup` measures these three alone (READY over 5 starts against one `roverd sim`), with
+  the machine's load beside them;
 - `roverd replay` of the 333 s field loop: wall time of the whole process (imports and all) as from a shell;
 - the live fusion's CPU: the local and the global configuration fed the messages of a headless field loop and
   stepped at their 30 Hz, on the numpy planar filter (the daemon's) and the compiled one (replay's), as
   percent of one core.
+
+roverd is byte-compiled first, as installing it does: in a checkout whose bytecode is stale or missing (sources
+edited since, PYTHONDONTWRITEBYTECODE set) every start would compile ~60 modules again, ~0.1 s of CPU before
+READY that no installed daemon spends.
 """
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -138,11 +148,11 @@ def _daemon_once(seconds: float) -> dict[str, float]:
         started = time.monotonic()
         daemon = DaemonProcess(["-m", "roverd", "run", "--port", "0", "--serial", serial, "--phone", phone])
         hit = daemon.wait_for(r"event=serving url=(\S+?)#token=(\S+)", 30.0)
-        ready_s = time.monotonic() - started
+        ready_s, ready_cpu_s = time.monotonic() - started, cpu_s(daemon.proc.pid)
         url, token = hit.group(1), hit.group(2)
         ws_url = f"{url.replace('http', 'ws', 1)}api/ws?token={token}"
         out = asyncio.run(_hold(ws_url, seconds, daemon.proc.pid))
-        out["ready_s"] = ready_s
+        out["ready_s"], out["ready_cpu_s"] = ready_s, ready_cpu_s
         return out
     finally:
         if daemon is not None:
@@ -156,14 +166,56 @@ def _baseline_once(seconds: float, size: int, rate_hz: float) -> dict[str, float
         return asyncio.run(_hold(url.replace("http", "ws", 1) + "ws", seconds, base.proc.pid))
 
 
-def _wall_s(argv: list[str], repeats: int) -> float:
-    """Median wall time of `python ARGV` as from a shell (interpreter start-up included)."""
-    walls = []
+def _compile_bytecode() -> None:
+    """Byte-compile roverd (into its __pycache__ directories), as `pip install` does."""
+    subprocess.run([sys.executable, "-m", "compileall", "-q", str(ROOT / "roverd")], cwd=ROOT, check=True,
+                   capture_output=True, timeout=300)
+
+
+def _ready_s(serial: str, phone: str) -> tuple[float, float]:
+    """Seconds from spawning `roverd run --serial SERIAL --phone PHONE` to its event=serving line, and the CPU
+    seconds the daemon had used when that line was read (the share of a busy machine's cores it got aside)."""
+    started = time.monotonic()
+    with DaemonProcess(["-m", "roverd", "run", "--port", "0", "--serial", serial, "--phone", phone]) as daemon:
+        daemon.wait_for(r"event=serving url=", 30.0)
+        return time.monotonic() - started, cpu_s(daemon.proc.pid)
+
+
+def startup(repeats: int = 5) -> dict[str, float | int | str]:
+    """Start-up times alone: READY against one `roverd sim`, `--help`, `config check` (medians of repeats)."""
+    _compile_bytecode()
+    out: dict[str, float | int | str] = {"repeats": repeats, "load_1min_before": round(os.getloadavg()[0], 2)}
+    with DaemonProcess(["-m", "roverd", "sim"]) as sim:
+        serial = sim.wait_for(r"^serial (\S+)", 30.0).group(1)
+        phone = sim.wait_for(r"^phone (\S+)", 30.0).group(1)
+        ready = [_ready_s(serial, phone) for _ in range(repeats)]
+    out["ready_s"] = round(statistics.median(r[0] for r in ready), 3)
+    out["ready_cpu_s"] = round(statistics.median(r[1] for r in ready), 3)
+    for key, argv in (("help", ["--help"]), ("config_check", ["config", "check", "etc/roverd.toml"])):
+        wall, cpu = _wall_cpu_s(["-m", "roverd", *argv], repeats)
+        out[f"{key}_s"], out[f"{key}_cpu_s"] = round(wall, 3), round(cpu, 3)
+    out["load_1min_after"] = round(os.getloadavg()[0], 2)
+    for key in ("ready_s", "help_s", "config_check_s"):
+        out[f"goal_{key}"] = f"<= {GOALS[key]:g}: {'met' if float(out[key]) <= GOALS[key] else 'missed'}"
+    return out
+
+
+def _wall_cpu_s(argv: list[str], repeats: int) -> tuple[float, float]:
+    """Median wall time of `python ARGV` as from a shell (interpreter start-up included), and its median CPU time."""
+    walls, cpus = [], []
     for _ in range(repeats):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         subprocess.run([sys.executable, *argv], cwd=ROOT, check=True, capture_output=True, timeout=300)
         walls.append(time.perf_counter() - t0)
-    return statistics.median(walls)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpus.append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
+    return statistics.median(walls), statistics.median(cpus)
+
+
+def _wall_s(argv: list[str], repeats: int) -> float:
+    """Median wall time of `python ARGV` as from a shell (interpreter start-up included)."""
+    return _wall_cpu_s(argv, repeats)[0]
 
 
 def _record_loop(path: Path, quick: bool) -> Any:
@@ -213,6 +265,8 @@ def _fusion_cpu_pct(fed: list[tuple[str, Any]], duration_s: float, compiled: boo
 def run(quick: bool = False) -> dict[str, float | int | str]:
     """The daemon against the baseline (medians), start-up times, replay from the shell, fusion CPU."""
     seconds, repeats = (10.0, 1) if quick else (60.0, 3)
+    _compile_bytecode()
+    load_before = round(os.getloadavg()[0], 2)
     daemon_runs, base_runs = [], []
     for _ in range(repeats):
         d = _daemon_once(seconds)
@@ -224,6 +278,7 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         return statistics.median(r[key] for r in runs)
 
     out: dict[str, float | int | str] = {
+        "load_1min_before": load_before,
         "window_s": seconds,
         "repeats": repeats,
         "daemon_rss_mb": round(med(daemon_runs, "rss_mb"), 1),
@@ -236,10 +291,11 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         "state_msg_hz_per_client": round(med(daemon_runs, "msg_hz"), 1),
         "state_msg_bytes": int(med(daemon_runs, "msg_bytes")),
         "ready_s": round(med(daemon_runs, "ready_s"), 3),
-        "help_s": round(_wall_s(["-m", "roverd", "--help"], 3 if quick else 5), 3),
-        "config_check_s": round(_wall_s(["-m", "roverd", "config", "check", "etc/roverd.toml"], 3 if quick else 5),
-                                3),
+        "ready_cpu_s": round(med(daemon_runs, "ready_cpu_s"), 3),
     }
+    for key, argv in (("help", ["--help"]), ("config_check", ["config", "check", "etc/roverd.toml"])):
+        wall, cpu = _wall_cpu_s(["-m", "roverd", *argv], 3 if quick else 5)
+        out[f"{key}_s"], out[f"{key}_cpu_s"] = round(wall, 3), round(cpu, 3)
     with tempfile.TemporaryDirectory(prefix="bench_daemon_") as tmp:
         path = Path(tmp) / "loop.mcap"
         rec, fed = _record_loop(path, quick)
@@ -262,5 +318,10 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
 
 
 if __name__ == "__main__":
-    for k, v in run().items():
+    cli = argparse.ArgumentParser(prog="python -m bench.bench_daemon", description=(__doc__ or "").split("\n\n")[0])
+    cli.add_argument("--startup", action="store_true", help="only the start-up times (READY, --help, config check)")
+    cli.add_argument("--quick", action="store_true", help="short windows, one repeat")
+    args = cli.parse_args()
+    numbers = startup(3 if args.quick else 5) if args.startup else run(quick=args.quick)
+    for k, v in numbers.items():
         print(f"{k:48s} {v}")
