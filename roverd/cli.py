@@ -3,21 +3,20 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from roverd import __version__, logs
+from roverd import __version__
 from roverd.calibrate_cli import add_calibrate_parser
 from roverd.doctor_cli import add_doctor_parser
 
 if TYPE_CHECKING:
     from roverd import config as config_mod
 
+# `roverd --help` and `config check` import no more than they use: logging (roverd.logs), pathlib and the
+# commands' own modules are imported by the commands that need them.
 EXIT_CONFIG = 2
-log = logging.getLogger("roverd")
 
 
 def _overrides_from_run_args(args: argparse.Namespace) -> dict[str, Any]:
@@ -48,6 +47,8 @@ def _load_or_exit(path: str | None, overrides: dict[str, Any] | None = None) -> 
 
 def _record_exists(command: str, path: str | None, rotates: bool) -> bool:
     """True (after saying so) when --record names an existing file: recordings are never overwritten."""
+    from pathlib import Path
+
     from roverd.record.writer import numbered_path
 
     first = None if path is None else (numbered_path(Path(path), 0) if rotates else Path(path))
@@ -62,6 +63,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     """roverd run: the daemon (simulator unless --serial or a config file says otherwise)."""
     import asyncio
 
+    from roverd import logs
     from roverd.app import Daemon
     from roverd.host import RunOptions
 
@@ -111,6 +113,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     """roverd sim: the simulator as its own process (prints the pty path and the phone URL)."""
     import asyncio
 
+    from roverd import logs
     from roverd.sim.service import run_standalone
 
     cfg = _load_or_exit(args.config)
@@ -133,7 +136,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     """roverd replay LOG: a recording or a ROS bag through every fusion configuration."""
-    from roverd import replay
+    from roverd import logs, replay
 
     cfg = _load_or_exit(args.config)
     # The fusion nodes' info lines would bury the table: replay logs warnings and up unless asked.

@@ -8,8 +8,6 @@ import socket
 import sys
 from typing import IO
 
-import segno
-
 # Explicit black on white: the code scans the same on dark and light terminal themes. Each character holds two
 # rows of modules (upper half block, lower half block, full block or space), so the code stays square.
 ANSI_ON = "\x1b[30;47m"
@@ -20,6 +18,8 @@ QUIET_ZONE = 2  # modules; scanners want some light border, the standard's 4 mak
 
 def render(text: str) -> str:
     """text as a QR code in terminal characters (ANSI colours, two modules per character row)."""
+    import segno  # imported here: only a start on a terminal draws a code (the import is ~6 ms of CPU)
+
     qr = segno.make(text, error="m")
     rows = [[bool(m) for m in row] for row in qr.matrix_iter(scale=1, border=QUIET_ZONE)]
     if len(rows) % 2:

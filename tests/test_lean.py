@@ -58,6 +58,7 @@ def test_live_daemon_imports_no_pyproj_and_no_scipy() -> None:
     assert {"roverd.core.navsat", "roverd.core.phone", "roverd.links.arduino"} <= modules  # the live path ran
     assert "roverd.sim.world" not in modules
     assert not _live_heavy(modules), _live_heavy(modules)
+    assert "segno" not in modules  # its log is a pipe, not a terminal: no QR code is drawn
 
 
 def test_help_and_config_check_import_no_numeric_stack() -> None:
