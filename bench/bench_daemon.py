@@ -19,8 +19,8 @@
   percent of one core.
 
 roverd is byte-compiled first, as installing it does: in a checkout whose bytecode is stale or missing (sources
-edited since, PYTHONDONTWRITEBYTECODE set) every start would compile ~60 modules again, ~0.1 s of CPU before
-READY that no installed daemon spends.
+edited since, PYTHONDONTWRITEBYTECODE set) every start compiles each such module from source again, which no
+installed daemon does (a checkout with 65 of 91 modules so: READY took 0.76 s of CPU against 0.66 s compiled).
 """
 
 from __future__ import annotations
