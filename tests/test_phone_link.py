@@ -20,7 +20,8 @@ from hypothesis import strategies as st
 
 from roverd.bus import Bus
 from roverd.config import PhoneConfig
-from roverd.links.phone import BATCH, UDP_QUEUE, DatagramQueue, PhoneLink, PhoneUrl, PhoneUrlError, RateBudget
+from roverd.links.phone import BATCH, UDP_QUEUE, DatagramQueue, PhoneLink, PhoneUrl, PhoneUrlError
+from roverd.links.phone_conversion import RateBudget
 from roverd.messages import GpsFix
 from roverd.protocol.nmea import NmeaStream, sentence
 from roverd.protocol.sensorserver import LocationReading, SensorReading, decode, encode_sensagram_event
@@ -457,7 +458,7 @@ def test_any_datagrams_are_counted_or_give_valid_messages(scheme: str, datagrams
     link.on_reading = counting  # type: ignore[method-assign]
     for i, d in enumerate(datagrams):
         link.handle_datagram(url, stream, budget, d, float(i))
-    link._publish_imu(link.converter.flush())
+    link.conversion.flush()
     assert all(valid_fix(f) for f in gps.drain())
     for s in imu.drain():
         assert all(math.isfinite(v) for part in (s.orientation_xyzw, s.angular_velocity_rps, s.linear_accel_mps2)

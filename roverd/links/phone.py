@@ -1,10 +1,10 @@
 """The phone link: IMU and GPS from SensorServer (WebSocket), SensaGram (UDP) or NMEA (TCP/UDP).
 
 One `PhoneLink` per configured URL; several may run at once (a WebSocket for the IMU and NMEA for the GPS).
-Each reads the clock once per message (`now`), maps the phone's elapsedRealtimeNanos onto the laptop's
-monotonic clock with a min-filtered `ClockSync`, converts with `roverd.core.phone` and publishes
-`phone/imu` and `phone/gps`. Bad input is counted and dropped; a lost connection is reported and retried
-with backoff while the rest of the daemon carries on.
+Each reads the clock once per message (`now`), decodes it and hands the reading to the link's one
+`PhoneConversion` (`links/phone_conversion.py`: the clock mapping, the IMU pairing, the heading fallbacks and
+the GPS gate), which publishes `phone/imu` and `phone/gps`. Bad input is counted and dropped; a lost
+connection is reported and retried with backoff while the rest of the daemon carries on.
 
 URL forms: ws://HOST:PORT (SensorServer), sensagram+udp://[HOST]:PORT, nmea+udp://[HOST]:PORT,
 nmea+tcp://HOST:PORT. A UDP URL names the local address to listen on: empty means 127.0.0.1 (this machine
@@ -23,9 +23,9 @@ import asyncio
 import contextlib
 import ipaddress
 import logging
-import math
 from collections import deque
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, Literal
 from urllib.parse import parse_qs, urlsplit, urlunsplit
 
@@ -35,37 +35,22 @@ from roverd.bus import Bus
 from roverd.clock import MONOTONIC, Clock
 from roverd.config import PhoneConfig
 from roverd.core.clocksync import ClockSync
-from roverd.core.phone import FixGate, FixGateConfig, GpsConfig, ImuConfig, ImuConverter, ImuParts, PhoneMount
+from roverd.core.phone import ImuConverter
 from roverd.links.health import HealthPublisher, phone_flags, phone_health
-from roverd.messages import GpsFix, ImuSample
+from roverd.links.phone_conversion import HEADING_SOURCES, PhoneConversion, PhoneStats, RateBudget
 from roverd.protocol import nmea, sensorserver
 from roverd.protocol.sensorserver import LocationReading, SensorReading
-from roverd.topics import LINK_PHONE, PHONE_GPS, PHONE_IMU
+from roverd.topics import LINK_PHONE
 
 log = logging.getLogger(__name__)
 
-RATE_KINDS: tuple[sensorserver.SensorKind, ...] = ("accelerometer", "gyroscope")
-IMU_KINDS: tuple[sensorserver.SensorKind, ...] = (*RATE_KINDS, "rotation_vector")  # what a full phone is asked
-# Where the heading comes from (links.phone.orientation_source) and the sensors it needs, best first. AOSP fuses
-# the rotation vector from the gyroscope, accelerometer and magnetometer. The game rotation vector (gyroscope and
-# accelerometer) has roll and pitch as good but no north: the magnetometer aligns its yaw. A phone without a
-# gyroscope has neither; it offers the geomagnetic rotation vector (accelerometer + magnetometer), and failing
-# that roverd builds the same tilt-compensated compass itself.
-HEADING_SOURCES: tuple[tuple[str, tuple[sensorserver.SensorKind, ...]], ...] = (
-    ("rotation_vector", ("rotation_vector",)),
-    ("game_rotation_vector+magnetometer", ("game_rotation_vector", "magnetic_field")),
-    ("geomagnetic_rotation_vector", ("geomagnetic_rotation_vector",)),
-    ("accelerometer+magnetometer", ("accelerometer", "magnetic_field")),
-)
+# The heading sources (phone_conversion.HEADING_SOURCES) as links.phone.problem names them.
 HEADING_WORDS: dict[str, str] = {
     "rotation_vector": "the rotation vector",
     "game_rotation_vector+magnetometer": "the game rotation vector, turned to north by the magnetometer",
     "geomagnetic_rotation_vector": "the geomagnetic rotation vector",
     "accelerometer+magnetometer": "the accelerometer and magnetometer",
 }
-PART_OF_KIND: dict[sensorserver.SensorKind, str] = {
-    "accelerometer": "linear_accel", "gyroscope": "angular_velocity", "rotation_vector": "orientation",
-    "geomagnetic_rotation_vector": "orientation", "game_rotation_vector": "orientation"}
 # SensorServer 5 and later serve /gps; 3.x-4.0 serve /location (and answer /gps with 4002).
 GPS_PATHS = ("/gps", "/location?provider=gps")
 ACCEPTED_AFTER_S = 1.0  # a socket open this long without a close was accepted by the app
@@ -163,79 +148,8 @@ def _parse_from(url: str, query: str) -> tuple[Network, ...]:
     return tuple(nets)
 
 
-class RateBudget:
-    """Token bucket: `rate_per_s` units per second, at most `burst` saved up; `now` is passed in."""
-
-    def __init__(self, rate_per_s: float, burst: float | None = None) -> None:
-        """Full at the start: a normal stream's first burst is never cut."""
-        self.rate_per_s = rate_per_s
-        self.burst = burst if burst is not None else rate_per_s
-        self._tokens = self.burst
-        self._t: float | None = None
-
-    def available(self, now: float) -> int:
-        """Whole units that may be spent at laptop time `now` (s)."""
-        if self._t is not None and now > self._t:
-            self._tokens = min(self.burst, self._tokens + (now - self._t) * self.rate_per_s)
-        if self._t is None or now > self._t:
-            self._t = now
-        return int(self._tokens)
-
-    def take(self, now: float, units: float = 1.0) -> bool:
-        """Spend `units` if they are available at `now`; False (nothing spent) otherwise."""
-        if self.available(now) < units:
-            return False
-        self._tokens -= units
-        return True
-
-    def spend(self, units: float) -> None:
-        """Spend units already checked with `available`."""
-        self._tokens -= units
-
-
-def imu_config(cfg: PhoneConfig) -> ImuConfig:
-    """The conversion parameters from the phone config."""
-    o = cfg.orientation_var_rad2
-    return ImuConfig(
-        mount=PhoneMount(tuple(math.radians(a) for a in cfg.mount_rpy_deg)),  # type: ignore[arg-type]
-        declination_rad=math.radians(cfg.magnetic_declination_deg),
-        orientation_var_rad2=(o, o, o),
-        angular_velocity_var_rps2=cfg.angular_velocity_var_rad2ps2,
-        linear_accel_var_mps2=cfg.linear_accel_var_m2ps4,
-    )
-
-
-def gps_config(cfg: PhoneConfig) -> GpsConfig:
-    """The GPS covariance model from the phone config."""
-    return GpsConfig(uere_m=cfg.gps_uere_m)
-
-
-@dataclass
-class PhoneStats:
-    """Counters of all phone streams together (the state document's links.phone)."""
-
-    streams: dict[str, bool] = field(default_factory=dict)
-    imu_samples: int = 0
-    gps_fixes: int = 0
-    rejected: int = 0
-    overrun: int = 0  # messages, lines or datagrams dropped unread: queue full or over the rate budget
-    refused_senders: int = 0  # UDP datagrams from senders outside ?from=
-    reconnects: int = 0
-
-    def export(self, out: dict[str, Any], clock: ClockSync | None) -> None:
-        """Write the public view into `out` (PhoneLink.out, published as link/phone)."""
-        out.update(connected=any(self.streams.values()), configured=bool(self.streams),
-                   imu_samples=self.imu_samples, gps_fixes=self.gps_fixes, rejected=self.rejected,
-                   overrun=self.overrun, refused_senders=self.refused_senders,
-                   reconnects=self.reconnects, streams=dict(self.streams))
-        if clock is not None:
-            s = clock.stats()
-            out.update(clock_locked=s.locked, clock_jitter_p50_ms=round(s.jitter_p50_s * 1e3, 2),
-                       clock_jitter_p99_ms=round(s.jitter_p99_s * 1e3, 2), clock_skew_ppm=round(s.skew_ppm, 1))
-
-
 class PhoneLink:
-    """Every configured phone stream, feeding one converter and one clock estimator."""
+    """Every configured phone stream, feeding one conversion (and so one clock estimator)."""
 
     def __init__(self, bus: Bus, config: PhoneConfig, urls: list[str], stats: dict[str, Any] | None = None,
                  clock: Clock = MONOTONIC) -> None:
@@ -246,78 +160,35 @@ class PhoneLink:
         # URLs as logged and reported: credentials in a URL (ws://user:pass@phone) are never shown
         self._url_text = [without_credentials(u) for u in urls]
         self.stats = PhoneStats(streams={u: False for u in self._url_text})
-        self.converter = ImuConverter(imu_config(config))
-        self.gps_cfg = gps_config(config)
-        self.clock = ClockSync()
-        self.gate = FixGate(FixGateConfig(max_speed_mps=config.gps_max_speed_mps))
-        self._fix_budget = RateBudget(config.max_gps_fixes_per_s)
-        self._imu = bus.get(PHONE_IMU)
-        self._gps = bus.get(PHONE_GPS)
+        self.conversion = PhoneConversion(bus, config, self.stats)
         self._health = HealthPublisher(bus.get(LINK_PHONE), phone_flags, lambda h: h.t)
-        self._last_reading = -math.inf
         self._ws_up: dict[str, set[Role]] = {t: set() for t in self._url_text}
         self._app_refusal: dict[Role, str | None] = {}
-        self._missing: list[sensorserver.SensorKind] = []  # the phone lacks these, in the order it said so
-        self._imu_kinds: list[sensorserver.SensorKind] = list(IMU_KINDS)
         self._gps_path = GPS_PATHS[0]
         self.out["orientation_source"] = self.orientation_source
         self._export()
 
-    # -- shared conversion --
+    @property
+    def converter(self) -> ImuConverter:
+        """The IMU converter (pairs the per-sensor readings into samples)."""
+        return self.conversion.converter
+
+    @property
+    def clock(self) -> ClockSync:
+        """The phone's clock estimator."""
+        return self.conversion.clock
 
     def _export(self) -> None:
-        self.stats.export(self.out, self.clock)
+        self.stats.export(self.out, self.conversion.clock)
         self.out["problem"] = self.problem
         self._health.offer(phone_health(self.wall.now(), self.out))
-
-    def _publish_imu(self, samples: list[ImuParts]) -> None:
-        for s in samples:
-            self._imu.publish(ImuSample(**s._asdict()))
-        self.stats.imu_samples += len(samples)
-
-    def _publish_fix(self, fix: GpsFix | None, now: float) -> None:
-        if fix is None:
-            return
-        if not self._fix_budget.take(now):
-            self.stats.overrun += 1
-            return
-        if not self.gate.accept(fix):
-            self.stats.rejected += 1
-            log.debug("event=phone_rejected reason=implausible_jump lat=%.6f lon=%.6f", fix.lat_deg, fix.lon_deg)
-            return
-        self._gps.publish(fix)
-        self.stats.gps_fixes += 1
 
     def _json_budget(self) -> RateBudget:
         return RateBudget(self.config.max_sensor_messages_per_s)
 
     def on_reading(self, reading: SensorReading | LocationReading, now: float) -> None:
         """Convert one decoded reading received at laptop time `now`."""
-        if isinstance(reading, LocationReading):
-            dev = reading.device_t_s
-            # A fix arrives long after it was taken: map its time, but do not let it steer the estimator.
-            t = self.clock.stamp(dev, now) if dev is not None and self.clock.locked else now
-            self._publish_fix(sensorserver.fix_from_location(reading, t, self.gps_cfg), now)
-            return
-        self._last_reading = now
-        dev_t = reading.device_t_s
-        t = self.clock.update(dev_t, now)
-        if reading.kind == "accelerometer":
-            self._publish_imu(self.converter.on_accelerometer(t, dev_t, reading.xyz))
-        elif reading.kind == "gyroscope":
-            self._publish_imu(self.converter.on_gyroscope(t, dev_t, reading.xyz))
-        elif reading.kind in sensorserver.ROTATION_VECTORS:
-            self._publish_imu(self.converter.on_rotation_vector(
-                t, dev_t, reading.values, reading.heading_accuracy_rad, reading.accuracy))
-        elif reading.kind == "game_rotation_vector":
-            self._publish_imu(self.converter.on_game_rotation_vector(t, dev_t, reading.values, reading.accuracy))
-        elif reading.kind == "magnetic_field":
-            source = self.orientation_source
-            if source == "game_rotation_vector+magnetometer":
-                self._publish_imu(self.converter.on_game_magnetometer(t, dev_t, reading.xyz))
-            elif source == "accelerometer+magnetometer":
-                self._publish_imu(self.converter.on_magnetometer(t, dev_t, reading.xyz))
-            # Otherwise it is decoded and counted but not fused: the rotation vector already uses it.
+        self.conversion.on_reading(reading, now)
 
     # -- running --
 
@@ -331,10 +202,8 @@ class PhoneLink:
     async def _run_flush(self) -> None:
         while True:
             await asyncio.sleep(FLUSH_PERIOD_S)
-            # A sample still waiting for parts after the readings stopped is released as it is; at a slow
-            # rate (5 Hz) the next reading is normal a whole period away, so wait that long first.
-            if self.wall.now() - self._last_reading > max(FLUSH_PERIOD_S, self.converter.hold_now_s()):
-                self._publish_imu(self.converter.flush())
+            # A sample still waiting for parts after the readings stopped is released as it is.
+            self.conversion.flush_if_idle(self.wall.now(), FLUSH_PERIOD_S)
             self._export()
 
     async def _supervise(self, url: PhoneUrl, text: str) -> None:
@@ -354,8 +223,7 @@ class PhoneLink:
             finally:
                 if self.stats.streams[text]:
                     self.stats.streams[text] = False
-                    self._publish_imu(self.converter.flush())
-                    self.clock.reset()
+                    self.conversion.stream_lost()
                     self._export()
             if self.wall.now() - started > 10.0:
                 delay = self.config.reconnect_min_s
@@ -410,23 +278,20 @@ class PhoneLink:
             return
         up.discard(role)
         if role == "imu":
-            self._publish_imu(self.converter.flush())
-            self.clock.reset()  # the phone app may have restarted: its clock offset is no longer known
-            self.converter.reset_game_alignment()  # and a re-enabled game rotation vector has a new reference
+            self.conversion.stream_lost(app_restarted=True)  # the phone app may have restarted
         self.stats.streams[text] = bool(up)
         self._export()
 
     def _ws_path(self, role: Role) -> str:
         if role == "gps":
             return self._gps_path
-        return sensorserver.connect_path(self._imu_kinds)
+        return sensorserver.connect_path(list(self.conversion.imu_kinds))
 
     async def _run_ws(self, url: PhoneUrl, text: str, role: Role) -> tuple[int, str] | None:
         """One socket until it closes: (code, reason) of the app's close, None if the network dropped it."""
-        if role == "imu" and not self._imu_kinds:
+        if role == "imu" and not self.conversion.imu_kinds:
             await asyncio.sleep(self.config.reconnect_max_s)  # nothing left to ask for; look again later
-            self._missing = []
-            self._update_expected_parts()
+            self._ask_for_everything()
         base = f"ws://{url.host}:{url.port}"
         timeout = aiohttp.ClientWSTimeout(ws_receive=5.0)
         async with aiohttp.ClientSession(timeout=aiohttp.ClientTimeout(connect=3.0)) as session:
@@ -435,8 +300,8 @@ class PhoneLink:
                                           max_msg_size=4 * self.config.max_message_bytes, timeout=timeout) as ws:
                 if role == "gps":
                     decoder = sensorserver.SensorServerDecoder("android.gps")
-                elif len(self._imu_kinds) == 1:  # /sensor/connect?type=T: its messages do not name T
-                    decoder = sensorserver.SensorServerDecoder(sensorserver.TYPE_OF_KIND[self._imu_kinds[0]])
+                elif len(kinds := self.conversion.imu_kinds) == 1:  # /sensor/connect?type=T: no T in messages
+                    decoder = sensorserver.SensorServerDecoder(sensorserver.TYPE_OF_KIND[kinds[0]])
                 else:
                     decoder = sensorserver.SensorServerDecoder()
                 # The app refuses a request by completing the handshake and closing at once; a socket still
@@ -453,8 +318,9 @@ class PhoneLink:
             self._ws_up[text].add(role)
             # What the link does instead (a sensor left out, another GPS path) stays reported while it lasts.
             if role == "imu":
-                self._app_refusal[role] = (_missing_problem(self._missing, self._imu_kinds, self.orientation_source)
-                                           if self._missing else None)
+                conv = self.conversion
+                self._app_refusal[role] = (_missing_problem(conv.missing, conv.imu_kinds, conv.orientation_source)
+                                           if conv.missing else None)
             elif self._gps_path == GPS_PATHS[0]:
                 self._app_refusal[role] = None
             self._connected(text)
@@ -464,10 +330,10 @@ class PhoneLink:
         C = sensorserver.CloseCode
         if role == "imu" and code == C.SENSOR_NOT_FOUND:
             kind = sensorserver.missing_sensor(reason)
-            if kind is not None and kind in self._imu_kinds:
-                self._missing.append(kind)
-                self._update_expected_parts()
-                self._app_refusal[role] = _missing_problem(self._missing, self._imu_kinds, self.orientation_source)
+            conv = self.conversion
+            if kind is not None and conv.sensor_missing(kind):
+                self.out["orientation_source"] = conv.orientation_source
+                self._app_refusal[role] = _missing_problem(conv.missing, conv.imu_kinds, conv.orientation_source)
                 return True
             self._app_refusal[role] = f"the phone app has no sensor it was asked for ({reason[:80]}): retrying"
             return False
@@ -483,30 +349,17 @@ class PhoneLink:
         self._app_refusal[role] = _close_problem(role, code, reason, self.config.reconnect_max_s)
         if code == C.SERVER_STOPPED:
             # The app may come back on another phone, or with its sensors: ask for everything again.
-            self._missing = []
-            self._update_expected_parts()
+            self._ask_for_everything()
         return False
 
-    def _update_expected_parts(self) -> None:
-        """The request and the sample's parts for what the phone has: the rate sensors it has, and the best
-        heading source whose sensors it has."""
-        kinds = [k for k in RATE_KINDS if k not in self._missing]
-        source = self.orientation_source
-        for k in dict(HEADING_SOURCES).get(source or "", ()):
-            if k not in kinds:
-                kinds.append(k)
-        self._imu_kinds = kinds
-        parts = {PART_OF_KIND[k] for k in kinds if k in PART_OF_KIND}
-        if source == "accelerometer+magnetometer":
-            parts.add("magnetic")  # the magnetometer is part of the sample: the compass is built per sample
-        self.converter.expected_parts = frozenset(parts)
-        self.out["orientation_source"] = source
+    def _ask_for_everything(self) -> None:
+        self.conversion.ask_for_everything()
+        self.out["orientation_source"] = self.conversion.orientation_source
 
     @property
     def orientation_source(self) -> str | None:
-        """Where the phone's heading comes from now: "rotation_vector", "game_rotation_vector+magnetometer",
-        "geomagnetic_rotation_vector", "accelerometer+magnetometer", or None (the phone gives none)."""
-        return next((name for name, needs in HEADING_SOURCES if not set(needs) & set(self._missing)), None)
+        """Where the phone's heading comes from now (PhoneConversion.orientation_source)."""
+        return self.conversion.orientation_source
 
     @property
     def problem(self) -> str | None:
@@ -557,7 +410,7 @@ class PhoneLink:
     async def _run_nmea_tcp(self, url: PhoneUrl, text: str) -> None:
         async with asyncio.timeout(3.0):
             reader, writer = await asyncio.open_connection(url.host, url.port)
-        stream = nmea.NmeaStream(nmea.NmeaConfig(gps=self.gps_cfg))
+        stream = nmea.NmeaStream(nmea.NmeaConfig(gps=self.conversion.gps_cfg))
         budget = RateBudget(self.config.max_nmea_lines_per_s)
         try:
             self._connected(text)
@@ -584,7 +437,7 @@ class PhoneLink:
         self.stats.rejected += c.rejected_total - before_rejected
         self.stats.overrun += c.overrun - before_overrun
         for fix in fixes:
-            self._publish_fix(fix, now)
+            self.conversion.publish_fix(fix, now)
 
     async def _run_udp(self, url: PhoneUrl, text: str) -> None:
         loop = asyncio.get_running_loop()
@@ -600,7 +453,7 @@ class PhoneLink:
 
     async def consume_datagrams(self, url: PhoneUrl, queue: DatagramQueue) -> None:
         """Decode queued datagrams until cancelled: at most BATCH per wake-up, within the stream's budget."""
-        stream = nmea.NmeaStream(nmea.NmeaConfig(gps=self.gps_cfg))
+        stream = nmea.NmeaStream(nmea.NmeaConfig(gps=self.conversion.gps_cfg))
         if url.scheme == "nmea+udp":
             budget = RateBudget(self.config.max_nmea_lines_per_s)
         else:
@@ -633,12 +486,12 @@ class PhoneLink:
                 self.on_reading(r, now)
 
 
-def _names(kinds: list[sensorserver.SensorKind]) -> str:
+def _names(kinds: Sequence[sensorserver.SensorKind]) -> str:
     words = [k.replace("_", " ") for k in kinds]
     return words[0] if len(words) == 1 else ", ".join(words[:-1]) + " and " + words[-1]
 
 
-def _missing_problem(missing: list[sensorserver.SensorKind], left: list[sensorserver.SensorKind],
+def _missing_problem(missing: Sequence[sensorserver.SensorKind], left: Sequence[sensorserver.SensorKind],
                      source: str | None) -> str:
     """The problem line for sensors the phone lacks, saying what the link streams instead."""
     if not left:

@@ -29,7 +29,7 @@ from roverd import params
 from roverd.bus import Bus
 from roverd.clock import VirtualClock
 from roverd.config import Config
-from roverd.links.phone import PhoneLink
+from roverd.links.phone_conversion import PhoneConversion
 from roverd.messages import ArduinoStatus, CmdVel, EncoderTicks, SonarEcho
 from roverd.nodes.drive import DriveNode
 from roverd.nodes.fusion import FusionNode
@@ -38,7 +38,6 @@ from roverd.nodes.safety import Safety
 from roverd.nodes.sonar import SonarNode
 from roverd.progress import Progress
 from roverd.protocol import sensorserver, wire
-from roverd.protocol.sensorserver import SensorKind
 from roverd.record.writer import McapLogWriter, WriterSettings
 from roverd.sim.phone import PhoneTiming, SensorTimeline, imu_event, location_of
 from roverd.sim.scenarios import SCENARIOS, Scenario
@@ -57,7 +56,6 @@ from roverd.topics import (
 
 log = logging.getLogger(__name__)
 
-IMU_KINDS: tuple[SensorKind, ...] = ("accelerometer", "gyroscope", "rotation_vector")
 HEADING_GAIN = 1.5  # rad/s of turn per rad of heading error: a calm driver
 CMD_RATE_HZ = 20.0  # the page sends at 20 Hz
 TRUTH_RATE_HZ = 10.0
@@ -157,7 +155,7 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     # Raw messages go through the bus; no event loop runs, so each node's queue is pumped right after a publish
     # (the order the live tasks would handle them in), and drive and fusion are stepped on their schedules.
     phone_cfg = cfg.phone.model_copy(update={"magnetic_declination_deg": site_declination_deg(cfg.sim)})
-    phone = PhoneLink(bus, phone_cfg, [], clock=clock)  # no sockets: its conversion and clock, fed directly below
+    phone = PhoneConversion(bus, phone_cfg)  # the phone link's own conversion, fed the decoded readings below
     decoder = wire.FrameDecoder(accept=wire.DEVICE_TO_HOST)
     imu_decoder = sensorserver.SensorServerDecoder()
     timeline = SensorTimeline(phone_timing or PhoneTiming(rate_hz=cfg.sim.phone_rate_hz),
@@ -249,7 +247,7 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
                 sonar.pump()
             elif isinstance(r, ImuReading):
                 for kind, ev in timeline.events(r):
-                    if kind not in IMU_KINDS:
+                    if kind not in phone.imu_kinds:  # what the link asks the phone for
                         continue
                     text = sensorserver.encode_sensor_event(imu_event(kind, ev), multi=True)
                     reading = imu_decoder.feed(text)
