@@ -8,12 +8,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from roverd.bus import Bus
-from roverd.config import PhoneConfig
+from roverd.config import Config, PhoneConfig
 from roverd.links.phone import PhoneLink
 from roverd.links.phone_conversion import PhoneConversion
 from roverd.messages import GpsFix, ImuSample
 from roverd.protocol.sensorserver import LocationReading, SensorReading
-from roverd.topics import PHONE_GPS, PHONE_IMU
+from roverd.sim.headless import END_HOLD_S, Silence, run_headless
+from roverd.sim.scenarios import Scenario, Segment
+from roverd.topics import CMD_VEL, MOTOR_CMD, PHONE_GPS, PHONE_IMU
 
 DEVICE_OFFSET_S = 5000.0  # the phone booted long before the laptop's clock started
 RATE_HZ = 50.0
@@ -135,3 +137,26 @@ def test_a_lost_stream_releases_the_waiting_sample_and_forgets_the_phone_clock()
     conversion.stream_lost(app_restarted=True)
     assert len(imu.drain()) == 1 and not conversion.clock.locked
     assert conversion.stats.imu_samples == 2
+
+
+@pytest.mark.parametrize("silent_from_s", [3.0, 3.004])  # between two samples; after an accelerometer reading
+def test_a_headless_phone_silence_sends_nothing_late(silent_from_s: float) -> None:
+    # A phone silent for 3 s sends nothing of those seconds when it speaks again, and a sample whose other parts
+    # stopped coming is released FLUSH_PERIOD_S after the readings stopped, as the live link's flush task does:
+    # otherwise fusion would be handed seconds-old samples when the phone comes back.
+    published: list[tuple[float, ImuSample]] = []  # (virtual time at publication, the sample)
+    now = [0.0]
+
+    def watch(bus: Bus) -> None:
+        for spec in (CMD_VEL, MOTOR_CMD):  # both keep coming through a phone silence: the time, within 40 ms
+            bus.get(spec).listen("now", lambda m: now.__setitem__(0, max(now[0], m.t)))
+        bus.get(PHONE_IMU).listen("t", lambda s: published.append((now[0], s)))
+
+    silent_to_s = silent_from_s + 3.0
+    scenario = Scenario("straight", "0.3 m/s, then stop", (Segment(7.0, 0.3), Segment(1.0, 0.0)))
+    run_headless(Config(), scenario, silence=Silence(silent_from_s, silent_to_s, arduino=False), watch=watch)
+    assert max(at - s.t for at, s in published) < 0.15
+    assert not [s for _, s in published if silent_from_s + 0.01 < s.t < silent_to_s - 0.01]
+    last = max((s for _, s in published if s.t < silent_from_s), key=lambda s: s.t)
+    assert silent_from_s - last.t < 0.03  # samples came until the silence
+    assert len(published) >= 0.95 * RATE_HZ * (scenario.duration_s + END_HOLD_S - 3.0)

@@ -37,7 +37,7 @@ from roverd.config import PhoneConfig
 from roverd.core.clocksync import ClockSync
 from roverd.core.phone import ImuConverter
 from roverd.links.health import HealthPublisher, phone_flags, phone_health
-from roverd.links.phone_conversion import HEADING_SOURCES, PhoneConversion, PhoneStats, RateBudget
+from roverd.links.phone_conversion import FLUSH_PERIOD_S, HEADING_SOURCES, PhoneConversion, PhoneStats, RateBudget
 from roverd.protocol import nmea, sensorserver
 from roverd.protocol.sensorserver import LocationReading, SensorReading
 from roverd.topics import LINK_PHONE
@@ -56,7 +56,6 @@ GPS_PATHS = ("/gps", "/location?provider=gps")
 ACCEPTED_AFTER_S = 1.0  # a socket open this long without a close was accepted by the app
 Role = Literal["imu", "gps"]
 SCHEMES = ("ws", "sensagram+udp", "nmea+udp", "nmea+tcp")
-FLUSH_PERIOD_S = 0.05  # release IMU samples whose other parts never came
 YIELD_EVERY = 16  # messages handled between two yields to the event loop
 BATCH = YIELD_EVERY  # datagrams handled per wake-up of a UDP consumer
 UDP_QUEUE = 256  # datagrams waiting for the consumer; beyond, the oldest is dropped (a flood's backlog is stale)

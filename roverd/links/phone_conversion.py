@@ -40,6 +40,7 @@ HEADING_SOURCES: tuple[tuple[str, tuple[SensorKind, ...]], ...] = (
     ("geomagnetic_rotation_vector", ("geomagnetic_rotation_vector",)),
     ("accelerometer+magnetometer", ("accelerometer", "magnetic_field")),
 )
+FLUSH_PERIOD_S = 0.05  # how often a link releases IMU samples whose other parts never came (flush_if_idle)
 PART_OF_KIND: dict[SensorKind, str] = {
     "accelerometer": "linear_accel", "gyroscope": "angular_velocity", "rotation_vector": "orientation",
     "geomagnetic_rotation_vector": "orientation", "game_rotation_vector": "orientation"}
@@ -182,7 +183,7 @@ class PhoneConversion:
         """Publish every sample still waiting for parts, as it is."""
         self._publish_imu(self.converter.flush())
 
-    def flush_if_idle(self, now: float, min_idle_s: float) -> None:
+    def flush_if_idle(self, now: float, min_idle_s: float = FLUSH_PERIOD_S) -> None:
         """Flush when no IMU reading came for min_idle_s, or for the converter's hold if that is longer: at a
         slow rate (5 Hz) the next reading is normal a whole period away."""
         if now - self.last_reading_t > max(min_idle_s, self.converter.hold_now_s()):

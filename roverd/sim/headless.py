@@ -29,7 +29,7 @@ from roverd import params
 from roverd.bus import Bus
 from roverd.clock import VirtualClock
 from roverd.config import Config
-from roverd.links.phone_conversion import PhoneConversion
+from roverd.links.phone_conversion import FLUSH_PERIOD_S, PhoneConversion
 from roverd.messages import ArduinoStatus, CmdVel, EncoderTicks, SonarEcho
 from roverd.nodes.drive import DriveNode
 from roverd.nodes.fusion import FusionNode
@@ -198,6 +198,7 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     seq = 0
     drive_s, fusion_s = _Schedule(cfg.drive.rate_hz), _Schedule(cfg.fusion.configs[cfg.fusion.local].frequency_hz)
     cmd_s, truth_s = _Schedule(CMD_RATE_HZ), _Schedule(TRUTH_RATE_HZ)
+    flush_s = _Schedule(1.0 / FLUSH_PERIOD_S)  # the phone link's release of samples whose parts never came
     tr0 = rover.truth()
     yaw_ref = tr0.yaw_rad
     t_prev = rover.t_s
@@ -226,7 +227,8 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
                 status.publish(st)  # the odometry node rebases through its own listener
             readings = [r for r in readings if not (
                 silence.silent("arduino", t) and isinstance(r, EncoderReading | SonarReading)
-                or silence.silent("phone", t) and isinstance(r, ImuReading | GpsReading))]
+                or silence.silent("phone", t) and isinstance(r, GpsReading))]
+        phone_quiet = silence is not None and silence.silent("phone", t)
         for r in readings:
             if isinstance(r, EncoderReading):
                 left, right = _int32(r.left_ticks - count_offset[0]), _int32(r.right_ticks - count_offset[1])
@@ -246,7 +248,10 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
                 pings.publish(ping)
                 sonar.pump()
             elif isinstance(r, ImuReading):
-                for kind, ev in timeline.events(r):
+                events = timeline.events(r)  # the phone's sensors sample on through a silence, and what the
+                if phone_quiet:  # phone does not send is lost, not sent when it speaks again
+                    continue
+                for kind, ev in events:
                     if kind not in phone.imu_kinds:  # what the link asks the phone for
                         continue
                     text = sensorserver.encode_sensor_event(imu_event(kind, ev), multi=True)
@@ -257,6 +262,8 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
                 reading = gps_decoder.feed(sensorserver.encode_location(location_of(r)))
                 if reading is not None:
                     phone.on_reading(reading, t)
+        if flush_s.due(t):
+            phone.flush_if_idle(t)
         if cmd_s.due(t):
             v, w = scenario.request(t) if t < scenario.duration_s else (0.0, 0.0)
             truth = rover.truth()
