@@ -11,7 +11,7 @@ from roverd.bus import Bus
 from roverd.config import Config, PhoneConfig
 from roverd.links.phone import PhoneLink
 from roverd.links.phone_conversion import PhoneConversion
-from roverd.messages import GpsFix, ImuSample
+from roverd.messages import CmdVel, GpsFix, ImuSample, MotorCmd
 from roverd.protocol.sensorserver import LocationReading, SensorReading
 from roverd.sim.headless import END_HOLD_S, Silence, run_headless
 from roverd.sim.scenarios import Scenario, Segment
@@ -147,9 +147,12 @@ def test_a_headless_phone_silence_sends_nothing_late(silent_from_s: float) -> No
     published: list[tuple[float, ImuSample]] = []  # (virtual time at publication, the sample)
     now = [0.0]
 
+    def tick(m: CmdVel | MotorCmd) -> None:
+        now[0] = max(now[0], m.t)
+
     def watch(bus: Bus) -> None:
-        for spec in (CMD_VEL, MOTOR_CMD):  # both keep coming through a phone silence: the time, within 40 ms
-            bus.get(spec).listen("now", lambda m: now.__setitem__(0, max(now[0], m.t)))
+        bus.get(CMD_VEL).listen("now", tick)  # both keep coming through a phone silence: the time, within 40 ms
+        bus.get(MOTOR_CMD).listen("now", tick)
         bus.get(PHONE_IMU).listen("t", lambda s: published.append((now[0], s)))
 
     silent_to_s = silent_from_s + 3.0
