@@ -24,7 +24,6 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
-from mcap.writer import MCAP0_MAGIC
 
 from roverd import params
 from roverd.config import Config
@@ -35,7 +34,8 @@ from roverd.nodes.fusion import FusionEngine, build_engines
 from roverd.nodes.odometry import RawOdometry, to_message
 from roverd.progress import Progress, shown_at
 from roverd.record.reader import ReadReport, log_files, log_span_s, read_log
-from roverd.record.rosbag import BAG_TOPIC_TYPES, BagReport, is_rosbag, read_bag
+from roverd.record.rosbag import BAG_TOPIC_TYPES, BagReport, import_reader, is_rosbag, read_bag
+from roverd.record.scan import MCAP_MAGIC
 
 RAW_TOPICS = ("arduino/encoders", "arduino/status", "phone/imu", "phone/gps", "sim/truth", "bag/odom")
 
@@ -228,13 +228,30 @@ def replay(path: str, config: Config, names: list[str] | None = None,
     The configurations are independent, so with `jobs` > 1 (default: config replay.jobs; 0 = one per CPU)
     they are split over forked processes that each read the log: the result is the same as in one process.
     compiled: the filters through numba (FusionEngine's); False runs the numpy reference paths (benches, tests).
+
+    The cyclic garbage collector is off while it runs (and back as it was after): a replay allocates millions
+    of short-lived objects and makes no cycles worth collecting, and the collections they trigger cost a
+    tenth of its time; a forked worker inherits the setting.
     """
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        return _replay_all(path, config, names, progress, jobs, compiled)
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _replay_all(path: str, config: Config, names: list[str] | None, progress: TextIO | None, jobs: int | None,
+                compiled: bool) -> ReplayResult:
     started = time.perf_counter()
     chosen = list(names or config.fusion.configs)
     # Unknown names fail here, before anything forks; the compiled kernels the configurations need load here
     # once (from numba's cache), and the forked workers inherit them.
     build_engines(config, chosen, compiled=compiled)
-    if not is_rosbag(path):
+    if is_rosbag(path):
+        import_reader()
+    else:
         _check_mcap(path)
     groups = _split(config, chosen, _jobs(config.replay.jobs if jobs is None else jobs, len(chosen)))
     if len(groups) == 1:
@@ -281,8 +298,8 @@ def _check_mcap(path: str) -> None:
     does too: the magic is the first thing written); a text file or an empty one is not a recording."""
     for f in log_files(path):
         with open(f, "rb") as fp:
-            head = fp.read(len(MCAP0_MAGIC))
-        if head != MCAP0_MAGIC:
+            head = fp.read(len(MCAP_MAGIC))
+        if head != MCAP_MAGIC:
             what = "empty" if not head else f"starts with {head[:8]!r}"
             raise ValueError(f"{f} is not an MCAP recording or a ROS bag ({what})")
 
@@ -345,7 +362,6 @@ def _replay(path: str, config: Config, names: list[str], progress: TextIO | None
         if e.navsat is not None:
             e.fix_log = tracks[e.name].fixes  # each fix's fate, for the plot and the table
     periods = {n: 1.0 / e.cfg.frequency_hz for n, e in engines.items()}
-    next_tick: dict[str, float] = {}
     odometry = RawOdometry(params.odometry(config))  # the odometry node's rule, in the log's order
     fixes: list[GpsFix] = []
     truth: list[SimTruth] = []
@@ -358,27 +374,44 @@ def _replay(path: str, config: Config, names: list[str], progress: TextIO | None
     bar = Progress("replay", span_s or 1.0, unit=" s of log", out=progress, enabled=bool(span_s))
     last_progress = time.perf_counter()
 
-    def step_until(t: float) -> None:
-        for name, engine in engines.items():
-            tick = next_tick.setdefault(name, t)
+    # Per message, only what the message needs: the engines due to step (none for most messages: the log
+    # carries several messages per 30 Hz tick) and the engines reading its topic (looked up once per topic).
+    order = [(tracks[name].states, engine, periods[name]) for name, engine in engines.items()]
+    ticks: list[float] = []
+    due = -math.inf  # the earliest next tick of any engine
+
+    def step_until(t: float) -> float:
+        """Step every engine at its ticks up to t, each in turn; the earliest next tick after."""
+        if not ticks:
+            ticks.extend(t for _ in order)  # each engine's first tick is the first message's time
+        for k, (states, engine, period) in enumerate(order):
+            tick = ticks[k]
             while tick <= t:
                 est = engine.step(tick)
                 if est is not None:
-                    tracks[name].states.append(est)
-                tick += periods[name]
-            next_tick[name] = tick
+                    states.append(est)
+                tick += period
+            ticks[k] = tick
+        return min(ticks, default=math.inf)
+
+    readers: dict[str, list[FusionEngine]] = {}
 
     def feed(topic: str, msg: Any) -> None:
-        for engine in engines.values():
-            if topic in engine.sources():
-                engine.add(topic, msg)
+        engines_of = readers.get(topic)
+        if engines_of is None:
+            engines_of = readers[topic] = [e for e in engines.values() if topic in e.sources()]
+        for engine in engines_of:
+            engine.add(topic, msg)
 
+    shown = bar.enabled or progress is not None
     for topic, msg in _messages(path, config, report):
         t = msg.t
         if t_first is None:
             t_first = t
         # Fuse up to just before this message, as the live node would have between two arrivals.
-        step_until(t - 1e-9)
+        before = t - 1e-9
+        if not before < due:  # also NaN, which step_until treats as the loop always did
+            due = step_until(before)
         t_last = max(t_last, t)
         count += 1
         if topic == "arduino/encoders" and isinstance(msg, EncoderTicks):
@@ -395,6 +428,8 @@ def _replay(path: str, config: Config, names: list[str], progress: TextIO | None
                 first_imu_yaw = yaw_from_quat(msg.orientation_xyzw)
             if isinstance(msg, ImuSample | GpsFix | BagOdometry):
                 feed(topic, msg)
+        if not shown:
+            continue
         if bar.enabled:
             bar.update(t - (t_first or t))
         elif progress is not None and time.perf_counter() - last_progress > 1.0:

@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from mcap.writer import CompressionType, Writer
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from roverd import topics
 from roverd.messages import (
@@ -32,7 +32,7 @@ from roverd.record import reader, schema
 from roverd.record.fast_scan import FastFileScan, fast_chunk_start_times
 from roverd.record.reader import ReadReport, read_log, read_raw
 from roverd.record.rosbag import BAG_ODOM, BagOdometry
-from roverd.record.scan import chunk_start_times
+from roverd.record.scan import MCAP_MAGIC, chunk_start_times
 from roverd.record.writer import McapLogWriter, WriterSettings
 
 MESSAGE_TYPES = sorted({spec.msg_type for spec in topics.ALL} | {BagOdometry}, key=lambda tp: tp.__name__)
@@ -447,3 +447,7 @@ def test_fast_decode_is_taken_for_the_replayed_types() -> None:
     imu = schema.encode(ImuSample(t=1.0, angular_velocity_rps=(0.1, 0.2, 0.3)))
     assert schema.codec(ImuSample).decode(imu) == ImuSample(t=1.0, angular_velocity_rps=(0.1, 0.2, 0.3))
     assert json.loads(imu)["t"] == 1.0
+
+
+def test_the_readers_magic_is_the_mcap_librarys() -> None:
+    assert MCAP_MAGIC == MCAP0_MAGIC

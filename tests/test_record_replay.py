@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import signal
@@ -14,9 +15,12 @@ from typing import Any
 import pytest
 
 from roverd import config as config_mod
+from roverd import params
 from roverd.messages import FusedState
+from roverd.nodes.fusion import build_engines
+from roverd.nodes.odometry import RawOdometry, to_message
 from roverd.record.reader import ReadReport, log_span_s, read_log, read_metadata
-from roverd.replay import replay
+from roverd.replay import RAW_TOPICS, replay
 from roverd.sim.headless import HeadlessRun, run_headless
 from roverd.sim.scenarios import field_loop
 from roverd.topics import FUSION_LOCAL
@@ -59,6 +63,53 @@ def test_two_replays_are_identical(recorded: tuple[HeadlessRun, Path]) -> None:
         assert len(a.tracks[name].states) > 1500  # 30 Hz for a minute
         assert a.tracks[name].states == b.tracks[name].states  # every field of every estimate, bit for bit
     assert a.to_json() == b.to_json()
+
+
+def _reference_tracks(path: Path, cfg: config_mod.Config) -> dict[str, list[FusedState]]:
+    """The replay's schedule written plainly: before every message each engine steps at each of its ticks
+    (the first message's time, then every period) up to just before that message; every message goes to
+    every engine reading its topic, wheel odometry made by the odometry node's rule."""
+    engines = build_engines(cfg, None, compiled=True)
+    odometry = RawOdometry(params.odometry(cfg))
+    ticks: dict[str, float] = {}
+    states: dict[str, list[FusedState]] = {n: [] for n in engines}
+
+    def step_until(t: float) -> None:
+        for name, engine in engines.items():
+            tick = ticks.setdefault(name, t)
+            while tick <= t:
+                est = engine.step(tick)
+                if est is not None:
+                    states[name].append(est)
+                tick += 1.0 / engine.cfg.frequency_hz
+            ticks[name] = tick
+
+    t_last = 0.0
+    for topic, msg in read_log(path, RAW_TOPICS):
+        step_until(msg.t - 1e-9)
+        t_last = max(t_last, msg.t)
+        if topic == "arduino/encoders":
+            topic, msg = "odom/wheel", to_message(odometry.on_encoders(msg))
+        elif topic == "arduino/status":
+            odometry.on_status(msg)
+            continue
+        for engine in engines.values():
+            if topic in engine.sources():
+                engine.add(topic, msg)
+    step_until(t_last)
+    return states
+
+
+def test_replay_steps_and_feeds_the_engines_as_the_plain_schedule_does(recorded: tuple[HeadlessRun, Path]) -> None:
+    _, path = recorded
+    cfg = config_mod.Config()
+    ref = _reference_tracks(path, cfg)
+    gc.enable()
+    result = replay(str(path), cfg, jobs=1)
+    assert gc.isenabled()  # the collector is off only while the replay runs
+    for name, states in ref.items():
+        assert len(states) > 1500
+        assert result.tracks[name].states == states, name  # every field of every estimate, bit for bit
 
 
 def test_replay_split_over_processes_equals_one_process(recorded: tuple[HeadlessRun, Path]) -> None:

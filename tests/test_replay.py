@@ -265,3 +265,13 @@ def test_a_bag_damaged_midway_replays_what_came_before_and_says_so(
     assert code == 0
     note = out.strip().splitlines()[-1]
     assert note.startswith("note: the log is damaged (OSError") and "only the first" in note
+
+
+def test_replaying_a_roverd_recording_imports_no_bag_reader_writer_or_plot() -> None:
+    # what `roverd replay LOG` loads before it reads: the bag library (~0.15 s), the MCAP writer (its package
+    # version lookup) and matplotlib only when a bag, a recording or a plot is asked for
+    code = ("import sys, roverd.replay; print(sorted(m for m in sys.modules if m.split('.')[0] in "
+            "('rosbags', 'matplotlib') or m in ('mcap.writer', 'roverd.record.writer', 'roverd.core.phone')))")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]"

@@ -35,9 +35,8 @@ from mcap.records import (
     Statistics,
     SummaryOffset,
 )
-from mcap.writer import MCAP0_MAGIC
 
-from roverd.record.scan import MISS, NO_CHANNEL, FileScan, Item, chunk_start_times
+from roverd.record.scan import MCAP_MAGIC, MISS, NO_CHANNEL, FileScan, Item, chunk_start_times
 
 Buffer = bytes | mmap.mmap
 
@@ -140,9 +139,9 @@ def _summary_chunk_starts(fp: Any) -> list[int] | None:
     """What _chunk_start_times gets from the mcap SeekingReader, read with struct; raises _Unsure when unsure."""
     with mmap.mmap(fp.fileno(), 0, access=mmap.ACCESS_READ) as mm:
         size = len(mm)
-        if mm[:8] != MCAP0_MAGIC:
+        if mm[:8] != MCAP_MAGIC:
             raise _Unsure("no magic")  # SeekingReader reads it first
-        off = size - _FOOTER_RECORD - len(MCAP0_MAGIC)  # where SeekingReader looks for the footer
+        off = size - _FOOTER_RECORD - len(MCAP_MAGIC)  # where SeekingReader looks for the footer
         if off < 0:
             raise _Unsure("no room for a footer")
         opcode, length = _HEAD.unpack_from(mm, off)
@@ -200,7 +199,7 @@ class FastFileScan(FileScan):
             return 0
         with mm:
             size = len(mm)
-            if mm[:8] != MCAP0_MAGIC:
+            if mm[:8] != MCAP_MAGIC:
                 return 0
             off = 8
             while True:

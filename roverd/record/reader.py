@@ -23,8 +23,7 @@ from mcap.stream_reader import StreamReader
 
 from roverd.record.fast_scan import FastFileScan, fast_chunk_start_times
 from roverd.record.scan import FileScan, Info, Item, ReadReport, chunk_start_times
-from roverd.record.schema import TOPIC_TYPES, codec
-from roverd.record.writer import METADATA_NAME
+from roverd.record.schema import METADATA_NAME, TOPIC_TYPES, codec
 
 log = logging.getLogger(__name__)
 

@@ -22,17 +22,22 @@ from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from mcap.reader import SeekingReader
-from rosbags.highlevel import AnyReader
-from rosbags.typesys import Stores, get_typestore
 
-from roverd.core.phone import GpsConfig, accuracy_from_cov, cov_from_accuracy, valid_position
 from roverd.messages import BagOdometry, GpsFix, ImuSample, Mat3, Quat, Vec3
 from roverd.record.schema import TOPIC_TYPES
 from roverd.topics import PHONE_GPS, PHONE_IMU, TopicName
+
+if TYPE_CHECKING:
+    from rosbags.highlevel import AnyReader
+
+    from roverd.core.phone import GpsConfig
+
+# rosbags (~0.15 s of import) and roverd.core.phone are imported where a bag is read: `roverd replay` of a
+# roverd recording asks this module only whether its file is a bag.
 
 BAG_ODOM = TopicName("bag/odom", BagOdometry)
 
@@ -159,6 +164,8 @@ COVARIANCE_TYPE_UNKNOWN = 0
 
 def gps_from_ros(msg: Any, t: float, gps: GpsConfig | None = None) -> GpsFix | None:
     """sensor_msgs/NavSatFix -> GpsFix at time t (s); None when there is no fix (status < 0) or no position."""
+    from roverd.core.phone import GpsConfig, accuracy_from_cov, cov_from_accuracy, valid_position
+
     if int(msg.status.status) < 0:
         return None
     lat, lon, alt = float(msg.latitude), float(msg.longitude), float(msg.altitude)
@@ -215,6 +222,12 @@ def is_rosbag(path: str | Path) -> bool:
     return p.suffix == ".mcap" and _mcap_profile(p) in ("ros1", "ros2")
 
 
+def import_reader() -> None:
+    """Import the bag reading library now: `roverd replay` does before it forks its workers, which share it."""
+    import rosbags.highlevel  # noqa: F401
+    import rosbags.typesys  # noqa: F401
+
+
 def _describe(exc: BaseException) -> str:
     """One line about a reading failure, at most 200 characters."""
     text = " ".join(f"{type(exc).__name__}: {exc}".split())
@@ -226,6 +239,9 @@ def _open(path: str | Path) -> Iterator[AnyReader]:
     """The bag, open; BagError when it is not one (or its header or index is damaged)."""
     # ROS1 bags carry their message definitions; ROS2 bags before Iron do not, so default to a ROS2 store
     # (built only for those: importing its message tables costs ~0.1 s of CPU per process).
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
     paths = _bag_paths(path)
     try:
         ros1 = all(p.suffix == ".bag" for p in paths)  # how AnyReader tells the formats apart

@@ -26,7 +26,11 @@ from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 
-from roverd.record.writer import METADATA_NAME
+from roverd.record.schema import METADATA_NAME
+
+# An MCAP file's first (and last) 8 bytes: mcap.writer.MCAP0_MAGIC, written out here because importing the
+# writer (its package version lookup) costs a reader ~35 ms.
+MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 Info = tuple[str, str, str]  # what a channel's messages carry: topic, schema name, message encoding
 Item = tuple[int, Info, bytes]  # one undecoded message: log time (ns), its channel's Info, data

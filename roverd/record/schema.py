@@ -43,6 +43,7 @@ T = TypeVar("T")
 
 JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
 NONFINITE_KEY = "_nonfinite"
+METADATA_NAME = "roverd"  # the metadata record of a recording: wall-clock anchor, version, config
 _TOKENS = {"NaN": math.nan, "Infinity": math.inf, "-Infinity": -math.inf}
 _TOKEN_SCHEMA: dict[str, Any] = {"type": "string", "enum": list(_TOKENS)}
 

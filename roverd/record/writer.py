@@ -31,12 +31,11 @@ from mcap.writer import CompressionType, Writer
 import roverd
 from roverd.bus import Bus, Subscription
 from roverd.clock import MONOTONIC, Clock
-from roverd.record.schema import codec
+from roverd.record.schema import METADATA_NAME, codec
 from roverd.topics import TopicName
 
 log = logging.getLogger(__name__)
 
-METADATA_NAME = "roverd"
 _MAX_LOG_TIME_NS = 2**64 - 1
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 
