@@ -9,7 +9,8 @@
   ratio is what the rover's code costs above the web stack it stands on;
 - start to READY: from spawning `roverd run` to its `event=serving` line (the HTTP server starts last);
 - `roverd --help` and `roverd config check etc/roverd.toml`: wall time of the whole process, as from a shell;
-- `roverd replay` of the 333 s field loop: wall time of the whole process (imports and all) as from a shell;
+- `roverd replay` of the 333 s field loop: wall time of the whole process (imports and all) as from a shell,
+  with its CPU time (user + system, its forked workers' included) and the 1-minute load average beside it;
 - the live fusion's CPU: the local and the global configuration fed the messages of a headless field loop and
   stepped at their 30 Hz, on the numpy planar filter (the daemon's) and the compiled one (replay's), as
   percent of one core.
@@ -166,6 +167,19 @@ def _wall_s(argv: list[str], repeats: int) -> float:
     return statistics.median(walls)
 
 
+def _wall_cpu_s(argv: list[str], repeats: int) -> tuple[float, float]:
+    """Medians of (wall s, CPU s of user + system) of `python ARGV` as from a shell."""
+    walls, cpus = [], []
+    for _ in range(repeats):
+        before = os.times()
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, *argv], cwd=ROOT, check=True, capture_output=True, timeout=300)
+        walls.append(time.perf_counter() - t0)
+        after = os.times()
+        cpus.append(after.children_user - before.children_user + after.children_system - before.children_system)
+    return statistics.median(walls), statistics.median(cpus)
+
+
 def _record_loop(path: Path, quick: bool) -> Any:
     from roverd import config as config_mod
     from roverd.bus import Bus
@@ -243,10 +257,13 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
     with tempfile.TemporaryDirectory(prefix="bench_daemon_") as tmp:
         path = Path(tmp) / "loop.mcap"
         rec, fed = _record_loop(path, quick)
-        replay_s = _wall_s(["-m", "roverd", "replay", str(path)], 1 if quick else 3)
+        replay_s, replay_cpu_s = _wall_cpu_s(["-m", "roverd", "replay", str(path)], 1 if quick else 3)
     out["replay_loop_s"] = round(rec.duration_s, 1)
     out["replay_shell_wall_s"] = round(replay_s, 3)
+    out["replay_shell_cpu_s"] = round(replay_cpu_s, 3)
+    out["replay_shell_load_avg_1min"] = round(os.getloadavg()[0], 1)
     out["replay_x_real_time"] = round(rec.duration_s / replay_s, 1)
+    out["replay_cpu_x_real_time"] = round(rec.duration_s / replay_cpu_s, 1)
     numpy_pct = _fusion_cpu_pct(fed, rec.duration_s, compiled=False, repeats=1 if quick else 3)
     compiled_pct = _fusion_cpu_pct(fed, rec.duration_s, compiled=True, repeats=1 if quick else 3)
     out["fusion_2_configs_30hz_numpy_pct_of_core"] = round(numpy_pct, 2)

@@ -1,8 +1,16 @@
 """Replay speed of the simulated 5.5-minute field loop through the three fusion configurations, and the
 headless recording speed, both as multiples of real time; with where the replay's time goes. Then
 robot_localization's Jackal bag (61 s) through etc/jackal-bag.toml (its own 3D test configuration, plus the
-2D and odometry-only variants): `roverd replay` from the shell (wall time of the whole process, and its CPU
-time, which load on a shared machine inflates less), and each configuration alone in-process."""
+2D and odometry-only variants), and each configuration alone in-process.
+
+For both logs `roverd replay` runs from the shell as a user runs it: the wall time of the whole process
+(interpreter start, imports, numba's kernels from its cache, reading, fusion, output) and its CPU time (user +
+system, the forked workers' included), which load on a shared machine inflates less; the 1-minute load
+average is reported beside them. Where a fresh process spends it: `import roverd.replay`, numba and the
+compiled kernels (loaded from numba's cache in roverd/core/__pycache__: a fresh checkout compiles them on its
+first replay, ~10 s, so the bench replays once before it measures), reading and decoding the log, and the
+fusion (one process: the rest).
+"""
 
 from __future__ import annotations
 
@@ -29,18 +37,44 @@ JACKAL_CONFIG = ROOT / "etc" / "jackal-bag.toml"
 GOAL_X_REAL_TIME = 200
 
 
-def _shell_replay(argv: list[str], repeats: int) -> tuple[float, float]:
-    """Medians of (wall s, CPU s of user + system) of `python -m roverd replay ARGV`, as from a shell."""
+def _shell(argv: list[str], repeats: int) -> tuple[float, float]:
+    """Medians of (wall s, CPU s of user + system) of `python ARGV`, as from a shell."""
     walls, cpus = [], []
     for _ in range(repeats):
         before = os.times()
         t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "roverd", "replay", *argv], cwd=ROOT, check=True,
-                       capture_output=True, timeout=300)
+        subprocess.run([sys.executable, *argv], cwd=ROOT, check=True, capture_output=True, timeout=300)
         walls.append(time.perf_counter() - t0)
         after = os.times()
         cpus.append(after.children_user - before.children_user + after.children_system - before.children_system)
     return statistics.median(walls), statistics.median(cpus)
+
+
+def _shell_replay(argv: list[str], repeats: int) -> tuple[float, float]:
+    """Medians of (wall s, CPU s) of `python -m roverd replay ARGV`, as from a shell."""
+    return _shell(["-m", "roverd", "replay", *argv], repeats)
+
+
+# A fresh process up to the replay: the imports, then numba and the kernels the configurations need.
+_KERNELS = """
+import sys, time
+from roverd import config
+t = time.process_time()
+from roverd.nodes.fusion import build_engines
+build_engines(config.load(sys.argv[1], env={}) if len(sys.argv) > 1 else config.Config(), compiled=True)
+print(time.process_time() - t)
+"""
+
+
+def start_up(config_path: Path | None, repeats: int) -> dict[str, float]:
+    """CPU s of a fresh process's `import roverd.replay` and of loading numba and the kernels, medians."""
+    _, imports = _shell(["-c", "import roverd.cli, roverd.replay"], repeats)
+    kernels = []
+    for _ in range(repeats):
+        proc = subprocess.run([sys.executable, "-c", _KERNELS, *([str(config_path)] if config_path else [])],
+                              cwd=ROOT, check=True, capture_output=True, text=True, timeout=300)
+        kernels.append(float(proc.stdout.split()[-1]))
+    return {"imports_cpu_s": round(imports, 3), "numba_and_kernels_cpu_s": round(statistics.median(kernels), 3)}
 
 
 def jackal(quick: bool = False) -> dict[str, float | int | str]:
@@ -57,8 +91,10 @@ def jackal(quick: bool = False) -> dict[str, float | int | str]:
         "jackal_shell_cpu_s": round(cpu, 3),
         "jackal_shell_x_real_time": round(duration / wall, 1),
         "jackal_shell_cpu_x_real_time": round(duration / cpu, 1),
+        "jackal_shell_load_avg_1min": round(os.getloadavg()[0], 1),
         "jackal_goal_x_real_time": GOAL_X_REAL_TIME,
     }
+    out.update({f"jackal_{k}": v for k, v in start_up(JACKAL_CONFIG, repeats).items()})
     t0 = time.perf_counter()
     for _ in range(repeats):
         sum(1 for _ in read_bag(str(JACKAL_BAG), dict(cfg.replay.topic_map)))
@@ -90,24 +126,29 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         rec = run_headless(cfg, scenario, record=path)
         gc.collect()
         gc.freeze()  # as `roverd replay` does before it starts
-        walls, serial_walls, read_walls = [], [], []
+        walls, serial_walls, read_walls, serial_cpus, read_cpus = [], [], [], [], []
         jobs = 1
         duration = 0.0
         names = list(cfg.fusion.configs)
         per_config: dict[str, list[float]] = {n: [] for n in names}
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             n = sum(1 for _ in read_log(path, RAW_TOPICS, report=ReadReport(), types=BAG_TOPIC_TYPES))
             read_walls.append(time.perf_counter() - t0)
+            read_cpus.append(time.process_time() - c0)
             result = replay(str(path), cfg)  # the default: configurations split over the CPUs
             walls.append(result.wall_s)
             jobs = result.jobs
             duration = result.duration_s
+            c0 = time.process_time()
             serial_walls.append(replay(str(path), cfg, jobs=1).wall_s)
+            serial_cpus.append(time.process_time() - c0)
             for name in names:
                 per_config[name].append(replay(str(path), cfg, [name]).wall_s)
         wall = statistics.median(walls)
         read = statistics.median(read_walls)
+        shell_wall, shell_cpu = _shell_replay([str(path)], repeats)
+        load = os.getloadavg()[0]
         out: dict[str, float | int | str] = {
             "scenario_s": round(duration, 1),
             "messages": n,
@@ -117,9 +158,19 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
             "replay_3_configs_one_process_x_real_time": round(duration / statistics.median(serial_walls), 1),
             "read_decode_only_x_real_time": round(duration / read, 1),
             "read_decode_share_of_one_process_replay": round(read / statistics.median(serial_walls), 3),
+            "replay_3_configs_one_process_cpu_s": round(statistics.median(serial_cpus), 3),
+            "read_decode_only_cpu_s": round(statistics.median(read_cpus), 3),
             "headless_record_x_real_time": round(rec.real_time_factor, 1),
-            "goal_replay_x_real_time": 200,
+            "loop_shell_wall_s": round(shell_wall, 3),
+            "loop_shell_cpu_s": round(shell_cpu, 3),
+            "loop_shell_x_real_time": round(duration / shell_wall, 1),
+            "loop_shell_cpu_x_real_time": round(duration / shell_cpu, 1),
+            "loop_shell_load_avg_1min": round(load, 1),
+            "goal_replay_x_real_time": GOAL_X_REAL_TIME,
+            "goal_loop_shell_x_real_time": f">= {GOAL_X_REAL_TIME}: "
+                                           f"{'met' if duration / shell_wall >= GOAL_X_REAL_TIME else 'missed'}",
         }
+        out.update({f"loop_{k}": v for k, v in start_up(None, repeats).items()})
         for name in names:
             key = name.replace("+", "_")
             out[f"replay_{key}_only_x_real_time"] = round(duration / statistics.median(per_config[name]), 1)

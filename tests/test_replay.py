@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import io
 import json
 import math
+import random
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +17,7 @@ from typing import Any
 import pytest
 
 from roverd.config import Config, load
+from roverd.record import rosbag
 from roverd.replay import replay
 from tests.daemon import ROOT
 
@@ -275,3 +279,61 @@ def test_replaying_a_roverd_recording_imports_no_bag_reader_writer_or_plot() -> 
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "[]"
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Equal, NaN equal to NaN (every field of a message, nested tuples included)."""
+    if dataclasses.is_dataclass(a):
+        return type(a) is type(b) and _same(dataclasses.astuple(a), dataclasses.astuple(b))  # type: ignore[arg-type]
+    if isinstance(a, tuple):
+        return isinstance(b, tuple) and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a):
+        return math.isnan(b)
+    return type(a) is type(b) and a == b
+
+
+def _reference(reader: Any, conn: Any, raw: bytes, bag_time_ns: int) -> tuple[float, Any] | None:
+    """What read_bag makes of a record through rosbags; None where that fails."""
+    try:
+        ros = reader.deserialize(raw, conn.msgtype)
+        t = rosbag.stamp_s(ros, bag_time_ns)
+        return t, (rosbag.odometry_from_ros(ros, t) if conn.msgtype == rosbag.ODOMETRY else rosbag.imu_from_ros(ros, t))
+    except Exception:  # noqa: BLE001 - any failure: the fast decoder must then leave the record to rosbags
+        return None
+
+
+def test_the_fast_ros1_decoder_equals_rosbags_on_every_record_and_on_altered_ones() -> None:
+    rng = random.Random(7)
+    checked = altered = 0
+    with rosbag._open(BAG) as reader:
+        for conn, bag_time_ns, raw in reader.messages():
+            fast = rosbag.fast_ros1(conn.digest, raw, bag_time_ns)
+            ref = _reference(reader, conn, raw, bag_time_ns)
+            assert fast is not None and ref is not None and _same(fast, ref), (conn.topic, bag_time_ns)
+            checked += 1
+            if checked % 50:
+                continue
+            # the same record with bytes changed: header fields (stamp signs, string lengths, non-ASCII frame
+            # ids), -1 or zero covariances, NaN, a zero quaternion, or cut short / extended by a byte
+            for _ in range(20):
+                data = bytearray(raw)
+                kind = rng.randrange(4)
+                if kind == 0:
+                    at = rng.randrange(min(len(data), 40))
+                    data[at] = rng.choice((0x00, 0x7F, 0x80, 0xFF, rng.randrange(256)))
+                elif kind == 1:
+                    at = 8 * rng.randrange(len(data) // 8 - 1) + len(data) % 8
+                    value = rng.choice((-1.0, 0.0, math.nan, -0.0, math.inf, 1e-300))
+                    data[at : at + 8] = struct.pack("<d", value)
+                elif kind == 2:
+                    data = data[: rng.randrange(len(data))]
+                else:
+                    data += bytes([rng.randrange(256)])
+                got = rosbag.fast_ros1(conn.digest, bytes(data), bag_time_ns)
+                if got is not None:
+                    want = _reference(reader, conn, bytes(data), bag_time_ns)
+                    assert want is not None and _same(got, want), (conn.topic, kind, bytes(data).hex())
+                    altered += 1
+    assert checked == 6121 and altered > 1000
+    # a record whose type is not one of the two layouts is always left to rosbags
+    assert rosbag.fast_ros1("0" * 32, raw, bag_time_ns) is None

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import heapq
 import math
+import struct
 from collections import Counter
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
@@ -127,36 +128,85 @@ def odometry_from_ros(msg: Any, t: float) -> BagOdometry:
     )
 
 
-def _imu_part(value: Any, cov: Any) -> tuple[Any, Mat3 | None] | None:
-    """(value, covariance) of one Imu part; None when not provided (cov[0] == -1); cov None when all zero."""
-    c = _mat3(cov)
-    if c[0] == -1.0:
-        return None
-    return value, (None if all(x == 0.0 for x in c) else c)
-
-
 def imu_from_ros(msg: Any, t: float) -> ImuSample:
     """sensor_msgs/Imu -> ImuSample at time t (s); parts marked "not provided" (or a zero quaternion) -> None."""
+    return imu_sample(t, _quat(msg.orientation), _mat3(msg.orientation_covariance), _vec3(msg.angular_velocity),
+                      _mat3(msg.angular_velocity_covariance), _vec3(msg.linear_acceleration),
+                      _mat3(msg.linear_acceleration_covariance))
+
+
+def _cov_or_none(c: Mat3) -> Mat3 | None:
+    return None if all(x == 0.0 for x in c) else c
+
+
+def imu_sample(t: float, orientation_xyzw: Quat, orientation_cov: Mat3, gyro: Vec3, gyro_cov: Mat3, accel: Vec3,
+               accel_cov: Mat3) -> ImuSample:
+    """The ImuSample of a sensor_msgs/Imu's fields: a part whose covariance starts with -1 is not provided
+    (None), an all-zero covariance is unknown (value kept, covariance None), a zero quaternion is none."""
     orientation: Quat | None = None
-    orientation_cov: Mat3 | None = None
-    part = _imu_part(msg.orientation, msg.orientation_covariance)
-    if part is not None:
-        q = _quat(part[0])
+    ocov: Mat3 | None = None
+    if orientation_cov[0] != -1.0:
+        q = orientation_xyzw
         norm = math.sqrt(sum(x * x for x in q))
         if math.isfinite(norm) and norm > 1e-6:  # some drivers send (0, 0, 0, 0) instead of cov[0] = -1
             orientation = (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm)
-            orientation_cov = part[1]
-    gyro = _imu_part(msg.angular_velocity, msg.angular_velocity_covariance)
-    accel = _imu_part(msg.linear_acceleration, msg.linear_acceleration_covariance)
+            ocov = _cov_or_none(orientation_cov)
+    has_gyro, has_accel = gyro_cov[0] != -1.0, accel_cov[0] != -1.0
     return ImuSample(
         t=t,
         orientation_xyzw=orientation,
-        orientation_cov=orientation_cov,
-        angular_velocity_rps=_vec3(gyro[0]) if gyro is not None else None,
-        angular_velocity_cov=gyro[1] if gyro is not None else None,
-        linear_accel_mps2=_vec3(accel[0]) if accel is not None else None,
-        linear_accel_cov=accel[1] if accel is not None else None,
+        orientation_cov=ocov,
+        angular_velocity_rps=gyro if has_gyro else None,
+        angular_velocity_cov=_cov_or_none(gyro_cov) if has_gyro else None,
+        linear_accel_mps2=accel if has_accel else None,
+        linear_accel_cov=_cov_or_none(accel_cov) if has_accel else None,
     )
+
+
+# The ROS1 wire layouts of sensor_msgs/Imu and nav_msgs/Odometry, named by their md5sums (a ROS1 connection's
+# digest, which covers the whole definition, as ROS's own tools take it): decoded with struct straight from the
+# record into what rosbags' deserialize and the converters above make of it, in a tenth of the time. A message
+# that does not fit its layout exactly, or has a frame id that is not plain ASCII, goes through rosbags
+# (`fast_ros1` says None); tests/test_replay.py holds the two equal.
+_IMU_MD5 = "6a62c6daae103f4ff57a132d6f95cec2"
+_ODOMETRY_MD5 = "cd5e73d190d741a2f92e81eda573aca7"
+_ROS1_HEADER = struct.Struct("<IiII")  # seq, stamp sec (int32, as rosbags reads it), stamp nsec, frame_id length
+_U32 = struct.Struct("<I")
+_IMU_BODY = struct.Struct("<37d")  # orientation xyzw, its 9 covariances, angular velocity + 9, acceleration + 9
+_ODOMETRY_BODY = struct.Struct("<85d")  # position, orientation xyzw, 36 covariances, linear, angular, 36
+
+
+def fast_ros1(digest: str, raw: bytes | memoryview, bag_time_ns: int) -> tuple[float, Any] | None:
+    """(t, message) of a ROS1 Imu or Odometry record decoded with struct; None: leave it to rosbags."""
+    if digest != _IMU_MD5 and digest != _ODOMETRY_MD5:
+        return None
+    size = len(raw)
+    if size < 16:
+        return None
+    _, sec, nsec, n = _ROS1_HEADER.unpack_from(raw, 0)
+    pos = 16 + n
+    frame = bytes(raw[16:pos])
+    if pos > size or not frame.isascii():
+        return None
+    t = float(sec) + float(nsec) * 1e-9  # as stamp_s
+    if not t > 0.0:
+        t = bag_time_ns * 1e-9
+    if digest == _IMU_MD5:
+        if size != pos + _IMU_BODY.size:
+            return None
+        v = _IMU_BODY.unpack_from(raw, pos)
+        return t, imu_sample(t, v[0:4], v[4:13], v[13:16], v[16:25], v[25:28], v[28:37])
+    if pos + 4 > size:
+        return None
+    m = _U32.unpack_from(raw, pos)[0]
+    child = bytes(raw[pos + 4 : pos + 4 + m])
+    pos += 4 + m
+    if size != pos + _ODOMETRY_BODY.size or not child.isascii():
+        return None
+    v = _ODOMETRY_BODY.unpack_from(raw, pos)
+    return t, BagOdometry(t=t, frame_id=frame.decode(), child_frame_id=child.decode(), position_m=v[0:3],
+                          orientation_xyzw=v[3:7], pose_cov=v[7:43], linear_mps=v[43:46], angular_rps=v[46:49],
+                          twist_cov=v[49:85])
 
 
 COVARIANCE_TYPE_UNKNOWN = 0
@@ -322,19 +372,24 @@ def read_bag(
         heap: list[tuple[float, int, str, Any]] = []
         newest = -math.inf
         seq = 0
+        ros1 = not reader.is2
         for conn, bag_time_ns, raw in _until_damage(reader.messages(connections=connections), rep):
-            try:
-                ros = reader.deserialize(raw, conn.msgtype)
-                t = stamp_s(ros, bag_time_ns)
-                msg: Any
-                if conn.msgtype == ODOMETRY:
-                    msg = odometry_from_ros(ros, t)
-                elif conn.msgtype == IMU:
-                    msg = imu_from_ros(ros, t)
-                else:
-                    msg = gps_from_ros(ros, t, gps)
-            except (ValueError, AttributeError, TypeError):
-                msg = None  # a malformed message: skip it, count it
+            msg: Any = None
+            fast = fast_ros1(conn.digest, raw, bag_time_ns) if ros1 else None
+            if fast is not None:
+                t, msg = fast
+            else:
+                try:
+                    ros = reader.deserialize(raw, conn.msgtype)
+                    t = stamp_s(ros, bag_time_ns)
+                    if conn.msgtype == ODOMETRY:
+                        msg = odometry_from_ros(ros, t)
+                    elif conn.msgtype == IMU:
+                        msg = imu_from_ros(ros, t)
+                    else:
+                        msg = gps_from_ros(ros, t, gps)
+                except (ValueError, AttributeError, TypeError):
+                    msg = None  # a malformed message: skip it, count it
             if msg is None:
                 rep.skipped[conn.topic] += 1
                 continue
