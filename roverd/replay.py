@@ -695,13 +695,16 @@ def main(args: Any, config: Config, out: TextIO = sys.stdout) -> int:
     if not Path(args.log).exists():
         print(f"roverd replay: {args.log}: no such file", file=sys.stderr)
         return 2
-    # As the daemon does after start-up: what importing built (numba alone ~75k objects) is never scanned
-    # again by the collector, which the replay's millions of small allocations would otherwise trigger.
-    gc.collect()
-    gc.freeze()
     try:
         progress = sys.stderr if shown_at(getattr(args, "log_level", None)) else None
-        result = replay(args.log, config, args.fusion or None, progress=progress)
+        names = args.fusion or None
+        # As the daemon does after start-up: what importing built is never scanned again by the collector,
+        # neither during the replay nor in the final collection at exit, where numba's ~75k objects (loaded
+        # with the kernels the configurations need; unknown names are refused here) cost ~0.3 s of CPU.
+        gc.collect()
+        build_engines(config, names, compiled=True)
+        gc.freeze()
+        result = replay(args.log, config, names, progress=progress)
     except KeyError as exc:
         print(f"roverd replay: {_shorten(exc.args[0])}", file=sys.stderr)
         return 2
