@@ -59,8 +59,8 @@ def _shell_replay(argv: list[str], repeats: int) -> tuple[float, float]:
 _KERNELS = """
 import sys, time
 from roverd import config
-t = time.process_time()
 from roverd.nodes.fusion import build_engines
+t = time.process_time()
 build_engines(config.load(sys.argv[1], env={}) if len(sys.argv) > 1 else config.Config(), compiled=True)
 print(time.process_time() - t)
 """
