@@ -13,7 +13,8 @@
   was read): on a shared machine the wall time follows the load, the CPU time much less. `python -m
   bench.bench_daemon --startup` measures these three alone (READY over 5 starts against one `roverd sim`), with
   the machine's load beside them;
-- `roverd replay` of the 333 s field loop: wall time of the whole process (imports and all) as from a shell;
+- `roverd replay` of the 333 s field loop: wall time of the whole process (imports and all) as from a shell,
+  with its CPU time (user + system, its forked workers' included) and the 1-minute load average beside it;
 - the live fusion's CPU: the local and the global configuration fed the messages of a headless field loop and
   stepped at their 30 Hz, on the numpy planar filter (the daemon's) and the compiled one (replay's), as
   percent of one core.
@@ -299,10 +300,13 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
     with tempfile.TemporaryDirectory(prefix="bench_daemon_") as tmp:
         path = Path(tmp) / "loop.mcap"
         rec, fed = _record_loop(path, quick)
-        replay_s = _wall_s(["-m", "roverd", "replay", str(path)], 1 if quick else 3)
+        replay_s, replay_cpu_s = _wall_cpu_s(["-m", "roverd", "replay", str(path)], 1 if quick else 3)
     out["replay_loop_s"] = round(rec.duration_s, 1)
     out["replay_shell_wall_s"] = round(replay_s, 3)
+    out["replay_shell_cpu_s"] = round(replay_cpu_s, 3)
+    out["replay_shell_load_avg_1min"] = round(os.getloadavg()[0], 1)
     out["replay_x_real_time"] = round(rec.duration_s / replay_s, 1)
+    out["replay_cpu_x_real_time"] = round(rec.duration_s / replay_cpu_s, 1)
     numpy_pct = _fusion_cpu_pct(fed, rec.duration_s, compiled=False, repeats=1 if quick else 3)
     compiled_pct = _fusion_cpu_pct(fed, rec.duration_s, compiled=True, repeats=1 if quick else 3)
     out["fusion_2_configs_30hz_numpy_pct_of_core"] = round(numpy_pct, 2)
