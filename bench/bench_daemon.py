@@ -214,11 +214,6 @@ def _wall_cpu_s(argv: list[str], repeats: int) -> tuple[float, float]:
     return statistics.median(walls), statistics.median(cpus)
 
 
-def _wall_s(argv: list[str], repeats: int) -> float:
-    """Median wall time of `python ARGV` as from a shell (interpreter start-up included)."""
-    return _wall_cpu_s(argv, repeats)[0]
-
-
 def _record_loop(path: Path, quick: bool) -> Any:
     from roverd import config as config_mod
     from roverd.bus import Bus
