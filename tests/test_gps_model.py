@@ -146,7 +146,7 @@ def test_an_out_of_order_fix_is_ignored_and_the_bank_is_cheap() -> None:
     for k in range(200):
         model.fuse(50.0 + k, (0.1 * k, 0.0))
     per_fix_us = (time.perf_counter() - t0) / 200 * 1e6
-    assert per_fix_us < 2000  # ~200 us on a loaded 2-core machine; GPS comes at 1-10 Hz
+    assert per_fix_us < 2000  # 0.3-0.6 ms on a loaded 2-core machine; GPS comes at 1-10 Hz
 
 
 def test_offline_statistics_of_a_stationary_log() -> None:
@@ -157,3 +157,52 @@ def test_offline_statistics_of_a_stationary_log() -> None:
     ramp = np.c_[np.arange(30) * 0.1, np.zeros(30)]
     assert second_difference_sigma(ramp) == pytest.approx(0.0, abs=1e-12)
     assert structure_function(ramp, 3) == pytest.approx([0.0025, 0.01, 0.0225], rel=1e-9)  # mean of both axes
+
+
+def heading_drive(white: float, bias: float, tau: float, error_rad: float, seed: int, heading: bool,
+                  n: int = 330) -> tuple[float, float]:
+    """A 333 s loop dead-reckoned through a heading error_rad off, fixes at 1 Hz, the bank refining the
+    heading (heading=True) or not. (end position error of dead reckoning + the bank's offset (m), heading
+    error left at the end (rad))."""
+    rng = np.random.default_rng(seed)
+    model = GpsErrorModel()
+    truth, dr = np.zeros(2), np.zeros(2)
+    b = bias * rng.standard_normal(2)
+    a = math.exp(-1.0 / tau)
+    correction, o = 0.0, np.zeros(2)
+    for k in range(n):
+        if k:
+            # 0.37 m/s round a 20 m circle; dead reckoning turns each step by its heading's error
+            yaw = 0.37 * k / 20.0
+            step = 0.37 * np.array([math.cos(yaw), math.sin(yaw)])
+            truth = truth + step
+            e = error_rad - correction
+            dr = dr + np.array([math.cos(e) * step[0] + math.sin(e) * step[1],
+                                -math.sin(e) * step[0] + math.cos(e) * step[1]])
+            b = a * b + bias * math.sqrt(1.0 - a * a) * rng.standard_normal(2)
+        fix = truth + b + white * rng.standard_normal(2)
+        ox, oy, _ = model.fuse(float(k), (fix[0] - dr[0], fix[1] - dr[1]), (dr[0], dr[1]))
+        o = np.array([ox, oy])
+        if k == 0 and heading:
+            model.begin_heading(0.05**2, math.radians(1.0) ** 2 / 60.0)
+        delta, _ = model.take_heading()
+        correction += delta
+    return float(np.hypot(*(dr + o - truth))), error_rad - correction
+
+
+@pytest.mark.parametrize(("white", "bias", "tau"), FAMILIES)
+def test_the_bank_refines_a_heading_a_few_degrees_off(white: float, bias: float, tau: float) -> None:
+    """3 degrees of heading error turn dead reckoning by 5 cm per metre: with the heading state the bank
+    takes most of it out, and the end position is about as good as with the offset left to the odometry's
+    random walk (on a circle a constant rotation stays within 3 degrees x its 40 m diameter, so that random
+    walk absorbs much of it; on the simulator's loop the heading state is the better: docs/fusion.md)."""
+    with_heading, without, left = [], [], []
+    for seed in range(6):
+        e, d = heading_drive(white, bias, tau, math.radians(3.0), seed, heading=True)
+        with_heading.append(e)
+        left.append(abs(d))
+        without.append(heading_drive(white, bias, tau, math.radians(3.0), seed, heading=False)[0])
+    print(f"\nend error {np.mean(with_heading):.2f} m with the heading state, {np.mean(without):.2f} m without; "
+          f"heading error left {math.degrees(float(np.mean(left))):.2f} deg")
+    assert np.mean(left) < math.radians(1.5)
+    assert np.mean(with_heading) < 1.25 * np.mean(without)

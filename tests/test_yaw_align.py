@@ -89,3 +89,22 @@ def test_a_prior_that_agrees_with_the_fit_is_averaged_in_one_that_does_not_is_ig
     wrong = YawAligner(YawAlignParams(prior_rad=0.5))  # the phone turned round: the prior is far off
     _drive(wrong, 0.5 + 2.0, np.random.default_rng(11), seconds=60.0)
     assert abs(wrap(wrong.offset_rad - 2.5)) < math.radians(6.0)
+
+
+def test_a_refined_offset_is_no_longer_moved_by_the_window_and_the_lever_is_from_the_fit_s_centroid() -> None:
+    aligner = YawAligner(YawAlignParams())
+    rng = np.random.default_rng(5)
+    _drive(aligner, 1.0, rng, seconds=80.0)
+    assert aligner.aligned and aligner.fit is not None
+    # the handover variance: the fit's, floored at 0.05 rad (no prior hypothesis agrees with 1 rad)
+    assert aligner.start_variance() == pytest.approx(max(aligner.fit.sigma_rad, 0.05) ** 2)
+    now = aligner.position_now()
+    assert now is not None
+    lx, ly = aligner.lever_m()
+    assert (lx, ly) == pytest.approx((now[0] - aligner.fit.cx_m, now[1] - aligner.fit.cy_m))
+    assert 5.0 < math.hypot(lx, ly) < 40.0  # the robot at the window's end, its centroid half a window back
+    before = aligner.offset_rad
+    aligner.refine(0.02, 1e-4)
+    assert aligner.offset_rad == pytest.approx(wrap(before + 0.02)) and aligner.sigma_rad == pytest.approx(0.01)
+    _drive(aligner, 1.5, rng, seconds=60.0)  # the window would now see another offset: it no longer moves it
+    assert aligner.offset_rad == pytest.approx(wrap(before + 0.02))

@@ -86,7 +86,14 @@ class LearnedGpsModel:
 
 
 class GpsErrorModel:
-    """The multiple-model bank over (white sigma, bias sigma, tau); `fuse` once per fused fix."""
+    """The multiple-model bank over (white sigma, bias sigma, tau, q); `fuse` once per fused fix.
+
+    Each hypothesis' filter has five states: dead reckoning's offset o (x, y), the GPS bias b (x, y) and,
+    once `begin_heading` turns it on, the error delta (rad) of the heading dead reckoning is integrated
+    with. A heading that is delta off turns every dead-reckoned step: o then grows by delta J (step), J the
+    90-degree rotation, between fixes. Without it (delta's variance 0) the axes are independent and the
+    filter is the two-state one per axis.
+    """
 
     def __init__(self, params: GpsModelParams | None = None) -> None:
         p = params or GpsModelParams()
@@ -101,13 +108,16 @@ class GpsErrorModel:
         self._grid = grid
         n = len(grid)
         self._logw = np.full(n, -math.log(n))
-        # state per hypothesis and axis: o (offset) and b (bias); covariance shared by both axes
-        self._o = np.zeros((n, 2))
-        self._b = np.zeros((n, 2))
-        self._poo = np.full(n, _UNKNOWN_OFFSET_VAR)
-        self._pob = np.zeros(n)
-        self._pbb = self._sb2.copy()
+        # state per hypothesis: o (x, y), b (x, y), heading error delta; hypotheses last (vector operations
+        # over the bank per element of the small matrices)
+        self._x = np.zeros((5, n))
+        self._p = np.zeros((5, 5, n))
+        self._p[0, 0] = self._p[1, 1] = _UNKNOWN_OFFSET_VAR
+        self._p[2, 2] = self._p[3, 3] = self._sb2
         self._t: float | None = None
+        self._dr: tuple[float, float] | None = None  # dead reckoning at the last fix (m), for its steps
+        self._heading_q = 0.0  # delta's random walk (rad^2/s); 0 with the heading state off
+        self.heading_on = False
         self.fixes = 0
 
     @property
@@ -120,56 +130,86 @@ class GpsErrorModel:
         out: FloatArray = w / w.sum()
         return out
 
-    def _predict(self, t: float) -> bool:
+    def _predict(self, t: float, dr_xy: tuple[float, float] | None) -> bool:
         if self._t is not None:
             dt = t - self._t
             if dt < 0.0:
                 return False  # out of order: the model is a time series
             a = np.exp(-dt / self._tau)  # tau inf: 1 (and no bias to carry)
-            self._b *= a[:, None]
-            self._pbb = a * a * self._pbb + self._sb2 * (1.0 - a * a)
-            self._pob = a * self._pob
-            self._poo = self._poo + self._q * dt
+            x, p = self._x, self._p
+            x[2:4] *= a
+            p[2:4] *= a
+            p[:, 2:4] *= a
+            if self.heading_on and dr_xy is not None and self._dr is not None:
+                # o += delta J step: F = I + e_o (J step) e_delta'
+                jx, jy = -(dr_xy[1] - self._dr[1]), dr_xy[0] - self._dr[0]
+                x[0] += jx * x[4]
+                x[1] += jy * x[4]
+                p[0] += jx * p[4]
+                p[1] += jy * p[4]
+                p[:, 0] += jx * p[:, 4]
+                p[:, 1] += jy * p[:, 4]
+                p[4, 4] += self._heading_q * dt
+            grow = self._q * dt
+            p[0, 0] += grow
+            p[1, 1] += grow
+            fill = self._sb2 * (1.0 - a * a)
+            p[2, 2] += fill
+            p[3, 3] += fill
         self._t = t
+        if dr_xy is not None:
+            self._dr = dr_xy
         return True
 
-    def update(self, t: float, d_xy: tuple[float, float]) -> bool:
-        """One fix at time t (s): d = fix - dead-reckoned position (m, ENU-parallel axes); False if out of order."""
-        if not self._predict(t):
+    def update(self, t: float, d_xy: tuple[float, float], dr_xy: tuple[float, float] | None = None) -> bool:
+        """One fix at time t (s): d = fix - dead-reckoned position (m, ENU-parallel axes), dr_xy that dead
+        reckoning (m; its step since the last fix feeds the heading state); False if out of order."""
+        if not self._predict(t, dr_xy):
             return False
-        d = np.asarray(d_xy, dtype=np.float64)
-        y = d[None, :] - self._o - self._b  # (n, 2)
-        s = self._poo + 2.0 * self._pob + self._pbb + self._sw2
+        x, p = self._x, self._p
+        y0 = d_xy[0] - x[0] - x[2]
+        y1 = d_xy[1] - x[1] - x[3]
+        ph = p[:, 0:2] + p[:, 2:4]  # P H' (5, 2, n) for H = [I I 0]
+        s00 = ph[0, 0] + ph[2, 0] + self._sw2
+        s11 = ph[1, 1] + ph[3, 1] + self._sw2
+        s01 = ph[0, 1] + ph[2, 1]
+        det = s00 * s11 - s01 * s01
+        # S^-1 y and S^-1 as (2, n) and its three elements
+        i00, i11, i01 = s11 / det, s00 / det, -s01 / det
+        v0 = i00 * y0 + i01 * y1
+        v1 = i01 * y0 + i11 * y1
         if self.fixes > 0:  # the first fix only places the offset: every hypothesis explains it alike
-            ll = -0.5 * (np.einsum("ij,ij->i", y, y) / s + 2.0 * np.log(s))
+            ll = -0.5 * (y0 * v0 + y1 * v1 + np.log(det))
             logw = self._logw + ll
             logw -= logw.max()
             logw -= math.log(float(np.exp(logw).sum()))
             self._logw = np.maximum(logw, math.log(_WEIGHT_FLOOR / len(logw)))
-        ko = (self._poo + self._pob) / s
-        kb = (self._pob + self._pbb) / s
-        self._o += ko[:, None] * y
-        self._b += kb[:, None] * y
-        # P - K S K' for H = [1 1]
-        poo = self._poo - ko * ko * s
-        pob = self._pob - ko * kb * s
-        pbb = self._pbb - kb * kb * s
-        self._poo, self._pob, self._pbb = poo, pob, pbb
+        x += ph[:, 0] * v0 + ph[:, 1] * v1
+        # P - K (P H')' with K = P H' S^-1
+        k0 = ph[:, 0] * i00 + ph[:, 1] * i01
+        k1 = ph[:, 0] * i01 + ph[:, 1] * i11
+        p -= k0[:, None] * ph[None, :, 0] + k1[:, None] * ph[None, :, 1]
+        # kept symmetric: through the heading's coupling round-off otherwise grows into a covariance that
+        # is no longer positive (seen in low-noise hypotheses)
+        p += p.transpose(1, 0, 2)
+        p *= 0.5
         self.fixes += 1
         return True
 
-    def fuse(self, t: float, d_xy: tuple[float, float]) -> tuple[float, float, float]:
+    def fuse(self, t: float, d_xy: tuple[float, float],
+             dr_xy: tuple[float, float] | None = None) -> tuple[float, float, float]:
         """`update`, then the bank's offset of dead reckoning (m, per axis) and its variance (m^2 per axis).
 
         Dead reckoning + that offset is the bank's estimate of where the robot is; `pseudo_fix` turns it into
         what a global filter fuses. The variance mixes the hypotheses' (their spread included).
         """
-        if not self.update(t, d_xy):
+        if not self.update(t, d_xy, dr_xy):
             return math.nan, math.nan, math.inf
         w = self._weights()
-        o = w @ self._o
-        spread = float(np.dot(w, np.einsum("ij,ij->i", self._o - o, self._o - o))) / 2.0
-        return float(o[0]), float(o[1]), float(np.dot(w, self._poo)) + spread
+        oo = self._x[0:2]
+        o = oo @ w
+        spread = float(np.dot(w, (oo[0] - o[0]) ** 2 + (oo[1] - o[1]) ** 2)) / 2.0
+        return float(o[0]), float(o[1]), self.offset_variance() + spread
 
     def begin(self, offset_xy: tuple[float, float], variance_m2: float) -> None:
         """Before the first fix: where a mean of earlier fixes put dead reckoning (m; a datum window, a heading
@@ -179,19 +219,58 @@ class GpsErrorModel:
         per hypothesis o gets variance + sigma_b^2 and a covariance of -sigma_b^2 with b.
         """
         if self.fixes == 0:
-            self._o[:] = offset_xy
-            self._poo = max(variance_m2, 1e-6) + self._sb2
-            self._pob = -self._sb2.copy()
-            self._pbb = self._sb2.copy()
+            x, p = self._x, self._p
+            x[0], x[1] = offset_xy
+            p[0:4, 0:4] = 0.0
+            for i in (0, 1):
+                p[i, i] = max(variance_m2, 1e-6) + self._sb2
+                p[i, i + 2] = p[i + 2, i] = -self._sb2
+                p[i + 2, i + 2] = self._sb2
+
+    def begin_heading(self, variance_rad2: float, drift_rad2_per_s: float,
+                      lever_xy: tuple[float, float] = (0.0, 0.0)) -> None:
+        """Estimate the heading's error too, from now: its variance (rad^2), random walk (rad^2/s) and lever.
+
+        lever_xy (m): the robot's position now against the point the heading was fitted about (the centroid
+        of an alignment's fixes): a heading error delta has put the estimate delta J lever off, so o's
+        error is correlated with delta's by that. Call after `begin` (the first fix's offset) or later.
+        """
+        p = self._p
+        jl = np.array([-lever_xy[1], lever_xy[0]])
+        p[4] = 0.0
+        p[:, 4] = 0.0
+        p[4, 4] = variance_rad2
+        p[0:2, 4] = p[4, 0:2] = variance_rad2 * jl[:, None]
+        p[0:2, 0:2] += variance_rad2 * np.outer(jl, jl)[:, :, None]
+        self._x[4] = 0.0
+        self._heading_q = drift_rad2_per_s
+        self.heading_on = True
+
+    def take_heading(self) -> tuple[float, float]:
+        """The bank's heading correction (rad, weighted over the hypotheses) and its variance (rad^2).
+
+        The caller turns dead reckoning by it from now on; every hypothesis' delta is re-centred by it
+        (each is then the error left after the correction), to first order the same model.
+        """
+        if not self.heading_on:
+            return 0.0, 0.0
+        w = self._weights()
+        delta = self._x[4]
+        mean = float(w @ delta)
+        var = float(w @ (self._p[4, 4] + (delta - mean) ** 2))
+        self._x[4] -= mean
+        return mean, var
 
     def shift(self) -> None:
         """Dead reckoning's offset is unknown again (the map position was re-seeded)."""
-        self._poo = np.full_like(self._poo, _UNKNOWN_OFFSET_VAR)
-        self._pob = np.zeros_like(self._pob)
+        p = self._p
+        p[0:2] = 0.0
+        p[:, 0:2] = 0.0
+        p[0, 0] = p[1, 1] = _UNKNOWN_OFFSET_VAR
 
     def offset_variance(self) -> float:
         """The bank's variance of dead reckoning's offset per axis (m^2): the global position's."""
-        return float(np.dot(self._weights(), self._poo))
+        return float(np.dot(self._weights(), 0.5 * (self._p[0, 0] + self._p[1, 1])))
 
     def learned(self) -> LearnedGpsModel:
         """The weighted model (sigmas as RMS over the weights, tau as a geometric mean over correlated ones)."""

@@ -44,6 +44,8 @@ class RotationFit:
     ty_m: float
     residual_sigma_m: float
     inliers: int
+    cx_m: float = 0.0  # the fixes' centroid (m): the point the fit pivots about
+    cy_m: float = 0.0
 
 
 def _fit_once(p: np.ndarray, g: np.ndarray) -> RotationFit | None:
@@ -67,7 +69,7 @@ def _fit_once(p: np.ndarray, g: np.ndarray) -> RotationFit | None:
     # 3 parameters (angle, tx, ty) from 2n values
     sigma = math.sqrt(float(np.sum(rx * rx + ry * ry)) / max(2 * n - 3, 1))
     # var(angle) = sigma^2 / sum |pc|^2 (Gauss-Newton at the optimum)
-    return RotationFit(angle, sigma / math.sqrt(spread), tx, ty, sigma, n)
+    return RotationFit(angle, sigma / math.sqrt(spread), tx, ty, sigma, n, float(gm[0]), float(gm[1]))
 
 
 def fit_rotation(p: np.ndarray, g: np.ndarray, outlier_sigmas: float = 3.5) -> RotationFit | None:
@@ -121,6 +123,9 @@ class YawAligner:
         self.sigma_rad = params.prior_sigma_rad if self.aligned else math.pi
         # once known: the offset the fits alone follow, and its variance (the prior is applied on top)
         self._track, self._track_var = self.offset_rad, self.sigma_rad**2
+        # once something else refines the known offset (`refine`: the GPS model's heading state), the
+        # window's fits no longer move it
+        self.refined = False
 
     def add_motion(self, t: float, v_forward_mps: float, yaw_rad: float) -> None:
         """A forward speed (m/s) at time t (s) and the IMU's latest yaw (rad, its own reference)."""
@@ -150,7 +155,7 @@ class YawAligner:
             pts.popleft()
         if len(pts) < _MIN_POINTS or pts[-1][0] - pts[0][0] < self.p.min_distance_m:
             return False
-        if self.aligned and self._s - self._last_fit_s < _REFIT_EVERY_M:
+        if self.aligned and (self.refined or self._s - self._last_fit_s < _REFIT_EVERY_M):
             return False
         self._last_fit_s = self._s
         a = np.array(pts)
@@ -201,6 +206,31 @@ class YawAligner:
         # the product of the two Gaussians
         var = 1.0 / (1.0 / var0 + 1.0 / fit_var)
         return wrap(p.prior_rad + var / fit_var * d), math.sqrt(var)
+
+    def start_variance(self) -> float:
+        """The known offset's variance (rad^2) for a filter that refines it from here: the fit's (floored as
+        when tracking: a window's fit is no better than the GPS error's wander over it allows) with the
+        prior's hypothesis if it agrees; the prior's own when it was taken as true."""
+        f = self.fit
+        if f is None:
+            return self.sigma_rad**2
+        _, sigma = self._with_prior(f.angle_rad, max(f.sigma_rad**2, _FIT_FLOOR_RAD**2))
+        return sigma * sigma
+
+    def lever_m(self) -> tuple[float, float]:
+        """The robot now against the last fit's pivot, the centroid of its fixes (m; 0 without a fit): an
+        offset error e puts the fitted position e J lever off."""
+        now, f = self.position_now(), self.fit
+        if now is None or f is None:
+            return 0.0, 0.0
+        return now[0] - f.cx_m, now[1] - f.cy_m
+
+    def refine(self, delta_rad: float, variance_rad2: float) -> None:
+        """Turn the known offset by delta (rad) with this variance (rad^2): another estimator owns it now."""
+        self.refined = True
+        self.offset_rad = wrap(self.offset_rad + delta_rad)
+        self.sigma_rad = math.sqrt(max(variance_rad2, 0.0))
+        self._track, self._track_var = self.offset_rad, variance_rad2
 
     def position_now(self) -> tuple[float, float] | None:
         """Where the last fit puts the robot now, in the fixes' frame (m); None before a fit."""

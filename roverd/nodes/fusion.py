@@ -362,10 +362,23 @@ class FusionEngine:
         prior = 0.5 * float(p[S.X, S.X] + p[S.Y, S.Y])
         # the bank starts where the filter is (the datum or the heading fit placed it), not from nothing
         start_var = self._start_var if self._start_var is not None else prior
-        self.gps_model.begin((float(x[S.X]) - self._dr[0], float(x[S.Y]) - self._dr[1]), start_var)
-        ox, oy, target_var = self.gps_model.fuse(t, (float(pos[0]) - self._dr[0], float(pos[1]) - self._dr[1]))
+        model, aligner = self.gps_model, self.aligner
+        model.begin((float(x[S.X]) - self._dr[0], float(x[S.Y]) - self._dr[1]), start_var)
+        if aligner is not None and aligner.aligned and not model.heading_on:
+            # From here the bank refines the known heading offset with the GPS error it models (the window's
+            # fit alone takes a wandering bias for a rotation): its error turns every dead-reckoned step.
+            heading_var = aligner.start_variance()
+            model.begin_heading(heading_var, aligner.p.drift_rad_per_sqrt_s**2, aligner.lever_m())
+            aligner.refine(0.0, heading_var)
+        ox, oy, target_var = model.fuse(t, (float(pos[0]) - self._dr[0], float(pos[1]) - self._dr[1]),
+                                        (self._dr[0], self._dr[1]))
         if not math.isfinite(target_var):
             return pos, cov * UNKNOWN_POSITION_VAR_M2  # out of order: as good as no fix
+        if aligner is not None and model.heading_on:
+            # the bank's estimate turns the heading from now on (the IMU yaw the map fuses, dead reckoning)
+            delta, heading_var = model.take_heading()
+            aligner.refine(delta, heading_var)
+            self.heading_offset_rad = aligner.offset_rad
         zx, zy, var, raised = pseudo_fix((float(x[S.X]), float(x[S.Y])), prior,
                                          (self._dr[0] + ox, self._dr[1] + oy), target_var)
         # The pseudo-fix places the position only: its covariance with the other states is cleared first (the
@@ -478,6 +491,8 @@ class FusionEngine:
                     self.fix_log.append((fix.t, fix.lat_deg, fix.lon_deg, True))
                 fit = self.aligner.fit
                 self._start_var = fit.residual_sigma_m**2 / max(fit.inliers, 1)  # the fit's translation
+                if self.gps_model is not None:
+                    self.aligner.refined = True  # the bank refines the offset from the next fix (_fused_fix)
                 return [self._aligned_pose(name, fix, config, float(pos[2]), prior, state)]
         if self._datum_t0 is not None:
             # Refining the datum: where each fix lands relative to where odometry and IMU put the robot. Over
