@@ -9,10 +9,11 @@ dead reckoning: each fix gives d = fix - dead-reckoned position (ENU-parallel, m
                              b: the GPS's correlated error, Gauss-Markov (sigma_b, tau)
                              w: the GPS's white error (sigma_w)
 
-A bank of two-state Kalman filters over a fixed grid of (sigma_w, sigma_b, tau, q) hypotheses runs on that
-series; each hypothesis is weighted by the likelihood of its innovations (multiple-model adaptive
-estimation). The covariance of a hypothesis' filter does not depend on the data, so one covariance serves
-both axes, and the whole bank is a handful of numpy operations on arrays of the grid's size per fix.
+A bank of Kalman filters over a fixed grid of (sigma_w, sigma_b, tau, q) hypotheses runs on that series;
+each hypothesis is weighted by the likelihood of its innovations (multiple-model adaptive estimation). Once
+the heading is known (`begin_heading`) each filter also estimates the heading's error delta, which turns
+every dead-reckoned step (o grows by delta J step), and the caller turns its heading by the bank's estimate
+(`take_heading`). The whole bank is a few dozen numpy operations on arrays of the grid's size per fix.
 
 How a global filter uses it: the bank's estimate of the robot is dead reckoning + o, with the variance of
 o's error; on synthetic series its end error is within a few percent of the same bank told the true model (a
