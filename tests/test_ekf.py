@@ -21,7 +21,8 @@ from roverd.core.ekf import (
     motion_model,
     wrap_angle,
 )
-from roverd.core.ekf2d import PLANAR, Ekf2d
+from roverd.core.ekf2d import CONVERSIONS, PLANAR, Ekf2d, planar_measurement
+from roverd.core.fusion_history import FusionHistory
 from roverd.core.measurement import (
     DifferentialCovariance,
     ImuParams,
@@ -280,6 +281,69 @@ def test_2d_path_equals_full_model_in_two_d_mode(seed: int, dynamic: bool) -> No
     planar = np.ix_(PLANAR, PLANAR)
     np.testing.assert_allclose(fast.state, full.state, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(fast.covariance[planar], full.covariance[planar], rtol=1e-8, atol=1e-12)
+
+
+def _fresh(m: Measurement) -> Measurement:
+    """The same measurement as a new object with its own arrays (nothing cached for it)."""
+    return Measurement(m.t, m.vector.copy(), m.covariance.copy(), m.update_mask, m.mahalanobis_threshold, m.gate,
+                       m.source)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_planar_conversion_of_finite_measurements_equals_the_entry_by_entry_reference(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    ms = _random_measurements(rng, 60)
+    # non-finite entries the reference treats one by one: an off-diagonal inf (zeroed), an inf variance and a
+    # NaN value (left out), a sum of finite entries that overflows
+    for k, (i, j, v) in enumerate([(S.VX, S.VYAW, math.inf), (S.YAW, S.YAW, math.inf), (S.X, S.Y, 1.7e308)]):
+        cov = ms[k].covariance.copy()
+        cov[i, j] = cov[j, i] = v
+        mask = list(ms[k].update_mask)
+        mask[i] = mask[j] = mask[S.Y] = True
+        ms[k] = Measurement(ms[k].t, ms[k].vector, cov, tuple(mask), ms[k].mahalanobis_threshold, ms[k].gate)
+    vec = ms[3].vector.copy()
+    vec[S.YAW] = np.nan
+    mask = list(ms[3].update_mask)
+    mask[S.YAW] = True
+    ms[3] = Measurement(ms[3].t, vec, ms[3].covariance, tuple(mask))
+    finite = 0
+    for m in ms:
+        with np.errstate(over="ignore"):  # the overflowing sum, on purpose
+            fast, ref = planar_measurement(m, 1e-9), planar_measurement(m, 1e-9, reference=True)
+        assert fast.idx.tolist() == ref.idx.tolist()
+        assert fast.z.tobytes() == ref.z.tobytes() and fast.r.tobytes() == ref.r.tobytes()  # bit for bit
+        assert (fast.yaw_at, fast.gate_sq, fast.h.tolist()) == (ref.yaw_at, ref.gate_sq, ref.h.tolist())
+        assert np.all(np.isfinite(fast.z)) and np.all(np.isfinite(fast.r))
+        finite += bool(np.all(np.isfinite(m.vector)) and np.all(np.isfinite(m.covariance)))
+    assert finite > 30  # most took the fast path
+
+
+def test_filters_that_share_conversions_equal_one_that_converts_every_measurement() -> None:
+    # The live node's local and global filter fuse the same Measurement objects and a rewind replays them:
+    # the planar part is converted once and shared. Bit for bit what fresh conversions give.
+    rng = np.random.default_rng(11)
+    params = EkfParams(two_d_mode=True)
+    ms = _random_measurements(rng, 300)
+    alone, first, second = Ekf2d(params), Ekf2d(params), Ekf2d(params)
+    replayed = FusionHistory(Ekf2d(params), 0.5)
+    for m in ms:
+        assert alone.process(_fresh(m)) == first.process(m) == second.process(m)
+    # late by up to 0.3 s: every rewind runs the later measurements through the filter again
+    late = sorted(ms, key=lambda m: m.t + (0.3 if rng.random() < 0.3 else 0.0))
+    unshared = FusionHistory(Ekf2d(params), 0.5)
+    for m in late:
+        replayed.process(m)
+        unshared.process(_fresh(m))
+    assert replayed.rewinds > 20
+    for f in (first, second):
+        assert f.planar_state.tobytes() == alone.planar_state.tobytes()
+        assert f.covariance.tobytes() == alone.covariance.tobytes()
+    a, b = replayed.filter, unshared.filter
+    assert isinstance(a, Ekf2d) and isinstance(b, Ekf2d)
+    assert a.planar_state.tobytes() == b.planar_state.tobytes() and a.covariance.tobytes() == b.covariance.tobytes()
+    with pytest.raises(ValueError, match="read-only"):  # shared: no filter may write them
+        CONVERSIONS.get(ms[-1], params.variance_floor).z[0] = 0.0
 
 
 def test_2d_path_refuses_cross_terms_it_cannot_represent() -> None:

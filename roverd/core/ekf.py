@@ -81,8 +81,10 @@ _EYES = [np.eye(n) for n in range(STATE_SIZE + 1)]
 MAX_VARIANCE = 1e12  # any state's variance (m^2, rad^2, ...): far above anything physical, far below overflow
 
 
-def ensure_psd(p: FloatArray, floor: float) -> FloatArray:
+def ensure_psd(p: FloatArray, floor: float, floor_eye: FloatArray | None = None) -> FloatArray:
     """P itself when positive semi-definite (to the variance floor); else P with negative eigenvalues cut to 0.
+
+    floor_eye: the identity times floor, if the caller keeps one (one array operation less per call).
 
     The Joseph form keeps P PSD in exact arithmetic, but with a condition number near 1e15 (huge unobserved
     variances next to measured ones at the floor) rounding can leave an eigenvalue below zero. A Cholesky
@@ -91,7 +93,7 @@ def ensure_psd(p: FloatArray, floor: float) -> FloatArray:
     # numpy's cholesky (~20 us here, ~8x scipy's raw LAPACK call) keeps scipy.linalg (~20 MB resident) out of
     # the live daemon; replay and headless runs take the compiled paths, which factor in numba.
     try:
-        np.linalg.cholesky(p + _EYES[p.shape[0]] * floor)
+        np.linalg.cholesky(p + (_EYES[p.shape[0]] * floor if floor_eye is None else floor_eye))
         return p
     except np.linalg.LinAlgError:
         pass
@@ -126,15 +128,17 @@ def inv_spd(s: FloatArray) -> FloatArray:
     n = s.shape[0]
     if n == 1:
         return np.array([[1.0 / s[0, 0]]])
+    # the entries as Python floats: the same IEEE double arithmetic as numpy's scalars, a tenth of the cost
     if n == 2:
-        a, b, d = s[0, 0], 0.5 * (s[0, 1] + s[1, 0]), s[1, 1]
+        (a, b01), (b10, d) = s.tolist()
+        b = 0.5 * (b01 + b10)
         det = a * d - b * b
         if det > 0.0:
             inv2: FloatArray = np.array([[d, -b], [-b, a]]) / det
             return inv2
     elif n == 3:
-        a, b, c = s[0, 0], 0.5 * (s[0, 1] + s[1, 0]), 0.5 * (s[0, 2] + s[2, 0])
-        d, e, f = s[1, 1], 0.5 * (s[1, 2] + s[2, 1]), s[2, 2]
+        (a, s01, s02), (s10, d, s12), (s20, s21, f) = s.tolist()
+        b, c, e = 0.5 * (s01 + s10), 0.5 * (s02 + s20), 0.5 * (s12 + s21)
         c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
         det = a * c00 + b * c01 + c * c02
         if det > 0.0:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -55,21 +55,112 @@ _FLAT_PLANAR = (PLANAR[:, None] * STATE_SIZE + PLANAR[None, :]).ravel()  # the 8
 _PUBLISHED_PLANAR = np.array([0, 1, PLANAR_SIZE, PLANAR_SIZE + 1, 2 * (PLANAR_SIZE + 1)])  # xx xy yx yy yaw-yaw
 
 
-_Layout = tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]
+class _Layout(NamedTuple):
+    """Where the entries a 15-entry update mask selects are, in the planar state and in a Measurement."""
+
+    keep: NDArray[np.intp]  # planar indices measured
+    full: NDArray[np.intp]  # their full-state indices
+    variances: NDArray[np.intp]  # flat indices of their variances in a 15x15 covariance
+    block: NDArray[np.intp]  # flat indices of their rows' and columns' block in a 15x15 covariance, row-major
+    yaw_at: int  # position of the yaw among them, -1 when it is not measured
+    h: FloatArray  # the measurement matrix H: row k has a 1 at planar index keep[k]
+
+
 # Measurements come with a handful of distinct masks; their index arrays are computed once.
 _LAYOUTS: dict[tuple[bool, ...], _Layout] = {}
 
 
 def _layout(mask: tuple[bool, ...]) -> _Layout:
-    """(planar indices, full-state indices, flat indices of their variances) a 15-entry mask selects."""
+    """The layout of the planar entries a 15-entry mask selects."""
     layout = _LAYOUTS.get(mask)
     if layout is None:
         keep = [k for k, f in enumerate(_PLANAR_LIST) if mask[f]]
         full = [_PLANAR_LIST[k] for k in keep]
-        layout = _LAYOUTS[mask] = (np.array(keep, dtype=np.int64), np.array(full, dtype=np.int64),
-                                   np.array([f * (STATE_SIZE + 1) for f in full], dtype=np.intp))
+        layout = _LAYOUTS[mask] = _Layout(
+            np.array(keep, dtype=np.int64), np.array(full, dtype=np.int64),
+            np.array([f * (STATE_SIZE + 1) for f in full], dtype=np.intp),
+            np.array([i * STATE_SIZE + j for i in full for j in full], dtype=np.intp),
+            keep.index(PYAW) if PYAW in keep else -1, _EYE8[keep])
     return layout
-_IS_YAW = np.arange(PLANAR_SIZE) == 2
+
+
+class PlanarMeasurement(NamedTuple):
+    """The planar part of a Measurement: what a correction reads of it."""
+
+    idx: NDArray[np.intp]  # planar indices measured (NaN/inf values and variances left out)
+    z: FloatArray  # their values
+    r: FloatArray  # their covariance: non-finite entries 0, variances |v| raised to the variance floor
+    yaw_at: int  # position of the yaw in idx, -1 when it is not measured
+    h: FloatArray  # the measurement matrix: row k has a 1 at planar index idx[k]
+    gate_sq: float  # squared Mahalanobis distance at or above which the measurement is rejected
+
+
+def planar_measurement(m: Measurement, variance_floor: float, reference: bool = False) -> PlanarMeasurement:
+    """The planar part of a measurement, NaN/inf values and variances left out.
+
+    reference: always the general conversion (entry by entry), which the all-finite fast path equals
+    (tests/test_ekf.py holds the two equal).
+    """
+    layout = _layout(m.update_mask)
+    idx, fidx = layout.keep, layout.full
+    vec = m.vector
+    r_full = m.covariance
+    zs = vec.take(fidx)
+    r_s = r_full.take(layout.block)
+    if not reference and math.isfinite(float(zs.sum() + r_s.sum())):
+        # every value and every entry of the block is finite (a sum of finite values that overflows lands in
+        # the general case below, which gives the same): nothing is left out, nothing zeroed
+        n = idx.size
+        r_s = r_s.reshape(n, n)
+        r_s.flat[:: n + 1] = np.maximum(np.abs(r_s.diagonal()), variance_floor)
+        return PlanarMeasurement(idx, zs, r_s, layout.yaw_at, layout.h,
+                                 gate_threshold_sq(m.gate, m.mahalanobis_threshold, n))
+    if not math.isfinite(float(zs.sum() + r_full.take(layout.variances).sum())):
+        # some value or variance is NaN/inf: leave those entries out
+        ok = (np.isfinite(zs) & np.isfinite(r_full.take(layout.variances))).nonzero()[0]
+        idx, fidx, zs = idx.take(ok), fidx.take(ok), zs.take(ok)
+    at = np.flatnonzero(idx == PYAW)
+    return PlanarMeasurement(idx, zs, measured_covariance(r_full, fidx, variance_floor),
+                             int(at[0]) if at.size else -1, _EYE8[idx],
+                             gate_threshold_sq(m.gate, m.mahalanobis_threshold, idx.size))
+
+
+class PlanarConversions:
+    """The planar part of each measurement, made once and shared by every Ekf2d of the process.
+
+    The live node fuses most measurements in two filters (the local and the global configuration share a
+    wheel twist, or an IMU sample that does not depend on the filter state), and a rewind runs every
+    measurement after a late one through its filter again: each would take the same entries out of the same
+    15-vector and 15x15 covariance. A Measurement is frozen and nothing writes its arrays once it is built, so
+    its identity stands for its content; an entry holds its measurement, so an id is never reused while it is
+    cached, and its arrays are read-only. Two generations of `size` entries (O(1) eviction, as
+    SharedConversions): a hit comes within the history's length (about a second of measurements).
+    """
+
+    def __init__(self, size: int = 256) -> None:
+        self._size = size
+        self._new: dict[tuple[int, float], tuple[Measurement, PlanarMeasurement]] = {}
+        self._old: dict[tuple[int, float], tuple[Measurement, PlanarMeasurement]] = {}
+
+    def get(self, m: Measurement, variance_floor: float) -> PlanarMeasurement:
+        """The planar part of m with this variance floor, converted on the first call."""
+        key = (id(m), variance_floor)
+        entry = self._new.get(key) or self._old.get(key)
+        if entry is not None and entry[0] is m:
+            return entry[1]
+        planar = planar_measurement(m, variance_floor)
+        planar.z.flags.writeable = False
+        planar.r.flags.writeable = False
+        planar.h.flags.writeable = False
+        if len(self._new) >= self._size:
+            self._old, self._new = self._new, {}
+        self._new[key] = (m, planar)
+        return planar
+
+
+CONVERSIONS = PlanarConversions()
+
+
 
 
 @lru_cache(maxsize=256)
@@ -130,6 +221,7 @@ class Ekf2d(Rewindable):
         self._t: float | None = None
         self._initialized = False
         self._eye = np.eye(PLANAR_SIZE)
+        self._floor_eye = self._eye * params.variance_floor  # what ensure_psd adds before its Cholesky check
 
     @property
     def params(self) -> EkfParams:
@@ -159,10 +251,7 @@ class Ekf2d(Rewindable):
                 self._jit.predict(x, p, self._q, t - self._t, self._params.dynamic_process_noise_covariance,
                                   MAX_VARIANCE)
             else:
-                snap = self.snapshot()
-                self.predict(t)
-                x, p = self._x, self._p
-                self.restore(snap)
+                x, p = self._predicted(t - self._t)
         px, py, yaw, vx, vy, vyaw, ax, ay = x.tolist()
         p00, p01, p10, p11, pyaw = p.take(_PUBLISHED_PLANAR).tolist()
         return ([px, py, 0.0, 0.0, 0.0, yaw, vx, vy, 0.0, 0.0, 0.0, vyaw, ax, ay, 0.0],
@@ -194,6 +283,11 @@ class Ekf2d(Rewindable):
                               MAX_VARIANCE)
             self._t = t
             return
+        self._x, self._p = self._predicted(dt)
+        self._t = t
+
+    def _predicted(self, dt: float) -> tuple[FloatArray, FloatArray]:
+        """(x, P) predicted dt > 0 seconds ahead on the numpy path, the filter left as it is."""
         q = self._q
         if self._params.dynamic_process_noise_covariance:
             # |twist|^2 scales the pose block (x, y, yaw here); the pinned velocities are 0.
@@ -202,28 +296,13 @@ class Ekf2d(Rewindable):
             q[0:3, 0:3] *= speed_sq
         j, x = planar_motion_model(self._x, dt)
         x[_YAW2] = wrap_angle(float(x[_YAW2]))
-        self._x = x
         # P = J P J' + Q dt
         p = j @ self._p @ j.T
         p += dt * q
-        self._p = cap_variances(0.5 * (p + p.T))  # keep exact symmetry against rounding; Ekf's variance cap
-        self._t = t
-
-    def _planar(self, m: Measurement) -> tuple[NDArray[np.intp], FloatArray, FloatArray]:
-        """(planar indices measured, values, covariance) of a measurement, NaN/inf left out."""
-        idx, fidx, dflat = _layout(m.update_mask)
-        vec = m.vector
-        r_full = m.covariance
-        zs = vec.take(fidx)
-        if not math.isfinite(float(zs.sum() + r_full.take(dflat).sum())):
-            # some value or variance is NaN/inf: leave those entries out
-            ok = (np.isfinite(zs) & np.isfinite(r_full.take(dflat))).nonzero()[0]
-            idx, fidx, zs = idx.take(ok), fidx.take(ok), zs.take(ok)
-        r = measured_covariance(r_full, fidx, self._params.variance_floor)
-        return idx, zs, r
+        return x, cap_variances(0.5 * (p + p.T))  # keep exact symmetry against rounding; Ekf's variance cap
 
     def _initialize(self, m: Measurement) -> None:
-        idx, z, _ = self._planar(m)
+        idx, z = CONVERSIONS.get(m, self._params.variance_floor)[:2]
         self._x[idx] = z
         # as Ekf: the measured covariance is copied as it is (no floor), NaN entries as 0
         full_idx = PLANAR[idx]
@@ -253,7 +332,8 @@ class Ekf2d(Rewindable):
 
     def _kernel(self, fn: Any, m: Measurement, predict_args: tuple[Any, ...]) -> bool | None:
         """Run a compiled correct (or process); None when S was singular and the numpy path must decide."""
-        keep, full, _ = _layout(m.update_mask)
+        layout = _layout(m.update_mask)
+        keep, full = layout.keep, layout.full
         gate = _gate_table(m.gate, m.mahalanobis_threshold)
         floor = self._params.variance_floor
         try:
@@ -282,31 +362,32 @@ class Ekf2d(Rewindable):
         return self._correct_numpy(m)
 
     def _correct_numpy(self, m: Measurement) -> bool:
-        idx, z, r_s = self._planar(m)
-        if idx.size == 0:
+        planar = CONVERSIONS.get(m, self._params.variance_floor)
+        if planar.idx.size == 0:
             # Ekf in two_d_mode still fuses the pinned zeros (which leave the planar block alone): accepted
             return True
-        return self._correct_planar(idx, z, r_s, gate_threshold_sq(m.gate, m.mahalanobis_threshold, idx.size))
+        return self._correct_planar(planar)
 
-    def _correct_planar(self, idx: NDArray[np.intp], z: FloatArray, r_s: FloatArray, gate_sq: float) -> bool:
-        y = z - self._x.take(idx)
-        yaw_at = _IS_YAW.take(idx)
-        if yaw_at.any():
-            y[yaw_at] = (y[yaw_at] + math.pi) % (2.0 * math.pi) - math.pi
+    def _correct_planar(self, m: PlanarMeasurement) -> bool:
+        idx, r_s = m.idx, m.r
+        x0, p0 = self._x, self._p
+        y = m.z - x0.take(idx)
+        if m.yaw_at >= 0:
+            y[m.yaw_at] = wrap_angle(float(y[m.yaw_at]))
         # K = P H' (H P H' + R)^-1
-        pht = self._p.take(idx, 1)
+        pht = p0.take(idx, 1)
         s_inv = inv_spd(pht.take(idx, 0) + r_s)
         sy = s_inv @ y
-        if float(y @ sy) >= gate_sq:
+        if float(y @ sy) >= m.gate_sq:
             return False
         k_gain = pht @ s_inv
-        x = self._x + pht @ sy
-        # Joseph form: P = (I - KH) P (I - KH)' + K R K' (as Ekf: the short form can lose definiteness)
-        a = _EYE8.copy()
-        a[:, idx] -= k_gain
-        p = a @ self._p @ a.T
+        x = x0 + pht @ sy
+        # Joseph form: P = (I - KH) P (I - KH)' + K R K' (as Ekf: the short form can lose definiteness). K H
+        # has K's columns at the measured indices and zeros elsewhere, exactly (one product by 1 per entry).
+        a = _EYE8 - k_gain @ m.h
+        p = a @ p0 @ a.T
         p += k_gain @ r_s @ k_gain.T
-        self._p = ensure_psd(0.5 * (p + p.T), self._params.variance_floor)
-        x[_YAW2] = (x[_YAW2] + math.pi) % (2.0 * math.pi) - math.pi
+        self._p = ensure_psd(0.5 * (p + p.T), self._params.variance_floor, self._floor_eye)
+        x[_YAW2] = wrap_angle(float(x[_YAW2]))
         self._x = x
         return True
