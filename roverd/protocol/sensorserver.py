@@ -230,6 +230,11 @@ def _reject_constant(name: str) -> float:
     raise _Bad(RejectReason.NON_FINITE, f"literal {name}")
 
 
+# json.loads with any keyword builds a JSONDecoder (and its scanner) per call; the phone sends ~150 messages a
+# second, so one decoder is kept. Stateless between calls: the same as json.loads(text, parse_constant=...).
+_JSON = json.JSONDecoder(parse_constant=_reject_constant)
+
+
 def _number(obj: dict[str, object], key: str) -> float:
     v = obj[key]
     if isinstance(v, bool):
@@ -292,7 +297,7 @@ def _parse(data: bytes | str) -> dict[str, object]:
         if len(text) * 4 > MAX_MESSAGE_BYTES and len(text.encode("utf-8", "surrogatepass")) > MAX_MESSAGE_BYTES:
             raise _Bad(RejectReason.TOO_LARGE, f"over {MAX_MESSAGE_BYTES} bytes")
     try:
-        obj = json.loads(text, parse_constant=_reject_constant)
+        obj = _JSON.decode(text)
     except _Bad:
         raise
     except (ValueError, RecursionError) as exc:
