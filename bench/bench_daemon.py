@@ -6,7 +6,8 @@
   and its CPU over the window, medians of 3 (1 with --quick);
 - side by side, a bare `import asyncio, aiohttp` process (BASELINE below) holding the same 2 WebSocket
   connections and sending each a JSON text of the size and at the rate the daemon's clients received: the
-  ratio is what the rover's code costs above the web stack it stands on;
+  ratio is what the rover's code costs above the web stack it stands on; of the daemon's CPU, the fusion node's
+  own share (the CPU it logs per 30 s period, so not with --quick's 10 s) and the rest;
 - start to READY: from spawning `roverd run` to its `event=serving` line (the HTTP server starts last);
 - `roverd --help` and `roverd config check etc/roverd.toml`: wall time of the whole process, as from a shell;
 - `roverd replay` of the 333 s field loop: wall time of the whole process (imports and all) as from a shell;
@@ -18,7 +19,9 @@
 from __future__ import annotations
 
 import asyncio
+import math
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -143,6 +146,11 @@ def _daemon_once(seconds: float) -> dict[str, float]:
         ws_url = f"{url.replace('http', 'ws', 1)}api/ws?token={token}"
         out = asyncio.run(_hold(ws_url, seconds, daemon.proc.pid))
         out["ready_s"] = ready_s
+        # the fusion node's own CPU (its thread's, over each of its 30 s count periods): the share of the total
+        # that is the filters' work, the rest being links, nodes, API and the event loop
+        shares = [float(m.group(1)) for line in daemon.lines
+                  if (m := re.search(r"event=fusion_counts .*cpu_pct=(\S+)", line))]
+        out["fusion_cpu_pct"] = statistics.median(shares) if shares else math.nan
         return out
     finally:
         if daemon is not None:
@@ -233,6 +241,8 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         "baseline_cpu_pct_of_core": round(med(base_runs, "cpu_pct"), 2),
         "ratio_cpu_daemon_to_baseline": round(med(daemon_runs, "cpu_pct") / max(med(base_runs, "cpu_pct"), 1e-3),
                                               1),
+        "daemon_fusion_cpu_pct_of_core": round(med(daemon_runs, "fusion_cpu_pct"), 2),
+        "daemon_other_cpu_pct_of_core": round(med(daemon_runs, "cpu_pct") - med(daemon_runs, "fusion_cpu_pct"), 2),
         "state_msg_hz_per_client": round(med(daemon_runs, "msg_hz"), 1),
         "state_msg_bytes": int(med(daemon_runs, "msg_bytes")),
         "ready_s": round(med(daemon_runs, "ready_s"), 3),
