@@ -55,6 +55,29 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     gc.freeze()
 
 
+# The files that take longest, longest first (as `--durations` measured them on 2 cores). `make test`'s xdist
+# hands whole files to the two workers in collection order (`--dist loadfile --no-loadscope-reorder`): with the
+# long ones first, the last files to start are short ones and both workers end within seconds of each other.
+# xdist's own order (most tests first) starts these last, where one of them alone outlasts the other worker.
+LONGEST_FIRST = (
+    "test_fusion_sim.py", "test_docs_commands.py", "test_replay.py", "test_page.py", "test_record.py",
+    "test_fusion_history.py", "test_sonar_sim.py", "test_record_reader_fast.py", "test_record_replay.py",
+    "test_fusion_node.py", "test_heading_align_sim.py", "test_ekf_jit.py", "test_ekf.py", "test_calibrate.py",
+    "test_sim_scenarios.py", "test_replay_gps.py", "test_lifecycle.py", "test_api_security.py", "test_gps_model.py",
+    "test_planar_jit.py", "test_sensorserver.py", "test_fusion_lag.py", "test_progress.py", "test_token.py",
+    "test_mdns.py",
+)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    missing = [name for name in LONGEST_FIRST if not (ROOT / "tests" / name).exists()]
+    if missing:  # a renamed or split file would otherwise fall back to the end of the order unnoticed
+        raise pytest.UsageError(f"tests/conftest.py LONGEST_FIRST names files that do not exist: {missing}")
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    # stable: a file's tests keep their order, and the files not named keep theirs after the named ones
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
 def pytest_asyncio_loop_factories(config: pytest.Config, item: pytest.Item) -> dict[str, object]:
     return {"debug": _debug_loop}
 
