@@ -42,13 +42,12 @@ typecheck: venv
 # fixtures (a recorded simulator run, a built firmware) are computed once, not once per worker. The files go
 # out in collection order (--no-loadscope-reorder), which tests/conftest.py makes longest first, so the two
 # workers end together. Schemathesis runs only the first API operation of a test inside an xdist worker: its
-# file runs in a pytest of its own, with the simulated phone's, whose latency bounds (each reading within one
-# 5 Hz period) are wall-clock times that a neighbour on the other core stretches.
+# file runs in a pytest of its own.
 # The plugins are named rather than auto-loaded: pytest otherwise rewrites the asserts of every module of each
 # plugin's package (all of hypothesis, schemathesis and anyio) in every worker, 2-3 s of CPU each; the xdist
 # run does without schemathesis' and anyio's plugins.
 PYTEST_WORKERS ?= auto
-SERIAL_TESTS := tests/test_api_schemathesis.py tests/test_sim_phone.py
+SERIAL_TESTS := tests/test_api_schemathesis.py
 PYTEST_PLUGINS := -p pytest_asyncio.plugin -p pytest_timeout -p _hypothesis_pytestplugin
 PYTEST := PYTEST_DISABLE_PLUGIN_AUTOLOAD=1 $(BIN)/python -m pytest -q -p no:cacheprovider $(PYTEST_PLUGINS)
 

@@ -16,6 +16,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from roverd.bus import Bus
+from roverd.clock import VirtualClock
 from roverd.config import PhoneConfig
 from roverd.links.phone import PhoneLink
 from roverd.messages import ImuSample
@@ -215,35 +216,41 @@ async def test_the_daemons_phone_link_accepts_the_simulated_phone(rig: Rig) -> N
         await asyncio.gather(task, return_exceptions=True)
 
 
-async def _link_against(rover: SimRover, params: SimPhoneParams, seconds: float,
-                        config: PhoneConfig, speed: float = 1.0) -> tuple[dict[str, Any], SimPhone, list[ImuSample]]:
-    """Run the daemon's phone link for `seconds` (wall) against a phone so made."""
-    runner = RealTimeRunner(rover, speed=speed)
-    phone = SimPhone(runner, params)
-    await phone.start()
-    bus = Bus()
-    imu = bus.get(PHONE_IMU).subscribe("t", policy="all", maxlen=100_000)
-    link = PhoneLink(bus, config, [phone.url])
-    tasks = [asyncio.create_task(runner.run(), name="sim_runner"), asyncio.create_task(link.run(), name="link")]
-    try:
-        await asyncio.sleep(seconds)
-        out = dict(link.out)  # the state while it runs
-    finally:
-        for t in tasks:
-            t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
-        await phone.close()
-    return out, phone, imu.drain()
+def _link_against(rover: SimRover, params: SimPhoneParams, seconds: float,
+                  config: PhoneConfig, speed: float = 1.0) -> tuple[dict[str, Any], SimPhone, list[ImuSample]]:
+    """Run the daemon's phone link for `seconds` against a phone so made, on virtual time: the simulator, the
+    app's WebSocket server and the link share one VirtualClock (real loopback sockets, time jumping whenever all
+    of them wait), so the counts below carry no scheduling noise of a loaded machine."""
+    clock = VirtualClock()
+
+    async def run() -> tuple[dict[str, Any], SimPhone, list[ImuSample]]:
+        runner = RealTimeRunner(rover, speed=speed, clock=clock)
+        phone = SimPhone(runner, params)
+        await phone.start()
+        bus = Bus()
+        imu = bus.get(PHONE_IMU).subscribe("t", policy="all", maxlen=100_000)
+        link = PhoneLink(bus, config, [phone.url], clock=clock)
+        tasks = [asyncio.create_task(runner.run(), name="sim_runner"), asyncio.create_task(link.run(), name="link")]
+        try:
+            await asyncio.sleep(seconds)
+            out = dict(link.out)  # the state while it runs
+        finally:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            await phone.close()
+        return out, phone, imu.drain()
+
+    return clock.run(run())
 
 
 FAST_RETRY = PhoneConfig(reconnect_min_s=0.05, reconnect_max_s=0.2)
 AT_50_HZ = PhoneTiming(rate_hz=50.0)  # the app set to 20000 us, each sensor at its own phase
 
 
-@pytest.mark.allow_blocking  # the link's connection setup, as above
-async def test_a_gps_socket_closed_for_the_permission_leaves_the_imu_at_its_full_rate(rover: SimRover) -> None:
+def test_a_gps_socket_closed_for_the_permission_leaves_the_imu_at_its_full_rate(rover: SimRover) -> None:
     params = SimPhoneParams(location_permission=False, timing=AT_50_HZ)
-    link, phone, samples = await _link_against(rover, params, 3.0, FAST_RETRY)
+    link, phone, samples = _link_against(rover, params, 3.0, FAST_RETRY)
     full = [s for s in samples if s.orientation_xyzw and s.angular_velocity_rps and s.linear_accel_mps2]
     # 3 s at the simulated phone's 50 Hz is 150 samples; with both sockets tied to one another each 4009
     # would drop the IMU socket too, and reconnecting it over and over leaves a handful.
@@ -253,10 +260,9 @@ async def test_a_gps_socket_closed_for_the_permission_leaves_the_imu_at_its_full
     assert link["problem"] is not None and link["problem"].startswith("location permission missing")
 
 
-@pytest.mark.allow_blocking
-async def test_a_phone_without_a_gyroscope_streams_the_rest_and_says_so(rover: SimRover) -> None:
+def test_a_phone_without_a_gyroscope_streams_the_rest_and_says_so(rover: SimRover) -> None:
     params = SimPhoneParams(missing_sensors=frozenset({"gyroscope"}), timing=AT_50_HZ)
-    link, phone, samples = await _link_against(rover, params, 1.5, FAST_RETRY)
+    link, phone, samples = _link_against(rover, params, 1.5, FAST_RETRY)
     assert phone.refused == {4001: 1}  # asked once, then without the gyroscope
     with_heading = [s for s in samples if s.orientation_xyzw and s.linear_accel_mps2]
     assert len(with_heading) >= 40 and all(s.angular_velocity_rps is None for s in samples)
@@ -265,19 +271,17 @@ async def test_a_phone_without_a_gyroscope_streams_the_rest_and_says_so(rover: S
     assert link["orientation_source"] == "rotation_vector"
 
 
-@pytest.mark.allow_blocking
-async def test_an_app_before_5_gives_the_gps_on_location(rover: SimRover) -> None:
-    link, phone, _ = await _link_against(rover, SimPhoneParams(serves_gps=False, timing=AT_50_HZ), 2.5, FAST_RETRY)
+def test_an_app_before_5_gives_the_gps_on_location(rover: SimRover) -> None:
+    link, phone, _ = _link_against(rover, SimPhoneParams(serves_gps=False, timing=AT_50_HZ), 2.5, FAST_RETRY)
     assert phone.refused == {4002: 1} and link["gps_fixes"] >= 1
     assert link["problem"] == "the phone app serves no /gps (SensorServer before 5): using /location for the GPS"
 
 
-@pytest.mark.allow_blocking
-async def test_at_the_apps_default_5_hz_the_link_pairs_each_sensor_by_its_own_time(rover: SimRover) -> None:
+def test_at_the_apps_default_5_hz_the_link_pairs_each_sensor_by_its_own_time(rover: SimRover) -> None:
     # gyroscope 150 ms and rotation vector 140 ms after the accelerometer: nothing within ms of anything else
     timing = PhoneTiming(rate_hz=5.0, offsets_s=(("accelerometer", 0.0), ("gyroscope", 0.150),
                                                  ("rotation_vector", 0.140), ("magnetic_field", 0.075)))
-    _, _, samples = await _link_against(rover, SimPhoneParams(timing=timing), 3.0, FAST_RETRY, speed=4.0)
+    _, _, samples = _link_against(rover, SimPhoneParams(timing=timing), 3.0, FAST_RETRY, speed=4.0)
     with_q = [s for s in samples if s.orientation_xyzw is not None]
     complete = [s for s in with_q if s.angular_velocity_rps is not None and s.linear_accel_mps2 is not None]
     assert len(with_q) >= 40  # 12 s simulated at 5 Hz, less the connection's start
@@ -306,14 +310,13 @@ FALLBACKS = [
 ]
 
 
-@pytest.mark.allow_blocking
 @pytest.mark.parametrize(("missing", "source", "problem"), FALLBACKS)
-async def test_a_phone_without_the_rotation_vector_still_gives_fusion_a_heading(
+def test_a_phone_without_the_rotation_vector_still_gives_fusion_a_heading(
         rover: SimRover, missing: set[str], source: str, problem: str) -> None:
     decl_deg = math.degrees(rover.world.datum.declination_rad)
     config = PhoneConfig(magnetic_declination_deg=decl_deg, reconnect_min_s=0.05, reconnect_max_s=0.2)
     params = SimPhoneParams(missing_sensors=frozenset(missing), timing=AT_50_HZ)
-    link, phone, samples = await _link_against(rover, params, 2.0, config)
+    link, phone, samples = _link_against(rover, params, 2.0, config)
     assert phone.refused == {4001: len(missing)}  # one missing type at a time, as the app names them
     headed = [s for s in samples if s.orientation_xyzw is not None]
     assert len(headed) >= 40
@@ -331,12 +334,11 @@ async def test_a_phone_without_the_rotation_vector_still_gives_fusion_a_heading(
     assert (link["orientation_source"], link["problem"]) == (source, problem)
 
 
-@pytest.mark.allow_blocking
-async def test_a_phone_without_a_magnetometer_gives_no_heading_and_says_so(rover: SimRover) -> None:
+def test_a_phone_without_a_magnetometer_gives_no_heading_and_says_so(rover: SimRover) -> None:
     # no magnetometer: no rotation vector, no geomagnetic one, nothing to turn the game rotation vector north
     missing = {"magnetic_field", "rotation_vector", "geomagnetic_rotation_vector"}
     params = SimPhoneParams(missing_sensors=frozenset(missing), timing=AT_50_HZ)
-    link, phone, samples = await _link_against(rover, params, 2.0, FAST_RETRY)
+    link, phone, samples = _link_against(rover, params, 2.0, FAST_RETRY)
     assert phone.refused == {4001: 3}
     assert len(samples) >= 40 and all(s.orientation_xyzw is None for s in samples)
     full = [s for s in samples if s.angular_velocity_rps is not None and s.linear_accel_mps2 is not None]
@@ -346,71 +348,79 @@ async def test_a_phone_without_a_magnetometer_gives_no_heading_and_says_so(rover
                                "using accelerometer and gyroscope (no heading from the phone)")
 
 
-@pytest.mark.allow_blocking
-async def test_the_app_stopping_is_one_problem_line(rover: SimRover) -> None:
-    runner = RealTimeRunner(rover, speed=1.0)
-    phone = SimPhone(runner, SimPhoneParams(timing=AT_50_HZ))
-    await phone.start()
-    link = PhoneLink(Bus(), FAST_RETRY, [phone.url])
-    tasks = [asyncio.create_task(runner.run(), name="sim_runner"), asyncio.create_task(link.run(), name="link")]
-    try:
-        for _ in range(100):
-            await asyncio.sleep(0.05)
-            if link.out.get("connected"):
-                break
-        await phone.close()  # Stop in the app: every socket closed with 4004
-        for _ in range(100):
-            await asyncio.sleep(0.05)
-            if link.out.get("problem") is not None:
-                break
-        await asyncio.sleep(0.5)  # the retries find nothing listening: the app's last word stays
-    finally:
-        for t in tasks:
-            t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
-    assert link.out["problem"] == ("the phone app's server was stopped (Stop pressed or the app closed): "
-                                   "reconnecting when it runs")
+def test_the_app_stopping_is_one_problem_line(rover: SimRover) -> None:
+    clock = VirtualClock()
 
-
-@pytest.mark.allow_blocking
-async def test_at_5_hz_each_orientation_reaches_fusion_at_its_own_time_within_one_period(rover: SimRover) -> None:
-    # The app's default 5 Hz, gyroscope 150 ms and rotation vector 140 ms after the accelerometer. What fusion
-    # reads on phone/imu: each orientation reading, stamped with its own time (not the accelerometer's, 140 ms
-    # earlier), complete with the other parts, published within one period of the reading's arrival (measured
-    # against a second client of the app, so a loaded machine's late simulator does not count against the link).
-    timing = PhoneTiming(rate_hz=5.0, offsets_s=(("accelerometer", 0.0), ("gyroscope", 0.150),
-                                                 ("rotation_vector", 0.140)))
-    runner = RealTimeRunner(rover, speed=1.0)
-    phone = SimPhone(runner, SimPhoneParams(timing=timing))
-    await phone.start()
-    bus = Bus()
-    imu = bus.get(PHONE_IMU).subscribe("t", policy="all", maxlen=10_000)
-    link = PhoneLink(bus, FAST_RETRY, [phone.url])
-    arrived: list[tuple[float, ImuSample]] = []
-    rv_arrivals: dict[float, float] = {}  # the app's rotation vector stamps (device s) -> arrival (monotonic s)
-
-    async def fusion_side() -> None:
-        loop = asyncio.get_running_loop()
-        async for s in imu:
-            arrived.append((loop.time(), s))
-
-    async def app_side(session: aiohttp.ClientSession) -> None:  # what the app sends, seen by a second client
-        async with session.ws_connect(phone.url + "/sensor/connect?type=android.sensor.rotation_vector") as ws:
-            loop = asyncio.get_running_loop()
-            async for msg in ws:
-                rv_arrivals[json.loads(msg.data)["timestamp"] * 1e-9] = loop.time()
-
-    async with aiohttp.ClientSession() as session:
-        tasks = [asyncio.create_task(c, name=n) for c, n in (
-            (runner.run(), "sim_runner"), (link.run(), "link"), (fusion_side(), "fusion"),
-            (app_side(session), "app"))]
+    async def run() -> dict[str, Any]:
+        runner = RealTimeRunner(rover, speed=1.0, clock=clock)
+        phone = SimPhone(runner, SimPhoneParams(timing=AT_50_HZ))
+        await phone.start()
+        link = PhoneLink(Bus(), FAST_RETRY, [phone.url], clock=clock)
+        tasks = [asyncio.create_task(runner.run(), name="sim_runner"), asyncio.create_task(link.run(), name="link")]
         try:
-            await asyncio.sleep(8.0)
+            for _ in range(100):
+                await asyncio.sleep(0.05)
+                if link.out.get("connected"):
+                    break
+            await phone.close()  # Stop in the app: every socket closed with 4004
+            for _ in range(100):
+                await asyncio.sleep(0.05)
+                if link.out.get("problem") is not None:
+                    break
+            await asyncio.sleep(0.5)  # the retries find nothing listening: the app's last word stays
         finally:
             for t in tasks:
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
-            await phone.close()
+        return link.out
+
+    out = clock.run(run())
+    assert out["problem"] == ("the phone app's server was stopped (Stop pressed or the app closed): "
+                              "reconnecting when it runs")
+
+
+def test_at_5_hz_each_orientation_reaches_fusion_at_its_own_time_within_one_period(rover: SimRover) -> None:
+    # The app's default 5 Hz, gyroscope 150 ms and rotation vector 140 ms after the accelerometer. What fusion
+    # reads on phone/imu: each orientation reading, stamped with its own time (not the accelerometer's, 140 ms
+    # earlier), complete with the other parts, published within one period of the reading's arrival (measured
+    # against a second client of the app). On virtual time, the simulator, the app's server, the link and both
+    # clients on one clock: what holds a reading back is the link's pairing, never a loaded machine.
+    timing = PhoneTiming(rate_hz=5.0, offsets_s=(("accelerometer", 0.0), ("gyroscope", 0.150),
+                                                 ("rotation_vector", 0.140)))
+    clock = VirtualClock()
+    arrived: list[tuple[float, ImuSample]] = []
+    rv_arrivals: dict[float, float] = {}  # the app's rotation vector stamps (device s) -> arrival (clock s)
+
+    async def run() -> None:
+        runner = RealTimeRunner(rover, speed=1.0, clock=clock)
+        phone = SimPhone(runner, SimPhoneParams(timing=timing))
+        await phone.start()
+        bus = Bus()
+        imu = bus.get(PHONE_IMU).subscribe("t", policy="all", maxlen=10_000)
+        link = PhoneLink(bus, FAST_RETRY, [phone.url], clock=clock)
+
+        async def fusion_side() -> None:
+            async for s in imu:
+                arrived.append((clock.now(), s))
+
+        async def app_side(session: aiohttp.ClientSession) -> None:  # what the app sends, seen by a second client
+            async with session.ws_connect(phone.url + "/sensor/connect?type=android.sensor.rotation_vector") as ws:
+                async for msg in ws:
+                    rv_arrivals[json.loads(msg.data)["timestamp"] * 1e-9] = clock.now()
+
+        async with aiohttp.ClientSession() as session:
+            tasks = [asyncio.create_task(c, name=n) for c, n in (
+                (runner.run(), "sim_runner"), (link.run(), "link"), (fusion_side(), "fusion"),
+                (app_side(session), "app"))]
+            try:
+                await asyncio.sleep(8.0)
+            finally:
+                for t in tasks:
+                    t.cancel()
+                await asyncio.gather(*tasks, return_exceptions=True)
+                await phone.close()
+
+    clock.run(run())
     with_q = [(at, s) for at, s in arrived if s.orientation_xyzw is not None]
     assert with_q
     first = with_q[0][1].device_t_s
@@ -447,10 +457,9 @@ def test_the_game_rotation_vector_leaves_the_other_sensors_events_as_they_were()
     assert len(with_game) == 250 and with_game == events(without)  # 5 sensors at 5 Hz
 
 
-@pytest.mark.allow_blocking
-async def test_a_phone_without_an_accelerometer_streams_the_rest_and_says_so(rover: SimRover) -> None:
+def test_a_phone_without_an_accelerometer_streams_the_rest_and_says_so(rover: SimRover) -> None:
     params = SimPhoneParams(missing_sensors=frozenset({"accelerometer"}), timing=AT_50_HZ)
-    link, phone, samples = await _link_against(rover, params, 1.5, FAST_RETRY)
+    link, phone, samples = _link_against(rover, params, 1.5, FAST_RETRY)
     assert phone.refused == {4001: 1}
     assert len(samples) >= 40 and all(s.linear_accel_mps2 is None for s in samples)
     assert sum(s.orientation_xyzw is not None and s.angular_velocity_rps is not None for s in samples) >= 40
