@@ -42,7 +42,8 @@ typecheck: venv
 # fixtures (a recorded simulator run, a built firmware) are computed once, not once per worker. The files go
 # out in collection order (--no-loadscope-reorder), which tests/conftest.py makes longest first, so the two
 # workers end together. Schemathesis runs only the first API operation of a test inside an xdist worker: its
-# file runs in a pytest of its own.
+# file runs in a pytest of its own, beside the xdist one (a few seconds of CPU and no timing bounds), its
+# output printed after the other's.
 # The plugins are named rather than auto-loaded: pytest otherwise rewrites the asserts of every module of each
 # plugin's package (all of hypothesis, schemathesis and anyio) in every worker, 2-3 s of CPU each; the xdist
 # run does without schemathesis' and anyio's plugins.
@@ -52,8 +53,14 @@ PYTEST_PLUGINS := -p pytest_asyncio.plugin -p pytest_timeout -p _hypothesis_pyte
 PYTEST := PYTEST_DISABLE_PLUGIN_AUTOLOAD=1 $(BIN)/python -m pytest -q -p no:cacheprovider $(PYTEST_PLUGINS)
 
 pytest: venv
-	$(PYTEST) -p xdist.plugin -n $(PYTEST_WORKERS) --dist loadfile --no-loadscope-reorder $(SERIAL_TESTS:%=--ignore=%)
-	$(PYTEST) -p schemathesis.pytest.plugin $(SERIAL_TESTS)
+	@log=$$(mktemp); \
+	echo "$(PYTEST) -p schemathesis.pytest.plugin $(SERIAL_TESTS) (beside)"; \
+	$(PYTEST) -p schemathesis.pytest.plugin $(SERIAL_TESTS) >$$log 2>&1 & beside=$$!; \
+	echo "$(PYTEST) -p xdist.plugin -n $(PYTEST_WORKERS) --dist loadfile --no-loadscope-reorder $(SERIAL_TESTS:%=--ignore=%)"; \
+	$(PYTEST) -p xdist.plugin -n $(PYTEST_WORKERS) --dist loadfile --no-loadscope-reorder $(SERIAL_TESTS:%=--ignore=%); \
+	status=$$?; wait $$beside; beside_status=$$?; \
+	echo "--- $(SERIAL_TESTS):"; cat $$log; rm -f $$log; \
+	test $$status = 0 && test $$beside_status = 0
 
 test: apt venv lint typecheck pytest
 
