@@ -6,9 +6,9 @@ import asyncio
 import dataclasses
 import json
 import math
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Coroutine
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import aiohttp
 import numpy as np
@@ -28,6 +28,7 @@ from roverd.sim.rover import RoverParams, SimRover, heading_from_rotation
 from roverd.sim.sensors import ImuReading
 from roverd.topics import PHONE_GPS, PHONE_IMU
 
+T = TypeVar("T")
 SPEED = 5.0
 TIMEOUT_S = 5.0
 TYPES = ["android.sensor.accelerometer", "android.sensor.gyroscope", "android.sensor.rotation_vector",
@@ -216,6 +217,20 @@ async def test_the_daemons_phone_link_accepts_the_simulated_phone(rig: Rig) -> N
         await asyncio.gather(task, return_exceptions=True)
 
 
+def _on_virtual_time(clock: VirtualClock, main: Coroutine[Any, Any, T]) -> T:
+    """clock.run(main), failing as conftest does for a test's own loop when main leaves a task running
+    (asyncio.Runner would cancel it without a word)."""
+
+    async def checked() -> T:
+        result = await main
+        me = asyncio.current_task()
+        leaked = [t for t in asyncio.all_tasks() if t is not me and not t.done()]
+        assert not leaked, f"tasks left running: {[t.get_name() for t in leaked]}"
+        return result
+
+    return clock.run(checked())
+
+
 def _link_against(rover: SimRover, params: SimPhoneParams, seconds: float,
                   config: PhoneConfig, speed: float = 1.0) -> tuple[dict[str, Any], SimPhone, list[ImuSample]]:
     """Run the daemon's phone link for `seconds` against a phone so made, on virtual time: the simulator, the
@@ -241,7 +256,7 @@ def _link_against(rover: SimRover, params: SimPhoneParams, seconds: float,
             await phone.close()
         return out, phone, imu.drain()
 
-    return clock.run(run())
+    return _on_virtual_time(clock, run())
 
 
 FAST_RETRY = PhoneConfig(reconnect_min_s=0.05, reconnect_max_s=0.2)
@@ -374,7 +389,7 @@ def test_the_app_stopping_is_one_problem_line(rover: SimRover) -> None:
             await asyncio.gather(*tasks, return_exceptions=True)
         return link.out
 
-    out = clock.run(run())
+    out = _on_virtual_time(clock, run())
     assert out["problem"] == ("the phone app's server was stopped (Stop pressed or the app closed): "
                               "reconnecting when it runs")
 
@@ -420,7 +435,7 @@ def test_at_5_hz_each_orientation_reaches_fusion_at_its_own_time_within_one_peri
                 await asyncio.gather(*tasks, return_exceptions=True)
                 await phone.close()
 
-    clock.run(run())
+    _on_virtual_time(clock, run())
     with_q = [(at, s) for at, s in arrived if s.orientation_xyzw is not None]
     assert with_q
     first = with_q[0][1].device_t_s
