@@ -52,7 +52,10 @@ SERIAL_TESTS := tests/test_api_schemathesis.py
 PYTEST_PLUGINS := -p pytest_asyncio.plugin -p pytest_timeout -p _hypothesis_pytestplugin
 PYTEST := PYTEST_DISABLE_PLUGIN_AUTOLOAD=1 $(BIN)/python -m pytest -q -p no:cacheprovider $(PYTEST_PLUGINS)
 
+# The daemon's modules are byte-compiled first, as an install does: with PYTHONDONTWRITEBYTECODE set (as on
+# these machines) every daemon a test starts would otherwise compile roverd from source again.
 pytest: venv
+	@$(BIN)/python -m compileall -q roverd
 	@log=$$(mktemp); \
 	echo "$(PYTEST) -p schemathesis.pytest.plugin $(SERIAL_TESTS) (beside)"; \
 	$(PYTEST) -p schemathesis.pytest.plugin $(SERIAL_TESTS) >$$log 2>&1 & beside=$$!; \
