@@ -1,7 +1,8 @@
 """arduino.invert_*: with the fix `calibrate motors` prints, a miswired rover drives and counts like a right one.
 
-The inversions live in the Arduino link (and in the headless engine that stands in for it), so the drive
-node's PID and the odometry see forward as positive; these drives close the loop through both.
+The inversions live in the Arduino link's conversion (`links.arduino_conversion`, which the headless engine
+feeds too), so the drive node's PID and the odometry see forward as positive; these drives close the loop
+through both.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import pytest
 from roverd import config as config_mod
 from roverd.bus import Bus
 from roverd.config import Config
-from roverd.links.arduino import _int32
+from roverd.links.arduino_conversion import int32
 from roverd.sim.headless import run_headless
 from roverd.sim.scenarios import straight_line
 from roverd.topics import ODOM_WHEEL
@@ -58,6 +59,6 @@ def test_the_same_miswired_rover_without_the_fix_does_not() -> None:
 
 def test_an_inverted_count_wraps_like_the_firmwares_int32() -> None:
     int32_min = -(2**31)
-    assert _int32(-int32_min) == int32_min  # -INT32_MIN wraps to itself, as in C
-    assert _int32(-(2**31 - 1)) == -(2**31 - 1)
-    assert _int32(-5) == -5
+    assert int32(-int32_min) == int32_min  # -INT32_MIN wraps to itself, as in C
+    assert int32(-(2**31 - 1)) == -(2**31 - 1)
+    assert int32(-5) == -5

@@ -10,8 +10,9 @@ healthy, but it only forwards a `drive/motor_cmd` younger than `MOTOR_CMD_STALE_
 or dies, zeros go out. At shutdown `stop_motors()` sends zero and waits (bounded) for the firmware to
 acknowledge that exact frame's sequence number.
 
-Wiring: `arduino.invert_*` negate a motor's command on the way out and an encoder's counts on the way in, here
-and nowhere else, so every topic above the link has forward positive for both wheels.
+What a decoded frame becomes on the bus (the `arduino.invert_*` wiring fixes, resets, status events) is
+`links.arduino_conversion.ArduinoConversion`'s, which the link feeds; the link keeps the port, the framing,
+the handshake, the timeouts and the motor stream.
 
 It carries out the sonar sweeps asked for on `sonar/sweep`, and publishes its health on `link/arduino`.
 """
@@ -20,39 +21,24 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import logging
-from typing import Any
 
 from serial_asyncio_fast import open_serial_connection
 
 from roverd.bus import Bus
 from roverd.clock import MONOTONIC, Clock, note_received, note_sent
 from roverd.config import ArduinoConfig
+from roverd.links.arduino_conversion import ArduinoConversion, LinkDown, link_counters
 from roverd.links.health import HealthPublisher
-from roverd.messages import ArduinoHealth, ArduinoStatus, EncoderTicks, MotorCmd, SonarEcho, SweepCmd
+from roverd.messages import ArduinoHealth, MotorCmd, SweepCmd
 from roverd.protocol import wire
 from roverd.tasks import until_first_exits
-from roverd.topics import ARDUINO_ENCODERS, ARDUINO_SONAR, ARDUINO_STATUS, LINK_ARDUINO, MOTOR_CMD, SONAR_SWEEP
+from roverd.topics import LINK_ARDUINO, MOTOR_CMD, SONAR_SWEEP
 
 log = logging.getLogger(__name__)
 
 MOTOR_CMD_STALE_S = 0.2  # a drive command older than this is not forwarded: the drive node is not running
 HEARTBEAT_PERIOD_S = 1.0
-# device_ms going backwards by more than this (without a HELLO) also means the board was reset.
-RESET_BACKSTEP_MS = 1000
-# A HELLO this soon after our HELLO_REQUEST is its answer, not a reboot (the boot HELLO may come first).
-HELLO_ANSWER_WINDOW_S = 1.0
-
-
-def _int32(n: int) -> int:
-    """n wrapped to a signed 32-bit integer, as the firmware's counters wrap."""
-    return (n + 2**31) % 2**32 - 2**31
-
-
-class LinkDown(Exception):
-    """The session ended: port error, silence, or a protocol mismatch."""
-
 
 class ArduinoLink:
     """Owns the Arduino serial port and bridges it to the bus."""
@@ -63,30 +49,21 @@ class ArduinoLink:
         self.config = config
         self.port = port or config.port
         # The link's own counters (the fields of ArduinoHealth); readers get them on link/arduino.
-        self.stats: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(ArduinoHealth)
-                                      if f.name not in ("t", "connected", "port")}
-        self.stats.update(connected=False, port=self.port)
+        self.stats = link_counters(self.port)
         self._health = HealthPublisher(bus.get(LINK_ARDUINO), _health_flags, lambda h: h.t)
-        self._encoders = bus.get(ARDUINO_ENCODERS)
-        self._sonar = bus.get(ARDUINO_SONAR)
-        self._status = bus.get(ARDUINO_STATUS)
+        self._conv = ArduinoConversion(bus, config, self.stats, self.port)
         self._unlisten_motor = bus.get(MOTOR_CMD).listen("arduino_link", self._on_motor_cmd)
         self._unlisten_sweep = bus.get(SONAR_SWEEP).listen("arduino_link", self._on_sweep)
         self._latest_cmd: MotorCmd | None = None
         self._last_motor_sent = -1e9
         self._ready = False  # handshake done: MOTOR frames may go out
         self._sweep = (config.sweep_min_deg, config.sweep_max_deg, config.sweep_step_deg)
-        self._motor_signs = config.motor_signs()
-        self._encoder_signs = config.encoder_signs()
         self._writer: asyncio.StreamWriter | None = None
         self._seq = 0
         self._stopping = False
         self._zero_seqs: set[int] = set()
         self._acked = asyncio.Event()
-        self._hello: wire.Hello | None = None
-        self._last_device_ms: int | None = None
         self._heartbeat_sent: dict[int, float] = {}
-        self._last_hello_request = -1e9
         self.connected = asyncio.Event()
         self._offer_health(self.clock.now())
 
@@ -106,10 +83,8 @@ class ArduinoLink:
                     log.debug("event=arduino_connect_failed port=%s reason=%r", self.port, exc)
             finally:
                 await self._close()
-                if self.stats["connected"]:
-                    self.stats["connected"] = False
+                if self._conv.link_lost(self.clock.now()):
                     self.connected.clear()
-                    self._status.publish(ArduinoStatus(t=self.clock.now(), event="disconnected", connected=False))
             if self.clock.now() - started > 5.0:
                 delay = self.config.reconnect_min_s  # the session was healthy for a while: retry quickly
             self.stats["reconnects"] += 1
@@ -167,8 +142,7 @@ class ArduinoLink:
         reader, writer = await open_serial_connection(url=self.port, baudrate=self.config.baud)
         self._writer = writer
         decoder = wire.FrameDecoder(accept=wire.DEVICE_TO_HOST)
-        self._hello = None
-        self._last_device_ms = None
+        self._conv.new_session()
         await self._handshake(reader, decoder)
         self._send(self._config_frame())
         self._ready = True
@@ -179,16 +153,16 @@ class ArduinoLink:
 
     async def _handshake(self, reader: asyncio.StreamReader, decoder: wire.FrameDecoder) -> None:
         deadline = self.clock.now() + self.config.handshake_timeout_s
-        while self._hello is None:
+        while self._conv.hello is None:
             # The leading 0x00 ends whatever partial frame the firmware's receiver may hold.
             self._write(b"\x00" + wire.encode(wire.HelloRequest(), self._next_seq()))
-            self._last_hello_request = self.clock.now()
+            self._conv.hello_requested(self.clock.now())
             remaining = deadline - self.clock.now()
             if remaining <= 0:
                 raise LinkDown(f"no HELLO within {self.config.handshake_timeout_s} s")
             try:
                 async with asyncio.timeout(min(0.5, remaining)):
-                    while self._hello is None:
+                    while self._conv.hello is None:
                         data = await reader.read(256)
                         if not data:
                             raise LinkDown("port closed during handshake")
@@ -211,95 +185,23 @@ class ArduinoLink:
 
     def _handle(self, frames: list[wire.DecodedFrame], now: float, decoder: wire.FrameDecoder,
                 in_handshake: bool) -> None:
-        """Turn decoded frames into bus messages; `now` is read once per received chunk."""
-        counters = decoder.counters()
-        self.stats["crc_errors"] = counters["err_crc"]
-        self.stats["decode_errors"] = sum(v for k, v in counters.items() if k.startswith("err_"))
-        self.stats["lost_frames"] = counters["lost_frames"]
+        """Hand decoded frames to the conversion and act on what is the link's own; `now` is read once per
+        received chunk."""
+        self._conv.on_counters(decoder.counters())
         for decoded in frames:
             frame = decoded.frame
-            self.stats["frames"] += 1
+            self._conv.on_frame(frame, now, in_handshake)
             if isinstance(frame, wire.Encoders):
-                self._check_backstep(frame.device_ms, now)
-                left, right = self._counts(frame.left_ticks, frame.right_ticks)
-                self._encoders.publish(EncoderTicks(t=now, device_ms=frame.device_ms, left_ticks=left,
-                                                    right_ticks=right, ack_seq=frame.ack_seq))
                 if frame.ack_seq in self._zero_seqs:
                     self._acked.set()
-            elif isinstance(frame, wire.Sonar):
-                self._check_backstep(frame.device_ms, now)
-                left, right = self._counts(frame.left_ticks, frame.right_ticks)
-                self._sonar.publish(SonarEcho(t=now, device_ms=frame.device_ms, angle_deg=frame.angle_deg,
-                                              echo_us=frame.echo_us, left_ticks=left, right_ticks=right))
             elif isinstance(frame, wire.Hello):
-                self._on_hello(frame, now, in_handshake)
-            elif isinstance(frame, wire.Status):
-                self._check_backstep(frame.device_ms, now)
-                self._on_status(frame, now)
-            elif isinstance(frame, wire.ConfigAck):
-                log.info("event=arduino_config_ack %s",
-                         " ".join(f"{f.name}={getattr(frame, f.name)}" for f in dataclasses.fields(frame)))
+                if self.stats["connected"]:
+                    self.connected.set()
             elif isinstance(frame, wire.HeartbeatAck):
                 sent = self._heartbeat_sent.pop(frame.echoed_seq, None)
                 if sent is not None:
                     self.stats["rtt_ms"] = round((now - sent) * 1000, 2)
         self._offer_health(now)
-
-    def _counts(self, left: int, right: int) -> tuple[int, int]:
-        """The firmware's int32 counts with the configured encoder inversions (an inverted count wraps too)."""
-        sl, sr = self._encoder_signs
-        return (left if sl > 0 else _int32(-left)), (right if sr > 0 else _int32(-right))
-
-    def _on_hello(self, hello: wire.Hello, now: float, in_handshake: bool) -> None:
-        if hello.protocol_version != wire.PROTOCOL_VERSION:
-            raise LinkDown(f"firmware speaks protocol {hello.protocol_version}, roverd {wire.PROTOCOL_VERSION}")
-        version = f"{hello.fw_major}.{hello.fw_minor}.{hello.fw_patch}"
-        first = self._hello is None
-        self._hello = hello
-        self._last_device_ms = None
-        self.stats.update(firmware=version, build_id=hello.build_id, reset_cause=hello.reset_cause)
-        answering = now - self._last_hello_request < HELLO_ANSWER_WINDOW_S
-        if not first and answering:
-            # The board's boot HELLO came first; this one answers a HELLO_REQUEST of the handshake.
-            return
-        if first and in_handshake:
-            self.stats["connected"] = True
-            self.connected.set()
-            log.info("event=arduino_connected port=%s firmware=%s reset_cause=%#x", self.port, version,
-                     hello.reset_cause)
-            event: str = "hello"
-        else:
-            # An unsolicited HELLO mid-session: the board reset (brown-out, watchdog, DTR). Counts restart at 0.
-            self.stats["resets"] += 1
-            log.warning("event=arduino_reset reset_cause=%#x", hello.reset_cause)
-            event = "reset"
-        self._status.publish(ArduinoStatus(
-            t=now, event=event, connected=True, protocol_version=hello.protocol_version,  # type: ignore[arg-type]
-            firmware_version=version, build_id=hello.build_id, reset_cause=hello.reset_cause,
-        ))
-
-    def _check_backstep(self, device_ms: int, now: float) -> None:
-        last = self._last_device_ms
-        self._last_device_ms = device_ms
-        if last is not None and device_ms + RESET_BACKSTEP_MS < last:
-            self.stats["resets"] += 1
-            log.warning("event=arduino_reset reason=clock_backwards from_ms=%d to_ms=%d", last, device_ms)
-            self._status.publish(ArduinoStatus(t=now, event="reset", connected=True))
-
-    def _on_status(self, status: wire.Status, now: float) -> None:
-        tripped = bool(status.flags & wire.STATUS_FLAG_WATCHDOG)
-        self.stats.update(rx_crc_errors=status.rx_crc_errors, watchdog_stops=status.watchdog_stops,
-                          rx_overflows=status.rx_overflows, loop_overruns=status.loop_overruns,
-                          watchdog_tripped=tripped)
-        hello = self._hello
-        self._status.publish(ArduinoStatus(
-            t=now, event="status", connected=True,
-            protocol_version=hello.protocol_version if hello else 0,
-            firmware_version=self.stats["firmware"], build_id=hello.build_id if hello else 0,
-            reset_cause=hello.reset_cause if hello else 0, rx_crc_errors=status.rx_crc_errors,
-            rx_overflows=status.rx_overflows, watchdog_stops=status.watchdog_stops,
-            loop_overruns=status.loop_overruns, watchdog_tripped=tripped,
-        ))
 
     def _on_motor_cmd(self, cmd: MotorCmd) -> None:
         """A fresh drive command goes out at once: teleop latency is one serial write, not a writer period."""
@@ -338,8 +240,7 @@ class ArduinoLink:
     # -- writing --
 
     def _send_motor(self, left: float, right: float) -> None:
-        sl, sr = self._motor_signs
-        frame = wire.Motor.from_normalised(sl * left, sr * right)
+        frame = wire.Motor.from_normalised(*self._conv.motor_out(left, right))
         seq = self._send(frame)
         self._last_motor_sent = self.clock.now()
         if frame.left_permille == 0 and frame.right_permille == 0:

@@ -1,11 +1,11 @@
 """A scenario driven headless through the daemon's own nodes, in virtual time, faster than real time.
 
 `roverd sim --scenario NAME --record FILE.mcap` runs this: the simulated rover's readings pass through the
-real codecs (the Arduino wire format, SensorServer JSON), the phone conversion and clock estimator, odometry,
-the drive node's limits and wheel PID, the sonar node and both fusion chains, exactly as `roverd run` wires
-them, but stepped by hand on one `VirtualClock` that follows the simulator's time (no event loop runs): every
-message, and the recording's clock anchor, is stamped on it. Every topic is recorded, so `roverd replay` can
-re-run the fusion configurations on the raw inputs.
+real codecs (the Arduino wire format, SensorServer JSON), the Arduino and phone links' conversions (with the
+phone's clock estimator), odometry, the drive node's limits and wheel PID, the sonar node and both fusion
+chains, exactly as `roverd run` wires them, but stepped by hand on one `VirtualClock` that follows the
+simulator's time (no event loop runs): every message, and the recording's clock anchor, is stamped on it.
+Every topic is recorded, so `roverd replay` can re-run the fusion configurations on the raw inputs.
 
 The driver follows the scenario's speed and turn-rate profile and, like the person with the joystick in the
 thesis's field test, steers to keep the heading the route intends (it sees the truth heading); it does not
@@ -29,8 +29,9 @@ from roverd import params
 from roverd.bus import Bus
 from roverd.clock import VirtualClock
 from roverd.config import Config
+from roverd.links.arduino_conversion import ArduinoConversion
 from roverd.links.phone_conversion import FLUSH_PERIOD_S, PhoneConversion
-from roverd.messages import ArduinoStatus, CmdVel, EncoderTicks, SonarEcho
+from roverd.messages import ArduinoStatus, CmdVel
 from roverd.nodes.drive import DriveNode
 from roverd.nodes.fusion import FusionNode
 from roverd.nodes.odometry import OdometryNode
@@ -41,12 +42,10 @@ from roverd.protocol import sensorserver, wire
 from roverd.record.writer import McapLogWriter, WriterSettings
 from roverd.sim.phone import PhoneTiming, SensorTimeline, imu_event, location_of
 from roverd.sim.scenarios import SCENARIOS, Scenario
-from roverd.sim.sensors import EncoderReading, GpsReading, ImuReading, SonarReading
+from roverd.sim.sensors import EncoderReading, GpsReading, ImuReading, SonarReading, wrap_int32
 from roverd.sim.service import build_rover, site_declination_deg
 from roverd.topics import (
     ALL,
-    ARDUINO_ENCODERS,
-    ARDUINO_SONAR,
     ARDUINO_STATUS,
     CMD_VEL,
     MOTOR_CMD,
@@ -102,10 +101,6 @@ class Silence:
 END_HOLD_S = 3.0  # a scenario ends with a few seconds standing still, so the filters settle
 
 
-def _int32(n: int) -> int:
-    return (n + (1 << 31)) % (1 << 32) - (1 << 31)
-
-
 class _Schedule:
     """A periodic deadline on the virtual clock."""
 
@@ -156,6 +151,8 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     # (the order the live tasks would handle them in), and drive and fusion are stepped on their schedules.
     phone_cfg = cfg.phone.model_copy(update={"magnetic_declination_deg": site_declination_deg(cfg.sim)})
     phone = PhoneConversion(bus, phone_cfg)  # the phone link's own conversion, fed the decoded readings below
+    # The Arduino link's own conversion, fed the simulated board's frames through the wire codec below.
+    arduino = ArduinoConversion(bus, cfg.arduino, port="headless")
     decoder = wire.FrameDecoder(accept=wire.DEVICE_TO_HOST)
     imu_decoder = sensorserver.SensorServerDecoder()
     timeline = SensorTimeline(phone_timing or PhoneTiming(rate_hz=cfg.sim.phone_rate_hz),
@@ -170,8 +167,6 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
         for spec in ALL:
             bus.topic(spec.name, spec.msg_type).listen("recorder", _writer_for(log_writer, spec.name))
 
-    encoders = bus.get(ARDUINO_ENCODERS)
-    pings = bus.get(ARDUINO_SONAR)
     cmd_topic = bus.get(CMD_VEL)
     truth_topic = bus.get(SIM_TRUTH)
     status = bus.get(ARDUINO_STATUS)
@@ -179,14 +174,10 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     last_motor_s = 0.0
     motor_timeout_s = cfg.arduino.motor_timeout_ms / 1000.0
 
-    # The link's wiring fixes (arduino.invert_*), as links.arduino applies them between the bus and the board.
-    motor_sl, motor_sr = cfg.arduino.motor_signs()
-    enc_sl, enc_sr = cfg.arduino.encoder_signs()
-
     def on_motor(m: Any) -> None:
         nonlocal last_motor_s
         if silence is None or not silence.silent("arduino", rover.t_s):
-            rover.set_motors(motor_sl * m.left, motor_sr * m.right)
+            rover.set_motors(*arduino.motor_out(m.left, m.right))
             last_motor_s = rover.t_s
 
     motor.listen("sim", on_motor)
@@ -196,6 +187,14 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
         watch(bus)
 
     seq = 0
+
+    def receive(frame: wire.Frame, t: float) -> None:
+        """The board sends `frame` and the link converts it, received at `t` (s)."""
+        nonlocal seq
+        for d in decoder.feed(wire.encode(frame, seq)):
+            arduino.on_frame(d.frame, t, in_handshake=False)
+        seq = (seq + 1) & 0xFF
+
     drive_s, fusion_s = _Schedule(cfg.drive.rate_hz), _Schedule(cfg.fusion.configs[cfg.fusion.local].frequency_hz)
     cmd_s, truth_s = _Schedule(CMD_RATE_HZ), _Schedule(TRUTH_RATE_HZ)
     flush_s = _Schedule(1.0 / FLUSH_PERIOD_S)  # the phone link's release of samples whose parts never came
@@ -231,21 +230,12 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
         phone_quiet = silence is not None and silence.silent("phone", t)
         for r in readings:
             if isinstance(r, EncoderReading):
-                left, right = _int32(r.left_ticks - count_offset[0]), _int32(r.right_ticks - count_offset[1])
-                left, right = _int32(enc_sl * left), _int32(enc_sr * right)
-                frame = wire.Encoders(int(t * 1000) & 0xFFFFFFFF, left, right, 0)
-                for d in decoder.feed(wire.encode(frame, seq)):
-                    assert isinstance(d.frame, wire.Encoders)
-                    msg = EncoderTicks(t=t, device_ms=d.frame.device_ms, left_ticks=d.frame.left_ticks,
-                                       right_ticks=d.frame.right_ticks)
-                    encoders.publish(msg)
-                    odometry.pump()
-                seq = (seq + 1) & 0xFF
+                left, right = wrap_int32(r.left_ticks - count_offset[0]), wrap_int32(r.right_ticks - count_offset[1])
+                receive(wire.Encoders(int(t * 1000) & 0xFFFFFFFF, left, right, 0), t)
+                odometry.pump()
             elif isinstance(r, SonarReading):
-                ping = SonarEcho(t=t, device_ms=int(t * 1000), angle_deg=r.angle_deg, echo_us=r.echo_us,
-                                 left_ticks=_int32(enc_sl * (r.left_ticks - count_offset[0])),
-                                 right_ticks=_int32(enc_sr * (r.right_ticks - count_offset[1])))
-                pings.publish(ping)
+                left, right = wrap_int32(r.left_ticks - count_offset[0]), wrap_int32(r.right_ticks - count_offset[1])
+                receive(wire.Sonar(int(t * 1000) & 0xFFFFFFFF, r.angle_deg, r.echo_us, left, right), t)
                 sonar.pump()
             elif isinstance(r, ImuReading):
                 events = timeline.events(r)  # the phone's sensors sample on through a silence, and what the
