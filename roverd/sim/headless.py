@@ -31,7 +31,7 @@ from roverd.clock import VirtualClock
 from roverd.config import Config
 from roverd.links.arduino_conversion import ArduinoConversion
 from roverd.links.phone_conversion import FLUSH_PERIOD_S, PhoneConversion
-from roverd.messages import ArduinoStatus, CmdVel
+from roverd.messages import CmdVel
 from roverd.nodes.drive import DriveNode
 from roverd.nodes.fusion import FusionNode
 from roverd.nodes.odometry import OdometryNode
@@ -40,13 +40,13 @@ from roverd.nodes.sonar import SonarNode
 from roverd.progress import Progress
 from roverd.protocol import sensorserver, wire
 from roverd.record.writer import McapLogWriter, WriterSettings
+from roverd.sim.arduino import BUILD_ID_SIM, FW_VERSION
 from roverd.sim.phone import PhoneTiming, SensorTimeline, imu_event, location_of
 from roverd.sim.scenarios import SCENARIOS, Scenario
 from roverd.sim.sensors import EncoderReading, GpsReading, ImuReading, SonarReading, wrap_int32
 from roverd.sim.service import build_rover, site_declination_deg
 from roverd.topics import (
     ALL,
-    ARDUINO_STATUS,
     CMD_VEL,
     MOTOR_CMD,
     SIM_TRUTH,
@@ -169,7 +169,6 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
 
     cmd_topic = bus.get(CMD_VEL)
     truth_topic = bus.get(SIM_TRUTH)
-    status = bus.get(ARDUINO_STATUS)
     motor = bus.get(MOTOR_CMD)
     last_motor_s = 0.0
     motor_timeout_s = cfg.arduino.motor_timeout_ms / 1000.0
@@ -188,12 +187,19 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
 
     seq = 0
 
-    def receive(frame: wire.Frame, t: float) -> None:
+    def receive(frame: wire.Frame, t: float, in_handshake: bool = False) -> None:
         """The board sends `frame` and the link converts it, received at `t` (s)."""
         nonlocal seq
         for d in decoder.feed(wire.encode(frame, seq)):
-            arduino.on_frame(d.frame, t, in_handshake=False)
+            arduino.on_frame(d.frame, t, in_handshake)
         seq = (seq + 1) & 0xFF
+
+    def connect(t: float, reset_cause: int) -> None:
+        """A session starts at `t` (s): the link hears the board's HELLO (the odometry node rebases on it)."""
+        arduino.new_session()
+        receive(wire.Hello(wire.PROTOCOL_VERSION, *FW_VERSION, BUILD_ID_SIM, reset_cause), t, in_handshake=True)
+
+    booted = False  # the board boots with the rover: its HELLO comes before the first step's readings
 
     drive_s, fusion_s = _Schedule(cfg.drive.rate_hz), _Schedule(cfg.fusion.configs[cfg.fusion.local].frequency_hz)
     cmd_s, truth_s = _Schedule(CMD_RATE_HZ), _Schedule(TRUTH_RATE_HZ)
@@ -210,20 +216,20 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
         t = clock.now()
         yaw_ref += scenario.request(t_prev)[1] * (t - t_prev) if t_prev < scenario.duration_s else 0.0
         t_prev = t
+        if not booted:
+            booted = True
+            connect(t, wire.RESET_POWER_ON)
         if silence is not None:
             if rover.motors != (0.0, 0.0) and t - last_motor_s >= motor_timeout_s - 1e-9:
                 rover.set_motors(0.0, 0.0)  # the firmware's watchdog: no MOTOR frame for motor_timeout_ms
             quiet = silence.silent("arduino", t)
-            event: Any = None
             if quiet and not link_down and t - silence.start_s >= cfg.arduino.stale_timeout_s:
-                link_down, event = True, "disconnected"
+                link_down = arduino.link_lost(t)  # the link's silence timeout ends the session
             elif link_down and not quiet:
-                link_down, event = False, "hello"
-                if silence.reset:
+                link_down = False
+                if silence.reset:  # the rebooted board's HELLO; else the one answering the link's HELLO_REQUEST
                     count_offset = rover.encoder_counts()
-            if event is not None:
-                st = ArduinoStatus(t=t, event=event, connected=not link_down)
-                status.publish(st)  # the odometry node rebases through its own listener
+                connect(t, wire.RESET_POWER_ON if silence.reset else 0)
             readings = [r for r in readings if not (
                 silence.silent("arduino", t) and isinstance(r, EncoderReading | SonarReading)
                 or silence.silent("phone", t) and isinstance(r, GpsReading))]
