@@ -1,11 +1,11 @@
 """A scenario driven headless through the daemon's own nodes, in virtual time, faster than real time.
 
 `roverd sim --scenario NAME --record FILE.mcap` runs this: the simulated rover's readings pass through the
-real codecs (the Arduino wire format, SensorServer JSON), the phone conversion and clock estimator, odometry,
-the drive node's limits and wheel PID, the sonar node and both fusion chains, exactly as `roverd run` wires
-them, but stepped by hand on one `VirtualClock` that follows the simulator's time (no event loop runs): every
-message, and the recording's clock anchor, is stamped on it. Every topic is recorded, so `roverd replay` can
-re-run the fusion configurations on the raw inputs.
+real codecs (the Arduino wire format, SensorServer JSON), the Arduino and phone links' conversions (with the
+phone's clock estimator), odometry, the drive node's limits and wheel PID, the sonar node and both fusion
+chains, exactly as `roverd run` wires them, but stepped by hand on one `VirtualClock` that follows the
+simulator's time (no event loop runs): every message, and the recording's clock anchor, is stamped on it.
+Every topic is recorded, so `roverd replay` can re-run the fusion configurations on the raw inputs.
 
 The driver follows the scenario's speed and turn-rate profile and, like the person with the joystick in the
 thesis's field test, steers to keep the heading the route intends (it sees the truth heading); it does not
@@ -29,8 +29,9 @@ from roverd import params
 from roverd.bus import Bus
 from roverd.clock import VirtualClock
 from roverd.config import Config
+from roverd.links.arduino_conversion import ArduinoConversion
 from roverd.links.phone_conversion import FLUSH_PERIOD_S, PhoneConversion
-from roverd.messages import ArduinoStatus, CmdVel, EncoderTicks, SonarEcho
+from roverd.messages import CmdVel
 from roverd.nodes.drive import DriveNode
 from roverd.nodes.fusion import FusionNode
 from roverd.nodes.odometry import OdometryNode
@@ -39,15 +40,13 @@ from roverd.nodes.sonar import SonarNode
 from roverd.progress import Progress
 from roverd.protocol import sensorserver, wire
 from roverd.record.writer import McapLogWriter, WriterSettings
+from roverd.sim.arduino import BUILD_ID_SIM, FW_VERSION
 from roverd.sim.phone import PhoneTiming, SensorTimeline, imu_event, location_of
 from roverd.sim.scenarios import SCENARIOS, Scenario
-from roverd.sim.sensors import EncoderReading, GpsReading, ImuReading, SonarReading
+from roverd.sim.sensors import EncoderReading, GpsReading, ImuReading, SonarReading, wrap_int32
 from roverd.sim.service import build_rover, site_declination_deg
 from roverd.topics import (
     ALL,
-    ARDUINO_ENCODERS,
-    ARDUINO_SONAR,
-    ARDUINO_STATUS,
     CMD_VEL,
     MOTOR_CMD,
     SIM_TRUTH,
@@ -102,10 +101,6 @@ class Silence:
 END_HOLD_S = 3.0  # a scenario ends with a few seconds standing still, so the filters settle
 
 
-def _int32(n: int) -> int:
-    return (n + (1 << 31)) % (1 << 32) - (1 << 31)
-
-
 class _Schedule:
     """A periodic deadline on the virtual clock."""
 
@@ -156,6 +151,8 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     # (the order the live tasks would handle them in), and drive and fusion are stepped on their schedules.
     phone_cfg = cfg.phone.model_copy(update={"magnetic_declination_deg": site_declination_deg(cfg.sim)})
     phone = PhoneConversion(bus, phone_cfg)  # the phone link's own conversion, fed the decoded readings below
+    # The Arduino link's own conversion, fed the simulated board's frames through the wire codec below.
+    arduino = ArduinoConversion(bus, cfg.arduino, port="headless")
     decoder = wire.FrameDecoder(accept=wire.DEVICE_TO_HOST)
     imu_decoder = sensorserver.SensorServerDecoder()
     timeline = SensorTimeline(phone_timing or PhoneTiming(rate_hz=cfg.sim.phone_rate_hz),
@@ -170,23 +167,16 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
         for spec in ALL:
             bus.topic(spec.name, spec.msg_type).listen("recorder", _writer_for(log_writer, spec.name))
 
-    encoders = bus.get(ARDUINO_ENCODERS)
-    pings = bus.get(ARDUINO_SONAR)
     cmd_topic = bus.get(CMD_VEL)
     truth_topic = bus.get(SIM_TRUTH)
-    status = bus.get(ARDUINO_STATUS)
     motor = bus.get(MOTOR_CMD)
     last_motor_s = 0.0
     motor_timeout_s = cfg.arduino.motor_timeout_ms / 1000.0
 
-    # The link's wiring fixes (arduino.invert_*), as links.arduino applies them between the bus and the board.
-    motor_sl, motor_sr = cfg.arduino.motor_signs()
-    enc_sl, enc_sr = cfg.arduino.encoder_signs()
-
     def on_motor(m: Any) -> None:
         nonlocal last_motor_s
         if silence is None or not silence.silent("arduino", rover.t_s):
-            rover.set_motors(motor_sl * m.left, motor_sr * m.right)
+            rover.set_motors(*arduino.motor_out(m.left, m.right))
             last_motor_s = rover.t_s
 
     motor.listen("sim", on_motor)
@@ -196,6 +186,21 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
         watch(bus)
 
     seq = 0
+
+    def receive(frame: wire.Frame, t: float, in_handshake: bool = False) -> None:
+        """The board sends `frame` and the link converts it, received at `t` (s)."""
+        nonlocal seq
+        for d in decoder.feed(wire.encode(frame, seq)):
+            arduino.on_frame(d.frame, t, in_handshake)
+        seq = (seq + 1) & 0xFF
+
+    def connect(t: float, reset_cause: int) -> None:
+        """A session starts at `t` (s): the link hears the board's HELLO (the odometry node rebases on it)."""
+        arduino.new_session()
+        receive(wire.Hello(wire.PROTOCOL_VERSION, *FW_VERSION, BUILD_ID_SIM, reset_cause), t, in_handshake=True)
+
+    booted = False  # the board boots with the rover: its HELLO comes before the first step's readings
+
     drive_s, fusion_s = _Schedule(cfg.drive.rate_hz), _Schedule(cfg.fusion.configs[cfg.fusion.local].frequency_hz)
     cmd_s, truth_s = _Schedule(CMD_RATE_HZ), _Schedule(TRUTH_RATE_HZ)
     flush_s = _Schedule(1.0 / FLUSH_PERIOD_S)  # the phone link's release of samples whose parts never came
@@ -211,41 +216,32 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
         t = clock.now()
         yaw_ref += scenario.request(t_prev)[1] * (t - t_prev) if t_prev < scenario.duration_s else 0.0
         t_prev = t
+        if not booted:
+            booted = True
+            connect(t, wire.RESET_POWER_ON)
         if silence is not None:
             if rover.motors != (0.0, 0.0) and t - last_motor_s >= motor_timeout_s - 1e-9:
                 rover.set_motors(0.0, 0.0)  # the firmware's watchdog: no MOTOR frame for motor_timeout_ms
             quiet = silence.silent("arduino", t)
-            event: Any = None
             if quiet and not link_down and t - silence.start_s >= cfg.arduino.stale_timeout_s:
-                link_down, event = True, "disconnected"
+                link_down = arduino.link_lost(t)  # the link's silence timeout ends the session
             elif link_down and not quiet:
-                link_down, event = False, "hello"
-                if silence.reset:
+                link_down = False
+                if silence.reset:  # the rebooted board's HELLO; else the one answering the link's HELLO_REQUEST
                     count_offset = rover.encoder_counts()
-            if event is not None:
-                st = ArduinoStatus(t=t, event=event, connected=not link_down)
-                status.publish(st)  # the odometry node rebases through its own listener
+                connect(t, wire.RESET_POWER_ON if silence.reset else 0)
             readings = [r for r in readings if not (
                 silence.silent("arduino", t) and isinstance(r, EncoderReading | SonarReading)
                 or silence.silent("phone", t) and isinstance(r, GpsReading))]
         phone_quiet = silence is not None and silence.silent("phone", t)
         for r in readings:
             if isinstance(r, EncoderReading):
-                left, right = _int32(r.left_ticks - count_offset[0]), _int32(r.right_ticks - count_offset[1])
-                left, right = _int32(enc_sl * left), _int32(enc_sr * right)
-                frame = wire.Encoders(int(t * 1000) & 0xFFFFFFFF, left, right, 0)
-                for d in decoder.feed(wire.encode(frame, seq)):
-                    assert isinstance(d.frame, wire.Encoders)
-                    msg = EncoderTicks(t=t, device_ms=d.frame.device_ms, left_ticks=d.frame.left_ticks,
-                                       right_ticks=d.frame.right_ticks)
-                    encoders.publish(msg)
-                    odometry.pump()
-                seq = (seq + 1) & 0xFF
+                left, right = wrap_int32(r.left_ticks - count_offset[0]), wrap_int32(r.right_ticks - count_offset[1])
+                receive(wire.Encoders(int(t * 1000) & 0xFFFFFFFF, left, right, 0), t)
+                odometry.pump()
             elif isinstance(r, SonarReading):
-                ping = SonarEcho(t=t, device_ms=int(t * 1000), angle_deg=r.angle_deg, echo_us=r.echo_us,
-                                 left_ticks=_int32(enc_sl * (r.left_ticks - count_offset[0])),
-                                 right_ticks=_int32(enc_sr * (r.right_ticks - count_offset[1])))
-                pings.publish(ping)
+                left, right = wrap_int32(r.left_ticks - count_offset[0]), wrap_int32(r.right_ticks - count_offset[1])
+                receive(wire.Sonar(int(t * 1000) & 0xFFFFFFFF, r.angle_deg, r.echo_us, left, right), t)
                 sonar.pump()
             elif isinstance(r, ImuReading):
                 events = timeline.events(r)  # the phone's sensors sample on through a silence, and what the
