@@ -431,11 +431,11 @@ def _replay(path: str, config: Config, names: list[str], progress: TextIO | None
         if not shown:
             continue
         if bar.enabled:
-            bar.update(t - (t_first or t))
+            bar.update(t - t_first)
         elif progress is not None and time.perf_counter() - last_progress > 1.0:
             # A bag, or a log without statistics: no total to take a percentage of.
             last_progress = time.perf_counter()
-            done = t - (t_first or t)
+            done = t - t_first
             rate = done / max(last_progress - started, 1e-9)
             progress.write(f"\rreplay: {done:8.1f} s of log, {rate:6.0f}x real time")
             progress.flush()
@@ -460,7 +460,7 @@ def _replay(path: str, config: Config, names: list[str], progress: TextIO | None
             raise ValueError(f"no message could be read ({_shorten(damage)})")
         raise ValueError(f"no message to replay (it needs some of {', '.join(RAW_TOPICS)})")
     return ReplayResult(
-        log=str(path), duration_s=t_last - (t_first or t_last), tracks=tracks, fixes=fixes, truth=truth,
+        log=str(path), duration_s=t_last - (t_last if t_first is None else t_first), tracks=tracks, fixes=fixes, truth=truth,
         first_imu_yaw=first_imu_yaw, messages=count, wall_s=time.perf_counter() - started, recovered=recovered,
         damage=damage, navsat={n: e.navsat for n, e in engines.items() if e.navsat is not None},
         utc_offset_s=utc_offset_s, utc_source=utc_source,

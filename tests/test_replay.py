@@ -16,8 +16,11 @@ from typing import Any
 
 import pytest
 
+from roverd import topics
 from roverd.config import Config, load
+from roverd.messages import EncoderTicks
 from roverd.record import rosbag
+from roverd.record.writer import McapLogWriter, WriterSettings
 from roverd.replay import replay
 from tests.daemon import ROOT
 
@@ -337,3 +340,14 @@ def test_the_fast_ros1_decoder_equals_rosbags_on_every_record_and_on_altered_one
     assert checked == 6121 and altered > 1000
     # a record whose type is not one of the two layouts is always left to rosbags
     assert rosbag.fast_ros1("0" * 32, raw, bag_time_ns) is None
+
+
+def test_a_log_that_starts_at_zero_replays_its_whole_duration(tmp_path: Path) -> None:
+    # A headless recording's clock starts at 0.0: its first message may be stamped exactly 0.
+    path = tmp_path / "from-zero.mcap"
+    with McapLogWriter(path, WriterSettings(), topics=topics.ALL) as writer:
+        for k in range(101):  # 2 s of 50 Hz encoder counts, the rover driving straight
+            writer.write("arduino/encoders", EncoderTicks(t=k * 0.02, device_ms=20 * k, left_ticks=3 * k,
+                                                          right_ticks=3 * k))
+    result = replay(path, Config())
+    assert result.duration_s == pytest.approx(2.0, abs=1e-9)
