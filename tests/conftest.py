@@ -55,6 +55,23 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     gc.freeze()
 
 
+_frozen_module: list[str] = [""]
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """At each new test file, freeze again what the files before it left (their imports, caches, fixtures).
+
+    A worker runs many files; what they leave behind (lazily imported modules, caches, recorded runs) regrows the
+    heap a full collection scans, and such a collection lands inside whatever callback is running when it comes.
+    Only what was allocated since the last freeze is collected here, so this costs little.
+    """
+    module = str(item.path)
+    if module != _frozen_module[0]:
+        _frozen_module[0] = module
+        gc.collect()
+        gc.freeze()
+
+
 # The files that take longest, longest first (as `--durations` measured them on 2 cores). `make test`'s xdist
 # hands whole files to the two workers in collection order (`--dist loadfile --no-loadscope-reorder`): with the
 # long ones first, the last files to start are short ones and both workers end within seconds of each other.
