@@ -460,7 +460,8 @@ def _replay(path: str, config: Config, names: list[str], progress: TextIO | None
             raise ValueError(f"no message could be read ({_shorten(damage)})")
         raise ValueError(f"no message to replay (it needs some of {', '.join(RAW_TOPICS)})")
     return ReplayResult(
-        log=str(path), duration_s=t_last - (t_last if t_first is None else t_first), tracks=tracks, fixes=fixes, truth=truth,
+        log=str(path), duration_s=t_last - (t_last if t_first is None else t_first), tracks=tracks, fixes=fixes,
+        truth=truth,
         first_imu_yaw=first_imu_yaw, messages=count, wall_s=time.perf_counter() - started, recovered=recovered,
         damage=damage, navsat={n: e.navsat for n, e in engines.items() if e.navsat is not None},
         utc_offset_s=utc_offset_s, utc_source=utc_source,
