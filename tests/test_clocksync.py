@@ -195,3 +195,33 @@ def test_stamp_maps_without_learning() -> None:
     stamp = clock.stamp(fix_d, fix_truth + 0.9)
     assert stamp == pytest.approx(fix_truth, abs=0.003)
     assert clock.stats().samples == before.samples and clock.stats().offset_s == before.offset_s
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.floats(-0.5, 0.5, allow_nan=False), min_size=1, max_size=300),
+       st.sampled_from([0.0, 0.01, 0.5, 0.99, 1.0]))
+def test_percentile_is_numpys_to_the_bit(values: list[float], q: float) -> None:
+    from roverd.core.clocksync import _percentile
+
+    assert _percentile(sorted(values), q) == float(np.percentile(np.array(values), q * 100.0))
+
+
+@pytest.mark.parametrize(("history", "jitter"), [(50, "uniform"), (2000, "exponential"), (7, "uniform")])
+def test_jitter_statistics_equal_numpy_over_the_last_residuals(history: int, jitter: str) -> None:
+    # The incremental window must give what percentiles over the last `history` residuals give, to the bit,
+    # also after resets (a jump) and outliers, which do not enter the window.
+    rng = np.random.default_rng(11)
+    clock = ClockSync(ClockSyncConfig(jitter_history=history))
+    checked = 0
+    for k in range(3):
+        d, _, _ = simulate(clock, rng, duration_s=8.0, jitter=jitter, d0=1000.0 + k * 5000.0)
+        clock.update(float(d[-1]) + 0.02, float(d[-1]) + OFFSET_S + 3.0)  # one outlier, late by 3 s
+        window = np.array(clock._residuals)
+        assert len(window) == history if history < 399 else 399 * (k + 1) <= len(window) <= 400 * (k + 1)
+        s = clock.stats()
+        assert s.jitter_p50_s == float(np.percentile(window, 50.0))
+        assert s.jitter_p99_s == float(np.percentile(window, 99.0))
+        assert s.jitter_max_s == float(window.max())
+        assert s.outliers == k + 1
+        checked += 1
+    assert checked == 3

@@ -20,7 +20,16 @@ from hypothesis import strategies as st
 
 from roverd.bus import Bus
 from roverd.config import PhoneConfig
-from roverd.links.phone import BATCH, UDP_QUEUE, DatagramQueue, PhoneLink, PhoneUrl, PhoneUrlError
+from roverd.links import phone as phone_link
+from roverd.links.phone import (
+    BATCH,
+    UDP_QUEUE,
+    DatagramQueue,
+    PhoneLink,
+    PhoneUrl,
+    PhoneUrlError,
+    SilenceWatchdog,
+)
 from roverd.links.phone_conversion import RateBudget
 from roverd.messages import GpsFix
 from roverd.protocol.nmea import NmeaStream, sentence
@@ -143,6 +152,89 @@ async def test_phone_gone_is_reported_and_reconnect_resumes() -> None:
                 break
     await phone.server.close()
     assert len(imu.drain()) > 0 and link.stats.reconnects >= 1
+
+
+async def _read_until_silent(gaps: list[float], silence_s: float, watchdog: bool) -> tuple[int, float]:
+    """Frames arrive after `gaps` (s), then none: (frames read, loop time from the last frame to the
+    TimeoutError), with one SilenceWatchdog or with a timeout around every read."""
+    loop = asyncio.get_running_loop()
+    frames = iter(gaps)
+    n = 0
+    last = loop.time()
+
+    async def read() -> None:
+        gap = next(frames, None)
+        await asyncio.sleep(3600.0 if gap is None else gap)
+
+    async def with_watchdog() -> None:
+        nonlocal n, last
+        async with asyncio.timeout(None) as deadline:
+            with SilenceWatchdog(deadline, silence_s) as dog:
+                while True:
+                    dog.restart()
+                    await read()
+                    n, last = n + 1, loop.time()
+
+    async def per_read() -> None:
+        nonlocal n, last
+        while True:
+            async with asyncio.timeout(silence_s):
+                await read()
+            n, last = n + 1, loop.time()
+
+    with pytest.raises(TimeoutError):
+        await (with_watchdog() if watchdog else per_read())
+    return n, loop.time() - last
+
+
+@pytest.mark.parametrize("gaps", [[0.01] * 30, [0.0] * 50 + [0.15, 0.19, 0.02], [0.19, 0.19, 0.19], []])
+async def test_silence_watchdog_times_out_like_a_timeout_around_every_read(gaps: list[float]) -> None:
+    silence_s = 0.2
+    n_dog, after_dog = await _read_until_silent(gaps, silence_s, watchdog=True)
+    n_per_read, after_per_read = await _read_until_silent(gaps, silence_s, watchdog=False)
+    # every frame that came within the silence is read, and the silence after the last is detected as soon
+    assert n_dog == n_per_read == len(gaps)
+    assert silence_s <= after_dog < silence_s + 0.1
+    assert after_dog == pytest.approx(after_per_read, abs=0.05)
+
+
+async def test_a_phone_socket_that_goes_silent_is_dropped_after_the_silence_and_reconnected(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    silence_s = 0.4  # below the 2 s heartbeat: no ping or pong comes within it either
+    monkeypatch.setattr(phone_link, "WS_SILENCE_S", silence_s)
+    phone = FakeSensorServer(fixture("sensorserver_multi_flat_east.json")[:20], [])
+    ended: list[tuple[str, float]] = []
+    loop = asyncio.get_running_loop()
+    sent_last: list[float] = []
+
+    async def handler(request: web.Request) -> web.WebSocketResponse:
+        ws = web.WebSocketResponse()
+        await ws.prepare(request)
+        for text in phone.imu if request.path == "/sensors/connect" else []:
+            await ws.send_str(text)
+        sent_last.append(loop.time())
+        async for _ in ws:  # the socket stays open and answers pings, but sends nothing more
+            pass
+        ended.append((request.path, loop.time() - sent_last[-1]))
+        return ws
+
+    app = web.Application()
+    app.router.add_get("/sensors/connect", handler)
+    app.router.add_get("/gps", handler)
+    phone.server = TestServer(app)
+    await phone.server.start_server()
+    link = PhoneLink(Bus(), FAST, [f"ws://127.0.0.1:{phone.server.port}"])
+    async for _ in run_link(link):
+        for _ in range(100):
+            await asyncio.sleep(0.05)
+            if sum(1 for p, _ in ended if p == "/sensors/connect") >= 2:
+                break
+    await phone.server.close()
+    imu_ends = [dt for p, dt in ended if p == "/sensors/connect"]
+    assert len(imu_ends) >= 2 and link.stats.reconnects >= 2  # dropped, reconnected, dropped again
+    # each time within the silence (plus the close handshake), never before it
+    assert all(silence_s - 0.02 <= dt < silence_s + 0.5 for dt in imu_ends[:2]), imu_ends
+    assert link.stats.imu_samples > 0
 
 
 def nmea_lines(name: str) -> bytes:

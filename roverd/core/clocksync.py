@@ -19,11 +19,10 @@ LAN it is about a millisecond, and `min_delay_s` removes a known floor.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections import deque
 from dataclasses import dataclass
-
-import numpy as np
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,7 +65,10 @@ class ClockSync:
         self._resets = 0
         self._samples = 0
         self._outliers = 0
-        self._residuals: deque[float] = deque(maxlen=self._cfg.jitter_history)
+        # The last jitter_history residuals in arrival order, and the same values kept sorted: the percentiles
+        # are then two lookups (stats() runs at every link export, many times a second).
+        self._residuals: deque[float] = deque()
+        self._sorted: list[float] = []
         self._clear()
 
     def _clear(self) -> None:
@@ -122,7 +124,7 @@ class ClockSync:
             if abs(e) <= self._cfg.jump_threshold_s:
                 self._late_since = None
                 self._early.clear()
-                self._residuals.append(e)
+                self._remember(e)
             elif self._is_jump(e, r, device_t_s, now):
                 self.reset()
             else:
@@ -136,17 +138,17 @@ class ClockSync:
 
     def stats(self) -> ClockStats:
         """Offset, drift and arrival-jitter percentiles (delay above the envelope) for /metrics."""
-        if self._residuals:
-            arr = np.fromiter(self._residuals, dtype=float)
-            p50, p99 = (float(v) for v in np.percentile(arr, [50.0, 99.0]))
-            pmax = float(arr.max())
+        v = self._sorted
+        if v:
+            p50, p99, pmax = _percentile(v, 0.5), _percentile(v, 0.99), v[-1]
         else:
             p50 = p99 = pmax = math.nan
         offset = math.nan
         if self._ref is not None:
             if self._dirty:
                 self._fit()
-            newest = max(self._buckets.values(), key=lambda b: b[0])[0] + self._ref
+            # keys grow with device time, so the newest key's bucket holds the newest envelope point
+            newest = self._buckets[self._newest_key][0] + self._ref
             offset = self._line(newest)
         return ClockStats(
             samples=self._samples,
@@ -161,6 +163,13 @@ class ClockSync:
         )
 
     # --- internals -------------------------------------------------------------------------------------
+
+    def _remember(self, e: float) -> None:
+        if len(self._residuals) >= self._cfg.jitter_history:
+            old = self._residuals.popleft()
+            del self._sorted[bisect.bisect_left(self._sorted, old)]
+        self._residuals.append(e)
+        bisect.insort(self._sorted, e)
 
     def _line(self, d: float) -> float:
         if self._dirty:
@@ -224,6 +233,20 @@ class ClockSync:
         # The support line with slope s: no envelope point lies below it.
         self._s = s
         self._a = min(y - s * x for x, y in pts)
+
+
+def _percentile(v: list[float], q: float) -> float:
+    """The q-quantile (0..1) of sorted finite values, as numpy's default ("linear") method computes it, to the
+    bit: the same virtual index and the same two-sided interpolation."""
+    n = len(v)
+    virtual = (n - 1) * q
+    lo = math.floor(virtual)
+    gamma = virtual - lo
+    hi = min(lo + 1, n - 1)
+    a, b = v[lo], v[hi]
+    d = b - a
+    # numpy interpolates from the nearer end, so the result is exact when gamma is 0 or 1
+    return b - d * (1.0 - gamma) if gamma >= 0.5 else a + d * gamma
 
 
 def _lower_hull(pts: list[tuple[float, float]]) -> list[tuple[float, float]]:

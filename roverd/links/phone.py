@@ -59,6 +59,8 @@ SCHEMES = ("ws", "sensagram+udp", "nmea+udp", "nmea+tcp")
 YIELD_EVERY = 16  # messages handled between two yields to the event loop
 BATCH = YIELD_EVERY  # datagrams handled per wake-up of a UDP consumer
 UDP_QUEUE = 256  # datagrams waiting for the consumer; beyond, the oldest is dropped (a flood's backlog is stale)
+WS_SILENCE_S = 5.0  # a socket that delivers no frame (data, ping or pong) for this long is lost
+NMEA_TCP_SILENCE_S = 10.0  # a receiver sends every second; silence is a lost link
 JSON_COST_BYTES = 1024  # a JSON message costs one unit of the message budget per started KiB
 DEFAULT_UDP_HOST = "127.0.0.1"
 
@@ -292,10 +294,12 @@ class PhoneLink:
             await asyncio.sleep(self.config.reconnect_max_s)  # nothing left to ask for; look again later
             self._ask_for_everything()
         base = f"ws://{url.host}:{url.port}"
-        timeout = aiohttp.ClientWSTimeout(ws_receive=5.0)
+        # No per-read timeout (aiohttp would build one per frame): _read_ws keeps one SilenceWatchdog per socket.
+        timeout = aiohttp.ClientWSTimeout(ws_receive=None)
         async with aiohttp.ClientSession(timeout=aiohttp.ClientTimeout(connect=3.0)) as session:
             # max_msg_size above our own limit: an oversized message is then counted, not a dropped socket.
-            async with session.ws_connect(base + self._ws_path(role), heartbeat=2.0,
+            # autoping off: pings and pongs come back from receive(), so they too count as life for the watchdog.
+            async with session.ws_connect(base + self._ws_path(role), heartbeat=2.0, autoping=False,
                                           max_msg_size=4 * self.config.max_message_bytes, timeout=timeout) as ws:
                 if role == "gps":
                     decoder = sensorserver.SensorServerDecoder("android.gps")
@@ -370,27 +374,45 @@ class PhoneLink:
     async def _read_ws(self, ws: aiohttp.ClientWebSocketResponse, decoder: sensorserver.SensorServerDecoder,
                        budget: RateBudget, text: str, role: Role) -> tuple[int, str] | None:
         handled = 0
-        while True:
-            msg = await ws.receive()
-            now = self.wall.now()
-            if msg.type in (aiohttp.WSMsgType.TEXT, aiohttp.WSMsgType.BINARY):
-                self._accepted(text, role)  # data flows: the request was accepted
-                if budget.take(now, _json_cost(msg.data)):
-                    self._feed(decoder, msg.data, now)
-                else:
-                    self.stats.overrun += 1
-            elif msg.type == aiohttp.WSMsgType.CLOSE:
-                code = int(msg.data) if isinstance(msg.data, int) else int(ws.close_code or 0)
-                if code >= 4000:
-                    return code, str(msg.extra or "")
-                raise ConnectionError(f"phone WebSocket closed (code {code})")
-            elif msg.type in (aiohttp.WSMsgType.CLOSING, aiohttp.WSMsgType.CLOSED, aiohttp.WSMsgType.ERROR):
-                raise ConnectionError(f"phone WebSocket closed (code {ws.close_code})")
-            handled += 1
-            if handled % YIELD_EVERY == 0:
-                # Buffered messages are returned without suspending: after a network stall a burst of
-                # hundreds would otherwise be converted in one go and hold the loop (and the PID) for tens of ms.
-                await asyncio.sleep(0)
+        async with asyncio.timeout(None) as deadline:
+            with SilenceWatchdog(deadline, WS_SILENCE_S) as watchdog:
+                while True:
+                    watchdog.restart()
+                    msg = await ws.receive()
+                    if msg.type is aiohttp.WSMsgType.PING:
+                        await ws.pong(msg.data)
+                        continue
+                    if msg.type is aiohttp.WSMsgType.PONG:
+                        continue
+                    result = self._on_ws_message(ws, msg, decoder, budget, text, role)
+                    if result is not None:
+                        return result
+                    handled += 1
+                    if handled % YIELD_EVERY == 0:
+                        # Buffered messages are returned without suspending: after a network stall a burst of
+                        # hundreds would otherwise be converted in one go and hold the loop (and the PID) for
+                        # tens of ms.
+                        await asyncio.sleep(0)
+
+    def _on_ws_message(self, ws: aiohttp.ClientWebSocketResponse, msg: aiohttp.WSMessage,
+                       decoder: sensorserver.SensorServerDecoder, budget: RateBudget, text: str,
+                       role: Role) -> tuple[int, str] | None:
+        """Handle one frame; the app's (code, reason) when it closed the socket with one, else None."""
+        now = self.wall.now()
+        if msg.type in (aiohttp.WSMsgType.TEXT, aiohttp.WSMsgType.BINARY):
+            self._accepted(text, role)  # data flows: the request was accepted
+            if budget.take(now, _json_cost(msg.data)):
+                self._feed(decoder, msg.data, now)
+            else:
+                self.stats.overrun += 1
+        elif msg.type == aiohttp.WSMsgType.CLOSE:
+            code = int(msg.data) if isinstance(msg.data, int) else int(ws.close_code or 0)
+            if code >= 4000:
+                return code, str(msg.extra or "")
+            raise ConnectionError(f"phone WebSocket closed (code {code})")
+        elif msg.type in (aiohttp.WSMsgType.CLOSING, aiohttp.WSMsgType.CLOSED, aiohttp.WSMsgType.ERROR):
+            raise ConnectionError(f"phone WebSocket closed (code {ws.close_code})")
+        return None
 
     def _feed(self, decoder: sensorserver.SensorServerDecoder, data: str | bytes, now: float) -> None:
         if len(data) > self.config.max_message_bytes:
@@ -413,14 +435,17 @@ class PhoneLink:
         budget = RateBudget(self.config.max_nmea_lines_per_s)
         try:
             self._connected(text)
-            while True:
-                async with asyncio.timeout(10.0):  # a receiver sends every second; silence is a lost link
-                    data = await reader.read(4096)
-                if not data:
-                    raise ConnectionError("NMEA server closed the connection")
-                self._feed_nmea(stream, data, self.wall.now(), budget, datagram=False)
-                # read() returns buffered bytes without suspending: a fast sender would otherwise keep us here.
-                await asyncio.sleep(0)
+            async with asyncio.timeout(None) as deadline:
+                with SilenceWatchdog(deadline, NMEA_TCP_SILENCE_S) as watchdog:
+                    while True:
+                        watchdog.restart()
+                        data = await reader.read(4096)
+                        if not data:
+                            raise ConnectionError("NMEA server closed the connection")
+                        self._feed_nmea(stream, data, self.wall.now(), budget, datagram=False)
+                        # read() returns buffered bytes without suspending: a fast sender would otherwise keep
+                        # us here.
+                        await asyncio.sleep(0)
         finally:
             writer.close()
             with contextlib.suppress(Exception):
@@ -527,6 +552,47 @@ def _close_problem(role: str, code: int, reason: str, retry_s: float) -> str | N
 def _json_cost(data: str | bytes) -> int:
     """Budget units of one JSON message: one per started KiB, so big messages cannot buy more decoding."""
     return 1 + len(data) // JSON_COST_BYTES
+
+
+class SilenceWatchdog:
+    """Times a read out `silence_s` (loop time) after it began, through `deadline`: call `restart()` just
+    before each read.
+
+    The same rule as a timeout around every read, at a fraction of its cost: `restart()` only stores the time,
+    and one timer per stream wakes at most once per `silence_s` while frames flow. When it wakes and no read
+    began since it was set, it expires `deadline` (the asyncio.timeout around the reads), so the reading task
+    gets TimeoutError `silence_s` after its read began, as a per-read timeout would give it.
+    """
+
+    def __init__(self, deadline: asyncio.Timeout, silence_s: float) -> None:
+        """Start counting from now; use as a context manager (the timer is cancelled on exit)."""
+        self._loop = asyncio.get_running_loop()
+        self._deadline = deadline
+        self.silence_s = silence_s
+        self.last = self._loop.time()
+        self._due = self.last + silence_s
+        self._handle: asyncio.TimerHandle | None = self._loop.call_at(self._due, self._check)
+
+    def restart(self) -> None:
+        """A read begins: the silence is counted from now."""
+        self.last = self._loop.time()
+
+    def _check(self) -> None:
+        due = self.last + self.silence_s
+        if due <= self._due:  # no read began since the timer was set for this moment
+            self._handle = None
+            self._deadline.reschedule(self._loop.time())  # expires now: the reads end in TimeoutError
+        else:
+            self._due = due
+            self._handle = self._loop.call_at(due, self._check)
+
+    def __enter__(self) -> SilenceWatchdog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._handle is not None:
+            self._handle.cancel()
+            self._handle = None
 
 
 class DatagramQueue(asyncio.DatagramProtocol):
