@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
 
+from roverd.bus import Bus
+from roverd.config import PhoneConfig
 from roverd.core.clocksync import ClockSync
 from roverd.core.phone import ImuConfig, ImuConverter
+from roverd.links.phone_conversion import PhoneConversion, PhoneStats
 from roverd.protocol.nmea import NmeaStream, sentence
-from roverd.protocol.sensorserver import SensorReading, decode, encode_sensor_event
+from roverd.protocol.sensorserver import SensorReading, SensorServerDecoder, decode, encode_sensor_event
+from roverd.topics import PHONE_IMU
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURE = ROOT / "tests" / "fixtures" / "phone" / "sensorserver_multi_flat_east.json"
@@ -26,6 +31,93 @@ def _rate(fn: Callable[[], int], repeats: int) -> float:
         n = fn()
         rates.append(n / (time.perf_counter() - t0))
     return statistics.median(rates)
+
+
+def _us_per_item(fn: Callable[[], int], repeats: int) -> float:
+    """Median CPU microseconds of this process per item over `repeats` runs of fn (which returns how many
+    items it handled): on a shared machine, time spent waiting for a core is not counted."""
+    costs = []
+    for _ in range(repeats):
+        t0 = time.process_time()
+        n = fn()
+        costs.append((time.process_time() - t0) / n * 1e6)
+    return statistics.median(costs)
+
+
+EXPORT_EVERY = 8  # the link exports (clock statistics included) every 50 ms: 1 in 7.5 messages at 150/s
+
+
+def per_message(quick: bool = False) -> dict[str, float]:
+    """Per-message CPU of the live phone path, in microseconds (medians): the whole decode -> conversion ->
+    publish path as the WebSocket reader runs it, the clock sync alone (update, and the statistics at the
+    export cadence), and the read loop's time-out bookkeeping alone (a timeout per read, against the link's
+    one watchdog per socket). Used by `python -m bench.bench_phone --per-message`."""
+    repeats = 5 if quick else 15
+    doc = json.loads(FIXTURE.read_text())
+    texts = [str(m["text"]) for m in doc["messages"]]
+    arrivals = [float(m["t"]) for m in doc["messages"]]
+    span = arrivals[-1] - arrivals[0] + 0.02
+    loops = 10 if quick else 40
+
+    def link_path() -> int:
+        bus = Bus()
+        bus.get(PHONE_IMU).subscribe("bench", policy="latest")
+        stats = PhoneStats(streams={"ws://phone": True})
+        conv = PhoneConversion(bus, PhoneConfig(), stats)
+        decoder = SensorServerDecoder()
+        out: dict[str, object] = {}
+        n = 0
+        for k in range(loops):
+            shift = k * span
+            for text, arrival in zip(texts, arrivals, strict=True):
+                reading = decoder.feed(text)
+                if reading is not None:
+                    conv.on_reading(reading, arrival + shift)
+                n += 1
+                if n % EXPORT_EVERY == 0:
+                    stats.export(out, conv.clock)
+        return n
+
+    def clock_path() -> int:
+        clock = ClockSync()
+        n = 5000 if quick else 20000
+        for i in range(n):
+            clock.update(1000.0 + i * 0.005, 9000.0 + i * 0.005 + (i * 7919 % 13) * 0.001)
+            if i % EXPORT_EVERY == 0:
+                clock.stats()
+        return n
+
+    n_reads = 5000 if quick else 20000
+
+    async def reads(watchdog: bool) -> int:
+        # Frames already buffered, as at 150 messages a second: the read returns without waiting.
+        queue: asyncio.Queue[int] = asyncio.Queue()
+        for i in range(n_reads):
+            queue.put_nowait(i)
+        if watchdog:
+            from roverd.links.phone import SilenceWatchdog
+
+            async with asyncio.timeout(None) as deadline:
+                with SilenceWatchdog(deadline, 5.0) as dog:
+                    for _ in range(n_reads):
+                        dog.restart()
+                        await queue.get()
+        else:
+            for _ in range(n_reads):
+                async with asyncio.timeout(5.0):
+                    await queue.get()
+        return n_reads
+
+    result = {
+        "phone_message_us": round(_us_per_item(link_path, repeats), 2),
+        "clocksync_message_us": round(_us_per_item(clock_path, repeats), 2),
+        "read_timeout_per_read_us": round(_us_per_item(lambda: asyncio.run(reads(False)), repeats), 3),
+    }
+    try:
+        result["read_watchdog_us"] = round(_us_per_item(lambda: asyncio.run(reads(True)), repeats), 3)
+    except ImportError:
+        pass  # a tree without the watchdog
+    return result
 
 
 def _nmea_bytes() -> bytes:
@@ -121,5 +213,8 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
 
 
 if __name__ == "__main__":
-    for k, v in run().items():
+    import sys
+
+    quick = "--quick" in sys.argv
+    for k, v in (per_message(quick) if "--per-message" in sys.argv else run(quick)).items():
         print(f"{k}: {v}")

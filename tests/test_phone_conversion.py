@@ -163,3 +163,13 @@ def test_a_headless_phone_silence_sends_nothing_late(silent_from_s: float) -> No
     last = max((s for _, s in published if s.t < silent_from_s), key=lambda s: s.t)
     assert silent_from_s - last.t < 0.03  # samples came until the silence
     assert len(published) >= 0.95 * RATE_HZ * (scenario.duration_s + END_HOLD_S - 3.0)
+
+
+def test_imu_parts_are_published_field_for_field() -> None:
+    # PhoneConversion builds ImuSample(*parts): the two must name the same fields in the same order.
+    import dataclasses
+
+    from roverd.core.phone import ImuParts
+    from roverd.messages import ImuSample
+
+    assert ImuParts._fields == tuple(f.name for f in dataclasses.fields(ImuSample))

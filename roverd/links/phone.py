@@ -419,10 +419,9 @@ class PhoneLink:
             self.stats.rejected += 1
             log.debug("event=phone_rejected reason=too_large bytes=%d", len(data))
             return
-        before = decoder.rejected_total
         reading = decoder.feed(data)
-        if reading is None:
-            self.stats.rejected += decoder.rejected_total - before
+        if reading is None:  # one message, one rejection counted by the decoder
+            self.stats.rejected += 1
             if decoder.last_rejected is not None:
                 log.debug("event=phone_rejected reason=%s", decoder.last_rejected.reason)
             return

@@ -199,7 +199,7 @@ class PhoneConversion:
 
     def _publish_imu(self, samples: list[ImuParts]) -> None:
         for s in samples:
-            self._imu.publish(ImuSample(**s._asdict()))
+            self._imu.publish(ImuSample(*s))  # ImuParts has ImuSample's fields, in its order
         self.stats.imu_samples += len(samples)
 
     # -- the heading fallback chain --

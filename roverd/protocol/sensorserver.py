@@ -330,16 +330,21 @@ def _sensor(obj: dict[str, object], kind: SensorKind) -> SensorReading:
         raise _Bad(RejectReason.BAD_LENGTH, f"{kind} needs {_MIN_VALUES[kind]} values, got {len(raw)}")
     if len(raw) > MAX_VALUES:
         raise _Bad(RejectReason.BAD_LENGTH, f"{len(raw)} values, at most {MAX_VALUES}")
-    vals: list[float] = []
-    for i, v in enumerate(raw):
-        if isinstance(v, bool) or not isinstance(v, int | float):
-            if isinstance(v, str) and v in _NON_FINITE_STRINGS:
-                raise _Bad(RejectReason.NON_FINITE, f"values[{i}] is {v}")
-            raise _Bad(RejectReason.WRONG_TYPE, f"values[{i}] is {type(v).__name__}")
-        f = float(v)
-        if not math.isfinite(f):
-            raise _Bad(RejectReason.NON_FINITE, f"values[{i}]")
-        vals.append(f)
+    # The common message: JSON floats only, all finite (their sum is then finite unless it overflows, which
+    # takes the careful path below and gives the same values).
+    if all(type(v) is float for v in raw) and math.isfinite(sum(raw)):
+        vals: list[float] = raw
+    else:
+        vals = []
+        for i, v in enumerate(raw):
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                if isinstance(v, str) and v in _NON_FINITE_STRINGS:
+                    raise _Bad(RejectReason.NON_FINITE, f"values[{i}] is {v}")
+                raise _Bad(RejectReason.WRONG_TYPE, f"values[{i}] is {type(v).__name__}")
+            f = float(v)
+            if not math.isfinite(f):
+                raise _Bad(RejectReason.NON_FINITE, f"values[{i}]")
+            vals.append(f)
     limit = SENSOR_LIMITS[kind]
     checked = vals[:4] if kind in QUATERNIONS else vals[:3]
     if any(abs(v) > limit for v in checked):
