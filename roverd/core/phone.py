@@ -403,8 +403,14 @@ class ImuConverter:
 
     def hold_now_s(self) -> float:
         """How long (device s) an incomplete sample now waits for its other parts."""
-        periods = [self._period[p] for p in self.expected_parts if p in self._period]
-        return min(self._cfg.max_pair_s, max([self._cfg.hold_s, *periods]))
+        # The longest known period of the expected parts, at least hold_s (runs at every reading: no lists).
+        hold = self._cfg.hold_s
+        period = self._period
+        for p in self.expected_parts:
+            v = period.get(p)
+            if v is not None and v > hold:
+                hold = v
+        return min(self._cfg.max_pair_s, hold)
 
     def _learn_period(self, part: str, key: float) -> None:
         last = self._last_key.get(part)
