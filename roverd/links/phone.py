@@ -23,6 +23,7 @@ import asyncio
 import contextlib
 import ipaddress
 import logging
+import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -375,7 +376,7 @@ class PhoneLink:
                        budget: RateBudget, text: str, role: Role) -> tuple[int, str] | None:
         handled = 0
         async with asyncio.timeout(None) as deadline:
-            with SilenceWatchdog(deadline, WS_SILENCE_S) as watchdog:
+            with SilenceWatchdog(deadline, WS_SILENCE_S, self.wall) as watchdog:
                 while True:
                     watchdog.restart()
                     msg = await ws.receive()
@@ -435,7 +436,7 @@ class PhoneLink:
         try:
             self._connected(text)
             async with asyncio.timeout(None) as deadline:
-                with SilenceWatchdog(deadline, NMEA_TCP_SILENCE_S) as watchdog:
+                with SilenceWatchdog(deadline, NMEA_TCP_SILENCE_S, self.wall) as watchdog:
                     while True:
                         watchdog.restart()
                         data = await reader.read(4096)
@@ -554,7 +555,7 @@ def _json_cost(data: str | bytes) -> int:
 
 
 class SilenceWatchdog:
-    """Times a read out `silence_s` (loop time) after it began, through `deadline`: call `restart()` just
+    """Times a read out `silence_s` after it began, through `deadline`: call `restart()` just
     before each read.
 
     The same rule as a timeout around every read, at a fraction of its cost: `restart()` only stores the time,
@@ -563,27 +564,29 @@ class SilenceWatchdog:
     gets TimeoutError `silence_s` after its read began, as a per-read timeout would give it.
     """
 
-    def __init__(self, deadline: asyncio.Timeout, silence_s: float) -> None:
-        """Start counting from now; use as a context manager (the timer is cancelled on exit)."""
+    def __init__(self, deadline: asyncio.Timeout, silence_s: float, clock: Clock = MONOTONIC) -> None:
+        """Start counting from now; use as a context manager (the timer is cancelled on exit). `clock` is the
+        one the event loop runs on (the daemon's)."""
         self._loop = asyncio.get_running_loop()
+        self._clock = clock
         self._deadline = deadline
         self.silence_s = silence_s
-        self.last = self._loop.time()
+        self.last = clock.now()
         self._due = self.last + silence_s
-        self._handle: asyncio.TimerHandle | None = self._loop.call_at(self._due, self._check)
+        self._handle: asyncio.TimerHandle | None = self._loop.call_later(silence_s, self._check)
 
     def restart(self) -> None:
         """A read begins: the silence is counted from now."""
-        self.last = self._loop.time()
+        self.last = self._clock.now()
 
     def _check(self) -> None:
         due = self.last + self.silence_s
         if due <= self._due:  # no read began since the timer was set for this moment
             self._handle = None
-            self._deadline.reschedule(self._loop.time())  # expires now: the reads end in TimeoutError
+            self._deadline.reschedule(-math.inf)  # expires now: the reads end in TimeoutError
         else:
             self._due = due
-            self._handle = self._loop.call_at(due, self._check)
+            self._handle = self._loop.call_later(max(0.0, due - self._clock.now()), self._check)
 
     def __enter__(self) -> SilenceWatchdog:
         return self
