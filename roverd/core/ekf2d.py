@@ -31,6 +31,7 @@ from roverd.core.ekf import (
     measured_covariance,
     wrap_angle,
 )
+from roverd.core.identity_cache import IdentityCache
 
 if TYPE_CHECKING:
     from types import ModuleType
@@ -132,35 +133,27 @@ class PlanarConversions:
     wheel twist, or an IMU sample that does not depend on the filter state), and a rewind runs every
     measurement after a late one through its filter again: each would take the same entries out of the same
     15-vector and 15x15 covariance. A Measurement is frozen and nothing writes its arrays once it is built, so
-    its identity stands for its content; an entry holds its measurement, so an id is never reused while it is
-    cached, and its arrays are read-only. Two generations of `size` entries (O(1) eviction, as
-    SharedConversions): a hit comes within the history's length (about a second of measurements).
+    its identity stands for its content (`IdentityCache`), and the cached arrays are read-only. A hit comes
+    within the history's length (about a second of measurements).
     """
 
     def __init__(self, size: int = 256) -> None:
-        self._size = size
-        self._new: dict[tuple[int, float], tuple[Measurement, PlanarMeasurement]] = {}
-        self._old: dict[tuple[int, float], tuple[Measurement, PlanarMeasurement]] = {}
+        self._cache: IdentityCache[PlanarMeasurement] = IdentityCache(size)
 
     def get(self, m: Measurement, variance_floor: float) -> PlanarMeasurement:
         """The planar part of m with this variance floor, converted on the first call."""
-        key = (id(m), variance_floor)
-        entry = self._new.get(key) or self._old.get(key)
-        if entry is not None and entry[0] is m:
-            return entry[1]
+        planar = self._cache.get(m, variance_floor)
+        if planar is not None:
+            return planar
         planar = planar_measurement(m, variance_floor)
         planar.z.flags.writeable = False
         planar.r.flags.writeable = False
         planar.h.flags.writeable = False
-        if len(self._new) >= self._size:
-            self._old, self._new = self._new, {}
-        self._new[key] = (m, planar)
+        self._cache.put(m, variance_floor, planar)
         return planar
 
 
 CONVERSIONS = PlanarConversions()
-
-
 
 
 @lru_cache(maxsize=256)

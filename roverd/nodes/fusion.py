@@ -40,6 +40,7 @@ from roverd.core.ekf import (
 from roverd.core.ekf2d import Ekf2d
 from roverd.core.fusion_history import FusionHistory
 from roverd.core.gps_model import GpsErrorModel, GpsModelParams, pseudo_fix
+from roverd.core.identity_cache import IdentityCache
 from roverd.core.measurement import (
     ImuParams,
     ImuSensor,
@@ -97,16 +98,12 @@ class SharedConversions:
 
     The live node runs the local and the global filter, replay all three, on the same messages; a wheel twist
     or a merged IMU sample that depends on the message and the sensor's parameters alone (not on the filter
-    state) is then built once. Entries hold their message, so an id is never reused while it is cached; the
-    oldest go first beyond `size` (all engines step at the same ticks, so a hit comes within a few messages).
+    state) is then built once (`IdentityCache`; all engines step at the same ticks, so a hit comes within a few
+    messages).
     """
 
     def __init__(self, size: int = 1024) -> None:
-        self._size = size
-        # two generations: when the newer fills up it becomes the older and the older is dropped (O(1); a
-        # dict emptied from the front instead makes every next(iter()) skip the deleted slots)
-        self._new: dict[tuple[int, int], tuple[Message, list[Measurement]]] = {}
-        self._old: dict[tuple[int, int], tuple[Message, list[Measurement]]] = {}
+        self._cache: IdentityCache[list[Measurement]] = IdentityCache(size)
         self._setups: dict[Any, int] = {}
 
     def key_of(self, setup: Any) -> int:
@@ -115,15 +112,11 @@ class SharedConversions:
 
     def get(self, msg: Message, key: int) -> list[Measurement] | None:
         """The measurements cached for this message object and setup key, or None."""
-        k = (id(msg), key)
-        entry = self._new.get(k) or self._old.get(k)
-        return entry[1] if entry is not None and entry[0] is msg else None
+        return self._cache.get(msg, key)
 
     def put(self, msg: Message, key: int, measurements: list[Measurement]) -> None:
         """Cache what this message made for this setup key."""
-        if len(self._new) >= self._size:
-            self._old, self._new = self._new, {}
-        self._new[(id(msg), key)] = (msg, measurements)
+        self._cache.put(msg, key, measurements)
 
 
 class FusionEngine:
