@@ -628,8 +628,12 @@ def format_errors(err: ValidationError, data: dict[str, Any], text: str | None =
         if e["type"] == "extra_forbidden":
             allowed = ", ".join(_allowed_keys(loc))
             line = f"{key} = {_SHOW.repr(value)}: unknown key (allowed here: {allowed})"
+        elif e["type"] == "value_error" and isinstance(value, dict):
+            # a check across keys: its message names the keys, relative to the section (or from the top)
+            msg = e["msg"].removeprefix("Value error, ")
+            line = msg if not loc else f"{key}: {msg}"
         else:
-            shown = "(section)" if isinstance(value, dict) else _SHOW.repr(value)
+            shown = _SHOW.repr(value)
             line = f"{key} = {shown}: {e['msg']}"
         number = _line_of(loc, where, e["msg"], check=e["type"] == "value_error")
         lines.append(line if number is None else f"{line} (line {number})")

@@ -146,7 +146,8 @@ def test_value_errors_carry_the_line_of_their_key(tmp_path: Path) -> None:
                     '  false, false, true, false, false, false]\n')
     with pytest.raises(config.ConfigError) as err:
         config.load(path, env={})
-    by_key = {line.split(" = ")[0]: line for line in err.value.lines}
+    # "KEY = VALUE: what is wrong", or "TABLE: what is wrong" for a check across its keys
+    by_key = {line.split(" = ")[0].split(": ")[0]: line for line in err.value.lines}
     assert by_key["geometry.wheel_diameter_m"].endswith("(line 3)")
     assert by_key["fusion.configs.my one.sensors.odom.config"].endswith("(line 10)")
     # an error of a whole table (here: kind against source) points at the table's header
@@ -271,4 +272,5 @@ def test_the_default_config_with_one_value_replaced_gives_a_config_or_a_config_e
     result = _load_or_error(scratch, tomli_w.dumps(document).encode())
     if isinstance(result, config.ConfigError):
         key = ".".join(str(p) for p in path[:2])
-        assert any(line.startswith(key) for line in result.lines), result.lines
+        # a value refused on its own starts its line; one refused by a check across keys is named in it
+        assert any(line.startswith(key) or key in line for line in result.lines), result.lines

@@ -89,7 +89,7 @@ def test_a_check_across_keys_names_the_line_of_the_key_it_blames(tmp_path: Path)
     path.write_text("arduino.sweep_max_deg = 20\n\narduino.sweep_min_deg = 100\n")
     with pytest.raises(config.ConfigError) as err:
         config.load(path, env={})
-    assert err.value.lines[0].startswith("arduino = (section): Value error, sweep_min_deg (100)")
+    assert err.value.lines[0].startswith("arduino: sweep_min_deg (100)")
     assert err.value.lines[0].endswith("(line 3)")
     mask = ", ".join(["false"] * 6 + ["true", "true"] + ["false"] * 3 + ["true"] + ["false"] * 3)
     path.write_text(f'[arduino]\nmotor_timeout_ms = 1000\n[fusion]\nlocal = "wheel"\nglobal = ""\n'
