@@ -19,6 +19,7 @@ import pytest
 from roverd import cli
 from tests.conftest import require_tool
 from tests.daemon import DaemonProcess
+from tests.helpers.shared_runs import FIELD_LOOP_FILE, FIELD_LOOP_LINE, field_loop_recording, shell_env
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ("README.md", "docs/operations.md", "docs/hardware.md")
@@ -133,12 +134,7 @@ def test_every_documented_roverd_line_parses() -> None:
 
 
 def _shell_env(tmp_path: Path) -> dict[str, str]:
-    """The environment of a shell after `. .venv/bin/activate`: the venv's bin first on PATH."""
-    env = dict(os.environ)
-    env.pop("ROVERD_TOKEN", None)
-    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
-    return env
+    return shell_env()
 
 
 def _bash(script: str, env: dict[str, str], cwd: Path, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
@@ -206,7 +202,7 @@ def test_the_readme_shell_session_against_a_live_daemon(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_the_readme_recording_and_replays_as_written(tmp_path: Path) -> None:
+def test_the_readme_recording_and_replays_as_written(tmp_path: Path, tmp_path_factory: pytest.TempPathFactory) -> None:
     env = _shell_env(tmp_path)
     work = tmp_path / "checkout"
     work.mkdir()
@@ -220,7 +216,12 @@ def test_the_readme_recording_and_replays_as_written(tmp_path: Path) -> None:
             if not shared.exists():
                 continue  # a checkout without the project's shared data beside it (CI has it)
             (tmp_path / "shared").symlink_to(shared)
-        done = _bash(line, env, work, timeout_s=300)
+        if line == FIELD_LOOP_LINE:
+            # run as written from a shell once per session (the Table 6.1 tests read the same recording)
+            recording, done = field_loop_recording(tmp_path_factory)
+            (work / FIELD_LOOP_FILE).symlink_to(recording)
+        else:
+            done = _bash(line, env, work, timeout_s=300)
         assert done.returncode == 0, f"{line}\n{done.stdout}\n{done.stderr}"
     summary = json.loads((work / "out.json").read_text())
     assert set(summary["fusion"]) >= {"wheel", "wheel+imu", "wheel+imu+gps"}

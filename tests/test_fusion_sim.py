@@ -1,9 +1,10 @@
 """The thesis's Table 6.1 on the simulator: the 5.5-minute field loop through the three fusion configurations.
 
-One headless run of the loop (default simulator noise, seed 1) is recorded once per session and replayed; the
-assertions are the issue's goals: loop-closure errors and the global filter's covariance matching its error.
-Then the GPS error families (sim.gps_preset) on a short loop: the global estimate against an oracle, raw GPS
-and dead reckoning, all absolute end errors (bench/bench_fusion.py).
+One headless run of the loop (default simulator noise, seed 1), the README's recording line, is recorded once per
+session (tests/helpers/shared_runs.py) and replayed; the assertions are the issue's goals: loop-closure errors
+and the global filter's covariance matching its error. Then the GPS error families (sim.gps_preset) on a short
+loop: the global estimate against an oracle, raw GPS and dead reckoning, all absolute end errors
+(bench/bench_fusion.py).
 """
 
 from __future__ import annotations
@@ -18,10 +19,14 @@ from scipy.stats import chi2
 from bench.bench_fusion import FAMILIES, OFFSETS_DEG, RunResult, one_run, summarize
 from bench.bench_fusion import table as family_table
 from roverd import config as config_mod
+from roverd.messages import FusedState, SimTruth
+from roverd.record.reader import read_log
 from roverd.replay import ReplayResult, replay, table
-from roverd.sim.headless import HeadlessRun, run_headless
+from roverd.sim.headless import run_headless
 from roverd.sim.phone import PhoneTiming
 from roverd.sim.scenarios import field_loop
+from roverd.topics import FUSION_LOCAL, SIM_TRUTH
+from tests.helpers.shared_runs import field_loop_recording
 
 GPS = "wheel+imu+gps"
 # Errors of a GPS-anchored estimate are correlated over about a minute, so a 333 s run holds about 5
@@ -35,13 +40,18 @@ def nees_band(dof: int, samples: int, p: float = 0.95) -> tuple[float, float]:
     return chi2.ppf((1 - p) / 2, k) / samples, chi2.ppf((1 + p) / 2, k) / samples
 
 
+Loop = tuple[Path, ReplayResult, list[SimTruth]]
+
+
 @pytest.fixture(scope="module")
-def loop(tmp_path_factory: pytest.TempPathFactory) -> tuple[HeadlessRun, Path, ReplayResult]:
-    path = tmp_path_factory.mktemp("loop") / "field_loop.mcap"
-    run = run_headless(config_mod.Config(), field_loop(), record=path)
+def loop(tmp_path_factory: pytest.TempPathFactory) -> Loop:
+    # the README's `roverd sim --scenario field_loop --record loop.mcap`, recorded once per session
+    path, done = field_loop_recording(tmp_path_factory)
+    assert done.returncode == 0, done.stderr
     result = replay(str(path), config_mod.Config())
     print("\n" + table(result))
-    return run, path, result
+    truth = [msg for topic, msg in read_log(path) if topic == SIM_TRUTH.name]
+    return path, result, truth
 
 
 def _closure(result: ReplayResult, name: str) -> float:
@@ -49,25 +59,26 @@ def _closure(result: ReplayResult, name: str) -> float:
     return math.hypot(lx, ly)
 
 
-def test_truth_closes_and_the_table_has_three_rows(loop: tuple[HeadlessRun, Path, ReplayResult]) -> None:
-    run, _, result = loop
-    assert run.duration_s == pytest.approx(333.0, abs=0.5)
-    assert run.truth_closure_m < 0.5
+def test_truth_closes_and_the_table_has_three_rows(loop: Loop) -> None:
+    _, result, truth = loop
+    assert result.duration_s == pytest.approx(333.0, abs=0.5)
+    assert truth[-1].t - truth[0].t == pytest.approx(333.0, abs=0.5)
+    assert math.hypot(truth[-1].x_m - truth[0].x_m, truth[-1].y_m - truth[0].y_m) < 0.5
     assert list(result.tracks) == ["wheel", "wheel+imu", GPS]
     for track in result.tracks.values():
         assert 110.0 < track.path_length_m() < 160.0  # the 123 m loop, GPS jitter included
 
 
-def test_wheel_only_drifts_and_the_imu_fixes_most_of_it(loop: tuple[HeadlessRun, Path, ReplayResult]) -> None:
-    _, _, result = loop
+def test_wheel_only_drifts_and_the_imu_fixes_most_of_it(loop: Loop) -> None:
+    _, result, _ = loop
     wheel, imu = _closure(result, "wheel"), _closure(result, "wheel+imu")
     assert wheel > 5.0  # skid-steer turns: the thesis's 97.6 m row
     assert imu <= 3.0  # the goal (thesis: 17.5 m)
     assert imu < wheel / 3
 
 
-def test_gps_configuration_is_consistent(loop: tuple[HeadlessRun, Path, ReplayResult]) -> None:
-    _, _, result = loop
+def test_gps_configuration_is_consistent(loop: Loop) -> None:
+    _, result, _ = loop
     errs = result.errors(GPS, every_s=1.0)
     assert len(errs) > 300
     nees = np.array([e[3] for e in errs])
@@ -80,9 +91,9 @@ def test_gps_configuration_is_consistent(loop: tuple[HeadlessRun, Path, ReplayRe
 
 
 def test_robot_localization_semantics_are_overconfident_on_correlated_fixes(
-    loop: tuple[HeadlessRun, Path, ReplayResult],
+    loop: Loop,
 ) -> None:
-    _, path, _ = loop
+    path, _, _ = loop
     rl = config_mod.load(None, overrides={"fusion.navsat.gps_error_model": "fixed",
                                           "fusion.navsat.gps_error_correlation_s": 0.0,
                                           "fusion.navsat.uncertain_datum": False})
@@ -127,16 +138,26 @@ def test_gps_fusion_is_consistent_and_its_track_is_smooth(families: list[RunResu
     assert sum(r.path_m for r in families) <= 1.10 * sum(r.true_path_m for r in families)
 
 
+def _local_closure(states: list[FusedState]) -> float:
+    """How far the live local estimate (fusion/local) ended from where it started, m."""
+    return math.hypot(states[-1].x_m - states[0].x_m, states[-1].y_m - states[0].y_m)
+
+
 @pytest.mark.slow
 def test_the_apps_default_5_hz_with_per_sensor_offsets_closes_the_loop_as_50_hz_does(
-    loop: tuple[HeadlessRun, Path, ReplayResult], tmp_path: Path,
+    loop: Loop,
 ) -> None:
     # The same loop with the phone at SensorServer's default 5 Hz, its gyroscope and rotation vector 150 and
-    # 140 ms after the accelerometer: pairing by each sensor's own time keeps dead reckoning as good.
-    _, _, at_50_hz = loop
+    # 140 ms after the accelerometer: pairing by each sensor's own time keeps dead reckoning as good. Both sides
+    # are the daemon's own wheel+imu estimate as it published it live (fusion/local); the 50 Hz one is the
+    # recorded loop's.
+    path, _, _ = loop
+    at_50_hz = [msg for topic, msg in read_log(path) if topic == FUSION_LOCAL.name]
     timing = PhoneTiming(rate_hz=5.0, offsets_s=(("accelerometer", 0.0), ("gyroscope", 0.150),
                                                  ("rotation_vector", 0.140), ("magnetic_field", 0.075)))
-    path = tmp_path / "loop_5hz.mcap"
-    run_headless(config_mod.Config(), field_loop(), record=path, phone_timing=timing)
-    at_5_hz = replay(str(path), config_mod.Config(), ["wheel+imu"])
-    assert _closure(at_5_hz, "wheel+imu") == pytest.approx(_closure(at_50_hz, "wheel+imu"), rel=0.10)
+    at_5_hz: list[FusedState] = []
+    run_headless(config_mod.Config(), field_loop(), phone_timing=timing,
+                 watch=lambda bus: bus.get(FUSION_LOCAL).listen("test", at_5_hz.append))
+    assert config_mod.Config().fusion.local == "wheel+imu"
+    assert len(at_5_hz) == pytest.approx(len(at_50_hz), rel=0.01)  # 30 Hz either way
+    assert _local_closure(at_5_hz) == pytest.approx(_local_closure(at_50_hz), rel=0.10)

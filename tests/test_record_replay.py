@@ -10,7 +10,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import pytest
 
@@ -21,21 +20,15 @@ from roverd.nodes.fusion import build_engines
 from roverd.nodes.odometry import RawOdometry, to_message
 from roverd.record.reader import ReadReport, log_span_s, read_log, read_metadata
 from roverd.replay import RAW_TOPICS, replay
-from roverd.sim.headless import HeadlessRun, run_headless
-from roverd.sim.scenarios import field_loop
+from roverd.sim.headless import HeadlessRun
 from roverd.topics import FUSION_LOCAL
 from tests.helpers.mcap_check import check_with_mcap_library
-
-
-def _drive_60s() -> Any:
-    """A 60 s version of the field loop (small rectangle, same turns and pauses)."""
-    return field_loop(long_leg_m=9.0, short_leg_m=5.0, duration_s=60.0)
+from tests.helpers.shared_runs import short_drive_recording
 
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[HeadlessRun, Path]:
-    path = tmp_path_factory.mktemp("rec") / "drive.mcap"
-    run = run_headless(config_mod.Config(), _drive_60s(), record=path)
+    path, run = short_drive_recording(tmp_path_factory)  # made once per session, read-only here
     return run, path
 
 

@@ -19,9 +19,8 @@ import pytest
 from roverd import config as config_mod
 from roverd.config import Config
 from roverd.replay import ReplayResult, figure, replay
-from roverd.sim.headless import run_headless
-from roverd.sim.scenarios import field_loop
 from tests.daemon import ROOT
+from tests.helpers.shared_runs import short_drive_recording
 
 GPS = "wheel+imu+gps"
 Outputs = tuple[dict[str, Any], Path, Path, str]  # the CLI's JSON document, GPX path, PNG path and table
@@ -30,9 +29,7 @@ NS = {"g": "http://www.topografix.com/GPX/1/1"}
 
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("gps") / "drive.mcap"
-    run_headless(config_mod.Config(), field_loop(long_leg_m=9.0, short_leg_m=5.0, duration_s=60.0), record=path)
-    return path
+    return short_drive_recording(tmp_path_factory)[0]  # made once per session, read-only here
 
 
 # The counts are checked with the compass taken as true: with the map heading fitted from motion instead, the
@@ -41,8 +38,8 @@ TRUSTED_COMPASS = {"fusion.navsat.heading_prior_probability": 1.0}
 
 
 @pytest.fixture(scope="module")
-def outputs(drive: Path) -> tuple[dict[str, Any], Path, Path, str]:
-    out = drive.parent
+def outputs(drive: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], Path, Path, str]:
+    out = tmp_path_factory.mktemp("gps")
     (out / "trusted.toml").write_text("[fusion.navsat]\nheading_prior_probability = 1.0\n")
     proc = subprocess.run([sys.executable, "-m", "roverd", "replay", str(drive), "--config", str(out / "trusted.toml"),
                            "--json", str(out / "r.json"), "--gpx", str(out / "r.gpx"), "--plot", str(out / "r.png")],
