@@ -434,6 +434,14 @@ class MdnsConfig(Section):
     browse_s: Annotated[float, Field(gt=0, le=30)] = 2.0
 
 
+class HostConfig(Section):
+    """The computer roverd runs on: its battery (the laptop riding the rover), read from Linux's power supplies."""
+
+    power_supply_dir: str = Field(default="/sys/class/power_supply", min_length=1, max_length=4096)
+    power_poll_s: Annotated[float, Field(ge=1, le=3600)] = 10.0
+    battery_warn_pct: Annotated[float, Field(ge=0, le=100)] = 15.0
+
+
 class SimConfig(Section):
     seed: int = 1
     speed_factor: Annotated[float, Field(gt=0, le=1000)] = 1.0
@@ -503,6 +511,7 @@ class Config(Section):
     replay: ReplayConfig = Field(default_factory=_table)
     api: ApiConfig = Field(default_factory=_table)
     mdns: MdnsConfig = Field(default_factory=_table)
+    host: HostConfig = Field(default_factory=_table)
     sim: SimConfig = Field(default_factory=_table)
     shutdown: ShutdownConfig = Field(default_factory=_table)
     log: LogConfig = Field(default_factory=_table)

@@ -205,6 +205,21 @@ class ArduinoHealth:
 
 
 @dataclass(frozen=True, slots=True)
+class HostPower:
+    """`host/power`: the battery of the computer roverd runs on (the laptop riding the rover), every 10 s.
+
+    battery_pct: 0-100, NaN when it has none (a desktop, a Pi on a plain supply); charging and on_mains: None
+    when the system does not say; batteries: how many (a peripheral's own battery is not counted).
+    """
+
+    t: float
+    battery_pct: float = math.nan
+    charging: bool | None = None
+    on_mains: bool | None = None
+    batteries: int = 0
+
+
+@dataclass(frozen=True, slots=True)
 class PhoneHealth:
     """`link/phone`: every phone stream's health together; published on changes of state and twice a second.
 

@@ -14,6 +14,7 @@ from roverd.messages import (
     FusedState,
     FusionStatus,
     GpsFix,
+    HostPower,
     ImuSample,
     MotorCmd,
     PhoneHealth,
@@ -58,6 +59,7 @@ SAFETY_STATE = TopicName("safety/state", SafetyState)
 SIM_TRUTH = TopicName("sim/truth", SimTruth)
 LINK_ARDUINO = TopicName("link/arduino", ArduinoHealth)
 LINK_PHONE = TopicName("link/phone", PhoneHealth)
+HOST_POWER = TopicName("host/power", HostPower)
 
 ALL: tuple[TopicName[object], ...] = (
     ARDUINO_ENCODERS,
@@ -80,4 +82,5 @@ ALL: tuple[TopicName[object], ...] = (
     SIM_TRUTH,
     LINK_ARDUINO,
     LINK_PHONE,
+    HOST_POWER,
 )  # type: ignore[assignment]

@@ -9,12 +9,14 @@ from __future__ import annotations
 import logging
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from roverd import config as config_mod
 from roverd import params, topics
 from roverd.config import Config
 from roverd.links.arduino import ArduinoLink
+from roverd.links.host_power import HostPowerMonitor
 from roverd.links.phone import PhoneLink
 from roverd.nodes.drive import DriveNode
 from roverd.nodes.fusion import FusionNode
@@ -81,6 +83,10 @@ def build(host: ServiceHost, bus: Bus, cfg: Config, rt: Runtime, opts: RunOption
     if phone_urls:
         phone = PhoneLink(bus, phone_cfg, phone_urls, clock=clock)
         host.add_service("phone_link", phone.run)
+
+    power = HostPowerMonitor(bus, Path(cfg.host.power_supply_dir), cfg.host.power_poll_s, cfg.host.battery_warn_pct,
+                             clock=clock)
+    host.add_service("host_power", power.run)
 
     odometry = OdometryNode(bus, params.odometry(cfg))
     host.add_service("odometry", odometry.run)

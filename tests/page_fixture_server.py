@@ -177,6 +177,11 @@ class FakeRover:
         lon = DATUM_LON_DEG + math.degrees(x_m / (EARTH_RADIUS_M * math.cos(math.radians(DATUM_LAT_DEG))))
         return lat, lon
 
+    def host(self) -> dict[str, Any]:
+        """The laptop riding the rover: its battery drains half a point a minute from 87 %, off the charger."""
+        pct = max(3.0, 87.0 - 0.5 * self.t_s / 60.0)
+        return {"battery_pct": round(pct, 1), "charging": False, "on_mains": False, "low": pct < 15.0}
+
     def state(self) -> dict[str, Any]:
         """The state document of ../shared/DESIGN.md for the current instant."""
         v, w = self.vx_mps, self.vyaw_rps
@@ -208,6 +213,7 @@ class FakeRover:
                                 "rejected": 0}},
             "gps": self.gps,
             "safety": {"estop": self.estop, "deadman_expired": self.deadman_expired(), "obstacle_hold": False},
+            "host": self.host(),
             "sim": {"truth": {"x": self.truth[0], "y": self.truth[1], "yaw": self.truth[2]}},
         }
 

@@ -708,7 +708,7 @@ def test_phone_after_twenty_minutes_keeps_the_essentials_on_screen(browser: Any,
         page.wait_for_timeout(300)
         header = page.locator("#top").bounding_box()
         assert header is not None and header["height"] <= 48, f"the header wraps: {header}"
-        for sel in ("#conn", "#mode", "#h-speed", "#h-links", "#estop", "#record"):
+        for sel in ("#conn", "#mode", "#h-speed", "#h-links", "#h-batt", "#estop", "#record"):
             box = page.locator(sel).bounding_box()
             assert box is not None and page.is_visible(sel), sel
             assert box["x"] >= 0 and box["x"] + box["width"] <= 390 and box["y"] >= 0 and \
@@ -717,6 +717,7 @@ def test_phone_after_twenty_minutes_keeps_the_essentials_on_screen(browser: Any,
         speed = float(page.inner_text("#h-speed").removesuffix(" m/s"))
         assert speed > 0.3, page.inner_text("#h-speed")
         assert page.get_attribute("#h-arduino-dot", "data-state") == "up"
+        assert page.inner_text("#h-batt") == "77%"  # the laptop's battery after 20 minutes off the charger
         assert page.evaluate("scrollY") == 0
         _screenshot(page, "page-390x844.png")
         assert tile_server.requests == [] and page.get_attribute("#map", "data-tiles") == "off"
@@ -729,6 +730,25 @@ def test_phone_after_twenty_minutes_keeps_the_essentials_on_screen(browser: Any,
 
 
 # ---------------------------------------------------------------------------------------------------- states
+def test_the_laptops_battery_shows_in_the_header_and_turns_red_when_low(page: Any, server: FixtureServer) -> None:
+    batteries: dict[str, Any] = {"battery_pct": 64.4, "charging": True, "on_mains": True, "low": False}
+    server.state_filter = lambda doc: {**doc, "host": dict(batteries)}
+    page.goto(f"{server.base_url}/#token={server.token}")
+    page.wait_for_function("() => document.getElementById('h-batt-v').textContent === '64%+'", timeout=5000)
+    assert page.is_visible("#h-batt") and page.get_attribute("#h-batt", "data-level") == ""
+    assert page.inner_text("#r-battery") == "64%+ (charging)"
+    batteries.update(battery_pct=12.0, charging=False, on_mains=False, low=True)  # the daemon says it is low
+    page.wait_for_function("() => document.getElementById('h-batt').dataset.level === 'low'", timeout=5000)
+    assert page.inner_text("#h-batt") == "12%"
+    assert page.inner_text("#r-battery") == "12% · LOW"
+    color = page.evaluate("getComputedStyle(document.getElementById('h-batt')).color")
+    assert color == "rgb(255, 129, 130)", color
+    # a computer without a battery (a desktop, a Pi): nothing in the header, and the readout says why
+    batteries.update(battery_pct=None, charging=None, on_mains=True, low=False)
+    page.wait_for_function("() => document.getElementById('h-batt').hidden", timeout=5000)
+    assert page.inner_text("#r-battery") == "on mains, no battery"
+
+
 def test_idle_reads_as_idle_and_a_missing_command_as_a_warning(page: Any, server: FixtureServer) -> None:
     page.goto(f"{server.base_url}/#token={server.token}")
     page.wait_for_function("() => roverdPage.state()?.safety?.deadman_expired === true", timeout=5000)

@@ -13,7 +13,16 @@ import math
 from typing import Any
 
 from roverd.bus import Bus
-from roverd.messages import ArduinoHealth, DriveStatus, FusedState, FusionStatus, PhoneHealth, SafetyState, WheelOdom
+from roverd.messages import (
+    ArduinoHealth,
+    DriveStatus,
+    FusedState,
+    FusionStatus,
+    HostPower,
+    PhoneHealth,
+    SafetyState,
+    WheelOdom,
+)
 from roverd.nodes.drive import ODOM_STALE_S
 from roverd.runtime import Runtime
 from roverd.topics import (
@@ -21,6 +30,7 @@ from roverd.topics import (
     FUSION_GLOBAL,
     FUSION_LOCAL,
     FUSION_STATUS,
+    HOST_POWER,
     LINK_ARDUINO,
     LINK_PHONE,
     MOTOR_CMD,
@@ -157,6 +167,19 @@ def _drive_block(drive: DriveStatus | None) -> dict[str, Any] | None:
                        "max_forward_mps": _num(drive.max_forward_mps)}}
 
 
+HOST_POWER_STALE_S = 60.0  # several missed readings (the monitor reads every 10 s by default): not known now
+
+
+def _host_block(power: HostPower | None, now: float, warn_pct: float) -> dict[str, Any]:
+    """The computer roverd runs on: its battery level (null: none, or not read lately), its charger, and whether
+    the level is below host.battery_warn_pct off the charger (the daemon's warning, the page's red)."""
+    if power is None or now - power.t > HOST_POWER_STALE_S:
+        return {"battery_pct": None, "charging": None, "on_mains": None, "low": False}
+    low = power.battery_pct < warn_pct and power.charging is not True
+    return {"battery_pct": _num(power.battery_pct, 1), "charging": power.charging, "on_mains": power.on_mains,
+            "low": low}
+
+
 def build_state(bus: Bus, runtime: Runtime) -> dict[str, Any]:
     """The state document as a JSON-ready dict."""
     local = bus.get(FUSION_LOCAL).last
@@ -216,6 +239,7 @@ def build_state(bus: Bus, runtime: Runtime) -> dict[str, Any]:
     if gps is not None:
         doc["gps"] = {"lat": _num(gps.lat_deg, 8), "lon": _num(gps.lon_deg, 8), "alt": _num(gps.alt_m, 3),
                       "accuracy_m": _num(gps.accuracy_m, 2), "t": round(gps.t, 4)}
+    doc["host"] = _host_block(bus.get(HOST_POWER).last, now, runtime.config.host.battery_warn_pct)
     if truth is not None:
         doc["sim"] = {"truth": {"x": _num(truth.x_m), "y": _num(truth.y_m), "yaw": _num(truth.yaw_rad)}}
     return doc

@@ -564,6 +564,7 @@
       setDot('h-' + id + '-dot', st.state);
     }
     setAttr('h-links', 'title', 'Arduino: ' + ardSt.text + ' · phone: ' + phoneSt.text);
+    updateBattery(obj(pick(s, 'host')), fresh);
     updateFlags(s, fresh);
     const times = conn.msgTimes;
     const rate = times.length > 1 ? (times.length - 1) * 1000 / (times[times.length - 1] - times[0]) : null;
@@ -571,6 +572,21 @@
     setText('r-rate', rate === null ? '—' : rate.toFixed(0) + ' Hz · age ' + age.toFixed(1) + ' s · t ' + fmt(pick(s, 't'), 1, 's'));
     $('legend-truth').hidden = !map.hasTruth();
     updateEstop();
+  }
+
+  // The battery of the computer running roverd (the laptop riding the rover): in the header only when it has
+  // one; red when the daemon says it is low (host.battery_warn_pct, off the charger): bring the rover back.
+  function updateBattery(host, fresh) {
+    const pct = host ? num(host.battery_pct) : null;
+    const charging = host && host.charging === true;
+    const low = pct !== null && host.low === true;
+    const shown = pct === null ? '—' : pct.toFixed(0) + '%' + (charging ? '+' : '');
+    $('h-batt').hidden = pct === null || !fresh;
+    setText('h-batt-v', shown);
+    setAttr('h-batt', 'data-level', low ? 'low' : '');
+    setText('r-battery', pct === null ? (host && host.on_mains === true ? 'on mains, no battery' : 'no battery reading')
+      : shown + (charging ? ' (charging)' : host.on_mains === true ? ' (on the charger)' : '') + (low ? ' · LOW' : ''));
+    setAttr('r-battery', 'data-level', low ? 'low' : '');
   }
 
   // The safety flags in words a driver reads right: an expired deadman is the normal idle state (nobody is
