@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from mcap.reader import make_reader
 
 from roverd import topics
 from roverd.config import Config, load
@@ -254,7 +255,14 @@ def test_a_damaged_mcap_replays_what_came_before_and_says_so(tmp_path: Path, mon
                                                             capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "drive.mcap"
     total = _small_recording(path)
-    path.write_bytes(_flipped(path.read_bytes(), 0.5))
+    # the damage inside the middle chunk's records (the message indexes beside the chunks are not read)
+    with path.open("rb") as handle:
+        summary = make_reader(handle).get_summary()
+    assert summary is not None
+    chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    middle = chunks[len(chunks) // 2]
+    at = (middle.chunk_start_offset + middle.chunk_length // 2) / path.stat().st_size
+    path.write_bytes(_flipped(path.read_bytes(), at))
     code, out, _ = _replay_main(path, Config(), monkeypatch, capsys)
     assert code == 0
     note = out.strip().splitlines()[-1]
