@@ -19,6 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from roverd.bus import Bus
+from roverd.clock import VirtualClock
 from roverd.config import PhoneConfig
 from roverd.links import phone as phone_link
 from roverd.links.phone import (
@@ -154,9 +155,11 @@ async def test_phone_gone_is_reported_and_reconnect_resumes() -> None:
     assert len(imu.drain()) > 0 and link.stats.reconnects >= 1
 
 
-async def _read_until_silent(gaps: list[float], silence_s: float, watchdog: bool) -> tuple[int, float]:
+async def _read_until_silent(gaps: list[float], silence_s: float, watchdog: bool,
+                             clock: VirtualClock) -> tuple[int, float]:
     """Frames arrive after `gaps` (s), then none: (frames read, loop time from the last frame to the
-    TimeoutError), with one SilenceWatchdog or with a timeout around every read."""
+    TimeoutError), with one SilenceWatchdog or with a timeout around every read, on the clock's virtual time
+    (a 0.19 s gap against a 0.2 s silence is then exactly that, however loaded the machine)."""
     loop = asyncio.get_running_loop()
     frames = iter(gaps)
     n = 0
@@ -169,7 +172,7 @@ async def _read_until_silent(gaps: list[float], silence_s: float, watchdog: bool
     async def with_watchdog() -> None:
         nonlocal n, last
         async with asyncio.timeout(None) as deadline:
-            with SilenceWatchdog(deadline, silence_s) as dog:
+            with SilenceWatchdog(deadline, silence_s, clock) as dog:
                 while True:
                     dog.restart()
                     await read()
@@ -188,14 +191,15 @@ async def _read_until_silent(gaps: list[float], silence_s: float, watchdog: bool
 
 
 @pytest.mark.parametrize("gaps", [[0.01] * 30, [0.0] * 50 + [0.15, 0.19, 0.02], [0.19, 0.19, 0.19], []])
-async def test_silence_watchdog_times_out_like_a_timeout_around_every_read(gaps: list[float]) -> None:
+def test_silence_watchdog_times_out_like_a_timeout_around_every_read(gaps: list[float]) -> None:
     silence_s = 0.2
-    n_dog, after_dog = await _read_until_silent(gaps, silence_s, watchdog=True)
-    n_per_read, after_per_read = await _read_until_silent(gaps, silence_s, watchdog=False)
+    clock = VirtualClock()
+    n_dog, after_dog = clock.run(_read_until_silent(gaps, silence_s, watchdog=True, clock=clock))
+    n_per_read, after_per_read = clock.run(_read_until_silent(gaps, silence_s, watchdog=False, clock=clock))
     # every frame that came within the silence is read, and the silence after the last is detected as soon
     assert n_dog == n_per_read == len(gaps)
-    assert silence_s <= after_dog < silence_s + 0.1
-    assert after_dog == pytest.approx(after_per_read, abs=0.05)
+    assert after_dog == pytest.approx(silence_s, abs=1e-9)
+    assert after_per_read == pytest.approx(silence_s, abs=1e-9)
 
 
 async def test_a_phone_socket_that_goes_silent_is_dropped_after_the_silence_and_reconnected(
