@@ -112,3 +112,41 @@ def test_zero_history_is_plain_processing() -> None:
     assert ekf.last_time == 1.0 and hist.rewinds == 0
     with pytest.raises(ValueError, match="history_length_s"):
         FusionHistory(ekf, history_length_s=-1.0)
+
+
+@pytest.mark.parametrize("kind", [Ekf, Ekf2d])
+def test_a_state_changed_outside_a_measurement_survives_a_rewind(kind: type[Ekf] | type[Ekf2d]) -> None:
+    """The GPS pseudo-fix first clears the position's covariance with the other states (set_state); a late
+    measurement that rewinds to that time must replay from the changed state, or the pseudo-fix lands
+    elsewhere (a step of the published map track)."""
+    params = EkfParams(two_d_mode=True)
+    ms = _drive(np.random.default_rng(3), 4.0)
+    fix = _m(3.0, {S.X: 5.0, S.Y: -2.0}, 0.5)
+    late = next(m for m in ms if 2.98 < m.t < 3.0 and m.update_mask[S.YAW])  # an IMU sample just before the fix
+
+    def change(f: Ekf | Ekf2d) -> None:
+        x, p = f.state, f.covariance
+        p[[S.X, S.Y], :] = 0.0
+        p[:, [S.X, S.Y]] = 0.0
+        p[S.X, S.X] = p[S.Y, S.Y] = 4.0
+        f.set_state(x, p, f.last_time if f.last_time is not None else 0.0)
+
+    reference = kind(params)
+    for m in ms:
+        if m.t < 2.98:
+            reference.process(m)
+    change(reference)
+    reference.process(late)
+    reference.process(fix)
+    filt = kind(params)
+    hist = FusionHistory(filt, history_length_s=1.0)
+    for m in ms:
+        if m.t < 2.98:
+            hist.process(m)
+    change(filt)
+    hist.amend()
+    hist.process(fix)
+    hist.process(late)  # late: rewinds to the changed state and replays the fix after it
+    assert hist.rewinds == 1
+    np.testing.assert_allclose(filt.state, reference.state, atol=1e-9)
+    np.testing.assert_allclose(filt.covariance, reference.covariance, atol=1e-9)

@@ -94,6 +94,15 @@ class FusionHistory:
         self._expire()
         return accepted
 
+    def amend(self) -> None:
+        """The filter's state was changed at its own time outside a measurement (`set_state`): a rewind to
+        that time restores the changed state, not the one saved before the change."""
+        t = self._ekf.last_time
+        key = -math.inf if t is None else t
+        if self._states and self._states[-1][0] == key:
+            self._states.pop()
+        self._states.append((key, self._ekf.snapshot()))
+
     def _run(self, m: Measurement, seq: int, expire: bool = True) -> bool:
         accepted = self._ekf.process(m)
         if self._history_s > 0.0:

@@ -385,6 +385,8 @@ class FusionEngine:
         p[:, [S.X, S.Y]] = 0.0
         p[np.ix_([S.X, S.Y], [S.X, S.Y])] = xy
         self.filter.set_state(x, p, self.filter.last_time if self.filter.last_time is not None else t)
+        if self.history is not None:
+            self.history.amend()  # a late measurement's rewind replays the pseudo-fix from this state
         out = cov.copy()
         horizontal = 0.5 * (cov[0, 0] + cov[1, 1])
         out[:2, :2] = np.eye(2) * var
