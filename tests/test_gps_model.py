@@ -184,7 +184,7 @@ def heading_drive(white: float, bias: float, tau: float, error_rad: float, seed:
         ox, oy, _ = model.fuse(float(k), (fix[0] - dr[0], fix[1] - dr[1]), (dr[0], dr[1]))
         o = np.array([ox, oy])
         if k == 0 and heading:
-            model.begin_heading(0.05**2, math.radians(1.0) ** 2 / 60.0)
+            model.begin_heading(0.05**2)
         delta, _ = model.take_heading()
         correction += delta
     return float(np.hypot(*(dr + o - truth))), error_rad - correction

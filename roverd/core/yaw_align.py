@@ -100,7 +100,9 @@ class YawAlignParams:
     min_distance_m: float = 25.0  # travel needed in the window before the fit can decide
     aligned_sigma_rad: float = 0.05  # the offset is known once its sigma is below this
     spacing_m: float = 0.1  # a fix is kept only this far from the last one kept (standing still adds none)
-    drift_rad_per_sqrt_s: float = math.radians(1.0) / math.sqrt(60.0)  # random walk of the offset once known
+    # random walk of the known offset while the window's fits track it (without a GPS error model; with one,
+    # its bank owns the offset and learns the heading's error: core/gps_model.py)
+    drift_rad_per_sqrt_s: float = math.radians(1.0) / math.sqrt(60.0)
 
 
 class YawAligner:

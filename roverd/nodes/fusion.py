@@ -361,7 +361,7 @@ class FusionEngine:
             # From here the bank refines the known heading offset with the GPS error it models (the window's
             # fit alone takes a wandering bias for a rotation): its error turns every dead-reckoned step.
             heading_var = aligner.start_variance()
-            model.begin_heading(heading_var, aligner.p.drift_rad_per_sqrt_s**2, aligner.lever_m())
+            model.begin_heading(heading_var, aligner.lever_m())
             aligner.refine(0.0, heading_var)
         ox, oy, target_var = model.fuse(t, (float(pos[0]) - self._dr[0], float(pos[1]) - self._dr[1]),
                                         (self._dr[0], self._dr[1]))
