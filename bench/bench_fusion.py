@@ -6,13 +6,14 @@ The thesis's loop runs headless (the daemon's own nodes on the simulator's clock
 
 - ours: the default `wheel+imu+gps` (heading fitted from motion, GPS error model learned online);
 - oracle: the same estimator told the truth: the family's white sigma, bias sigma and tau
-  (`gps_error_model = "fixed"`) and the compass offset (`yaw_offset_rad`, prior probability 1);
+  (`gps_error_model = "fixed"`), the simulated compass's Gauss-Markov disturbance (`oracle_model`) and the
+  compass offset (`yaw_offset_rad`, prior probability 1);
 - raw GPS: the mean of the last 10 fixes' errors (each fix against the truth at its time);
 - dead reckoning: `wheel+imu` placed on the map where ours stood and faced when its heading became known;
-- NEES of ours (mean over the run, sampled each second), path length of ours against the truth's, and the
-  thesis's loop closure of ours (its end against where it puts the start): an error only where the true loop
-  closes, as the thesis loop does (to 0.03-0.13 m); the quick mode's 200 s loop ends 13 m from its start
-  in the parking lot, so there that column is mostly the truth's own.
+- NEES of ours and of the oracle (mean over the run, sampled each second), path length of ours against the
+  truth's, and the thesis's loop closure of ours (its end against where it puts the start): an error only
+  where the true loop closes, as the thesis loop does (to 0.03-0.13 m); the quick mode's 200 s loop ends
+  13 m from its start in the parking lot, so there that column is mostly the truth's own.
 
 `python -m bench fusion` prints one row per family and the goals: ours <= 1.15 x oracle and below raw GPS and
 dead reckoning in every family, NEES inside the 95 % band, path length within 5 %.
@@ -31,11 +32,12 @@ import numpy as np
 
 from roverd import config as config_mod
 from roverd.bus import Bus
+from roverd.core.gps_model import GpsErrorModel, GpsModelParams
 from roverd.messages import FusedState, GpsFix, SimTruth
 from roverd.nodes.fusion import FusionEngine, build_engines
 from roverd.sim.headless import run_headless
 from roverd.sim.scenarios import Scenario, field_loop
-from roverd.sim.sensors import GPS_PRESETS
+from roverd.sim.sensors import GPS_PRESETS, ImuParams
 from roverd.topics import FUSION_GLOBAL, FUSION_LOCAL, ODOM_WHEEL, PHONE_GPS, PHONE_IMU, SIM_TRUTH
 
 GPS = "wheel+imu+gps"
@@ -65,6 +67,7 @@ class RunResult:
     closure_m: float
     duration_s: float
     max_step_m: float = 0.0  # the largest move of ours between two published estimates (30 Hz), after alignment
+    oracle_nees: float = math.nan  # the oracle's, over the same seconds: what a consistent estimator reaches
 
 
 def oracle_config(family: str, seed: int, offset_deg: float,
@@ -77,6 +80,16 @@ def oracle_config(family: str, seed: int, offset_deg: float,
         "fusion.navsat.gps_bias_sigma_m": p.bias_std_m, "fusion.navsat.gps_error_correlation_s": p.bias_tau_s,
         "fusion.navsat.yaw_offset_rad": -math.radians(offset_deg),
         "fusion.navsat.heading_prior_probability": 1.0})
+
+
+def oracle_model(family: str, cfg: config_mod.Config) -> GpsErrorModel:
+    """The oracle's bank of one: the family's GPS error, the configuration's odometry drift and the simulated
+    compass's Gauss-Markov disturbance (the benchmark knows the simulator; the estimator under test does not)."""
+    p, imu = GPS_PRESETS[family], ImuParams()
+    return GpsErrorModel(GpsModelParams(
+        white_sigmas_m=(p.noise_std_m,), bias_sigmas_m=(p.bias_std_m,), taus_s=(p.bias_tau_s,),
+        odometry_drifts_m2_per_s=(cfg.fusion.navsat.odometry_drift_m2_per_s,),
+        heading_sigmas_rad=(imu.heading_bias_std_rad,), heading_taus_s=(imu.heading_bias_tau_s,)))
 
 
 class _Watch:
@@ -122,6 +135,7 @@ def one_run(family: str, seed: int, offset_deg: float, scenario: Scenario | None
                                            "sim.compass_offset_deg": offset_deg})
     oracle_cfg = oracle_config(family, seed, offset_deg, extra)
     oracle = build_engines(oracle_cfg, [GPS], compiled=True)[GPS]
+    oracle.gps_model = oracle_model(family, oracle_cfg)
     watch = _Watch(oracle)
     scenario = scenario or field_loop()
     run_headless(cfg, scenario, watch=watch)
@@ -166,6 +180,11 @@ def one_run(family: str, seed: int, offset_deg: float, scenario: Scenario | None
             next_t = st.t + 1.0
             v = np.array(_enu_m(st.lat_deg, st.lon_deg, _nearest(truth, st.t)))
             nees.append(float(v @ np.linalg.solve(np.array(st.cov_xy), v)))
+    oracle_nees = []
+    for st in watch.oracle_states[::30]:  # about each second (the chains step at 30 Hz)
+        if st.t >= first.t and st.lat_deg is not None and st.lon_deg is not None:
+            v = np.array(_enu_m(st.lat_deg, st.lon_deg, _nearest(truth, st.t)))
+            oracle_nees.append(float(v @ np.linalg.solve(np.array(st.cov_xy), v)))
     after = [tr for tr in truth if tr.t >= first.t]
     true_path = sum(math.hypot(b.x_m - a.x_m, b.y_m - a.y_m) for a, b in zip(after, after[1:], strict=False))
     # the thesis's loop closure: where ours ends against where it puts the start (its first aligned position
@@ -176,7 +195,8 @@ def one_run(family: str, seed: int, offset_deg: float, scenario: Scenario | None
     start_e, start_n = ex - (tr_first.x_m - truth[0].x_m), ey - (tr_first.y_m - truth[0].y_m)
     closure = math.hypot(end_e - start_e, end_n - start_n)
     return RunResult(family, seed, offset_deg, ours_m, oracle_m, raw_m, dr_m, float(np.mean(nees)), path,
-                     true_path, closure, end.t, max_step)
+                     true_path, closure, end.t, max_step,
+                     float(np.mean(oracle_nees)) if oracle_nees else math.nan)
 
 
 _M_PER_DEG_LAT = 111_132.0
@@ -218,6 +238,7 @@ def summarize(results: list[RunResult]) -> dict[str, dict[str, float]]:
             "raw_gps_m": float(np.mean([r.raw_m for r in rs])),
             "dead_reckoning_m": float(np.mean([r.dead_reckoning_m for r in rs])),
             "nees": float(np.mean([r.nees for r in rs])),
+            "oracle_nees": float(np.mean([r.oracle_nees for r in rs])),
             "nees_lo": float(chi2.ppf(0.025, k) / samples),
             "nees_hi": float(chi2.ppf(0.975, k) / samples),
             "path_ratio_worst": float(max(abs(r.path_m / r.true_path_m - 1.0) for r in rs)),
@@ -232,12 +253,12 @@ def summarize(results: list[RunResult]) -> dict[str, dict[str, float]]:
 def table(summary: dict[str, dict[str, float]]) -> str:
     """The docs/fusion.md table."""
     lines = ["| family | runs | ours (m) | oracle (m) | ours / oracle | raw GPS, last 10 (m) | dead reckoning (m) "
-             "| NEES (95 % band) | path length, worst run | loop closure (m) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| NEES (95 % band) | oracle's NEES | path length, worst run | loop closure (m) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for fam, r in summary.items():
         lines.append(f"| {fam} | {r['runs']:.0f} | {r['ours_m']:.2f} | {r['oracle_m']:.2f} | "
                      f"{r['ours_over_oracle']:.2f} | {r['raw_gps_m']:.2f} | {r['dead_reckoning_m']:.2f} | "
-                     f"{r['nees']:.2f} ({r['nees_lo']:.2f}-{r['nees_hi']:.2f}) | "
+                     f"{r['nees']:.2f} ({r['nees_lo']:.2f}-{r['nees_hi']:.2f}) | {r['oracle_nees']:.2f} | "
                      f"{100 * r['path_ratio_worst']:.1f} % | {r['closure_m']:.2f} |")
     return "\n".join(lines)
 
@@ -253,7 +274,7 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
     print(table(summary))
     out: dict[str, float | int | str] = {}
     for fam, r in summary.items():
-        for key in ("ours_m", "oracle_m", "ours_over_oracle", "raw_gps_m", "dead_reckoning_m", "nees",
+        for key in ("ours_m", "oracle_m", "ours_over_oracle", "raw_gps_m", "dead_reckoning_m", "nees", "oracle_nees",
                     "path_ratio_worst", "closure_m"):
             out[f"{fam}_{key}"] = round(r[key], 3)
         out[f"{fam}_goals_met"] = "yes" if (
