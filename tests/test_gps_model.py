@@ -146,7 +146,7 @@ def test_an_out_of_order_fix_is_ignored_and_the_bank_is_cheap() -> None:
     for k in range(200):
         model.fuse(50.0 + k, (0.1 * k, 0.0))
     per_fix_us = (time.perf_counter() - t0) / 200 * 1e6
-    assert per_fix_us < 2000  # 0.3-0.6 ms on a loaded 2-core machine; GPS comes at 1-10 Hz
+    assert per_fix_us < 2000  # 0.5-0.9 ms for the 2520 hypotheses at a load of 3 on 2 cores; GPS comes at 1-10 Hz
 
 
 def test_offline_statistics_of_a_stationary_log() -> None:
