@@ -1,5 +1,6 @@
 """Microseconds per fused measurement (predict + correct): Ekf (compiled and numpy), Ekf in two_d_mode, Ekf2d
-(compiled and numpy) and filterpy's EKF. Goal: the 15-state step (compiled, as replay runs it) at most 1/3 of
+(compiled and numpy) and filterpy's EKF; and per GPS fix, the learned GPS error model's bank (without and with
+the heading's error). Goal: the 15-state step (compiled, as replay runs it) at most 1/3 of
 filterpy's.
 
 All filters run side by side in each round on the same 6-value measurements (yaw, vx, vy, vyaw, ax, ay at
@@ -20,6 +21,7 @@ import numpy as np
 
 from roverd.core.ekf import STATE_SIZE, Ekf, EkfParams, StateMember, motion_model
 from roverd.core.ekf2d import Ekf2d
+from roverd.core.gps_model import GpsErrorModel, GpsModelParams
 from roverd.core.measurement import Measurement
 
 S = StateMember
@@ -106,6 +108,28 @@ def _filterpy_stepper(first: Measurement, with_model: bool, numpy_inv: bool) -> 
     return step
 
 
+def _gps_bank_us_per_fix(fixes: int, heading: bool) -> float:
+    """Median microseconds per fix of the learned GPS error model (the default bank: every hypothesis of white,
+    bias, tau, odometry drift and, with `heading`, the heading's error) on a wandering GPS along a drive."""
+    rng = np.random.default_rng(3)
+    model = GpsErrorModel(GpsModelParams())
+    model.begin((0.0, 0.0), 4.0)
+    if heading:
+        model.begin_heading(0.05**2)
+    bias = np.zeros(2)
+    times = []
+    for k in range(fixes):
+        bias = bias * math.exp(-1.0 / 60.0) + rng.normal(0.0, 1.5 * math.sqrt(1.0 - math.exp(-2.0 / 60.0)), 2)
+        d = bias + rng.normal(0.0, 0.5, 2)
+        dr = (0.5 * k, 0.1 * k)
+        start = time.perf_counter()
+        model.fuse(float(k), (float(d[0]), float(d[1])), dr)
+        if heading:
+            model.take_heading()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times[10:]) * 1e6
+
+
 def run(quick: bool = False) -> dict[str, float | int | str]:
     """Median microseconds per fused measurement for each filter, and their ratios to filterpy."""
     # Blocks of 50 measurements, every filter in turn on each block: load bursts on a shared machine hit all
@@ -155,6 +179,9 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         "measurement_dim": len(MEASURED),
         "measurements": len(rest),
         "block": block,
+        # the GPS error model's bank per fix (the global filter fuses GPS at 1-10 Hz, beside 100 Hz of the above)
+        "gps_bank_us_per_fix": round(_gps_bank_us_per_fix(60 if quick else 300, heading=False), 1),
+        "gps_bank_heading_us_per_fix": round(_gps_bank_us_per_fix(60 if quick else 300, heading=True), 1),
     }
 
 

@@ -9,7 +9,6 @@ true model (a bank of one), and its variance must match its errors.
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -137,16 +136,13 @@ def test_a_first_fix_places_the_offset_and_is_worth_its_total_error() -> None:
     assert learned.as_dict()["fixes"] == 1
 
 
-def test_an_out_of_order_fix_is_ignored_and_the_bank_is_cheap() -> None:
+def test_an_out_of_order_fix_is_ignored() -> None:
+    # (what a fix costs the bank is measured by `python -m bench ekf`: gps_bank_us_per_fix)
     model = feed(1.0, 1.0, 60.0, seed=0, n=50)
     before = model.learned()
     assert not model.update(10.0, (100.0, 100.0))  # older than the last (49 s)
     assert model.learned() == before
-    t0 = time.perf_counter()
-    for k in range(200):
-        model.fuse(50.0 + k, (0.1 * k, 0.0))
-    per_fix_us = (time.perf_counter() - t0) / 200 * 1e6
-    assert per_fix_us < 2000  # 0.5-0.9 ms for the 2520 hypotheses at a load of 3 on 2 cores; GPS comes at 1-10 Hz
+    assert model.update(50.0, (0.0, 0.0)) and model.fixes == 51
 
 
 def test_offline_statistics_of_a_stationary_log() -> None:
