@@ -150,3 +150,41 @@ async def test_wrong_protocol_version_is_refused(tmp_path: Path) -> None:
     await asyncio.gather(task, return_exceptions=True)
     await link.close()
     await device.unplug()
+
+
+@pytest.mark.parametrize("rate_hz", [50.0, 5.0])
+async def test_link_down_comes_the_stale_timeout_after_the_last_byte(tmp_path: Path, rate_hz: float) -> None:
+    """Frames 1/rate_hz apart (under stale_timeout_s) keep the link up; once the board falls silent, the
+    disconnect is published stale_timeout_s after the last byte it sent, not before and at most 0.1 s after."""
+    bus = Bus()
+    device = PtyDevice(tmp_path / "arduino", rate_hz=rate_hz)
+    sent_at: list[float] = []
+    send = device._send
+
+    def stamped_send(frame: wire.Frame) -> None:
+        send(frame)
+        sent_at.append(time.monotonic())
+
+    device._send = stamped_send  # type: ignore[method-assign]
+    events: list[tuple[str, float]] = []
+    bus.get(ARDUINO_STATUS).listen("t", lambda m: events.append((m.event, time.monotonic())))
+    device.plug()
+    config = ArduinoConfig(port=str(tmp_path / "arduino"))
+    link = ArduinoLink(bus, config)
+    task = asyncio.create_task(link.run(), name="arduino_link")
+    try:
+        await asyncio.wait_for(link.connected.wait(), 3)
+        await asyncio.sleep(1.2)  # 6 to 60 gaps of 1/rate_hz, each under the 0.3 s silence
+        assert [e for e, _ in events] == ["hello"] and link.stats["connected"]
+        device.streaming = False
+        async with asyncio.timeout(2.0):
+            while not any(e == "disconnected" for e, _ in events):
+                await asyncio.sleep(0.01)
+        down_t = next(t for e, t in events if e == "disconnected")
+        after_last_byte = down_t - max(t for t in sent_at if t < down_t)
+        assert config.stale_timeout_s <= after_last_byte < config.stale_timeout_s + 0.1
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        await link.close()
+        await device.unplug()

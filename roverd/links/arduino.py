@@ -30,6 +30,7 @@ from roverd.clock import MONOTONIC, Clock, note_received, note_sent
 from roverd.config import ArduinoConfig
 from roverd.links.arduino_conversion import ArduinoConversion, LinkDown, link_counters
 from roverd.links.health import HealthPublisher
+from roverd.links.silence import SilenceWatchdog
 from roverd.messages import ArduinoHealth, MotorCmd, SweepCmd
 from roverd.protocol import wire
 from roverd.tasks import until_first_exits
@@ -172,16 +173,21 @@ class ArduinoLink:
                 continue
 
     async def _run_reader(self, reader: asyncio.StreamReader, decoder: wire.FrameDecoder) -> None:
-        while True:
-            try:
-                async with asyncio.timeout(self.config.stale_timeout_s):
-                    data = await reader.read(512)
-            except TimeoutError:
-                raise LinkDown(f"silent for {self.config.stale_timeout_s} s") from None
-            if not data:
-                raise LinkDown("port closed")
-            note_received(len(data))
-            self._handle(decoder.feed(data), self.clock.now(), decoder, in_handshake=False)
+        # A read that has not returned stale_timeout_s after it began ends the session: one SilenceWatchdog
+        # timer for the session instead of a timeout built and cancelled around each of ~60 reads a second.
+        silence_s = self.config.stale_timeout_s
+        try:
+            async with asyncio.timeout(None) as deadline:
+                with SilenceWatchdog(deadline, silence_s, self.clock) as watchdog:
+                    while True:
+                        watchdog.restart()
+                        data = await reader.read(512)
+                        if not data:
+                            raise LinkDown("port closed")
+                        note_received(len(data))
+                        self._handle(decoder.feed(data), self.clock.now(), decoder, in_handshake=False)
+        except TimeoutError:
+            raise LinkDown(f"silent for {silence_s} s") from None
 
     def _handle(self, frames: list[wire.DecodedFrame], now: float, decoder: wire.FrameDecoder,
                 in_handshake: bool) -> None:

@@ -23,7 +23,6 @@ import asyncio
 import contextlib
 import ipaddress
 import logging
-import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -39,6 +38,7 @@ from roverd.core.clocksync import ClockSync
 from roverd.core.phone import ImuConverter
 from roverd.links.health import HealthPublisher, phone_flags, phone_health
 from roverd.links.phone_conversion import FLUSH_PERIOD_S, HEADING_SOURCES, PhoneConversion, PhoneStats, RateBudget
+from roverd.links.silence import SilenceWatchdog
 from roverd.protocol import nmea, sensorserver
 from roverd.protocol.sensorserver import LocationReading, SensorReading
 from roverd.topics import LINK_PHONE
@@ -552,49 +552,6 @@ def _close_problem(role: str, code: int, reason: str, retry_s: float) -> str | N
 def _json_cost(data: str | bytes) -> int:
     """Budget units of one JSON message: one per started KiB, so big messages cannot buy more decoding."""
     return 1 + len(data) // JSON_COST_BYTES
-
-
-class SilenceWatchdog:
-    """Times a read out `silence_s` after it began, through `deadline`: call `restart()` just
-    before each read.
-
-    The same rule as a timeout around every read, at a fraction of its cost: `restart()` only stores the time,
-    and one timer per stream wakes at most once per `silence_s` while frames flow. When it wakes and no read
-    began since it was set, it expires `deadline` (the asyncio.timeout around the reads), so the reading task
-    gets TimeoutError `silence_s` after its read began, as a per-read timeout would give it.
-    """
-
-    def __init__(self, deadline: asyncio.Timeout, silence_s: float, clock: Clock = MONOTONIC) -> None:
-        """Start counting from now; use as a context manager (the timer is cancelled on exit). `clock` is the
-        one the event loop runs on (the daemon's)."""
-        self._loop = asyncio.get_running_loop()
-        self._clock = clock
-        self._deadline = deadline
-        self.silence_s = silence_s
-        self.last = clock.now()
-        self._due = self.last + silence_s
-        self._handle: asyncio.TimerHandle | None = self._loop.call_later(silence_s, self._check)
-
-    def restart(self) -> None:
-        """A read begins: the silence is counted from now."""
-        self.last = self._clock.now()
-
-    def _check(self) -> None:
-        due = self.last + self.silence_s
-        if due <= self._due:  # no read began since the timer was set for this moment
-            self._handle = None
-            self._deadline.reschedule(-math.inf)  # expires now: the reads end in TimeoutError
-        else:
-            self._due = due
-            self._handle = self._loop.call_later(max(0.0, due - self._clock.now()), self._check)
-
-    def __enter__(self) -> SilenceWatchdog:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self._handle is not None:
-            self._handle.cancel()
-            self._handle = None
 
 
 class DatagramQueue(asyncio.DatagramProtocol):
