@@ -167,7 +167,14 @@ async def test_link_down_comes_the_stale_timeout_after_the_last_byte(tmp_path: P
 
     device._send = stamped_send  # type: ignore[method-assign]
     events: list[tuple[str, float]] = []
-    bus.get(ARDUINO_STATUS).listen("t", lambda m: events.append((m.event, time.monotonic())))
+    down = asyncio.Event()
+
+    def on_status(m: ArduinoStatus) -> None:
+        events.append((m.event, time.monotonic()))
+        if m.event == "disconnected":
+            down.set()
+
+    bus.get(ARDUINO_STATUS).listen("t", on_status)
     device.plug()
     config = ArduinoConfig(port=str(tmp_path / "arduino"))
     link = ArduinoLink(bus, config)
@@ -177,9 +184,7 @@ async def test_link_down_comes_the_stale_timeout_after_the_last_byte(tmp_path: P
         await asyncio.sleep(1.2)  # 6 to 60 gaps of 1/rate_hz, each under the 0.3 s silence
         assert [e for e, _ in events] == ["hello"] and link.stats["connected"]
         device.streaming = False
-        async with asyncio.timeout(2.0):
-            while not any(e == "disconnected" for e, _ in events):
-                await asyncio.sleep(0.01)
+        await asyncio.wait_for(down.wait(), 2.0)
         down_t = next(t for e, t in events if e == "disconnected")
         after_last_byte = down_t - max(t for t in sent_at if t < down_t)
         assert config.stale_timeout_s <= after_last_byte < config.stale_timeout_s + 0.1
