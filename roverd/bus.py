@@ -33,6 +33,11 @@ log = logging.getLogger(__name__)
 YIELD_EVERY = 32  # backlog messages delivered before an async consumer is made to yield once
 
 
+def _resolve(waiter: asyncio.Future[None]) -> None:
+    if not waiter.done():
+        waiter.set_result(None)
+
+
 @dataclass
 class SubscriberStats:
     """Counters of one subscription (exported on /metrics)."""
@@ -105,14 +110,31 @@ class Subscription(Generic[T]):
         self.stats.delivered += 1
         return self._queue.popleft()
 
-    async def wait(self) -> None:
-        """Return once a message is queued (or the subscription is closed), without taking it."""
-        while not self._queue and not self._closed:
-            self._waiter = asyncio.get_running_loop().create_future()
+    async def wait(self, timeout_s: float | None = None) -> bool:
+        """Return once a message is queued (or the subscription is closed), without taking it; with timeout_s,
+        at the latest after that many seconds of the loop's time. True when a message is queued (or closed).
+
+        The timeout is one timer that resolves the waiter, not an asyncio.timeout (which cancels the task and
+        turns the CancelledError into a TimeoutError): a control loop waits like this every period.
+        """
+        if timeout_s is None:
+            while not self._queue and not self._closed:
+                self._waiter = asyncio.get_running_loop().create_future()
+                try:
+                    await self._waiter
+                finally:
+                    self._waiter = None
+            return True
+        if not self._queue and not self._closed:
+            loop = asyncio.get_running_loop()
+            waiter = self._waiter = loop.create_future()
+            timer = loop.call_later(timeout_s, _resolve, waiter)
             try:
-                await self._waiter
+                await waiter
             finally:
                 self._waiter = None
+                timer.cancel()
+        return bool(self._queue) or self._closed
 
     def get_nowait(self) -> T | None:
         """The oldest queued message, or None when the queue is empty."""

@@ -144,3 +144,24 @@ async def test_blocked_loop_is_detected_by_the_debug_loop() -> None:
     finally:
         logging.getLogger("asyncio").removeHandler(handler)
     assert any("took" in m for m in seen)
+
+
+async def test_wait_with_timeout_wakes_on_a_message_or_after_the_timeout() -> None:
+    """A control loop's wait: returns True as soon as a command is queued, False after timeout_s without one,
+    and leaves no timer behind either way."""
+    loop = asyncio.get_running_loop()
+    topic = Bus().get(CMD_VEL)
+    sub = topic.subscribe("drive", policy="all")
+    t0 = loop.time()
+    assert await sub.wait(0.05) is False
+    assert 0.05 <= loop.time() - t0 < 0.15
+    loop.call_later(0.02, topic.publish, CmdVel(t=0.0, linear_mps=0.2, angular_rps=0.0))
+    t0 = loop.time()
+    assert await sub.wait(1.0) is True
+    assert loop.time() - t0 < 0.5  # woken by the message, not the 1 s timeout
+    assert await sub.wait(0.0) is True  # already queued: no wait at all
+    assert [m.linear_mps for m in sub.drain()] == [0.2]
+    timers = [h for h in loop._scheduled if not h.cancelled()]  # type: ignore[attr-defined]
+    assert not any(getattr(h._callback, "__name__", "") == "_resolve" for h in timers)  # type: ignore[attr-defined]
+    sub.close()
+    assert await sub.wait(1.0) is True  # closed: returns at once

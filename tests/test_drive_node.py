@@ -157,3 +157,29 @@ def test_pid_closes_the_loop_against_a_slow_wheel() -> None:
     low = rig.run(0.3, measured=0.2)  # the wheel lags: the command must rise above feed-forward
     assert low[-1][1] > 0.79 * 0.5 + 0.05
     assert rig.bus.get(MOTOR_CMD).last is not None
+
+
+def test_drive_status_on_every_change_and_every_status_period() -> None:
+    """drive/status goes out at the first period, again at once when anything but its stamp changes (a teleop
+    command, then its deadman), and otherwise every STATUS_PERIOD_S while nothing changes."""
+    from roverd.nodes.drive import STATUS_PERIOD_S
+    from roverd.topics import DRIVE_STATUS
+
+    rig = Rig()
+    sent: list[tuple[float, str, tuple[str, ...]]] = []
+    rig.bus.get(DRIVE_STATUS).listen("t", lambda s: sent.append((round(s.t - 100.0, 6), s.mode, s.holds)))
+    rig.run(1.0)  # idle: one status at the first period, then one at the first period STATUS_PERIOD_S later
+    times = [t for t, _, _ in sent]
+    assert times[0] == pytest.approx(PERIOD) and len(times) >= 4
+    assert all(STATUS_PERIOD_S - 1e-9 <= b - a <= STATUS_PERIOD_S + PERIOD + 1e-9
+               for a, b in zip(times, times[1:], strict=False))
+    assert {m for _, m, _ in sent} == {"idle"}
+    sent.clear()
+    rig.cmd(0.3)
+    rig.run(0.1)
+    assert sent[0] == (pytest.approx(1.0 + PERIOD), "teleop", ())  # the command's period, not the next 0.2 s
+    rig.run(0.6)  # the deadman (0.5 s) runs out: at once, "idle" with the deadman hold
+    expired = [(t, m) for t, m, h in sent if "deadman" in h]
+    assert expired and expired[0] == (pytest.approx(1.0 + 0.5 + PERIOD, abs=PERIOD + 1e-9), "idle")
+    changes = [t for (t, m, h), (_, m0, h0) in zip(sent[1:], sent, strict=False) if (m, h) != (m0, h0)]
+    assert changes == [expired[0][0]]

@@ -13,9 +13,9 @@ the motors within a millisecond instead of waiting up to a period.
 
 from __future__ import annotations
 
-import asyncio
 import logging
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
+from operator import attrgetter
 
 from roverd.bus import Bus
 from roverd.clock import MONOTONIC, Clock
@@ -35,6 +35,9 @@ TELEOP = frozenset({"api", "ws"})
 AUTO = frozenset({"auto", "sim"})
 ODOM_STALE_S = 0.3  # no wheel speeds for this long: the loop cannot be closed, so command zero
 STATUS_PERIOD_S = 0.2  # drive/status is republished this often when nothing changes (late readers, recordings)
+# Every field of a DriveStatus but its stamp, as a tuple: "changed" is the dataclass equality of all the others
+# (one C call per period where `replace(last, t=now) != status` built a third object through Python).
+_BUT_TIME = attrgetter(*(f.name for f in fields(DriveStatus) if f.name != "t"))
 
 
 @dataclass
@@ -173,7 +176,7 @@ class DriveNode:
                              max_linear_mps=d.max_linear_mps, max_angular_rps=d.max_angular_rps,
                              max_forward_mps=0.0 if "obstacle" in holds else d.max_linear_mps)
         last: DriveStatus | None = self._status.last
-        if last is None or now - last.t >= STATUS_PERIOD_S or replace(last, t=now) != status:
+        if last is None or now - last.t >= STATUS_PERIOD_S or _BUT_TIME(last) != _BUT_TIME(status):
             self._status.publish(status)
 
     async def run(self) -> None:
@@ -193,11 +196,7 @@ class DriveNode:
             # Wake at the next tick, or earlier when a new command is queued (low teleop latency).
             timeout = max(next_tick - clock.now(), 0.0)
             if len(self._cmds) == 0:
-                try:
-                    async with asyncio.timeout(timeout):
-                        await self._cmds.wait()
-                except TimeoutError:
-                    pass
+                await self._cmds.wait(timeout)
 
     def close(self) -> None:
         """Unsubscribe."""
