@@ -188,3 +188,22 @@ def test_link_health_goes_out_at_once_on_a_flag_change_and_otherwise_twice_a_sec
     assert [m.t for m in sent] == [0.0, 0.5, 1.0, 1.5, 1.625, 2.125, 2.625, 3.125, 3.625, 4.125, 4.625]
     assert [m.connected for m in sent] == [False] * 4 + [True] * 7
     assert sent[-1].streams == (("ws://phone:8080", True),) and sent[-1].imu_samples == 740
+
+
+def test_the_document_shows_the_newest_scan_and_each_document_its_own_list() -> None:
+    """The scan's points are rounded once per scan message: a new scan shows at once (even one equal in
+    content), and a document's list can be changed without touching the next document's."""
+    from roverd.messages import SonarScan
+
+    bus = Bus()
+    rt = Runtime(config=Config(), bus=bus)
+    scan = bus.get(topics.SONAR_SCAN)
+    scan.publish(SonarScan(t=1.0, points=((0.1234567, 1.0000049, 1.0), (0.2, math.inf, 1.0), (0.3, 2.5, 1.0))))
+    first = build_state(bus, rt)["sonar"]["scan"]
+    assert first == [[0.1235, 1.0], [0.3, 2.5]]  # rounded to 4 digits; a ping with no echo (inf) left out
+    first.clear()
+    assert build_state(bus, rt)["sonar"]["scan"] == [[0.1235, 1.0], [0.3, 2.5]]
+    scan.publish(SonarScan(t=2.0, points=((-0.5, 0.75, 2.0),)))
+    assert build_state(bus, rt)["sonar"]["scan"] == [[-0.5, 0.75]]
+    scan.publish(SonarScan(t=3.0, points=()))
+    assert build_state(bus, rt)["sonar"]["scan"] == []

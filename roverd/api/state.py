@@ -13,7 +13,16 @@ import math
 from typing import Any
 
 from roverd.bus import Bus
-from roverd.messages import ArduinoHealth, DriveStatus, FusedState, FusionStatus, PhoneHealth, SafetyState, WheelOdom
+from roverd.messages import (
+    ArduinoHealth,
+    DriveStatus,
+    FusedState,
+    FusionStatus,
+    PhoneHealth,
+    SafetyState,
+    SonarScan,
+    WheelOdom,
+)
 from roverd.nodes.drive import ODOM_STALE_S
 from roverd.runtime import Runtime
 from roverd.topics import (
@@ -107,9 +116,41 @@ def public_link(info: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+class _ScanPoints:
+    """The last scan's JSON-ready points, kept with the message they were made from.
+
+    A scan holds up to one point per sweep step (181 at 1 degree) and changes at the ping rate (about 10 Hz),
+    while the document is built at up to 30 Hz: the rounding is done once per scan message. Messages are frozen,
+    so the same object has the same points; the object itself is kept (not its id, which a new one may reuse).
+    """
+
+    def __init__(self) -> None:
+        self._scan: SonarScan | None = None
+        self._points: list[list[float | None]] = []
+
+    def __call__(self, scan: SonarScan) -> list[list[float | None]]:
+        if scan is not self._scan:
+            self._points = [[_num(b), _num(r)] for b, r, _t in scan.points if math.isfinite(r)]
+            self._scan = scan
+        return list(self._points)  # a list of its own per document; the [bearing, range] pairs are shared
+
+
+_scan_points = _ScanPoints()
+
+
+_VIEW_FIELDS: dict[type, tuple[str, ...]] = {}  # a health message type's field names but its stamp, in order
+
+
+def _view_fields(kind: type[ArduinoHealth | PhoneHealth]) -> tuple[str, ...]:
+    names = _VIEW_FIELDS.get(kind)
+    if names is None:
+        names = _VIEW_FIELDS[kind] = tuple(f.name for f in dataclasses.fields(kind) if f.name != "t")
+    return names
+
+
 def link_view(health: ArduinoHealth | PhoneHealth) -> dict[str, Any]:
     """One link's health message as the state document's JSON-ready dict (everything but its stamp)."""
-    out = {f.name: getattr(health, f.name) for f in dataclasses.fields(health) if f.name != "t"}
+    out = {name: getattr(health, name) for name in _view_fields(type(health))}
     if isinstance(health, PhoneHealth):
         out["streams"] = dict(health.streams)
         for key in ("clock_jitter_p50_ms", "clock_jitter_p99_ms", "clock_skew_ppm"):
@@ -190,7 +231,7 @@ def build_state(bus: Bus, runtime: Runtime) -> dict[str, Any]:
         "sonar": {
             "angle_deg": sonar.angle_deg if sonar else None,
             "range_m": _num(sonar.range_m) if sonar else None,
-            "scan": [[_num(b), _num(r)] for b, r, _t in scan.points if math.isfinite(r)] if scan else [],
+            "scan": _scan_points(scan) if scan else [],
         },
         "links": {
             "arduino": {**ARDUINO_DEFAULTS, **(link_view(arduino) if arduino is not None else {})},
