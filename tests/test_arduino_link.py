@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import os
 import time
 from pathlib import Path
 
@@ -193,3 +194,22 @@ async def test_link_down_comes_the_stale_timeout_after_the_last_byte(tmp_path: P
         await asyncio.gather(task, return_exceptions=True)
         await link.close()
         await device.unplug()
+
+
+async def test_corrupt_and_lost_frames_are_counted_as_they_happen(rig) -> None:  # type: ignore[no-untyped-def]
+    """A frame with a bad CRC and a gap in the board's sequence numbers show in the link's counters within the
+    chunk that carried them, and good frames after them leave the counts as they are."""
+    bus, device, link = rig
+    await asyncio.wait_for(link.connected.wait(), 3)
+    await asyncio.sleep(0.1)
+    assert (link.stats["crc_errors"], link.stats["decode_errors"], link.stats["lost_frames"]) == (0, 0, 0)
+    good = bytearray(wire.encode(wire.Encoders(1, 2, 3, 0), 7))
+    good[-2] ^= 0x55  # corrupt the last byte before the delimiter
+    os.write(device._master, bytes(good))
+    await asyncio.sleep(0.1)
+    assert link.stats["crc_errors"] == 1 and link.stats["decode_errors"] == 1
+    device._seq = (device._seq + 5) & 0xFF  # the board's next frames skip 5 sequence numbers
+    await asyncio.sleep(0.1)
+    assert link.stats["lost_frames"] == 5
+    await asyncio.sleep(0.2)  # ten more good frames
+    assert (link.stats["crc_errors"], link.stats["decode_errors"], link.stats["lost_frames"]) == (1, 1, 5)

@@ -65,6 +65,7 @@ class ArduinoLink:
         self._zero_seqs: set[int] = set()
         self._acked = asyncio.Event()
         self._heartbeat_sent: dict[int, float] = {}
+        self._counters_mark: tuple[object, int, int] | None = None  # (decoder, lost frames, errors) passed on
         self.connected = asyncio.Event()
         self._offer_health(self.clock.now())
 
@@ -113,7 +114,9 @@ class ArduinoLink:
         return ArduinoHealth(t=t, **self.stats)
 
     def _offer_health(self, now: float) -> None:
-        self._health.offer(self.health(now))
+        s = self.stats  # _health_flags of the message it would build, read from the counters directly
+        if self._health.wants(now, (s["connected"], s["resets"], s["reconnects"], s["firmware"])):
+            self._health.offer(self.health(now))
 
     def _on_sweep(self, cmd: SweepCmd) -> None:
         self.set_sweep(cmd.min_deg, cmd.max_deg, cmd.step_deg)
@@ -193,7 +196,12 @@ class ArduinoLink:
                 in_handshake: bool) -> None:
         """Hand decoded frames to the conversion and act on what is the link's own; `now` is read once per
         received chunk."""
-        self._conv.on_counters(decoder.counters())
+        # The decoder's counters move only on an error or a lost frame: passed on when those did (and once per
+        # session, whose decoder counts from zero), not rebuilt by name for every chunk.
+        mark = (decoder, decoder.lost_frames, sum(decoder.errors.values()))
+        if mark != self._counters_mark:
+            self._counters_mark = mark
+            self._conv.on_counters(decoder.counters())
         for decoded in frames:
             frame = decoded.frame
             self._conv.on_frame(frame, now, in_handshake)

@@ -29,6 +29,12 @@ class HealthPublisher(Generic[H]):
         self.period_s = period_s
         self._last: H | None = None
 
+    def wants(self, t: float, flags: Hashable) -> bool:
+        """Whether a message stamped t with these flags would be published (offer's rule), without building it:
+        a link offering at its data rate builds the message only when it goes out."""
+        last = self._last
+        return last is None or flags != self._flags(last) or not t - self._stamp(last) < self.period_s
+
     def offer(self, msg: H) -> bool:
         """Publish msg if its flags differ from the last published one's or period_s has passed; True if sent."""
         last = self._last
