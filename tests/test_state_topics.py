@@ -190,6 +190,42 @@ def test_link_health_goes_out_at_once_on_a_flag_change_and_otherwise_twice_a_sec
     assert sent[-1].streams == (("ws://phone:8080", True),) and sent[-1].imu_samples == 740
 
 
+def test_health_built_only_when_wanted_goes_out_as_when_built_at_every_offer() -> None:
+    """A link asks `wants` with the flags of its counters and builds the message only then: the same messages
+    at the same times as offering one at every export, and no message built that is not sent."""
+    from roverd.links.health import phone_stats_flags
+
+    runs: list[list[Any]] = []
+    built = 0
+    for lazy in (False, True):
+        bus = Bus()
+        sent: list[Any] = []
+        bus.get(topics.LINK_PHONE).listen("test", sent.append)
+        health = HealthPublisher(bus.get(topics.LINK_PHONE), phone_flags, lambda h: h.t)
+        stats: dict[str, Any] = {"connected": False, "configured": True, "imu_samples": 0,
+                                 "streams": {"ws://phone:8080": False}}
+        for k in range(80):
+            t = k / 16
+            stats["imu_samples"] = 10 * k
+            if k == 26:
+                stats.update(connected=True, streams={"ws://phone:8080": True})
+            if k == 40:
+                stats.update(clock_locked=True, problem="no gyroscope: the yaw rate comes from the rotation vector")
+            if k == 55:
+                stats.update(orientation_source="rotation_vector", problem=None)
+            if not lazy:
+                health.offer(phone_health(t, stats))
+            elif health.wants(t, phone_stats_flags(stats)):
+                built += 1
+                assert health.offer(phone_health(t, stats))
+        runs.append(sent)
+    assert [repr(m) for m in runs[0]] == [repr(m) for m in runs[1]] and built == len(runs[1])  # repr: NaN fields
+    assert [m.t for m in runs[1]] == [0.0, 0.5, 1.0, 1.5, 1.625, 2.125, 2.5, 3.0, 3.4375, 3.9375, 4.4375, 4.9375]
+    for stats in ({}, {"problem": 3, "orientation_source": b"x", "streams": {1: 1}, "clock_locked": 1},
+                  {"connected": True, "configured": 0, "streams": {"a": True, "b": False}, "problem": "p"}):
+        assert phone_stats_flags(stats) == phone_flags(phone_health(1.0, stats))
+
+
 def test_the_document_shows_the_newest_scan_and_each_document_its_own_list() -> None:
     """The scan's points are rounded once per scan message: a new scan shows at once (even one equal in
     content), and a document's list can be changed without touching the next document's."""

@@ -56,20 +56,28 @@ def _float(stats: Mapping[str, Any], key: str) -> float:
     return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else float("nan")
 
 
-def phone_health(t: float, stats: Mapping[str, Any]) -> PhoneHealth:
-    """The typed message of the phone link's public view (`PhoneLink.out`) at laptop time t, s."""
+def phone_stats_flags(stats: Mapping[str, Any]) -> tuple[bool, bool, tuple[tuple[str, bool], ...], bool, str | None,
+                                                         str | None]:
+    """`phone_flags` of the message `phone_health` makes of the view `stats`, without making it."""
     streams = stats.get("streams") or {}
     problem = stats.get("problem")
     source = stats.get("orientation_source")
+    return (bool(stats.get("connected")), bool(stats.get("configured")),
+            tuple((str(k), bool(v)) for k, v in streams.items()), bool(stats.get("clock_locked")),
+            problem if isinstance(problem, str) else None, source if isinstance(source, str) else None)
+
+
+def phone_health(t: float, stats: Mapping[str, Any]) -> PhoneHealth:
+    """The typed message of the phone link's public view (`PhoneLink.out`) at laptop time t, s."""
+    connected, configured, streams, clock_locked, problem, source = phone_stats_flags(stats)
     return PhoneHealth(
-        t=t, connected=bool(stats.get("connected")), configured=bool(stats.get("configured")),
+        t=t, connected=connected, configured=configured,
         imu_samples=_int(stats, "imu_samples"), gps_fixes=_int(stats, "gps_fixes"), rejected=_int(stats, "rejected"),
         overrun=_int(stats, "overrun"), refused_senders=_int(stats, "refused_senders"),
-        reconnects=_int(stats, "reconnects"), streams=tuple((str(k), bool(v)) for k, v in streams.items()),
-        clock_locked=bool(stats.get("clock_locked")), clock_jitter_p50_ms=_float(stats, "clock_jitter_p50_ms"),
+        reconnects=_int(stats, "reconnects"), streams=streams,
+        clock_locked=clock_locked, clock_jitter_p50_ms=_float(stats, "clock_jitter_p50_ms"),
         clock_jitter_p99_ms=_float(stats, "clock_jitter_p99_ms"), clock_skew_ppm=_float(stats, "clock_skew_ppm"),
-        problem=problem if isinstance(problem, str) else None,
-        orientation_source=source if isinstance(source, str) else None,
+        problem=problem, orientation_source=source,
     )
 
 

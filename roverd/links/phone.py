@@ -36,7 +36,7 @@ from roverd.clock import MONOTONIC, Clock
 from roverd.config import PhoneConfig
 from roverd.core.clocksync import ClockSync
 from roverd.core.phone import ImuConverter
-from roverd.links.health import HealthPublisher, phone_flags, phone_health
+from roverd.links.health import HealthPublisher, phone_flags, phone_health, phone_stats_flags
 from roverd.links.phone_conversion import FLUSH_PERIOD_S, HEADING_SOURCES, PhoneConversion, PhoneStats, RateBudget
 from roverd.links.silence import SilenceWatchdog
 from roverd.protocol import nmea, sensorserver
@@ -183,7 +183,10 @@ class PhoneLink:
     def _export(self) -> None:
         self.stats.export(self.out, self.conversion.clock)
         self.out["problem"] = self.problem
-        self._health.offer(phone_health(self.wall.now(), self.out))
+        now = self.wall.now()
+        # the flush exports 20 times a second; the message is built only when the publisher sends it
+        if self._health.wants(now, phone_stats_flags(self.out)):
+            self._health.offer(phone_health(now, self.out))
 
     def _json_budget(self) -> RateBudget:
         return RateBudget(self.config.max_sensor_messages_per_s)
