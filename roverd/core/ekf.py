@@ -135,7 +135,7 @@ def cap_variances(p: FloatArray, cap: float = MAX_VARIANCE) -> FloatArray:
     geometrically until P overflows to inf and NaN; capped, the filter stays finite and recovers as soon as
     the state is measured again. One comparison per predict when nothing is capped.
     """
-    d = np.diagonal(p)
+    d = p.diagonal()  # the same view as np.diagonal(p), without its array-function dispatch (every predict)
     if d.max() <= cap:
         return p
     s = np.sqrt(np.minimum(1.0, cap / np.maximum(d, cap * 1e-300)))
