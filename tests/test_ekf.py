@@ -620,33 +620,3 @@ def test_inv_spd_inverts_well_and_badly_scaled_innovations(n: int, seed: int) ->
     cond = float(np.linalg.cond(s))
     assert float(np.abs(s @ inv - np.eye(n)).max()) <= 1e-13 * n * cond
     assert np.array_equal(inv, inv.T) or n > 3
-
-
-@pytest.mark.parametrize("n", [1, 2, 8, 15])
-def test_the_cholesky_check_decides_as_numpys_cholesky(n: int) -> None:
-    """ensure_psd's check (numpy's Cholesky gufunc called directly) gives np.linalg.cholesky's verdict on
-    definite, semi-definite, barely indefinite, badly conditioned and non-finite matrices, and warns nothing."""
-    import warnings
-
-    from roverd.core.ekf import _positive_definite
-
-    rng = np.random.default_rng(n)
-    cases: list[np.ndarray] = []
-    for _ in range(60):
-        q, _r = np.linalg.qr(rng.standard_normal((n, n)))
-        w = 10.0 ** rng.uniform(-9, 6, n)
-        k = int(rng.integers(0, n + 1))
-        w[:k] *= rng.choice([0.0, -1e-15, -1e-9, -1.0])  # zero, barely and clearly negative eigenvalues
-        cases.append((q * w) @ q.T)
-    cases += [np.diag(np.r_[1e12, np.full(n - 1, 1e-9)]), np.zeros((n, n)), -np.eye(n)]
-    bad = np.eye(n)
-    bad[0, -1] = bad[-1, 0] = np.nan
-    cases += [bad, np.full((n, n), np.inf), np.full((n, n), np.nan)]
-    verdicts = set()
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        for a in cases:
-            fast, reference = _positive_definite(a), _positive_definite(a, reference=True)
-            assert fast == reference
-            verdicts.add(fast)
-    assert verdicts == {True, False}

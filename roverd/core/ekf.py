@@ -81,34 +81,6 @@ _EYES = [np.eye(n) for n in range(STATE_SIZE + 1)]
 MAX_VARIANCE = 1e12  # any state's variance (m^2, rad^2, ...): far above anything physical, far below overflow
 
 
-def _not_positive_definite(err: str, flag: int) -> None:
-    raise np.linalg.LinAlgError("Matrix is not positive definite")
-
-
-# The gufunc np.linalg.cholesky runs for a 2-D float64 matrix, called the way it calls it (same signature, same
-# error state) without its generic wrapping (array conversion, dtype resolution, stacking checks, result cast):
-# ~2 of its ~6 us per check here, at a few hundred checks a second in the live daemon. Where a numpy build has no
-# such gufunc, the public function is used.
-_CHOLESKY_LO: Any = getattr(getattr(np.linalg, "_umath_linalg", None), "cholesky_lo", None)
-
-
-def _positive_definite(a: FloatArray, reference: bool = False) -> bool:
-    """Whether LAPACK's Cholesky factorisation of a succeeds: exactly np.linalg.cholesky's verdict (float64).
-
-    reference: through np.linalg.cholesky itself (tests/test_ekf.py holds the two equal).
-    """
-    try:
-        if reference or _CHOLESKY_LO is None or a.dtype != np.float64 or a.ndim != 2:
-            np.linalg.cholesky(a)
-        else:
-            with np.errstate(call=_not_positive_definite, invalid="call", over="ignore", divide="ignore",
-                             under="ignore"):
-                _CHOLESKY_LO(a, signature="d->d")
-    except np.linalg.LinAlgError:
-        return False
-    return True
-
-
 def ensure_psd(p: FloatArray, floor: float, floor_eye: FloatArray | None = None) -> FloatArray:
     """P itself when positive semi-definite (to the variance floor); else P with negative eigenvalues cut to 0.
 
@@ -118,10 +90,13 @@ def ensure_psd(p: FloatArray, floor: float, floor_eye: FloatArray | None = None)
     variances next to measured ones at the floor) rounding can leave an eigenvalue below zero. A Cholesky
     factorisation (a few microseconds at 15x15) detects it; the eigen-repair then runs only in that case.
     """
-    # numpy's cholesky (~8x scipy's raw LAPACK call in call overhead) keeps scipy.linalg (~20 MB resident) out
-    # of the live daemon; replay and headless runs take the compiled paths, which factor in numba.
-    if _positive_definite(p + (_EYES[p.shape[0]] * floor if floor_eye is None else floor_eye)):
+    # numpy's cholesky (~20 us here, ~8x scipy's raw LAPACK call) keeps scipy.linalg (~20 MB resident) out of
+    # the live daemon; replay and headless runs take the compiled paths, which factor in numba.
+    try:
+        np.linalg.cholesky(p + (_EYES[p.shape[0]] * floor if floor_eye is None else floor_eye))
         return p
+    except np.linalg.LinAlgError:
+        pass
     w, v = np.linalg.eigh(p)
     repaired: FloatArray = (v * np.maximum(w, 0.0)) @ v.T
     return 0.5 * (repaired + repaired.T)
