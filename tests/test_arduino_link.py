@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import os
 import time
 from pathlib import Path
 
@@ -150,3 +151,65 @@ async def test_wrong_protocol_version_is_refused(tmp_path: Path) -> None:
     await asyncio.gather(task, return_exceptions=True)
     await link.close()
     await device.unplug()
+
+
+@pytest.mark.parametrize("rate_hz", [50.0, 5.0])
+async def test_link_down_comes_the_stale_timeout_after_the_last_byte(tmp_path: Path, rate_hz: float) -> None:
+    """Frames 1/rate_hz apart (under stale_timeout_s) keep the link up; once the board falls silent, the
+    disconnect is published stale_timeout_s after the last byte it sent, not before and at most 0.1 s after."""
+    bus = Bus()
+    device = PtyDevice(tmp_path / "arduino", rate_hz=rate_hz)
+    sent_at: list[float] = []
+    send = device._send
+
+    def stamped_send(frame: wire.Frame) -> None:
+        send(frame)
+        sent_at.append(time.monotonic())
+
+    device._send = stamped_send  # type: ignore[method-assign]
+    events: list[tuple[str, float]] = []
+    down = asyncio.Event()
+
+    def on_status(m: ArduinoStatus) -> None:
+        events.append((m.event, time.monotonic()))
+        if m.event == "disconnected":
+            down.set()
+
+    bus.get(ARDUINO_STATUS).listen("t", on_status)
+    device.plug()
+    config = ArduinoConfig(port=str(tmp_path / "arduino"))
+    link = ArduinoLink(bus, config)
+    task = asyncio.create_task(link.run(), name="arduino_link")
+    try:
+        await asyncio.wait_for(link.connected.wait(), 3)
+        await asyncio.sleep(1.2)  # 6 to 60 gaps of 1/rate_hz, each under the 0.3 s silence
+        assert [e for e, _ in events] == ["hello"] and link.stats["connected"]
+        device.streaming = False
+        await asyncio.wait_for(down.wait(), 2.0)
+        down_t = next(t for e, t in events if e == "disconnected")
+        after_last_byte = down_t - max(t for t in sent_at if t < down_t)
+        assert config.stale_timeout_s <= after_last_byte < config.stale_timeout_s + 0.1
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        await link.close()
+        await device.unplug()
+
+
+async def test_corrupt_and_lost_frames_are_counted_as_they_happen(rig) -> None:  # type: ignore[no-untyped-def]
+    """A frame with a bad CRC and a gap in the board's sequence numbers show in the link's counters within the
+    chunk that carried them, and good frames after them leave the counts as they are."""
+    bus, device, link = rig
+    await asyncio.wait_for(link.connected.wait(), 3)
+    await asyncio.sleep(0.1)
+    assert (link.stats["crc_errors"], link.stats["decode_errors"], link.stats["lost_frames"]) == (0, 0, 0)
+    good = bytearray(wire.encode(wire.Encoders(1, 2, 3, 0), 7))
+    good[-2] ^= 0x55  # corrupt the last byte before the delimiter
+    os.write(device._master, bytes(good))
+    await asyncio.sleep(0.1)
+    assert link.stats["crc_errors"] == 1 and link.stats["decode_errors"] == 1
+    device._seq = (device._seq + 5) & 0xFF  # the board's next frames skip 5 sequence numbers
+    await asyncio.sleep(0.1)
+    assert link.stats["lost_frames"] == 5
+    await asyncio.sleep(0.2)  # ten more good frames
+    assert (link.stats["crc_errors"], link.stats["decode_errors"], link.stats["lost_frames"]) == (1, 1, 5)

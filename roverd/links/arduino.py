@@ -30,6 +30,7 @@ from roverd.clock import MONOTONIC, Clock, note_received, note_sent
 from roverd.config import ArduinoConfig
 from roverd.links.arduino_conversion import ArduinoConversion, LinkDown, link_counters
 from roverd.links.health import HealthPublisher
+from roverd.links.silence import SilenceWatchdog
 from roverd.messages import ArduinoHealth, MotorCmd, SweepCmd
 from roverd.protocol import wire
 from roverd.tasks import until_first_exits
@@ -64,6 +65,7 @@ class ArduinoLink:
         self._zero_seqs: set[int] = set()
         self._acked = asyncio.Event()
         self._heartbeat_sent: dict[int, float] = {}
+        self._counters_mark: tuple[object, int, int] | None = None  # (decoder, lost frames, errors) passed on
         self.connected = asyncio.Event()
         self._offer_health(self.clock.now())
 
@@ -112,7 +114,9 @@ class ArduinoLink:
         return ArduinoHealth(t=t, **self.stats)
 
     def _offer_health(self, now: float) -> None:
-        self._health.offer(self.health(now))
+        s = self.stats  # _health_flags of the message it would build, read from the counters directly
+        if self._health.wants(now, (s["connected"], s["resets"], s["reconnects"], s["firmware"])):
+            self._health.offer(self.health(now))
 
     def _on_sweep(self, cmd: SweepCmd) -> None:
         self.set_sweep(cmd.min_deg, cmd.max_deg, cmd.step_deg)
@@ -172,22 +176,32 @@ class ArduinoLink:
                 continue
 
     async def _run_reader(self, reader: asyncio.StreamReader, decoder: wire.FrameDecoder) -> None:
-        while True:
-            try:
-                async with asyncio.timeout(self.config.stale_timeout_s):
-                    data = await reader.read(512)
-            except TimeoutError:
-                raise LinkDown(f"silent for {self.config.stale_timeout_s} s") from None
-            if not data:
-                raise LinkDown("port closed")
-            note_received(len(data))
-            self._handle(decoder.feed(data), self.clock.now(), decoder, in_handshake=False)
+        # A read that has not returned stale_timeout_s after it began ends the session: one SilenceWatchdog
+        # timer for the session instead of a timeout built and cancelled around each of ~60 reads a second.
+        silence_s = self.config.stale_timeout_s
+        try:
+            async with asyncio.timeout(None) as deadline:
+                with SilenceWatchdog(deadline, silence_s, self.clock) as watchdog:
+                    while True:
+                        watchdog.restart()
+                        data = await reader.read(512)
+                        if not data:
+                            raise LinkDown("port closed")
+                        note_received(len(data))
+                        self._handle(decoder.feed(data), self.clock.now(), decoder, in_handshake=False)
+        except TimeoutError:
+            raise LinkDown(f"silent for {silence_s} s") from None
 
     def _handle(self, frames: list[wire.DecodedFrame], now: float, decoder: wire.FrameDecoder,
                 in_handshake: bool) -> None:
         """Hand decoded frames to the conversion and act on what is the link's own; `now` is read once per
         received chunk."""
-        self._conv.on_counters(decoder.counters())
+        # The decoder's counters move only on an error or a lost frame: passed on when those did (and once per
+        # session, whose decoder counts from zero), not rebuilt by name for every chunk.
+        mark = (decoder, decoder.lost_frames, sum(decoder.errors.values()))
+        if mark != self._counters_mark:
+            self._counters_mark = mark
+            self._conv.on_counters(decoder.counters())
         for decoded in frames:
             frame = decoded.frame
             self._conv.on_frame(frame, now, in_handshake)
