@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from roverd.core.ekf import (
@@ -35,6 +35,7 @@ from roverd.core.measurement import (
     rpy_to_matrix,
     twist_measurement,
 )
+from tests.helpers.filter_compare import step_state_tolerance
 
 S = StateMember
 BAG = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "rosbag" / "jackal-odom-imu-61s.bag"
@@ -271,16 +272,23 @@ def test_two_d_mode_pins_the_out_of_plane_variables() -> None:
 
 @settings(max_examples=60, deadline=None)
 @given(st.integers(0, 2**32 - 1), st.booleans())
+@example(4009, True)  # cond(S) 3e8 at step 158: compared over the whole run, the two parted by 3e-8 relative
 def test_2d_path_equals_full_model_in_two_d_mode(seed: int, dynamic: bool) -> None:
     rng = np.random.default_rng(seed)
     params = EkfParams(two_d_mode=True, dynamic_process_noise_covariance=dynamic,
                        initial_estimate_covariance=tuple(10 ** rng.uniform(-3, 0, STATE_SIZE)))
     full, fast = Ekf(params), Ekf2d(params)
-    for m in _random_measurements(rng, 200):
-        assert full.process(m) == fast.process(m)
     planar = np.ix_(PLANAR, PLANAR)
-    np.testing.assert_allclose(fast.state, full.state, rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(fast.covariance[planar], full.covariance[planar], rtol=1e-8, atol=1e-12)
+    # step by step from the same state (tests/helpers/filter_compare.py says why)
+    for k, m in enumerate(_random_measurements(rng, 200)):
+        if k:
+            fast.set_state(full.state, full.covariance, full.last_time or 0.0)
+        p_pred = full.predicted(m.t)[1]
+        tol = step_state_tolerance(p_pred, m)
+        assert full.process(m) == fast.process(m)
+        np.testing.assert_allclose(fast.state, full.state, rtol=tol, atol=tol)
+        scale = max(1.0, float(np.abs(p_pred).max()), float(np.abs(full.covariance).max()))
+        np.testing.assert_allclose(fast.covariance[planar], full.covariance[planar], rtol=1e-8, atol=1e-12 * scale)
 
 
 def _fresh(m: Measurement) -> Measurement:

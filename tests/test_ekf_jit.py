@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from roverd.core import ekf_jit
 from roverd.core.ekf import MAX_VARIANCE, STATE_SIZE, Ekf, EkfParams, Gate, StateMember, motion_model
 from roverd.core.measurement import Measurement
+from tests.helpers.filter_compare import step_state_tolerance
 
 S = StateMember
 
@@ -72,17 +73,9 @@ def test_compiled_filter_equals_the_numpy_path(seed: int, dynamic: bool) -> None
     for k, m in enumerate(_measurements(rng, 300)):
         if k:
             fast.set_state(ref.state, ref.covariance, ref.last_time or 0.0)
-        # rounding is relative to the largest entry the step works with (a predicted 1e6 that the
-        # correction brings back to 0.3 leaves 1e-10 of it)
         p_pred = ref.predicted(m.t)[1]
         scale = max(1.0, float(np.abs(p_pred).max()))
-        # The gain K = P H' S^-1 solves with S = P + R on the measured values: two summation orders agree to
-        # about machine epsilon x cond(S) x the largest covariance entry (a step with cond(S) 1.4e6 after
-        # predicted variances of 6e4 parted the two by 4e-8)
-        idx = np.flatnonzero(m.update_mask & np.isfinite(m.vector) & np.isfinite(np.diag(m.covariance)))
-        s_cov = p_pred[np.ix_(idx, idx)] + m.covariance[np.ix_(idx, idx)]
-        cond = float(np.linalg.cond(s_cov)) if idx.size and np.isfinite(s_cov).all() else 1.0
-        state_tol = max(1e-9, 1e-16 * cond * scale)
+        state_tol = step_state_tolerance(p_pred, m)
         ok = fast.process(m)
         assert ok == ref.process(m)
         accepted += ok
