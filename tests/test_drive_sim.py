@@ -32,10 +32,10 @@ from roverd.clock import VirtualClock
 from roverd.config import Config
 from roverd.core.odometry import WheelOdometry
 from roverd.host import RunOptions
-from roverd.messages import ArduinoStatus, CmdVel, EncoderTicks, MotorCmd
+from roverd.messages import ArduinoStatus, CmdVel, EncoderTicks, FusedState, MotorCmd, SimTruth
 from roverd.params import odometry
 from roverd.sim.sensors import SensorReading
-from roverd.topics import ARDUINO_ENCODERS, ARDUINO_STATUS, CMD_VEL, MOTOR_CMD
+from roverd.topics import ARDUINO_ENCODERS, ARDUINO_STATUS, CMD_VEL, FUSION_LOCAL, MOTOR_CMD, SIM_TRUTH
 
 T = TypeVar("T")
 
@@ -176,3 +176,38 @@ def test_int32_wrap_and_a_firmware_reset_mid_drive_leave_the_pose_continuous() -
     assert err_m < one_tick_m
     b = cfg.geometry.track_m * cfg.geometry.skid_multiplier
     assert abs(dyaw - tyaw) < one_tick_m / b
+
+
+def test_a_zero_command_stops_the_rover_within_half_a_second() -> None:
+    # The page's stop: driving at its 0.5 m/s max speed with commands at its 20 Hz, then a zero. Judged on what
+    # the page shows (the local estimate, fusion/local, below 0.05 m/s) and on the simulator's truth, from the
+    # instant the zero is published, on virtual time (test_page measures the same on a shared machine's clock).
+    cfg = sim_config()
+    local: list[FusedState] = []
+    truth: list[SimTruth] = []
+
+    async def drive_then_zero(d: CalibrationRun, p: Probe) -> float:
+        d.bus.get(FUSION_LOCAL).listen("test", local.append)
+        d.bus.get(SIM_TRUTH).listen("test", truth.append)
+        cmd, clock = d.bus.get(CMD_VEL), d.clock
+        start = clock.now()
+
+        def sending(linear_mps: float, until_s: float) -> bool:
+            cmd.publish(CmdVel(t=clock.now(), linear_mps=linear_mps, angular_rps=0.0, source="ws"))
+            return clock.now() - start >= until_s
+
+        await wait_for(lambda: sending(0.5, 2.0), 5.0, "driving", poll_s=0.05, clock=clock)
+        zero_t = clock.now()
+        await wait_for(lambda: sending(0.0, 3.5), 5.0, "stopping", poll_s=0.05, clock=clock)
+        await stop_and_settle(d.bus, p, clock=clock)
+        return zero_t
+
+    zero_t = on_virtual_time(cfg, drive_then_zero)
+    before = [s for s in local if zero_t - 0.3 <= s.t <= zero_t]
+    assert before and all(s.vx_mps > 0.4 for s in before), before[-3:]
+    shown = next(s.t for s in local if s.t > zero_t and abs(s.vx_mps) < 0.05) - zero_t
+    real = next(s.t for s in truth if s.t > zero_t and abs(s.vx_mps) < 0.05) - zero_t
+    print(f"stop from 0.5 m/s: the estimate under 0.05 m/s after {shown:.3f} s, the rover itself after {real:.3f} s")
+    assert real <= shown + 0.05  # the estimate does not claim a stop before the rover has one
+    assert shown <= 0.5
+    assert all(abs(s.vx_mps) < 0.05 for s in local if s.t > zero_t + 0.6)  # and it stays stopped

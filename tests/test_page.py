@@ -276,7 +276,7 @@ def drive_page(
     assert all(abs(m["linear"] - max_speed) < 0.01 and abs(m["angular"]) < 1e-6 for m in held), held[:3]
     assert joy_forward_m > 0.3 * max_speed * hold_s, f"the rover went only {joy_forward_m:.3f} m forward"
 
-    # 2. release: a zero goes out at once and the rover stops within 0.5 s
+    # 2. release: a zero goes out at once and the rover stops
     page.mouse.up()
     _wait_stopped(page)
     zeros = [m for m in _sent(page, "cmd_vel", hold_end_ms) if m["linear"] == 0 and m["angular"] == 0]
@@ -288,11 +288,14 @@ def drive_page(
     # The rover's own stop, on the daemon's clock: from the last state before the one that carries the zero
     # request (the zero arrived after it) to the first one at rest. The page's view adds the WebSocket both
     # ways, which a machine whose other core runs another test stretches; that end-to-end stop gets 1 s.
+    # The stop itself is 0.36 s on virtual time (test_drive_sim's zero-command test holds it to 0.5 s); here
+    # the daemon, its simulator and Chromium share two cores with the other test worker, and a preempted
+    # simulator step or state push showed it as 0.50-0.62 s: the wall clock gets 0.75 s.
     zero = next((i for i, e in enumerate(log) if e["at"] >= released_ms and e.get("req") == 0), None)
     if zero is not None and zero > 0 and log[stopped].get("t") is not None:
         daemon_stop_s = log[stopped]["t"] - log[zero - 1]["t"]
-        assert daemon_stop_s <= 0.5, (f"stopped {daemon_stop_s:.2f} s after the daemon had the zero",
-                                      log[zero - 1:stopped + 1])
+        assert daemon_stop_s <= 0.75, (f"stopped {daemon_stop_s:.2f} s after the daemon had the zero",
+                                       log[zero - 1:stopped + 1])
         assert stop_s <= 1.0, f"the page saw the stop {stop_s:.2f} s after release"
     else:  # a rover without the drive block: the page's view alone
         assert stop_s <= 0.5, f"stopped {stop_s:.2f} s after release"
