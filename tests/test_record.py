@@ -379,6 +379,23 @@ async def test_recorder_writes_a_burst_in_slices_without_blocking_the_loop(tmp_p
     assert ts == sorted(ts)
 
 
+def test_a_slice_ends_at_its_time_budget_and_the_rest_is_written_next_in_order(tmp_path: Path) -> None:
+    # a budget already spent: each slice writes one clock check's worth (31 messages) and keeps the rest
+    bus = Bus()
+    rec = Recorder(bus, [topics.ARDUINO_ENCODERS])
+    rec.start(tmp_path / "slices.mcap")
+    enc = bus.get(topics.ARDUINO_ENCODERS)
+    for i in range(200):
+        enc.publish(EncoderTicks(t=1.0 + i * 0.01, device_ms=i, left_ticks=i, right_ticks=i))
+    slices = []
+    while rec.status().messages < 200:
+        slices.append(rec.pump(max_s=0.0))
+    rec.close()
+    assert slices[0] == 31 and sum(slices) == 200 and all(0 < n <= 31 for n in slices)
+    back = [m.device_ms for _, m in read_log(tmp_path / "slices.mcap")]
+    assert back == list(range(200))
+
+
 async def test_recorder_stops_cleanly_when_the_disk_fails(tmp_path: Path) -> None:
     bus = Bus()
     rec = Recorder(bus, [topics.ARDUINO_ENCODERS])

@@ -332,6 +332,7 @@ class Recorder:
         poll_s: float = 0.1,
         queue_len: int = 20_000,
         max_batch: int = 1000,
+        max_slice_s: float = 0.01,
         name: str = "recorder",
         clock: Clock = MONOTONIC,
     ) -> None:
@@ -353,6 +354,7 @@ class Recorder:
         self.error: str | None = None
         self._backlog: list[tuple[str, Any]] = []  # drained but not yet written (run() writes in slices)
         self._max_batch = max_batch
+        self._max_slice_s = max_slice_s
         self._closed = False
         self._wake = asyncio.Event()
 
@@ -421,8 +423,9 @@ class Recorder:
             sub.close()
         self._subs = []
 
-    def pump(self, max_messages: int | None = None) -> int:
-        """Write queued messages (oldest t first, at most max_messages) and flush if due; returns how many."""
+    def pump(self, max_messages: int | None = None, max_s: float | None = None) -> int:
+        """Write queued messages (oldest t first, at most max_messages, for at most about max_s of time) and flush
+        if due; returns how many. What is left stays in the backlog, in order, for the next call."""
         writer = self._writer
         if writer is None:
             return 0
@@ -437,8 +440,14 @@ class Recorder:
         else:
             batch, self._backlog = self._backlog[:max_messages], self._backlog[max_messages:]
         written = 0
+        # A slice ends after max_s as well as after max_messages: a slower machine (or a burst of large
+        # messages) must not make one slice hold the event loop longer. The clock is read every 32 messages.
+        started = time.perf_counter() if max_s is not None else 0.0
         try:
-            for topic, msg in batch:
+            for i, (topic, msg) in enumerate(batch):
+                if max_s is not None and i & 31 == 31 and time.perf_counter() - started > max_s:
+                    self._backlog[:0] = batch[i:]
+                    break
                 try:
                     writer.write(topic, msg)
                 except (TypeError, ValueError) as exc:
@@ -479,7 +488,7 @@ class Recorder:
         """Write queued messages every poll_s until close(); idles while not recording."""
         while not self._closed:
             # Bounded slices, so a backlog (after a stall) never holds the event loop for long.
-            self.pump(self._max_batch)
+            self.pump(self._max_batch, self._max_slice_s)
             if self._backlog:
                 await asyncio.sleep(0)
                 continue
