@@ -102,21 +102,35 @@ def pytest_asyncio_loop_factories(config: pytest.Config, item: pytest.Item) -> d
     return {"debug": _debug_loop}
 
 
-_last_run = threading.local()  # the CPU time and involuntary switches of the handle that just ran
+_last_run = threading.local()  # the CPU time and context switches of the handle that just ran
 _handle_run = asyncio.events.Handle._run
+_gc_cpu = threading.local()  # CPU seconds this thread has spent in garbage collections
+
+
+def _count_gc(phase: str, info: dict[str, int]) -> None:
+    if phase == "start":
+        _gc_cpu.started = time.thread_time()
+    elif hasattr(_gc_cpu, "started"):
+        _gc_cpu.total = getattr(_gc_cpu, "total", 0.0) + time.thread_time() - _gc_cpu.started
+
+
+gc.callbacks.append(_count_gc)
 
 
 def _measured_run(self: asyncio.Handle) -> None:
-    # asyncio's debug check times a callback on the wall clock, so a thread that lost its core to another
-    # process looks blocked. What the callback itself cost: its thread's CPU time, and whether the kernel
-    # preempted it (an involuntary context switch) rather than it waiting on its own.
-    before = resource.getrusage(resource.RUSAGE_THREAD).ru_nivcsw
-    cpu0 = time.thread_time()
+    # asyncio's debug check times a callback on the wall clock, so a thread that lost its core looks blocked.
+    # What the callback itself cost: its thread's CPU time less the collections of the test process's heap
+    # (far larger than a daemon's, and not the callback's doing), and how it lost the core: preempted by the
+    # kernel (an involuntary switch), or not running while the VM's CPU was taken by the host (no switch at
+    # all), against waiting on its own in a blocking call (a voluntary switch: what the check is for).
+    usage = resource.getrusage(resource.RUSAGE_THREAD)
+    cpu0, gc0 = time.thread_time(), getattr(_gc_cpu, "total", 0.0)
     try:
         _handle_run(self)
     finally:
-        _last_run.cpu_s = time.thread_time() - cpu0
-        _last_run.preempted = resource.getrusage(resource.RUSAGE_THREAD).ru_nivcsw > before
+        _last_run.cpu_s = time.thread_time() - cpu0 - (getattr(_gc_cpu, "total", 0.0) - gc0)
+        after = resource.getrusage(resource.RUSAGE_THREAD)
+        _last_run.preempted = after.ru_nivcsw > usage.ru_nivcsw or after.ru_nvcsw == usage.ru_nvcsw
 
 
 asyncio.events.Handle._run = _measured_run  # type: ignore[method-assign]
