@@ -29,9 +29,9 @@ from roverd.links.phone import (
     PhoneLink,
     PhoneUrl,
     PhoneUrlError,
-    SilenceWatchdog,
 )
 from roverd.links.phone_conversion import RateBudget
+from roverd.links.silence import SilenceWatchdog
 from roverd.messages import GpsFix
 from roverd.protocol.nmea import NmeaStream, sentence
 from roverd.protocol.sensorserver import LocationReading, SensorReading, decode, encode_sensagram_event

@@ -22,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+from operator import attrgetter, itemgetter
 
 from serial_asyncio_fast import open_serial_connection
 
@@ -30,7 +31,7 @@ from roverd.clock import MONOTONIC, Clock, note_received, note_sent
 from roverd.config import ArduinoConfig
 from roverd.links.arduino_conversion import ArduinoConversion, LinkDown, link_counters
 from roverd.links.health import HealthPublisher
-from roverd.links.silence import SilenceWatchdog
+from roverd.links.silence import silence_limit
 from roverd.messages import ArduinoHealth, MotorCmd, SweepCmd
 from roverd.protocol import wire
 from roverd.tasks import until_first_exits
@@ -114,8 +115,7 @@ class ArduinoLink:
         return ArduinoHealth(t=t, **self.stats)
 
     def _offer_health(self, now: float) -> None:
-        s = self.stats  # _health_flags of the message it would build, read from the counters directly
-        if self._health.wants(now, (s["connected"], s["resets"], s["reconnects"], s["firmware"])):
+        if self._health.wants(now, _stats_flags(self.stats)):
             self._health.offer(self.health(now))
 
     def _on_sweep(self, cmd: SweepCmd) -> None:
@@ -180,15 +180,14 @@ class ArduinoLink:
         # timer for the session instead of a timeout built and cancelled around each of ~60 reads a second.
         silence_s = self.config.stale_timeout_s
         try:
-            async with asyncio.timeout(None) as deadline:
-                with SilenceWatchdog(deadline, silence_s, self.clock) as watchdog:
-                    while True:
-                        watchdog.restart()
-                        data = await reader.read(512)
-                        if not data:
-                            raise LinkDown("port closed")
-                        note_received(len(data))
-                        self._handle(decoder.feed(data), self.clock.now(), decoder, in_handshake=False)
+            async with silence_limit(silence_s, self.clock) as watchdog:
+                while True:
+                    watchdog.restart()
+                    data = await reader.read(512)
+                    if not data:
+                        raise LinkDown("port closed")
+                    note_received(len(data))
+                    self._handle(decoder.feed(data), self.clock.now(), decoder, in_handshake=False)
         except TimeoutError:
             raise LinkDown(f"silent for {silence_s} s") from None
 
@@ -290,6 +289,8 @@ class ArduinoLink:
                 await writer.wait_closed()
 
 
-def _health_flags(h: ArduinoHealth) -> tuple[bool, int, int, str]:
-    """What a reader of link/arduino acts on: published at once when it changes."""
-    return (h.connected, h.resets, h.reconnects, h.firmware)
+# What a reader of link/arduino acts on, published at once when it changes: read from a message, or from the
+# link's counters (the same names) before one is built.
+_FLAG_FIELDS = ("connected", "resets", "reconnects", "firmware")
+_health_flags = attrgetter(*_FLAG_FIELDS)
+_stats_flags = itemgetter(*_FLAG_FIELDS)

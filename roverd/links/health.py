@@ -8,6 +8,7 @@ and otherwise at most every `period_s`, so counters that move at sensor rates co
 from __future__ import annotations
 
 from collections.abc import Callable, Hashable, Mapping
+from operator import attrgetter
 from typing import Any, Generic, TypeVar
 
 from roverd.bus import Topic
@@ -30,16 +31,14 @@ class HealthPublisher(Generic[H]):
         self._last: H | None = None
 
     def wants(self, t: float, flags: Hashable) -> bool:
-        """Whether a message stamped t with these flags would be published (offer's rule), without building it:
-        a link offering at its data rate builds the message only when it goes out."""
+        """Whether a message stamped t with these flags would be published (the rule `offer` applies), without
+        building it: a link offering at its data rate builds the message only when it goes out."""
         last = self._last
         return last is None or flags != self._flags(last) or not t - self._stamp(last) < self.period_s
 
     def offer(self, msg: H) -> bool:
         """Publish msg if its flags differ from the last published one's or period_s has passed; True if sent."""
-        last = self._last
-        if (last is not None and self._flags(msg) == self._flags(last)
-                and self._stamp(msg) - self._stamp(last) < self.period_s):
+        if not self.wants(self._stamp(msg), self._flags(msg)):
             return False
         self._last = msg
         self._topic.publish(msg)
@@ -81,6 +80,7 @@ def phone_health(t: float, stats: Mapping[str, Any]) -> PhoneHealth:
     )
 
 
-def phone_flags(h: PhoneHealth) -> Hashable:
-    """What a reader of link/phone acts on: published at once when it changes."""
-    return (h.connected, h.configured, h.streams, h.clock_locked, h.problem, h.orientation_source)
+# What a reader of link/phone acts on, published at once when it changes; `phone_stats_flags` reads the same
+# fields, in this order, from the link's view before a message is built.
+PHONE_FLAG_FIELDS = ("connected", "configured", "streams", "clock_locked", "problem", "orientation_source")
+phone_flags: Callable[[PhoneHealth], Hashable] = attrgetter(*PHONE_FLAG_FIELDS)

@@ -38,7 +38,7 @@ from roverd.core.clocksync import ClockSync
 from roverd.core.phone import ImuConverter
 from roverd.links.health import HealthPublisher, phone_flags, phone_health, phone_stats_flags
 from roverd.links.phone_conversion import FLUSH_PERIOD_S, HEADING_SOURCES, PhoneConversion, PhoneStats, RateBudget
-from roverd.links.silence import SilenceWatchdog
+from roverd.links.silence import silence_limit
 from roverd.protocol import nmea, sensorserver
 from roverd.protocol.sensorserver import LocationReading, SensorReading
 from roverd.topics import LINK_PHONE
@@ -378,25 +378,24 @@ class PhoneLink:
     async def _read_ws(self, ws: aiohttp.ClientWebSocketResponse, decoder: sensorserver.SensorServerDecoder,
                        budget: RateBudget, text: str, role: Role) -> tuple[int, str] | None:
         handled = 0
-        async with asyncio.timeout(None) as deadline:
-            with SilenceWatchdog(deadline, WS_SILENCE_S, self.wall) as watchdog:
-                while True:
-                    watchdog.restart()
-                    msg = await ws.receive()
-                    if msg.type is aiohttp.WSMsgType.PING:
-                        await ws.pong(msg.data)
-                        continue
-                    if msg.type is aiohttp.WSMsgType.PONG:
-                        continue
-                    result = self._on_ws_message(ws, msg, decoder, budget, text, role)
-                    if result is not None:
-                        return result
-                    handled += 1
-                    if handled % YIELD_EVERY == 0:
-                        # Buffered messages are returned without suspending: after a network stall a burst of
-                        # hundreds would otherwise be converted in one go and hold the loop (and the PID) for
-                        # tens of ms.
-                        await asyncio.sleep(0)
+        async with silence_limit(WS_SILENCE_S, self.wall) as watchdog:
+            while True:
+                watchdog.restart()
+                msg = await ws.receive()
+                if msg.type is aiohttp.WSMsgType.PING:
+                    await ws.pong(msg.data)
+                    continue
+                if msg.type is aiohttp.WSMsgType.PONG:
+                    continue
+                result = self._on_ws_message(ws, msg, decoder, budget, text, role)
+                if result is not None:
+                    return result
+                handled += 1
+                if handled % YIELD_EVERY == 0:
+                    # Buffered messages are returned without suspending: after a network stall a burst of
+                    # hundreds would otherwise be converted in one go and hold the loop (and the PID) for
+                    # tens of ms.
+                    await asyncio.sleep(0)
 
     def _on_ws_message(self, ws: aiohttp.ClientWebSocketResponse, msg: aiohttp.WSMessage,
                        decoder: sensorserver.SensorServerDecoder, budget: RateBudget, text: str,
@@ -438,17 +437,16 @@ class PhoneLink:
         budget = RateBudget(self.config.max_nmea_lines_per_s)
         try:
             self._connected(text)
-            async with asyncio.timeout(None) as deadline:
-                with SilenceWatchdog(deadline, NMEA_TCP_SILENCE_S, self.wall) as watchdog:
-                    while True:
-                        watchdog.restart()
-                        data = await reader.read(4096)
-                        if not data:
-                            raise ConnectionError("NMEA server closed the connection")
-                        self._feed_nmea(stream, data, self.wall.now(), budget, datagram=False)
-                        # read() returns buffered bytes without suspending: a fast sender would otherwise keep
-                        # us here.
-                        await asyncio.sleep(0)
+            async with silence_limit(NMEA_TCP_SILENCE_S, self.wall) as watchdog:
+                while True:
+                    watchdog.restart()
+                    data = await reader.read(4096)
+                    if not data:
+                        raise ConnectionError("NMEA server closed the connection")
+                    self._feed_nmea(stream, data, self.wall.now(), budget, datagram=False)
+                    # read() returns buffered bytes without suspending: a fast sender would otherwise keep
+                    # us here.
+                    await asyncio.sleep(0)
         finally:
             writer.close()
             with contextlib.suppress(Exception):

@@ -8,7 +8,9 @@ read completes within a silence; a timeout around every read would build and can
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
+from collections.abc import AsyncIterator
 
 from roverd.clock import MONOTONIC, Clock
 
@@ -54,3 +56,12 @@ class SilenceWatchdog:
         if self._handle is not None:
             self._handle.cancel()
             self._handle = None
+
+
+@contextlib.asynccontextmanager
+async def silence_limit(silence_s: float, clock: Clock = MONOTONIC) -> AsyncIterator[SilenceWatchdog]:
+    """The reads' `asyncio.timeout` with its `SilenceWatchdog`: call `restart()` just before each read; a read
+    that has not returned `silence_s` after it began ends the block with TimeoutError."""
+    async with asyncio.timeout(None) as deadline:
+        with SilenceWatchdog(deadline, silence_s, clock) as watchdog:
+            yield watchdog
