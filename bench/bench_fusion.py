@@ -1,7 +1,8 @@
 """The global estimate against GPS error families: ours, an oracle, raw GPS and placed dead reckoning.
 
 The thesis's loop runs headless (the daemon's own nodes on the simulator's clock) for every GPS error family
-(`sim.gps_preset`) x seed x compass offset. Per run, all errors are absolute, at the end, in the map frame
+(`sim.gps_preset`) x compass offset x seed, each run with its own seed (an independent draw of the GPS error:
+`plan`). Per run, all errors are absolute, at the end, in the map frame
 (ENU at the datum, so lat/lon against the truth's):
 
 - ours: the default `wheel+imu+gps` (heading fitted from motion, GPS error model learned online);
@@ -213,10 +214,22 @@ def _star(args: tuple[str, int, float, Scenario | None]) -> RunResult:
     return one_run(*args)
 
 
-def run_all(families: tuple[str, ...], seeds: range | list[int], offsets: tuple[float, ...],
-            scenario: Scenario | None = None, jobs: int = 1) -> list[RunResult]:
-    """Every (family, seed, offset) run, in processes when jobs > 1."""
-    todo = [(f, s, o, scenario) for f in families for s in seeds for o in offsets]
+def plan(families: tuple[str, ...], seeds_per_offset: int, offsets: tuple[float, ...]) -> list[tuple[str, int, float]]:
+    """(family, seed, offset) of every run: each offset of a family its own seeds (1..n at the first offset,
+    n+1..2n at the second, ...), so that every run is an independent draw of the GPS error.
+
+    The seed draws the simulated GPS error, so runs of one seed at three offsets would share one draw of a bias
+    that wanders over minutes: 18 runs of 6 seeds are 6 draws, too few for a family's mean end error and NEES
+    (a run's mean NEES spreads from 0.4 to 7 in the bias family), and not the independent looks the NEES band
+    counts.
+    """
+    return [(f, k * seeds_per_offset + s, o) for f in families for k, o in enumerate(offsets)
+            for s in range(1, seeds_per_offset + 1)]
+
+
+def run_all(runs: list[tuple[str, int, float]], scenario: Scenario | None = None, jobs: int = 1) -> list[RunResult]:
+    """Every (family, seed, offset) run of `plan`, in processes when jobs > 1."""
+    todo = [(f, s, o, scenario) for f, s, o in runs]
     if jobs <= 1:
         return [one_run(*a) for a in todo]
     with multiprocessing.get_context("fork").Pool(jobs) as pool:
@@ -264,12 +277,12 @@ def table(summary: dict[str, dict[str, float]]) -> str:
 
 
 def run(quick: bool = False) -> dict[str, float | int | str]:
-    """3 families x 6 seeds x offsets {0, 90, 180} deg on the thesis loop (quick: 2 seeds, a shorter loop)."""
+    """3 families x offsets {0, 90, 180} deg x 6 seeds each on the thesis loop (quick: 2 seeds each, a shorter
+    loop); `plan` gives every run its own seed."""
     started = time.perf_counter()
-    seeds = range(1, 3) if quick else range(1, 7)
     scenario = field_loop(long_leg_m=30.0, short_leg_m=15.0, duration_s=200.0) if quick else None
     jobs = min(2, os.cpu_count() or 1)
-    results = run_all(FAMILIES, seeds, OFFSETS_DEG, scenario, jobs)
+    results = run_all(plan(FAMILIES, 2 if quick else 6, OFFSETS_DEG), scenario, jobs)
     summary = summarize(results)
     print(table(summary))
     out: dict[str, float | int | str] = {}

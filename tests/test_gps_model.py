@@ -113,6 +113,31 @@ def test_a_filter_fusing_through_the_learned_model_is_as_good_as_one_told_the_tr
     assert 0.5 < np.median(nees) < 3.5  # (a white receiver: a little conservative, the bank keeps some doubt)
 
 
+def test_the_banks_variance_matches_its_errors_once_it_has_learned() -> None:
+    # Over its first minutes the bank cannot yet tell a slow bias of a metre from none (their fixes differ by
+    # less than a white receiver's noise), and its variance keeps that doubt: a white receiver's NEES over the
+    # first 270 s is 0.7 (docs/fusion.md). With ten more minutes the doubt is gone and the variance is the
+    # error's, for every family. Mean NEES of 6 runs over 600-1200 s against the 95 % band of their
+    # independent looks (about two per 600 s: a bias's error is correlated over minutes). Heading hypotheses
+    # are left out: these residuals turn no dead-reckoned step, so they would be copies of the others.
+    from scipy.stats import chi2
+
+    runs, looks = 6, 2
+    lo, hi = (float(chi2.ppf(q, 2 * runs * looks)) / (runs * looks) for q in (0.025, 0.975))
+    for white, bias, tau in FAMILIES:
+        early, late = [], []
+        for seed in range(runs):
+            model = GpsErrorModel(GpsModelParams(heading_sigmas_rad=(0.0,)))
+            nees = []
+            for t, dx, dy, ox, oy in series(white, bias, tau, 200 + seed, n=1200):
+                mx, my, var = model.fuse(t, (dx, dy))
+                nees.append(((mx - ox) ** 2 + (my - oy) ** 2) / var)
+            early.append(np.mean(nees[1:270]))
+            late.append(np.mean(nees[600:]))
+        print(f"\n{white}/{bias}/{tau}: NEES first 270 s {np.mean(early):.2f}, 600-1200 s {np.mean(late):.2f}")
+        assert lo < np.mean(late) < hi
+
+
 def test_the_pseudo_fix_moves_a_filter_to_the_target_mean_and_variance() -> None:
     zx, zy, r, prior = pseudo_fix((1.0, 2.0), 4.0, (3.0, -2.0), 1.0)
     k = prior / (prior + r)
