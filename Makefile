@@ -7,11 +7,12 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 APT_STAMP := .venv/.apt-installed
 # Debian packages the tests need: avr toolchain and simavr for the firmware, chromium for the page, curl for
-# the README's shell session (tests/test_docs_commands.py).
+# the README's shell session (tests/test_docs_commands.py), gcc and the Python headers for the filter's
+# kernels compiled ahead of time (make kernels).
 APT_PACKAGES := gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libsimavrparts1 libelf-dev pkg-config \
-                chromium make gcc curl
+                chromium make gcc python3-dev curl
 
-.PHONY: run test lint typecheck pytest bench venv apt firmware clean
+.PHONY: run test lint typecheck pytest bench venv kernels apt firmware clean
 
 venv: $(STAMP)
 
@@ -28,7 +29,13 @@ apt:
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; fi; \
 	else echo "apt: not root, skipping Debian packages ($(APT_PACKAGES))"; fi
 
-run: venv
+# The planar filter's kernels compiled ahead of time (roverd/core/planar_aot.py: the live daemon runs them
+# without numba). Kept under the digest of the kernel files' contents: built again after an edit to one of
+# them, else found at once (no numba imported).
+kernels: venv
+	@$(BIN)/python -m roverd.core.planar_aot --if-missing
+
+run: venv kernels
 	@echo "make run: roverd from $(VENV) (to call roverd from your shell: . $(VENV)/bin/activate)"
 	$(BIN)/roverd run
 
@@ -54,7 +61,7 @@ PYTEST := PYTEST_DISABLE_PLUGIN_AUTOLOAD=1 $(BIN)/python -m pytest -q -p no:cach
 
 # The daemon's modules are byte-compiled first, as an install does: with PYTHONDONTWRITEBYTECODE set (as on
 # these machines) every daemon a test starts would otherwise compile roverd from source again.
-pytest: venv
+pytest: venv kernels
 	@$(BIN)/python -m compileall -q roverd
 	@log=$$(mktemp); \
 	echo "$(PYTEST) -p schemathesis.pytest.plugin $(SERIAL_TESTS) (beside)"; \
@@ -67,7 +74,7 @@ pytest: venv
 
 test: apt venv lint typecheck pytest
 
-bench: venv
+bench: venv kernels
 	$(BIN)/python -m bench
 
 firmware:

@@ -1,7 +1,7 @@
 """Microseconds per fused measurement (predict + correct): Ekf (compiled and numpy), Ekf in two_d_mode, Ekf2d
-(compiled and numpy) and filterpy's EKF; and per GPS fix, the learned GPS error model's bank (without and with
-the heading's error). Goal: the 15-state step (compiled, as replay runs it) at most 1/3 of
-filterpy's.
+(compiled ahead of time where built, numba's JIT, numpy) and filterpy's EKF; and per GPS fix, the learned GPS
+error model's bank (without and with the heading's error). Goal: the 15-state step (compiled, as replay runs
+it) at most 1/3 of filterpy's.
 
 All filters run side by side in each round on the same 6-value measurements (yaw, vx, vy, vyaw, ax, ay at
 50 Hz). filterpy's ExtendedKalmanFilter gets the same state size (15), the same measurement size and, to do
@@ -16,9 +16,11 @@ import math
 import statistics
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
+from roverd.core import planar_aot
 from roverd.core.ekf import STATE_SIZE, Ekf, EkfParams, StateMember, motion_model
 from roverd.core.ekf2d import Ekf2d
 from roverd.core.gps_model import GpsErrorModel, GpsModelParams
@@ -47,6 +49,13 @@ def _measurements(n: int) -> list[Measurement]:
 
 
 Block = list[Measurement]
+
+
+def _planar_jit() -> Any:
+    """numba's planar kernels, or None (then the stepper runs numpy) where numba is not installed."""
+    from roverd.core import planar_jit
+
+    return planar_jit if planar_jit.AVAILABLE else None
 
 
 def _roverd_stepper(ekf: Ekf | Ekf2d, first: Measurement) -> Callable[[Block], float]:
@@ -142,7 +151,8 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         "ekf15": _roverd_stepper(Ekf(EkfParams()), first),
         "ekf15_compiled": _roverd_stepper(Ekf(EkfParams(), compiled=True), first),  # numba where available
         "ekf15_two_d": _roverd_stepper(Ekf(planar), first),
-        "ekf2d": _roverd_stepper(Ekf2d(planar, compiled=True), first),  # compiled (numba) where available
+        "ekf2d": _roverd_stepper(Ekf2d(planar, compiled=True), first),  # compiled ahead of time where built
+        "ekf2d_jit": _roverd_stepper(Ekf2d(planar, kernels=_planar_jit()), first),  # numba's JIT where available
         "ekf2d_numpy": _roverd_stepper(Ekf2d(planar), first),
         "filterpy": _filterpy_stepper(first, with_model=True, numpy_inv=False),
         "filterpy_fixed_f": _filterpy_stepper(first, with_model=False, numpy_inv=False),
@@ -163,6 +173,8 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         "ekf15_two_d_us_per_measurement": round(med["ekf15_two_d"], 2),
         "ekf2d_us_per_measurement": round(med["ekf2d"], 2),
         "ekf2d_compiled": int(Ekf2d(planar, compiled=True).compiled),
+        "ekf2d_ahead_of_time": int(planar_aot.load() is not None),
+        "ekf2d_jit_us_per_measurement": round(med["ekf2d_jit"], 2),
         "ekf2d_numpy_us_per_measurement": round(med["ekf2d_numpy"], 2),
         "ratio_ekf2d_numpy_to_compiled": round(med["ekf2d_numpy"] / med["ekf2d"], 2),
         "filterpy_ekf_us_per_measurement": round(med["filterpy"], 2),

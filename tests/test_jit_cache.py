@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from roverd.core import jit_kernels
-from roverd.core.jit_kernels import KERNEL_FILES, cache_dir, kernel_fingerprint
+from roverd.core.kernel_cache import KERNEL_FILES, cache_dir, cache_dirs, kernel_fingerprint
 
 CORE = Path(jit_kernels.__file__).parent
 
@@ -59,3 +59,15 @@ def test_the_kernels_compile_into_the_directory_of_their_contents() -> None:
 
     expected = cache_dir(kernel_fingerprint())
     assert expected is not None and numba.config.CACHE_DIR == str(expected)
+
+
+def test_the_lookup_finds_a_build_beside_the_package_when_the_service_sets_its_own_cache(tmp_path: Path) -> None:
+    package = tmp_path / "site-packages" / "core"
+    (package / "__pycache__" / "numba-fedcba9876543210").mkdir(parents=True)
+    env = {"NUMBA_CACHE_DIR": str(tmp_path / "var-cache"), "XDG_CACHE_HOME": str(tmp_path / "user")}
+    assert list(cache_dirs("fedcba9876543210", env=env, module_dir=package)) == [
+        package / "__pycache__" / "numba-fedcba9876543210"]
+    (tmp_path / "var-cache" / "roverd" / "numba-fedcba9876543210").mkdir(parents=True)
+    assert list(cache_dirs("fedcba9876543210", env=env, module_dir=package))[0] == (
+        tmp_path / "var-cache" / "roverd" / "numba-fedcba9876543210")
+    assert list(cache_dirs("0000000000000000", env=env, module_dir=package)) == []

@@ -48,7 +48,7 @@ def test_compiled_planar_filter_equals_the_numpy_path(seed: int, dynamic: bool) 
     rng = np.random.default_rng(seed)
     params = EkfParams(two_d_mode=True, dynamic_process_noise_covariance=dynamic,
                        initial_estimate_covariance=tuple(10 ** rng.uniform(-3, 0, STATE_SIZE)))
-    fast, ref = Ekf2d(params, compiled=True), Ekf2d(params)
+    fast, ref = Ekf2d(params, kernels=planar_jit), Ekf2d(params)
     assert fast.compiled and not ref.compiled
     accepted = 0
     for m in _measurements(rng, 300):
@@ -75,7 +75,7 @@ def test_compiled_filter_equals_the_15_state_model_on_a_drive() -> None:
     # the path replay runs (compiled Ekf2d) against the full model in two_d_mode
     rng = np.random.default_rng(7)
     params = EkfParams(two_d_mode=True)
-    full, fast = Ekf(params), Ekf2d(params, compiled=True)
+    full, fast = Ekf(params), Ekf2d(params, kernels=planar_jit)
     for m in _measurements(rng, 400):
         assert full.process(m) == fast.process(m)
     planar = np.ix_(list(PLANAR_MEMBERS), list(PLANAR_MEMBERS))
@@ -89,7 +89,7 @@ def test_a_covariance_that_lost_definiteness_takes_the_numpy_fallbacks() -> None
     params = EkfParams(two_d_mode=True)
     cov = np.eye(STATE_SIZE) * 0.5
     cov[S.X, S.X] = -2.0
-    fast, ref = Ekf2d(params, compiled=True), Ekf2d(params)
+    fast, ref = Ekf2d(params, kernels=planar_jit), Ekf2d(params)
     for f in (fast, ref):
         f.set_state(np.zeros(STATE_SIZE), cov, 0.0)
     z = np.zeros(STATE_SIZE)
@@ -105,7 +105,7 @@ def test_a_covariance_that_lost_definiteness_takes_the_numpy_fallbacks() -> None
 
 def test_gated_measurement_changes_nothing_on_either_path() -> None:
     params = EkfParams(two_d_mode=True)
-    fast = Ekf2d(params, compiled=True)
+    fast = Ekf2d(params, kernels=planar_jit)
     fast.set_state(np.zeros(STATE_SIZE), np.eye(STATE_SIZE) * 0.01, 0.0)
     before = (fast.planar_state, fast.covariance)
     z = np.zeros(STATE_SIZE)
@@ -189,7 +189,8 @@ def test_every_filter_path_caps_variances_alike() -> None:
     x0 = [0.0] * STATE_SIZE
     x0[S.YAW] = 0.4
     params = EkfParams(two_d_mode=True, initial_estimate_covariance=tuple(p0), initial_state=tuple(x0))
-    filters = {"ekf two_d": Ekf(params), "ekf2d numpy": Ekf2d(params), "ekf2d compiled": Ekf2d(params, True)}
+    filters = {"ekf two_d": Ekf(params), "ekf2d numpy": Ekf2d(params),
+               "ekf2d compiled": Ekf2d(params, kernels=planar_jit)}
     params3 = EkfParams(initial_estimate_covariance=tuple(p0), initial_state=tuple(x0))
     filters["ekf"] = Ekf(params3)
     if ekf_jit.AVAILABLE:

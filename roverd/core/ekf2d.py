@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from roverd.core import planar_aot
 from roverd.core.ekf import (
     MAX_VARIANCE,
     STATE_SIZE,
@@ -32,6 +33,7 @@ from roverd.core.ekf import (
     wrap_angle,
 )
 from roverd.core.identity_cache import IdentityCache
+from roverd.core.kernel_cache import ACCEPTED, GATED, REPAIR
 
 if TYPE_CHECKING:
     from types import ModuleType
@@ -194,14 +196,21 @@ def planar_motion_model(x: FloatArray, dt: float) -> tuple[FloatArray, FloatArra
 class Ekf2d(Rewindable):
     """Same API and results as Ekf(params) with params.two_d_mode, on the eight planar variables only."""
 
-    def __init__(self, params: EkfParams, compiled: bool = False) -> None:
-        """compiled=True runs the numba kernels (planar_jit) where numba is installed; else the numpy path."""
+    def __init__(self, params: EkfParams, compiled: bool = False, native: bool = False,
+                 kernels: ModuleType | None = None) -> None:
+        """compiled=True runs compiled kernels: the ahead-of-time module (core/planar_aot.py) when it is built,
+        else numba's (planar_jit) where numba is installed. native=True runs the ahead-of-time module when it
+        is built and never imports numba. Else (and as the fallback) the numpy path, the reference.
+
+        kernels: the module of kernels to run (predict, correct and process as planar_jit's), chosen by the
+        caller: the tests hold each equal to the reference.
+        """
         if not params.two_d_mode:
             raise ValueError("Ekf2d needs params.two_d_mode = True")
-        # planar_jit is imported only when asked for: numba and its kernels hold ~110 MB, which a replay earns
-        # back in speed and a live daemon (100 measurements a second) does not.
-        self._jit: ModuleType | None = None
-        if compiled:
+        self._jit: Any = kernels if kernels is not None else planar_aot.load() if compiled or native else None
+        if self._jit is None and compiled:
+            # planar_jit is imported only when asked for: numba and its kernels hold ~110 MB, which a replay
+            # earns back in speed and a live daemon (100 measurements a second) does not.
             from roverd.core import planar_jit
 
             self._jit = planar_jit if planar_jit.AVAILABLE else None
@@ -335,13 +344,11 @@ class Ekf2d(Rewindable):
             code = fn(self._x, self._p, *predict_args, keep, full,
                       np.ascontiguousarray(m.vector, dtype=np.float64),
                       np.ascontiguousarray(m.covariance, dtype=np.float64), floor, gate)
-        jit = self._jit
-        assert jit is not None  # only the compiled paths call this
-        if code == jit.ACCEPTED:
+        if code == ACCEPTED:
             return True
-        if code == jit.GATED:
+        if code == GATED:
             return False
-        if code == jit.REPAIR:
+        if code == REPAIR:
             self._p = ensure_psd(self._p, self._params.variance_floor)
             return True
         return None  # S was not positive definite: nothing changed; numpy inverts by LU as Ekf does

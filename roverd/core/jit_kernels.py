@@ -1,6 +1,6 @@
 """The small compiled loops both filter kernels call (core/planar_jit.py, core/ekf_jit.py): matrix products
 that skip the Jacobians' zeros, the variance cap, the Cholesky check and the SPD inverse, and `numba` itself
-with the compile options (cached beside the module, in a directory named after the kernel files' contents;
+with the compile options (cached in the directory core/kernel_cache.py names after the kernel files' contents;
 without a writable cache, compiled at every start).
 
 Each helper is the numpy reference's operation written as loops (core/ekf.py: cap_variances, ensure_psd's
@@ -9,15 +9,13 @@ check, inv_spd); without numba (`AVAILABLE` False) nothing here is compiled and 
 
 from __future__ import annotations
 
-import hashlib
 import math
-import os
-import shutil
-from collections.abc import Mapping
-from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from roverd.core.kernel_cache import KERNEL_FILES as KERNEL_FILES
+from roverd.core.kernel_cache import cache_dir, kernel_fingerprint
 
 numba: Any
 try:
@@ -26,46 +24,6 @@ except ImportError:  # no wheel for this platform: the filters run their numpy p
     numba = None
 AVAILABLE = numba is not None
 OPTS: dict[str, Any] = {"cache": True, "nogil": True, "fastmath": False, "boundscheck": False}
-
-# numba keys a cached kernel by its own file's time stamp only: a kernel in planar_jit.py that calls `ab` from
-# here would keep its compiled copy of the old `ab` after this file changed. So the cache lives in a directory
-# named after the contents of every kernel file, and any edit to one of them compiles them all afresh.
-KERNEL_FILES = ("jit_kernels.py", "planar_jit.py", "ekf_jit.py")
-
-
-def kernel_fingerprint(directory: Path = Path(__file__).parent) -> str:
-    """A digest of the kernel files' contents: the name of their numba cache directory."""
-    digest = hashlib.sha256()
-    for name in KERNEL_FILES:
-        digest.update(name.encode() + b"\0" + (directory / name).read_bytes() + b"\0")
-    return digest.hexdigest()[:16]
-
-
-def cache_dir(fingerprint: str, env: Mapping[str, str] = os.environ,
-              module_dir: Path = Path(__file__).parent) -> Path | None:
-    """Where the kernels are cached: beside this module when it is writable (a checkout), else the user's cache
-    (an installed daemon's user cannot write its package); None when neither can be written (compiled at each
-    start). A NUMBA_CACHE_DIR the user set gets the same per-contents subdirectory."""
-    name = f"numba-{fingerprint}"
-    if env.get("NUMBA_CACHE_DIR"):
-        candidates = [Path(env["NUMBA_CACHE_DIR"]) / "roverd"]
-    else:
-        user = Path(env["XDG_CACHE_HOME"]) if env.get("XDG_CACHE_HOME") else Path.home() / ".cache"
-        candidates = [module_dir / "__pycache__", user / "roverd"]
-    in_tree = module_dir / "__pycache__"
-    for parent in candidates:
-        try:
-            (parent / name).mkdir(parents=True, exist_ok=True)
-        except OSError:
-            continue
-        if os.access(parent / name, os.W_OK):
-            if parent == in_tree:  # a checkout's caches of earlier sources are never read again
-                for old in parent.glob("numba-*"):
-                    if old.name != name:
-                        shutil.rmtree(old, ignore_errors=True)
-            return parent / name
-    return None
-
 
 if numba is not None:
     _dir = cache_dir(kernel_fingerprint())

@@ -8,10 +8,10 @@ may differ in the last bits); tests/test_planar_jit.py holds the two equal. With
 Ekf2d uses its numpy path.
 
 `predict` applies Ekf's variance cap (core/ekf.py cap_variances) as the numpy path does. `process` is predict
-(when dt > 0) then correct in one call, as Ekf2d.process. Return codes of `correct`:
+(when dt > 0) then correct in one call, as Ekf2d.process. `correct` returns core/kernel_cache.py's codes:
 ACCEPTED, GATED, REPAIR (accepted; P failed the Cholesky check and the caller must run the eigenvalue
 repair), SINGULAR (S not positive definite: nothing changed, the caller takes the numpy path, which falls
-back to LU as Ekf does).
+back to LU as Ekf does). core/planar_aot.py compiles the same functions ahead of time (SIGNATURES, PYTHON).
 """
 
 from __future__ import annotations
@@ -34,8 +34,8 @@ from roverd.core.jit_kernels import inv_spd as _inv_spd
 from roverd.core.jit_kernels import mv as _mv
 from roverd.core.jit_kernels import store_symmetric as _store_symmetric
 from roverd.core.jit_kernels import wrap as _wrap
+from roverd.core.kernel_cache import ACCEPTED, GATED, REPAIR, SINGULAR  # noqa: F401  (Ekf2d reads them here)
 
-ACCEPTED, GATED, REPAIR, SINGULAR = 1, 0, 2, -1
 N = 8  # planar state size
 # Index of each planar state entry (core/ekf2d.py's order), as plain ints numba folds into the code
 PX, PY, YAW, VX, VY, VYAW, AX, AY = range(N)
@@ -134,17 +134,21 @@ def _process(x: Any, p: Any, q: Any, dt: float, dynamic: bool, cap: float, keep:
     return _correct(x, p, keep, full, vec, cov, floor, gate_by_dim)
 
 
+# The kernels' signatures: numba compiles them at import (JIT) and core/planar_aot.py ahead of time.
+SIGNATURES = {
+    "predict": "void(float64[::1], float64[:, ::1], float64[:, ::1], float64, boolean, float64)",
+    "correct": "int64(float64[::1], float64[:, ::1], int64[::1], int64[::1], float64[::1], float64[:, ::1], float64,"
+               " float64[::1])",
+    "process": "int64(float64[::1], float64[:, ::1], float64[:, ::1], float64, boolean, float64, int64[::1],"
+               " int64[::1], float64[::1], float64[:, ::1], float64, float64[::1])",
+}
+PYTHON = {"predict": _predict, "correct": _correct, "process": _process}  # the functions as written
 predict: Any = None
 correct: Any = None
 process: Any = None
 if numba is not None:
     _opts = OPTS
-    predict = numba.njit(
-        "void(float64[::1], float64[:, ::1], float64[:, ::1], float64, boolean, float64)", **_opts)(_predict)
-    correct = numba.njit(
-        "int64(float64[::1], float64[:, ::1], int64[::1], int64[::1], float64[::1], float64[:, ::1], float64,"
-        " float64[::1])", **_opts)(_correct)
+    predict = numba.njit(SIGNATURES["predict"], **_opts)(_predict)
+    correct = numba.njit(SIGNATURES["correct"], **_opts)(_correct)
     _predict, _correct = predict, correct
-    process = numba.njit(
-        "int64(float64[::1], float64[:, ::1], float64[:, ::1], float64, boolean, float64, int64[::1], int64[::1],"
-        " float64[::1], float64[:, ::1], float64, float64[::1])", **_opts)(_process)
+    process = numba.njit(SIGNATURES["process"], **_opts)(_process)

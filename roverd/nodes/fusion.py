@@ -123,8 +123,10 @@ class FusionEngine:
     """One named fusion configuration: its filter, its sensors and (for the map frame) its navsat."""
 
     def __init__(self, name: str, cfg: FusionFilterConfig, config: Config,
-                 shared: SharedConversions | None = None, compiled: bool = False) -> None:
-        """compiled: the filter (15-state or planar) through numba (replay's choice), else numpy (the live daemon's)."""
+                 shared: SharedConversions | None = None, compiled: bool = False, native: bool = False) -> None:
+        """compiled: the filter's compiled kernels (replay's choice: the planar one's ahead-of-time module when
+        built, else numba's), else numpy; native: the planar filter's ahead-of-time module when it is built,
+        never numba (the live daemon's choice). See Ekf2d and Ekf."""
         self.name = name
         self._shared = shared if shared is not None else SharedConversions()
         self.cfg = cfg
@@ -145,7 +147,8 @@ class FusionEngine:
             p0[S.X] = p0[S.Y] = UNKNOWN_POSITION_VAR_M2
             kwargs["initial_estimate_covariance"] = tuple(p0)
         params = EkfParams(**kwargs)
-        self.filter: Ekf | Ekf2d = Ekf2d(params, compiled) if cfg.two_d_mode else Ekf(params, compiled)
+        self.filter: Ekf | Ekf2d = (Ekf2d(params, compiled, native) if cfg.two_d_mode
+                                    else Ekf(params, compiled))
         self.history = FusionHistory(self.filter, cfg.history_length_s) if cfg.smooth_lagged_data else None
         self.sensors: dict[str, FusionSensorConfig] = dict(cfg.sensors)
         self._mountings = {n: mounting(sc.mounting) for n, sc in self.sensors.items()}
@@ -718,14 +721,14 @@ class FusionEngine:
 
 
 def build_engines(config: Config, names: list[str] | None = None,
-                  compiled: bool = False) -> dict[str, FusionEngine]:
-    """An engine per named configuration (all of them by default); compiled as FusionEngine's."""
+                  compiled: bool = False, native: bool = False) -> dict[str, FusionEngine]:
+    """An engine per named configuration (all of them by default); compiled and native as FusionEngine's."""
     chosen = names or list(config.fusion.configs)
     unknown = [n for n in chosen if n not in config.fusion.configs]
     if unknown:
         raise KeyError(f"unknown fusion configuration(s) {unknown}; have {sorted(config.fusion.configs)}")
     shared = SharedConversions()
-    return {n: FusionEngine(n, config.fusion.configs[n], config, shared, compiled) for n in chosen}
+    return {n: FusionEngine(n, config.fusion.configs[n], config, shared, compiled, native) for n in chosen}
 
 
 class ArrivalLag:
@@ -781,8 +784,9 @@ class FusionNode:
     """
 
     def __init__(self, bus: Bus, config: Config, compiled: bool = False, clock: Clock = MONOTONIC,
-                 lagged: bool | None = None) -> None:
-        """compiled as FusionEngine's: the daemon runs numpy, a headless scenario asks for numba.
+                 lagged: bool | None = None, native: bool = True) -> None:
+        """compiled and native as FusionEngine's: the daemon runs the planar filter's ahead-of-time kernels when
+        they are built (else numpy), a headless scenario asks for compiled ones (numba's when those are not).
 
         lagged: fuse with the arrival lag; None: when the clock is not a VirtualClock.
         """
@@ -793,7 +797,7 @@ class FusionNode:
             lagged = self._live
         self.lag = ArrivalLag(f.live_lag_max_s) if lagged and f.live_lag_max_s > 0.0 else None
         names = [f.local] + ([f.global_name] if f.global_name and f.global_name != f.local else [])
-        self.engines = build_engines(config, names, compiled)
+        self.engines = build_engines(config, names, compiled, native)
         self.local = self.engines[f.local]
         self.global_ = self.engines.get(f.global_name) if f.global_name else None
         self._out_local = bus.get(FUSION_LOCAL)
