@@ -71,6 +71,41 @@ async def test_fresh_motor_commands_are_forwarded_stale_ones_become_zero(rig) ->
     assert device.motors()[-1] == wire.Motor(0, 0)
 
 
+async def test_a_changed_command_goes_out_at_once_the_same_one_at_the_motor_rate(tmp_path: Path) -> None:
+    bus = Bus()
+    device = PtyDevice(tmp_path / "arduino")
+    device.plug()
+    link = ArduinoLink(bus, ArduinoConfig(port=str(tmp_path / "arduino"), motor_rate_hz=5.0))
+    task = asyncio.create_task(link.run(), name="arduino_link")
+    try:
+        await asyncio.wait_for(link.connected.wait(), 3)
+        motor = bus.get(MOTOR_CMD)
+
+        async def publish(values: list[float]) -> tuple[int, float]:
+            """Publish the values at the drive node's 50 Hz; the MOTOR frames the device got meanwhile."""
+            before, t0 = len(device.motors()), time.monotonic()
+            for v in values:
+                motor.publish(MotorCmd(t=time.monotonic(), left=v, right=v))
+                await asyncio.sleep(0.02)
+            await asyncio.sleep(0.05)  # the last write reaches the device
+            return len(device.motors()) - before, time.monotonic() - t0
+
+        # every command differs from the one before: each is written when it is published
+        changing = [0.1 * (1 + i % 5) for i in range(40)]
+        frames, _ = await publish(changing)
+        assert frames >= len(changing)
+        assert device.motors()[-1] == wire.Motor(500, 500)
+        # the same command 50 times a second: the firmware hears it at motor_rate_hz (its watchdog fed)
+        frames, seconds = await publish([0.3] * 50)
+        assert device.motors()[-1] == wire.Motor(300, 300)
+        assert 1 <= frames <= 1 + seconds * 5.0 + 1
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        await link.close()
+        await device.unplug()
+
+
 async def test_unplug_reported_within_half_a_second_and_replug_reconnects(rig) -> None:  # type: ignore[no-untyped-def]
     bus, device, link = rig
     status = bus.get(ARDUINO_STATUS).subscribe("t", policy="all")

@@ -217,10 +217,16 @@ class ArduinoLink:
         self._offer_health(now)
 
     def _on_motor_cmd(self, cmd: MotorCmd) -> None:
-        """A fresh drive command goes out at once: teleop latency is one serial write, not a writer period."""
+        """A changed drive command goes out at once: teleop latency is one serial write, not a writer period.
+
+        The same frame again waits for the writer, which repeats the latest command at motor_rate_hz: the drive
+        node publishes every control period (50 Hz), and a rover standing still needs no 50 writes a second.
+        """
         self._latest_cmd = cmd
         if self._ready and not self._stopping and self._writer is not None and not self._writer.is_closing():
-            self._send_motor(cmd.left, cmd.right)
+            frame = self._motor_frame(cmd.left, cmd.right)
+            if (frame.left_permille, frame.right_permille) != self.stats.get("last_motor"):
+                self._send_motor_frame(frame)
 
     async def _run_writer(self) -> None:
         """Keep MOTOR frames flowing at motor_rate_hz when the drive node is silent, and HEARTBEAT at 1 Hz.
@@ -252,8 +258,13 @@ class ArduinoLink:
 
     # -- writing --
 
+    def _motor_frame(self, left: float, right: float) -> wire.Motor:
+        return wire.Motor.from_normalised(*self._conv.motor_out(left, right))
+
     def _send_motor(self, left: float, right: float) -> None:
-        frame = wire.Motor.from_normalised(*self._conv.motor_out(left, right))
+        self._send_motor_frame(self._motor_frame(left, right))
+
+    def _send_motor_frame(self, frame: wire.Motor) -> None:
         seq = self._send(frame)
         self._last_motor_sent = self.clock.now()
         if frame.left_permille == 0 and frame.right_permille == 0:
