@@ -16,6 +16,8 @@
   the machine's load beside them;
 - `roverd replay` of the 333 s field loop: wall time of the whole process (imports and all) as from a shell,
   with its CPU time (user + system, its forked workers' included) and the 1-minute load average beside it;
+- with --tasks alone: the daemon's event-loop CPU per task and per plain callback (bench/daemon_tasks.py),
+  percent of one core, wake-ups a second and CPU per wake-up: where the CPU goes;
 - the live fusion's CPU: the local and the global configuration fed the messages of a headless field loop and
   stepped at their 30 Hz, on the numpy planar filter (the daemon's) and the compiled one (replay's), as
   percent of one core.
@@ -29,10 +31,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import math
 import os
 import re
 import resource
+import signal
 import statistics
 import subprocess
 import sys
@@ -167,6 +171,47 @@ def _daemon_once(seconds: float) -> dict[str, float]:
         if daemon is not None:
             daemon.stop()
         sim.stop()
+
+
+def tasks(seconds: float = 20.0) -> dict[str, float | int | str]:
+    """The daemon's CPU per task (bench/daemon_tasks.py), against `roverd sim` with CLIENTS clients, over
+    `seconds` after the warm-up: percent of one core, wake-ups a second and CPU per wake-up, per row."""
+    _compile_bytecode()
+    with tempfile.TemporaryDirectory(prefix="bench_tasks_") as tmp, \
+            DaemonProcess(["-m", "roverd", "sim"]) as sim:
+        report = Path(tmp) / "tasks.json"
+        serial = sim.wait_for(r"^serial (\S+)", 30.0).group(1)
+        phone = sim.wait_for(r"^phone (\S+)", 30.0).group(1)
+        daemon = DaemonProcess([str(ROOT / "bench" / "daemon_tasks.py"), str(report), "run", "--port", "0",
+                                "--serial", serial, "--phone", phone])
+        try:
+            hit = daemon.wait_for(r"event=serving url=(\S+?)#token=(\S+)", 30.0)
+            ws_url = f"{hit.group(1).replace('http', 'ws', 1)}api/ws?token={hit.group(2)}"
+
+            async def window() -> dict[str, float]:
+                hold = asyncio.create_task(_hold(ws_url, seconds, daemon.proc.pid))
+                await asyncio.sleep(WARMUP_S)
+                daemon.proc.send_signal(signal.SIGUSR1)  # the count starts with the window
+                return await hold
+
+            process_cpu = asyncio.run(window())["cpu_pct"]
+            daemon.proc.send_signal(signal.SIGINT)
+            daemon.proc.wait(30)
+        finally:
+            daemon.stop()
+        data = json.loads(report.read_text())
+    wall = data["wall_s"]
+    out: dict[str, float | int | str] = {
+        "window_s": round(wall, 1),
+        "process_cpu_pct_of_core": round(process_cpu, 2),
+        "loop_thread_cpu_pct_of_core": round(100.0 * data["thread_cpu_s"] / wall, 2),
+        "callbacks_cpu_pct_of_core": round(100.0 * sum(r["cpu_s"] for r in data["rows"].values()) / wall, 2),
+    }
+    rows = sorted(data["rows"].items(), key=lambda kv: -kv[1]["cpu_s"])
+    for name, row in rows[:25]:
+        out[name] = (f"{100.0 * row['cpu_s'] / wall:5.2f} %  {row['wakes'] / wall:6.1f}/s  "
+                     f"{1e6 * row['cpu_s'] / max(row['wakes'], 1):6.1f} us")
+    return out
 
 
 def _baseline_once(seconds: float, size: int, rate_hz: float) -> dict[str, float]:
@@ -330,7 +375,11 @@ if __name__ == "__main__":
     cli = argparse.ArgumentParser(prog="python -m bench.bench_daemon", description=(__doc__ or "").split("\n\n")[0])
     cli.add_argument("--startup", action="store_true", help="only the start-up times (READY, --help, config check)")
     cli.add_argument("--quick", action="store_true", help="short windows, one repeat")
+    cli.add_argument("--tasks", action="store_true", help="only the daemon's CPU per task (bench/daemon_tasks.py)")
     args = cli.parse_args()
-    numbers = startup(3 if args.quick else 5) if args.startup else run(quick=args.quick)
+    if args.tasks:
+        numbers = tasks(10.0 if args.quick else 30.0)
+    else:
+        numbers = startup(3 if args.quick else 5) if args.startup else run(quick=args.quick)
     for k, v in numbers.items():
         print(f"{k:48s} {v}")
