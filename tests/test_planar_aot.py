@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -86,3 +87,10 @@ def test_if_missing_reports_the_built_module_without_building() -> None:
     proc = subprocess.run([sys.executable, "-m", "roverd.core.planar_aot", "--if-missing"], cwd=ROOT,
                           capture_output=True, text=True, timeout=60, check=True)
     assert proc.stdout.strip() == f"planar kernels: {planar_aot.built_path()}"
+
+
+def test_a_damaged_module_is_as_if_not_built(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    bad = tmp_path / f"{planar_aot.MODULE}.cpython-311-x86_64-linux-gnu.so"
+    bad.write_bytes(b"\x7fELF truncated")
+    monkeypatch.setattr(planar_aot, "built_path", lambda fingerprint=None: bad)
+    assert planar_aot.load.__wrapped__() is None

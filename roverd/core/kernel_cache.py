@@ -16,7 +16,9 @@ import shutil
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 
-KERNEL_FILES = ("jit_kernels.py", "planar_jit.py", "ekf_jit.py", "planar_aot.py")
+# The files whose contents the compiled code is made of (planar_aot.py compiles planar_jit's functions and
+# signatures, so its own edits change no compiled code).
+KERNEL_FILES = ("jit_kernels.py", "planar_jit.py", "ekf_jit.py")
 # What a compiled correct (or process) returns: accepted; gated out (or nothing finite was measured); accepted
 # but P failed the Cholesky check (the caller runs the eigenvalue repair); S not positive definite (nothing
 # changed: the caller takes the numpy path, which falls back to LU)

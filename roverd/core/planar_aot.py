@@ -57,10 +57,12 @@ def load() -> ModuleType | None:
     spec = importlib.util.spec_from_file_location(MODULE, path)
     if spec is None or spec.loader is None:
         return None
-    module = importlib.util.module_from_spec(spec)
     try:
+        module = importlib.util.module_from_spec(spec)  # an extension module is loaded here
         spec.loader.exec_module(module)
-    except ImportError:  # built for another platform or libc: as if not built
+    except (ImportError, OSError):  # built for another platform or libc, or a damaged file: as if not built
+        return None
+    if not all(callable(getattr(module, name, None)) for name in ("predict", "correct", "process")):
         return None
     return module
 
