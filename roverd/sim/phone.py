@@ -88,7 +88,7 @@ class SensorTimeline:
         n = self._n[kind]
         j = self.timing.jitter_s
         rng = self._rngs.get(kind, self._rng)
-        e = float(np.clip(rng.normal(0.0, j), -self._period / 4, self._period / 4)) if j > 0 else 0.0
+        e = min(max(float(rng.normal(0.0, j)), -self._period / 4), self._period / 4) if j > 0 else 0.0
         self._due[kind] = self._base + offset_s + n * self._period + e
 
     def events(self, r: ImuReading) -> list[tuple[SensorKind, ImuReading]]:
