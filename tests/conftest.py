@@ -73,19 +73,22 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
 
 
 # The files that take longest, longest first (as `--durations` measured them on 2 cores). `make test`'s xdist
-# hands whole files to the two workers in collection order (`--dist loadfile --no-loadscope-reorder`): with the
-# long ones first, the last files to start are short ones and both workers end within seconds of each other.
-# xdist's own order (most tests first) starts these last, where one of them alone outlasts the other worker.
+# hands whole files to the two workers in collection order (`--dist loadfile --no-loadscope-reorder`), the next
+# file to a worker whose current one has two tests or fewer left: with the long ones first, the last files to
+# start are short ones and both workers end within seconds of each other. xdist's own order (most tests first)
+# starts these last, where one of them alone outlasts the other worker. The thesis loop (test_fusion_sim) and
+# the GPS families (test_gps_families_sim), the two longest, start at once, one on each worker.
 # test_docs_commands comes some files later: its README recording is the one test_fusion_sim makes first
 # (tests/helpers/shared_runs.py), so by then it is on disk rather than being waited for.
 LONGEST_FIRST = (
-    "test_fusion_sim.py", "test_page.py", "test_record_replay.py", "test_gps_model.py", "test_replay.py",
-    "test_ekf.py", "test_record_reader_fast.py", "test_heading_align_sim.py", "test_docs_commands.py",
-    "test_record.py", "test_fusion_history.py", "test_sonar_sim.py", "test_lifecycle.py", "test_mdns.py",
-    "test_calibrate.py", "test_ekf_jit.py", "test_api_security.py", "test_estop_release.py", "test_doctor.py",
-    "test_fusion_node.py", "test_gps_model_heading.py", "test_arduino_link.py", "test_lean.py",
-    "test_sim_scenarios.py", "test_planar_jit.py", "test_phone_link.py", "test_replay_gps.py",
-    "test_api_hostile.py", "test_config_input.py", "test_fusion_lag.py", "test_hil_link.py",
+    "test_fusion_sim.py", "test_gps_families_sim.py", "test_page.py", "test_record_replay.py",
+    "test_record_reader_fast.py", "test_ekf.py", "test_docs_commands.py", "test_record.py",
+    "test_heading_align_sim.py", "test_fusion_history.py", "test_fusion_node.py", "test_ekf_jit.py",
+    "test_gps_model_heading.py", "test_sim_scenarios.py", "test_gps_model.py", "test_sonar_sim.py",
+    "test_calibrate.py", "test_replay.py", "test_lean.py", "test_planar_jit.py", "test_lifecycle.py",
+    "test_api_security.py", "test_estop_release.py", "test_replay_gps.py", "test_config_input.py",
+    "test_progress.py", "test_mdns.py", "test_fusion_lag.py", "test_phone_link.py", "test_api_hostile.py",
+    "test_doctor.py", "test_arduino_link.py", "test_hil_link.py",
 )
 
 

@@ -2,9 +2,8 @@
 
 One headless run of the loop (default simulator noise, seed 1), the README's recording line, is recorded once per
 session (tests/helpers/shared_runs.py) and replayed; the assertions are the issue's goals: loop-closure errors
-and the global filter's covariance matching its error. Then the GPS error families (sim.gps_preset) on a short
-loop: the global estimate against an oracle, raw GPS and dead reckoning, all absolute end errors
-(bench/bench_fusion.py).
+and the global filter's covariance matching its error. The GPS error families (sim.gps_preset) on a short loop
+are tests/test_gps_families_sim.py.
 """
 
 from __future__ import annotations
@@ -16,8 +15,6 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from bench.bench_fusion import FAMILIES, OFFSETS_DEG, RunResult, one_run, summarize
-from bench.bench_fusion import table as family_table
 from roverd import config as config_mod
 from roverd.messages import FusedState, SimTruth
 from roverd.record.reader import read_log
@@ -48,9 +45,11 @@ def loop(tmp_path_factory: pytest.TempPathFactory) -> Loop:
     # the README's `roverd sim --scenario field_loop --record loop.mcap`, recorded once per session
     path, done = field_loop_recording(tmp_path_factory)
     assert done.returncode == 0, done.stderr
-    result = replay(str(path), config_mod.Config())
+    # In this process: the forked split (replay.jobs) gives the same result (tests/test_record_replay.py), and
+    # here its workers would only take the core the other pytest worker runs on.
+    result = replay(str(path), config_mod.Config(), jobs=1)
     print("\n" + table(result))
-    truth = [msg for topic, msg in read_log(path) if topic == SIM_TRUTH.name]
+    truth = [msg for _, msg in read_log(path, [SIM_TRUTH.name])]
     return path, result, truth
 
 
@@ -102,42 +101,6 @@ def test_robot_localization_semantics_are_overconfident_on_correlated_fixes(
     assert float(nees.mean()) > nees_band(2, INDEPENDENT_SAMPLES)[1]
 
 
-# The GPS error families headless on a shorter loop (200 s), one seed each and the compass 0, 90 and 180
-# degrees off in turn: bench/bench_fusion.py at a smaller size (`python -m bench fusion` runs 3 families x 6
-# seeds x 3 offsets on the thesis loop and holds each family to the goals; its table is in docs/fusion.md).
-# Three runs are too few to hold each family to its own goals (one run's end error is one draw of a bias that
-# wanders over minutes), so the goals are held over the three together, and per run what one run does show.
-SHORT_LOOP = {"long_leg_m": 30.0, "short_leg_m": 15.0, "duration_s": 200.0}
-
-
-@pytest.fixture(scope="module")
-def families() -> list[RunResult]:
-    return [one_run(fam, k + 1, OFFSETS_DEG[k], field_loop(**SHORT_LOOP)) for k, fam in enumerate(FAMILIES)]
-
-
-def test_gps_fusion_beats_raw_gps_and_dead_reckoning_and_nears_the_oracle(families: list[RunResult]) -> None:
-    print("\n" + family_table(summarize(families)))
-    print("largest steps of the map track (m):", [round(r.max_step_m, 3) for r in families])
-    ours = np.mean([r.ours_m for r in families])
-    assert ours <= 1.15 * np.mean([r.oracle_m for r in families])
-    assert ours < np.mean([r.raw_m for r in families])
-    assert ours < np.mean([r.dead_reckoning_m for r in families])
-
-
-def test_gps_fusion_is_consistent_and_its_track_is_smooth(families: list[RunResult]) -> None:
-    # the mean NEES of the three runs against the band of their independent looks (5 per 333 s)
-    samples = sum(max(1, round(5 * r.duration_s / 333.0)) for r in families)
-    nees = float(np.mean([r.nees for r in families]))
-    assert chi2.ppf(0.025, 2 * samples) / samples < nees < chi2.ppf(0.975, 2 * samples) / samples
-    # No jagged jumps: at 30 Hz the rover moves under 3 cm per estimate, and each fix's correction is taken in
-    # over gps_smoothing_s (at once, each was a step of ~0.1 m, up to 0.45 m). The path of the map track is the truth's
-    # within 5 % over the thesis loop (the bench); over this shorter loop the first minute after alignment,
-    # while the GPS model still learns, is a larger share (measured 3.8-10.2 %).
-    for r in families:
-        assert r.max_step_m <= 0.15, r
-    assert sum(r.path_m for r in families) <= 1.10 * sum(r.true_path_m for r in families)
-
-
 def _local_closure(states: list[FusedState]) -> float:
     """How far the live local estimate (fusion/local) ended from where it started, m."""
     return math.hypot(states[-1].x_m - states[0].x_m, states[-1].y_m - states[0].y_m)
@@ -152,7 +115,7 @@ def test_the_apps_default_5_hz_with_per_sensor_offsets_closes_the_loop_as_50_hz_
     # are the daemon's own wheel+imu estimate as it published it live (fusion/local); the 50 Hz one is the
     # recorded loop's.
     path, _, _ = loop
-    at_50_hz = [msg for topic, msg in read_log(path) if topic == FUSION_LOCAL.name]
+    at_50_hz = [msg for _, msg in read_log(path, [FUSION_LOCAL.name])]
     timing = PhoneTiming(rate_hz=5.0, offsets_s=(("accelerometer", 0.0), ("gyroscope", 0.150),
                                                  ("rotation_vector", 0.140), ("magnetic_field", 0.075)))
     at_5_hz: list[FusedState] = []
