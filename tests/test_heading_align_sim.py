@@ -34,10 +34,14 @@ OFFSET_DEG, DRIFT_DEG_PER_MIN = 124.0, 1.0
 
 
 class Drive:
-    """One replay of the recording through the default map-frame chain, keeping what the test reads."""
+    """One replay of the recording through the default map-frame chain, keeping what the test reads.
+
+    The filters are the compiled ones, as `roverd replay`'s (tests/test_ekf_jit.py and tests/test_planar_jit.py
+    hold them equal to the numpy paths).
+    """
 
     def __init__(self, path: Path, cfg: config_mod.Config) -> None:
-        engine = build_engines(cfg, [GPS])[GPS]
+        engine = build_engines(cfg, [GPS], compiled=True)[GPS]
         odometry = WheelOdometry(params.odometry(cfg))
         self.states: list[FusedState] = []
         self.fixes: list[GpsFix] = []
