@@ -35,7 +35,7 @@ from roverd.core.measurement import (
     rpy_to_matrix,
     twist_measurement,
 )
-from tests.helpers.filter_compare import step_state_tolerance
+from tests.helpers.filter_compare import assert_close, step_state_tolerance
 
 S = StateMember
 BAG = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "rosbag" / "jackal-odom-imu-61s.bag"
@@ -286,9 +286,9 @@ def test_2d_path_equals_full_model_in_two_d_mode(seed: int, dynamic: bool) -> No
         p_pred = full.predicted(m.t)[1]
         tol = step_state_tolerance(p_pred, m)
         assert full.process(m) == fast.process(m)
-        np.testing.assert_allclose(fast.state, full.state, rtol=tol, atol=tol)
+        assert_close(fast.state, full.state, rtol=tol, atol=tol)
         scale = max(1.0, float(np.abs(p_pred).max()), float(np.abs(full.covariance).max()))
-        np.testing.assert_allclose(fast.covariance[planar], full.covariance[planar], rtol=1e-8, atol=1e-12 * scale)
+        assert_close(fast.covariance[planar], full.covariance[planar], rtol=1e-8, atol=1e-12 * scale)
 
 
 def _fresh(m: Measurement) -> Measurement:

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from roverd.core import ekf_jit
 from roverd.core.ekf import MAX_VARIANCE, STATE_SIZE, Ekf, EkfParams, Gate, StateMember, motion_model
 from roverd.core.measurement import Measurement
-from tests.helpers.filter_compare import step_state_tolerance
+from tests.helpers.filter_compare import assert_close, step_state_tolerance
 
 S = StateMember
 
@@ -80,9 +80,9 @@ def test_compiled_filter_equals_the_numpy_path(seed: int, dynamic: bool) -> None
         assert ok == ref.process(m)
         accepted += ok
         assert fast.last_time == ref.last_time
-        np.testing.assert_allclose(fast.state, ref.state, rtol=state_tol, atol=state_tol)
+        assert_close(fast.state, ref.state, rtol=state_tol, atol=state_tol)
         scale = max(scale, float(np.abs(ref.covariance).max()))
-        np.testing.assert_allclose(fast.covariance, ref.covariance, rtol=1e-8, atol=1e-12 * scale)
+        assert_close(fast.covariance, ref.covariance, rtol=1e-8, atol=1e-12 * scale)
     for t in (fast.last_time + 0.7, None):
         (xa, ca), (xb, cb) = fast.estimate(t), ref.estimate(t)  # what a FusedState carries
         np.testing.assert_allclose(xa, xb, rtol=1e-9, atol=1e-9)

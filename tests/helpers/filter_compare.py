@@ -21,3 +21,21 @@ def step_state_tolerance(p_pred: np.ndarray, m: Measurement) -> float:
     s_cov = p_pred[np.ix_(idx, idx)] + m.covariance[np.ix_(idx, idx)]
     cond = float(np.linalg.cond(s_cov)) if idx.size and np.isfinite(s_cov).all() else 1.0
     return max(1e-9, 1e-16 * cond * scale)
+
+
+def assert_close(actual: np.ndarray, desired: np.ndarray, rtol: float, atol: float) -> None:
+    """np.testing.assert_allclose(actual, desired, rtol, atol), for comparisons made at every filter step.
+
+    The element-wise bound is numpy's own (|actual - desired| <= atol + rtol |desired|), checked first on plain
+    arrays: where every entry is finite and within it, assert_allclose would pass too. Anything else (an entry
+    outside the bound, a NaN or an infinity, shapes that differ) goes to assert_allclose itself, which decides
+    and explains. assert_allclose alone costs ~1 ms a call in its bookkeeping, a quarter of such a test's time.
+    """
+    a, d = np.asarray(actual), np.asarray(desired)
+    if a.shape == d.shape:
+        with np.errstate(invalid="ignore", over="ignore"):
+            bound = atol + rtol * np.abs(d)
+            # a finite bound: an infinite desired entry (which only an equal one matches) is left to numpy
+            if bool(np.all(np.isfinite(bound))) and bool(np.all(np.abs(a - d) <= bound)):
+                return
+    np.testing.assert_allclose(a, d, rtol=rtol, atol=atol)
