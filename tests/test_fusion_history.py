@@ -84,19 +84,22 @@ def test_without_enough_history_late_data_is_fused_without_rewinding() -> None:
     assert late.state[S.YAW] == pytest.approx(reference.state[S.YAW], abs=0.05)
 
 
+# Either filter: both rewind through FusionHistory (tests/test_ekf.py holds Ekf2d equal to Ekf in two_d_mode),
+# and drawing it gives each random orders of its own, Ekf2d's at under half Ekf's cost.
 @settings(max_examples=30, deadline=None)
-@given(st.integers(0, 2**32 - 1), st.floats(0.0, 0.5))
-def test_any_arrival_order_within_history_gives_the_in_order_estimate(seed: int, max_lag_s: float) -> None:
+@given(st.integers(0, 2**32 - 1), st.floats(0.0, 0.5), st.sampled_from([Ekf, Ekf2d]))
+def test_any_arrival_order_within_history_gives_the_in_order_estimate(seed: int, max_lag_s: float,
+                                                                      kind: type[Ekf] | type[Ekf2d]) -> None:
     rng = np.random.default_rng(seed)
     ms = _drive(rng, 3.0)
     lags = rng.uniform(0.0, max_lag_s, len(ms))
     arrival = [m for _, m in sorted(zip((m.t + lag for m, lag in zip(ms, lags, strict=True)), ms,
                                         strict=True), key=lambda p: p[0])]
     params = EkfParams(two_d_mode=True)
-    reference = Ekf(params)
+    reference = kind(params)
     for m in ms:
         reference.process(m)
-    late = Ekf(params)
+    late = kind(params)
     hist = FusionHistory(late, history_length_s=max_lag_s + 0.1)
     for m in arrival:
         hist.process(m)
