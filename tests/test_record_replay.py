@@ -19,7 +19,7 @@ from roverd.messages import FusedState
 from roverd.nodes.fusion import build_engines
 from roverd.nodes.odometry import RawOdometry, to_message
 from roverd.record.reader import ReadReport, log_span_s, read_log, read_metadata
-from roverd.replay import RAW_TOPICS, replay
+from roverd.replay import RAW_TOPICS, ReplayResult, replay
 from roverd.sim.headless import HeadlessRun
 from roverd.topics import FUSION_LOCAL
 from tests.helpers.mcap_check import check_with_mcap_library
@@ -93,22 +93,33 @@ def _reference_tracks(path: Path, cfg: config_mod.Config) -> dict[str, list[Fuse
     return states
 
 
-def test_replay_steps_and_feeds_the_engines_as_the_plain_schedule_does(recorded: tuple[HeadlessRun, Path]) -> None:
+@pytest.fixture(scope="module")
+def one_process(recorded: tuple[HeadlessRun, Path]) -> tuple[ReplayResult, bool]:
+    """The recording replayed in this process with the default config (two tests compare against it), and
+    whether the garbage collector, enabled before, was enabled again after it."""
+    _, path = recorded
+    gc.enable()
+    result = replay(str(path), config_mod.Config(), jobs=1)
+    return result, gc.isenabled()
+
+
+def test_replay_steps_and_feeds_the_engines_as_the_plain_schedule_does(recorded: tuple[HeadlessRun, Path],
+                                                                      one_process: tuple[ReplayResult, bool]) -> None:
     _, path = recorded
     cfg = config_mod.Config()
     ref = _reference_tracks(path, cfg)
-    gc.enable()
-    result = replay(str(path), cfg, jobs=1)
-    assert gc.isenabled()  # the collector is off only while the replay runs
+    result, gc_enabled_after = one_process
+    assert gc_enabled_after  # the collector is off only while the replay runs
     for name, states in ref.items():
         assert len(states) > 1500
         assert result.tracks[name].states == states, name  # every field of every estimate, bit for bit
 
 
-def test_replay_split_over_processes_equals_one_process(recorded: tuple[HeadlessRun, Path]) -> None:
+def test_replay_split_over_processes_equals_one_process(recorded: tuple[HeadlessRun, Path],
+                                                       one_process: tuple[ReplayResult, bool]) -> None:
     _, path = recorded
     cfg = config_mod.Config()
-    one, split = replay(str(path), cfg, jobs=1), replay(str(path), cfg, jobs=3)
+    one, split = one_process[0], replay(str(path), cfg, jobs=3)
     assert one.jobs == 1 and split.jobs == 3  # each configuration in its own process
     assert list(split.tracks) == list(one.tracks)  # in the configuration's order
     for name in one.tracks:
