@@ -211,6 +211,22 @@ def _wait_stopped(page: Any, timeout_s: float = 3.0) -> None:
                            timeout=timeout_s * 1000)
 
 
+def _shown(page: Any, predicate_js: str, timeout_ms: float = 2000) -> None:
+    """Wait until the page's DOM satisfies predicate_js (a JS function of no arguments): the page renders a state
+    on its next frames, not at once. On a timeout this returns all the same: the caller's assertions, which check
+    what the predicate waits for, then say what the page showed instead."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    try:
+        page.wait_for_function(predicate_js, timeout=timeout_ms)
+    except PlaywrightTimeout:
+        pass
+
+
+def _text_js(selector: str) -> str:
+    return f"document.querySelector({selector!r}).innerText"
+
+
 def _joy_geometry(page: Any) -> tuple[float, float, float]:
     """Joystick pad centre (CSS px) and the knob's travel radius (px)."""
     box = page.locator("#joy").bounding_box()
@@ -381,7 +397,7 @@ def test_page_drives_the_daemon(browser: Any) -> None:
             # the daemon stops: the page must not go on calling the Arduino connected
             daemon.stop()
             page.wait_for_function("() => roverdPage.connection() !== 'live'", timeout=5000)
-            page.wait_for_timeout(300)
+            _shown(page, f"() => {_text_js('#l-arduino')}.startsWith('unknown')")
             assert page.inner_text("#l-arduino").startswith("unknown")
             assert page.get_attribute("#h-arduino-dot", "data-state") == "unknown"
             # Chromium logs the refused reconnects on the console: expected now, nothing else is
@@ -402,7 +418,8 @@ def test_page_drives_fake_rover_and_latches_estop(page: Any, server: FixtureServ
     # one message per press: engage on the first click, release on the second
     assert [r.msg["engaged"] for r in server.received("estop")] == [True, False]
     # readouts show the numbers of the state document
-    page.wait_for_timeout(300)
+    _shown(page, f"() => {_text_js('#l-arduino')}.startsWith('connected') && {_text_js('#r-gps')}.endsWith('m') "
+                 f"&& {_text_js('#w-l-command')} !== '—'")
     assert page.inner_text("#l-arduino").startswith("connected")
     assert page.inner_text("#r-gps").endswith("m") and page.inner_text("#w-l-command") != "—"
 
@@ -440,12 +457,14 @@ def test_null_and_missing_fields_render_without_errors(page: Any, server: Fixtur
 
     server.state_filter = nulls
     page.wait_for_function("() => roverdPage.state().map === null", timeout=2000)
-    page.wait_for_timeout(300)
+    _shown(page, f"() => {_text_js('#r-map')} === '—' && {_text_js('#r-gps')} === 'no fix' "
+                 f"&& {_text_js('#r-sonar')}.startsWith('no echo')")
     assert page.inner_text("#r-map") == "—" and page.inner_text("#r-gps") == "no fix"
     assert page.inner_text("#r-sonar").startswith("no echo")
     server.state_filter = lambda doc: {"t": doc["t"]}  # a document with almost nothing in it
     page.wait_for_function("() => roverdPage.state().odom === undefined", timeout=2000)
-    page.wait_for_timeout(300)
+    _shown(page, f"() => {_text_js('#r-speed')} === '—' && {_text_js('#w-r-measured')} === '—' "
+                 f"&& {_text_js('#mode')} === 'mode —'")
     assert page.inner_text("#r-speed") == "—" and page.inner_text("#w-r-measured") == "—"
     assert page.inner_text("#mode") == "mode —"
 
@@ -610,12 +629,14 @@ def test_fusion_counts_and_a_rejection_warning_are_shown(page: Any, server: Fixt
 
     server.state_filter = fusion([])
     page.wait_for_function("() => roverdPage.state().fusion !== undefined", timeout=2000)
-    page.wait_for_timeout(300)
+    _shown(page, f"() => {_text_js('#r-fusion')} === 'odom 500/0 · gps 40/2 fused/rejected' "
+                 "&& document.querySelector('#r-fusion').dataset.warn === 'false'")
     assert page.inner_text("#r-fusion") == "odom 500/0 · gps 40/2 fused/rejected"
     assert page.get_attribute("#r-fusion", "data-warn") == "false"
     server.state_filter = fusion(["gps: 25 fixes rejected in a row"])
     page.wait_for_function("() => roverdPage.state().fusion.warnings.length === 1", timeout=2000)
-    page.wait_for_timeout(300)
+    _shown(page, f"() => {_text_js('#r-fusion')} === '⚠ gps: 25 fixes rejected in a row' "
+                 "&& document.querySelector('#r-fusion').dataset.warn === 'true'")
     assert page.inner_text("#r-fusion") == "⚠ gps: 25 fixes rejected in a row"
     assert page.get_attribute("#r-fusion", "data-warn") == "true"
 
@@ -632,12 +653,12 @@ def test_the_phone_apps_problem_is_shown_with_the_phone_link(page: Any, server: 
 
     server.state_filter = refused
     page.wait_for_function("() => roverdPage.state().links.phone.problem !== undefined", timeout=2000)
-    page.wait_for_timeout(300)
+    _shown(page, f"() => {_text_js('#l-phone')}.endsWith(' · ' + {problem!r})")
     text = page.inner_text("#l-phone")
     assert text.startswith("connected") and text.endswith(" · " + problem)
     server.state_filter = None
     page.wait_for_function("() => roverdPage.state().links.phone.problem === undefined", timeout=2000)
-    page.wait_for_timeout(300)
+    _shown(page, f"() => !{_text_js('#l-phone')}.includes('permission')")
     assert "permission" not in page.inner_text("#l-phone")
 
 
@@ -755,7 +776,8 @@ def test_the_laptops_battery_shows_in_the_header_and_turns_red_when_low(page: An
 def test_idle_reads_as_idle_and_a_missing_command_as_a_warning(page: Any, server: FixtureServer) -> None:
     page.goto(f"{server.base_url}/#token={server.token}")
     page.wait_for_function("() => roverdPage.state()?.safety?.deadman_expired === true", timeout=5000)
-    page.wait_for_timeout(300)
+    _shown(page, f"() => {_text_js('#mode')} === 'mode idle' "
+                 "&& document.querySelector('#s-deadman').dataset.level === 'idle'")
     flag = page.locator("#s-deadman")
     neutral = page.locator("#s-obstacle").evaluate("e => getComputedStyle(e).backgroundColor")
     assert page.inner_text("#mode") == "mode idle"
@@ -766,11 +788,13 @@ def test_idle_reads_as_idle_and_a_missing_command_as_a_warning(page: Any, server
     assert page.is_visible(".hint"), "the keyboard hint is missing on a desktop"
     page.keyboard.down("w")
     page.wait_for_function("() => roverdPage.state().mode === 'teleop'", timeout=2000)
-    page.wait_for_timeout(300)
+    _shown(page, f"() => {_text_js('#s-deadman')} === 'driving' "
+                 "&& document.querySelector('#s-deadman').dataset.level === 'ok'")
     assert flag.inner_text() == "driving" and flag.get_attribute("data-level") == "ok"
     # commands held on the page but the daemon says none arrive: that is the warning
     server.state_filter = lambda doc: {**doc, "safety": {**doc["safety"], "deadman_expired": True}}
-    page.wait_for_timeout(400)
+    _shown(page, f"() => {_text_js('#s-deadman')} === 'commands not arriving (deadman)' "
+                 "&& document.querySelector('#s-deadman').dataset.level === 'warn'")
     assert flag.inner_text() == "commands not arriving (deadman)" and flag.get_attribute("data-level") == "warn"
     assert flag.evaluate("e => getComputedStyle(e).backgroundColor") != neutral
     page.keyboard.up("w")
@@ -805,7 +829,7 @@ def test_estop_greys_out_the_joystick_and_it_sends_nothing(page: Any, server: Fi
 def test_links_go_stale_when_their_data_does(page: Any, server: FixtureServer, page_problems: list[str]) -> None:
     page.goto(f"{server.base_url}/#token={server.token}")
     page.wait_for_function("() => roverdPage.connection() === 'live'", timeout=5000)
-    page.wait_for_timeout(300)
+    _shown(page, f"() => {_text_js('#l-arduino')}.startsWith('connected')")
     assert page.inner_text("#l-arduino").startswith("connected")
     # 1. the daemon still says "connected", but the Arduino's frame counter stopped
     server.state_filter = lambda doc: {**doc, "links": {**doc["links"], "arduino": {
@@ -828,7 +852,8 @@ def test_links_go_stale_when_their_data_does(page: Any, server: FixtureServer, p
     server.silent, server.refuse_ws = False, True
     server.drop_clients()
     page.wait_for_function("() => roverdPage.connection() === 'lost'", timeout=3000)
-    page.wait_for_timeout(300)
+    _shown(page, f"() => {_text_js('#l-arduino')}.startsWith('unknown · no news from the daemon for') "
+                 f"&& !{_text_js('#l-phone')}.startsWith('connected')")
     assert page.inner_text("#l-arduino").startswith("unknown · no news from the daemon for")
     assert not page.inner_text("#l-phone").startswith("connected")
     # Chromium logs the refused upgrades and the 503 answers on the console: expected here, nothing else is
@@ -850,7 +875,7 @@ def test_osm_tiles_under_the_track_with_attribution(page: Any, server: FixtureSe
     attrib = page.locator("#map-attrib")
     assert attrib.is_visible() and attrib.inner_text() == "© OpenStreetMap contributors"
     assert attrib.locator("a").get_attribute("href") == "https://www.openstreetmap.org/copyright"
-    page.wait_for_timeout(500)
+    _shown(page, f"() => ({TILE_FRACTION_JS})({list(TILE_RGB)}) > 0.5")  # the tiles drawn under the track
     share = page.evaluate(TILE_FRACTION_JS, list(TILE_RGB))
     assert share > 0.5, f"tiles cover only {share:.0%} of the map"
     # the tile under the rover was asked for, at a zoom of about one tile pixel per screen pixel (4 m in 900 px)
