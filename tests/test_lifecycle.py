@@ -97,7 +97,11 @@ def test_sd_notify_ready_watchdog_and_no_watchdog_while_blocked(tmp_path: Path) 
     try:
         with DaemonProcess(["-m", "tests.helpers.daemon_harness", "block-loop"], env=env) as d:
             d.wait_for("harness: unblocked", 15)
-            time.sleep(2.0)
+            # healthy again: five pings after the block (1 s at 0.2 s), then stop
+            unblocked = time.monotonic()
+            deadline = unblocked + 5.0
+            while sum(t > unblocked for t in listener.times_of("WATCHDOG=1")) < 5 and time.monotonic() < deadline:
+                time.sleep(0.05)
             d.proc.send_signal(signal.SIGTERM)
             assert d.proc.wait(5) == 0
     finally:
