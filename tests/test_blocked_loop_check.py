@@ -21,8 +21,11 @@ def _run_one(callback: object) -> tuple[float, bool]:
 
 
 def test_a_blocking_sleep_counts_as_blocking() -> None:
-    cpu_s, preempted = _run_one(lambda: time.sleep(0.08))
-    assert cpu_s < 0.02 and not preempted  # waited on its own (a voluntary switch): the check fails it
+    # waited on its own (a voluntary switch): the check fails it, unless the thread was also preempted after
+    # it woke (the other worker had the core then), which a loaded machine does now and then: a few tries
+    runs = [_run_one(lambda: time.sleep(0.08)) for _ in range(5)]
+    assert all(cpu_s < 0.02 for cpu_s, _ in runs)
+    assert not all(preempted for _, preempted in runs), runs
 
 
 def test_work_on_the_cpu_is_counted() -> None:

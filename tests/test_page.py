@@ -389,8 +389,8 @@ def test_page_drives_the_daemon(browser: Any) -> None:
             errors: list[str] = []
             _watch(page, base_url, errors)
             result = drive_page(page, base_url, token, screenshot=ARTIFACTS / "page-daemon.png")
+            # drive_page holds the stop to its bounds (the daemon's own stop, and the page's view of it)
             print(f"page on the daemon: stopped {result.stop_after_release_s:.3f} s after release")
-            assert result.stop_after_release_s <= 0.5
             assert page.evaluate("roverdPage.errors().count") == 0
             assert errors == []
             assert page.inner_text("#l-arduino").startswith("connected")
@@ -472,11 +472,17 @@ def test_null_and_missing_fields_render_without_errors(page: Any, server: Fixtur
 def test_reconnects_after_a_dropped_connection(page: Any, server: FixtureServer) -> None:
     page.goto(f"{server.base_url}/#token={server.token}")
     page.wait_for_function("() => roverdPage.connection() === 'live'", timeout=5000)
+    # every state the connection chip shows, as it changes (the retry comes 0.4-0.6 s after the drop: a read
+    # of the chip after the wait could already see the next state)
+    page.evaluate("""() => { const chip = document.querySelector('#conn'); window.__conn = [];
+        new MutationObserver(() => window.__conn.push(chip.getAttribute('data-state')))
+            .observe(chip, {attributes: true, attributeFilter: ['data-state']}); }""")
     server.drop_clients()
-    page.wait_for_function("() => roverdPage.connection() === 'lost'", timeout=3000)
-    assert page.get_attribute("#conn", "data-state") == "lost"
+    page.wait_for_function("() => window.__conn.includes('lost')", timeout=3000)
     t_ms = _now_ms(page)
     page.wait_for_function("() => roverdPage.connection() === 'live'", timeout=5000)
+    shown = page.evaluate("window.__conn")
+    assert shown[0] == "lost" and shown[-1] == "live" and "connecting" in shown, shown
     page.evaluate("() => new Promise(resolve => { const off = roverdPage.onState(() => { off(); resolve(); }); })")
     assert _now_ms(page) > t_ms
 

@@ -69,7 +69,15 @@ async def test_the_firmware_in_simavr_drives_the_simulated_rover(sim: Simulator)
             send(wire.HelloRequest())
             while not any(isinstance(d.frame, wire.Hello) for d in frames):
                 await pump(0.1)
+            # simavr's clock drives the physics, and on a busy machine it runs slower than the wall clock: drive
+            # for 1.5 s and until the wheels have turned ~1.1 m (600 counts) on simavr's time
             await pump(1.5, wire.Motor(600, 600))
+            while not any(isinstance(d.frame, wire.Encoders) and d.frame.left_ticks >= 600 for d in frames):
+                await pump(0.1, wire.Motor(600, 600))
+            try:  # the frames written meanwhile, so the last count and the truth below are of the same moment
+                frames.extend(decoder.feed(os.read(fd, 4096)))
+            except BlockingIOError:
+                pass
         assert sim.rover is not None
         truth = sim.rover.truth()
         # The firmware's 1800 us pulse became a 0.6 command: 0.6 x 1.264 m/s once the lag settled.
