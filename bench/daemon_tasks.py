@@ -32,6 +32,7 @@ def _key(handle: asyncio.events.Handle) -> str:
     owner = getattr(callback, "__self__", None)
     if isinstance(owner, asyncio.Task):
         name = re.sub(r"_\d+\.\d+\.\d+\.\d+:\S+$", "", owner.get_name())  # one row for every WebSocket client
+        name = re.sub(r" \S+://\S+$", "", name)  # a phone stream's task named after its URL: its role alone
         name = re.sub(r"^Task-\d+$", "task", name)
         return f"task {name}: {getattr(owner.get_coro(), '__qualname__', '?')}"
     return f"callback {getattr(callback, '__qualname__', type(callback).__name__)}"
