@@ -42,6 +42,8 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -115,8 +117,10 @@ def rss_mb(pid: int) -> float:
     raise ValueError(f"no VmRSS for {pid}")
 
 
-async def _hold(ws_url: str, seconds: float, pid: int) -> dict[str, float]:
-    """CLIENTS WebSockets reading for WARMUP_S + seconds; the server's CPU and RSS over the last `seconds`."""
+async def _hold(ws_url: str, seconds: float, pid: int,
+                on_window: Callable[[], None] | None = None) -> dict[str, float]:
+    """CLIENTS WebSockets reading for WARMUP_S + seconds; the server's CPU and RSS over the last `seconds`
+    (on_window: called as that window opens)."""
     received = [0] * CLIENTS
     sizes: list[int] = []
     window = [False]
@@ -133,6 +137,8 @@ async def _hold(ws_url: str, seconds: float, pid: int) -> dict[str, float]:
         readers = [asyncio.create_task(read(ws, i)) for i, ws in enumerate(sockets)]
         await asyncio.sleep(WARMUP_S)
         window[0] = True
+        if on_window is not None:
+            on_window()
         cpu0, t0 = cpu_s(pid), time.monotonic()
         await asyncio.sleep(seconds)
         cpu1, wall = cpu_s(pid), time.monotonic() - t0
@@ -147,18 +153,23 @@ async def _hold(ws_url: str, seconds: float, pid: int) -> dict[str, float]:
             "msg_hz": sum(received) / CLIENTS / wall, "msg_bytes": statistics.median(sizes) if sizes else 0.0}
 
 
-def _daemon_once(seconds: float) -> dict[str, float]:
-    sim = DaemonProcess(["-m", "roverd", "sim"])
-    daemon: DaemonProcess | None = None
-    try:
+@contextmanager
+def _against_sim(launcher: list[str]) -> Iterator[tuple[DaemonProcess, str, float, float]]:
+    """`roverd run` (started as `python LAUNCHER run ...`) against a `roverd sim` of its own: the daemon, its
+    state WebSocket's URL, and the seconds from its spawn to READY with the CPU it had used by then."""
+    with DaemonProcess(["-m", "roverd", "sim"]) as sim:
         serial = sim.wait_for(r"^serial (\S+)", 30.0).group(1)
         phone = sim.wait_for(r"^phone (\S+)", 30.0).group(1)
         started = time.monotonic()
-        daemon = DaemonProcess(["-m", "roverd", "run", "--port", "0", "--serial", serial, "--phone", phone])
-        hit = daemon.wait_for(r"event=serving url=(\S+?)#token=(\S+)", 30.0)
-        ready_s, ready_cpu_s = time.monotonic() - started, cpu_s(daemon.proc.pid)
-        url, token = hit.group(1), hit.group(2)
-        ws_url = f"{url.replace('http', 'ws', 1)}api/ws?token={token}"
+        with DaemonProcess([*launcher, "run", "--port", "0", "--serial", serial, "--phone", phone]) as daemon:
+            hit = daemon.wait_for(r"event=serving url=(\S+?)#token=(\S+)", 30.0)
+            ready_s, ready_cpu_s = time.monotonic() - started, cpu_s(daemon.proc.pid)
+            ws_url = f"{hit.group(1).replace('http', 'ws', 1)}api/ws?token={hit.group(2)}"
+            yield daemon, ws_url, ready_s, ready_cpu_s
+
+
+def _daemon_once(seconds: float) -> dict[str, float]:
+    with _against_sim(["-m", "roverd"]) as (daemon, ws_url, ready_s, ready_cpu_s):
         out = asyncio.run(_hold(ws_url, seconds, daemon.proc.pid))
         out["ready_s"], out["ready_cpu_s"] = ready_s, ready_cpu_s
         # the fusion node's own CPU (its thread's, over each of its 30 s count periods): the share of the total
@@ -167,38 +178,21 @@ def _daemon_once(seconds: float) -> dict[str, float]:
                   if (m := re.search(r"event=fusion_counts .*cpu_pct=(\S+)", line))]
         out["fusion_cpu_pct"] = statistics.median(shares) if shares else math.nan
         return out
-    finally:
-        if daemon is not None:
-            daemon.stop()
-        sim.stop()
 
 
 def tasks(seconds: float = 20.0) -> dict[str, float | int | str]:
     """The daemon's CPU per task (bench/daemon_tasks.py), against `roverd sim` with CLIENTS clients, over
     `seconds` after the warm-up: percent of one core, wake-ups a second and CPU per wake-up, per row."""
     _compile_bytecode()
-    with tempfile.TemporaryDirectory(prefix="bench_tasks_") as tmp, \
-            DaemonProcess(["-m", "roverd", "sim"]) as sim:
+    with tempfile.TemporaryDirectory(prefix="bench_tasks_") as tmp:
         report = Path(tmp) / "tasks.json"
-        serial = sim.wait_for(r"^serial (\S+)", 30.0).group(1)
-        phone = sim.wait_for(r"^phone (\S+)", 30.0).group(1)
-        daemon = DaemonProcess([str(ROOT / "bench" / "daemon_tasks.py"), str(report), "run", "--port", "0",
-                                "--serial", serial, "--phone", phone])
-        try:
-            hit = daemon.wait_for(r"event=serving url=(\S+?)#token=(\S+)", 30.0)
-            ws_url = f"{hit.group(1).replace('http', 'ws', 1)}api/ws?token={hit.group(2)}"
-
-            async def window() -> dict[str, float]:
-                hold = asyncio.create_task(_hold(ws_url, seconds, daemon.proc.pid))
-                await asyncio.sleep(WARMUP_S)
-                daemon.proc.send_signal(signal.SIGUSR1)  # the count starts with the window
-                return await hold
-
-            process_cpu = asyncio.run(window())["cpu_pct"]
-            daemon.proc.send_signal(signal.SIGINT)
+        with _against_sim([str(ROOT / "bench" / "daemon_tasks.py"), str(report)]) as (daemon, ws_url, _, _):
+            # the count starts afresh as the window opens
+            held = asyncio.run(_hold(ws_url, seconds, daemon.proc.pid,
+                                     on_window=lambda: daemon.proc.send_signal(signal.SIGUSR1)))
+            daemon.proc.send_signal(signal.SIGINT)  # the launcher writes its report at exit
             daemon.proc.wait(30)
-        finally:
-            daemon.stop()
+        process_cpu = held["cpu_pct"]
         data = json.loads(report.read_text())
     wall = data["wall_s"]
     out: dict[str, float | int | str] = {
