@@ -25,6 +25,7 @@ from roverd.core.filter_common import STATE_SIZE as STATE_SIZE
 from roverd.core.filter_common import FloatArray as FloatArray
 from roverd.core.filter_common import Gate as Gate
 from roverd.core.filter_common import StateMember as StateMember
+from roverd.core.kernel_cache import ACCEPTED, GATED, REPAIR
 
 if TYPE_CHECKING:
     from types import ModuleType
@@ -535,13 +536,11 @@ class Ekf(Rewindable):
         except TypeError:  # numba takes only writable C-contiguous float64: copy what a caller built otherwise
             code = fn(self._x, self._p, *predict_args, idx, np.array(m.vector, dtype=np.float64),
                       np.array(m.covariance, dtype=np.float64), floor, gate)
-        jit = self._jit
-        assert jit is not None  # only the compiled paths call this
-        if code == jit.ACCEPTED:
+        if code == ACCEPTED:
             return True
-        if code == jit.GATED:
+        if code == GATED:
             return False
-        if code == jit.REPAIR:
+        if code == REPAIR:
             self._p = ensure_psd(self._p, self._params.variance_floor)
             return True
         return None  # S was not positive definite: nothing changed; numpy inverts by LU

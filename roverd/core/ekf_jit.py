@@ -11,10 +11,10 @@ daemon never loads numba.
 Not covered: two_d_mode (its forcing of seven variables; FusionEngine runs Ekf2d for it, and Ekf(compiled=True)
 in two_d_mode takes the numpy path).
 
-`process` is predict (when dt > 0) then correct in one call, as Ekf.process. Return codes of `correct`:
-ACCEPTED, GATED (also: nothing finite was measured), REPAIR (accepted; P failed the Cholesky check and the
-caller must run the eigenvalue repair), SINGULAR (S not positive definite: nothing changed, the caller takes
-the numpy path, which falls back to LU).
+`process` is predict (when dt > 0) then correct in one call, as Ekf.process. `correct` returns
+core/kernel_cache.py's codes: ACCEPTED, GATED (also: nothing finite was measured), REPAIR (accepted; P failed
+the Cholesky check and the caller must run the eigenvalue repair), SINGULAR (S not positive definite: nothing
+changed, the caller takes the numpy path, which falls back to LU).
 """
 
 from __future__ import annotations
@@ -37,8 +37,8 @@ from roverd.core.jit_kernels import inv_spd as _inv_spd
 from roverd.core.jit_kernels import mv as _mv
 from roverd.core.jit_kernels import store_symmetric as _store_symmetric
 from roverd.core.jit_kernels import wrap as _wrap
+from roverd.core.kernel_cache import ACCEPTED, GATED, REPAIR, SINGULAR
 
-ACCEPTED, GATED, REPAIR, SINGULAR = 1, 0, 2, -1
 N = 15  # state size
 # robot_localization's StateMember order (core/filter_common.py), as plain ints numba folds into the code
 X, Y, Z, ROLL, PITCH, YAW = 0, 1, 2, 3, 4, 5

@@ -34,7 +34,7 @@ from roverd.core.jit_kernels import inv_spd as _inv_spd
 from roverd.core.jit_kernels import mv as _mv
 from roverd.core.jit_kernels import store_symmetric as _store_symmetric
 from roverd.core.jit_kernels import wrap as _wrap
-from roverd.core.kernel_cache import ACCEPTED, GATED, REPAIR, SINGULAR  # noqa: F401  (Ekf2d reads them here)
+from roverd.core.kernel_cache import ACCEPTED, GATED, REPAIR, SINGULAR
 
 N = 8  # planar state size
 # Index of each planar state entry (core/ekf2d.py's order), as plain ints numba folds into the code
