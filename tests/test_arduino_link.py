@@ -5,7 +5,10 @@ from __future__ import annotations
 import asyncio
 import os
 import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -18,18 +21,27 @@ from roverd.topics import ARDUINO_ENCODERS, ARDUINO_STATUS, MOTOR_CMD
 from tests.helpers.pty_device import PtyDevice
 
 
-@pytest.fixture
-async def rig(tmp_path: Path):  # type: ignore[no-untyped-def]
+@asynccontextmanager
+async def running_link(tmp_path: Path, **config: Any) -> AsyncIterator[tuple[Bus, PtyDevice, ArduinoLink]]:
+    """An ArduinoLink (ArduinoConfig with `config`) running against a device on a real pty."""
     bus = Bus()
     device = PtyDevice(tmp_path / "arduino")
     device.plug()
-    link = ArduinoLink(bus, ArduinoConfig(port=str(tmp_path / "arduino")))
+    link = ArduinoLink(bus, ArduinoConfig(port=str(tmp_path / "arduino"), **config))
     task = asyncio.create_task(link.run(), name="arduino_link")
-    yield bus, device, link
-    task.cancel()
-    await asyncio.gather(task, return_exceptions=True)
-    await link.close()
-    await device.unplug()
+    try:
+        yield bus, device, link
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        await link.close()
+        await device.unplug()
+
+
+@pytest.fixture
+async def rig(tmp_path: Path):  # type: ignore[no-untyped-def]
+    async with running_link(tmp_path) as parts:
+        yield parts
 
 
 async def wait_status(sub, event: str, timeout_s: float = 3.0) -> tuple[ArduinoStatus, float]:  # type: ignore[no-untyped-def]
@@ -72,12 +84,7 @@ async def test_fresh_motor_commands_are_forwarded_stale_ones_become_zero(rig) ->
 
 
 async def test_a_changed_command_goes_out_at_once_the_same_one_at_the_motor_rate(tmp_path: Path) -> None:
-    bus = Bus()
-    device = PtyDevice(tmp_path / "arduino")
-    device.plug()
-    link = ArduinoLink(bus, ArduinoConfig(port=str(tmp_path / "arduino"), motor_rate_hz=5.0))
-    task = asyncio.create_task(link.run(), name="arduino_link")
-    try:
+    async with running_link(tmp_path, motor_rate_hz=5.0) as (bus, device, link):
         await asyncio.wait_for(link.connected.wait(), 3)
         motor = bus.get(MOTOR_CMD)
 
@@ -99,11 +106,6 @@ async def test_a_changed_command_goes_out_at_once_the_same_one_at_the_motor_rate
         frames, seconds = await publish([0.3] * 50)
         assert device.motors()[-1] == wire.Motor(300, 300)
         assert 1 <= frames <= 1 + seconds * 5.0 + 1
-    finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
-        await link.close()
-        await device.unplug()
 
 
 async def test_unplug_reported_within_half_a_second_and_replug_reconnects(rig) -> None:  # type: ignore[no-untyped-def]
