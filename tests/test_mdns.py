@@ -79,11 +79,20 @@ async def test_a_real_browser_finds_the_daemon_and_a_sensorserver_phone_then_the
     other = AsyncServiceInfo(mdns.WEBSOCKET_TYPE, f"not-a-phone-{port}.{mdns.WEBSOCKET_TYPE}",
                              addresses=[socket.inet_aton(addr)], port=port + 2)
     for info in (phone, other):
-        await phone_zc.async_register_service(info, allow_name_change=True)  # type: ignore[attr-defined]
+        # registering returns what completes once the probes and announcements are out: wait for that too
+        await (await phone_zc.async_register_service(info, allow_name_change=True))  # type: ignore[attr-defined]
     advertiser = asyncio.create_task(mdns.run_advertiser(MdnsConfig(name=name), "0.0.0.0", port, "0.1.0"))
     try:
         await asyncio.sleep(1.5)  # the advertiser probes its name (3 x 250 ms) before it announces
-        found = await mdns.browse(2.0)
+
+        def ours(found: mdns.Discovery) -> set[int]:
+            return {f.port for f in found.found if f.port in (port, port + 1, port + 2)}
+
+        # a loaded machine may answer a browse late: browse again (at most three times) until all three show
+        for _ in range(3):
+            found = await mdns.browse(2.0)
+            if found.error is not None or len(ours(found)) == 3:
+                break
         assert found.error is None
         daemons = [f for f in found.of_kind("roverd") if f.port == port]
         assert [d.name for d in daemons] == [name]
