@@ -88,19 +88,20 @@ async def test_a_real_browser_finds_the_daemon_and_a_sensorserver_phone_then_the
         def ours(found: mdns.Discovery) -> set[int]:
             return {f.port for f in found.found if f.port in (port, port + 1, port + 2)}
 
-        # a loaded machine may answer a browse late: browse again (at most three times) until all three show
-        for _ in range(3):
+        # a loaded machine may answer a browse late: browse again (at most five times) until all three show
+        for _ in range(5):
             found = await mdns.browse(2.0)
             if found.error is not None or len(ours(found)) == 3:
                 break
         assert found.error is None
+        seen = [(f.kind, f.name, f.port) for f in found.found]  # what the last browse saw, should one be missing
         daemons = [f for f in found.of_kind("roverd") if f.port == port]
-        assert [d.name for d in daemons] == [name]
+        assert [d.name for d in daemons] == [name], seen
         assert set(daemons[0].addresses) <= set(_lan_addresses()) and daemons[0].properties["path"] == "/"
         assert daemons[0].url.startswith("http://") and daemons[0].url.endswith(f":{port}/")
         phones = [f for f in found.of_kind("sensorserver") if f.port == port + 1]
-        assert len(phones) == 1 and phones[0].url == f"ws://{addr}:{port + 1}"
-        assert [f.kind for f in found.found if f.port == port + 2] == ["websocket"]
+        assert len(phones) == 1 and phones[0].url == f"ws://{addr}:{port + 1}", seen
+        assert [f.kind for f in found.found if f.port == port + 2] == ["websocket"], seen
     finally:
         advertiser.cancel()
         await asyncio.gather(advertiser, return_exceptions=True)
