@@ -29,11 +29,11 @@ apt:
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; fi; \
 	else echo "apt: not root, skipping Debian packages ($(APT_PACKAGES))"; fi
 
-# The planar filter's kernels compiled ahead of time (roverd/core/planar_aot.py: the live daemon runs them
-# without numba). Kept under the digest of the kernel files' contents: built again after an edit to one of
-# them, else found at once (no numba imported).
+# The filters' kernels compiled ahead of time (roverd/core/kernels_aot.py: the live daemon and replays run
+# them without numba). Kept under the digest of the kernel files' contents: built again after an edit to one
+# of them, else found at once (no numba imported).
 kernels: venv
-	@$(BIN)/python -m roverd.core.planar_aot --if-missing
+	@$(BIN)/python -m roverd.core.kernels_aot --if-missing
 
 run: venv kernels
 	@echo "make run: roverd from $(VENV) (to call roverd from your shell: . $(VENV)/bin/activate)"

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from roverd.core import planar_aot
+from roverd.core import kernels_aot
 from roverd.core.ekf import STATE_SIZE, Ekf, EkfParams, StateMember, motion_model
 from roverd.core.ekf2d import Ekf2d
 from roverd.core.gps_model import GpsErrorModel, GpsModelParams
@@ -56,6 +56,13 @@ def _planar_jit() -> Any:
     from roverd.core import planar_jit
 
     return planar_jit if planar_jit.AVAILABLE else None
+
+
+def _ekf_jit() -> Any:
+    """numba's 15-state kernels, or None (then the stepper runs numpy) where numba is not installed."""
+    from roverd.core import ekf_jit
+
+    return ekf_jit if ekf_jit.AVAILABLE else None
 
 
 def _roverd_stepper(ekf: Ekf | Ekf2d, first: Measurement) -> Callable[[Block], float]:
@@ -149,7 +156,8 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
     planar = EkfParams(two_d_mode=True)
     steppers = {
         "ekf15": _roverd_stepper(Ekf(EkfParams()), first),
-        "ekf15_compiled": _roverd_stepper(Ekf(EkfParams(), compiled=True), first),  # numba where available
+        "ekf15_compiled": _roverd_stepper(Ekf(EkfParams(), compiled=True), first),  # ahead of time where built
+        "ekf15_jit": _roverd_stepper(Ekf(EkfParams(), kernels=_ekf_jit()), first),  # numba's JIT where available
         "ekf15_two_d": _roverd_stepper(Ekf(planar), first),
         "ekf2d": _roverd_stepper(Ekf2d(planar, compiled=True), first),  # compiled ahead of time where built
         "ekf2d_jit": _roverd_stepper(Ekf2d(planar, kernels=_planar_jit()), first),  # numba's JIT where available
@@ -169,11 +177,13 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         "ekf15_us_per_measurement": round(med["ekf15"], 2),
         "ekf15_compiled_us_per_measurement": round(med["ekf15_compiled"], 2),
         "ekf15_compiled": int(Ekf(EkfParams(), compiled=True).compiled),
+        "ekf15_ahead_of_time": int(kernels_aot.load("ekf") is not None),
+        "ekf15_jit_us_per_measurement": round(med["ekf15_jit"], 2),
         "ratio_ekf15_numpy_to_compiled": round(med["ekf15"] / med["ekf15_compiled"], 2),
         "ekf15_two_d_us_per_measurement": round(med["ekf15_two_d"], 2),
         "ekf2d_us_per_measurement": round(med["ekf2d"], 2),
         "ekf2d_compiled": int(Ekf2d(planar, compiled=True).compiled),
-        "ekf2d_ahead_of_time": int(planar_aot.load() is not None),
+        "ekf2d_ahead_of_time": int(kernels_aot.load("planar") is not None),
         "ekf2d_jit_us_per_measurement": round(med["ekf2d_jit"], 2),
         "ekf2d_numpy_us_per_measurement": round(med["ekf2d_numpy"], 2),
         "ratio_ekf2d_numpy_to_compiled": round(med["ekf2d_numpy"] / med["ekf2d"], 2),

@@ -101,9 +101,9 @@ else
     # shellcheck disable=SC2086 # $quiet is empty or one word
     "$DVENV/bin/python" -m pip install $quiet --disable-pip-version-check "$SRC" \
         || die "pip could not install roverd into $VENV (network? see the messages above)"
-    # The planar filter's kernels compiled ahead of time, beside the package (the daemon runs them without
-    # numba; without a C compiler it runs numpy, a few percent of a core more).
-    "$DVENV/bin/python" -m roverd.core.planar_aot --if-missing \
+    # The filters' kernels compiled ahead of time, beside the package (the daemon runs them without numba;
+    # without a C compiler it runs numpy, a few percent of a core more).
+    "$DVENV/bin/python" -m roverd.core.kernels_aot --if-missing \
         || say "roverd's filter kernels not compiled: the daemon runs its numpy filter"
 fi
 if [ -n "$DESTDIR" ]; then

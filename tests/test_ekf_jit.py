@@ -67,7 +67,7 @@ def test_compiled_filter_equals_the_numpy_path(seed: int, dynamic: bool) -> None
     rng = np.random.default_rng(seed)
     params = EkfParams(dynamic_process_noise_covariance=dynamic,
                        initial_estimate_covariance=tuple(10 ** rng.uniform(-3, 0, STATE_SIZE)))
-    fast, ref = Ekf(params, compiled=True), Ekf(params)
+    fast, ref = Ekf(params, kernels=ekf_jit), Ekf(params)
     assert fast.compiled and not ref.compiled
     accepted = 0
     for k, m in enumerate(_measurements(rng, 300)):
@@ -99,7 +99,7 @@ def test_compiled_filter_equals_the_numpy_path_on_a_3d_drive() -> None:
     # A whole run without resynchronising: a robot on a hill, odometry twist and IMU angles, rates and
     # accelerations at 50 Hz for a minute (the shape of a robot_localization 3D configuration).
     rng = np.random.default_rng(11)
-    fast, ref = Ekf(EkfParams(), compiled=True), Ekf(EkfParams())
+    fast, ref = Ekf(EkfParams(), kernels=ekf_jit), Ekf(EkfParams())
     twist = tuple(i in (S.VX, S.VY, S.VZ, S.VYAW) for i in range(STATE_SIZE))
     imu = tuple(i in (S.ROLL, S.PITCH, S.YAW, S.VROLL, S.VPITCH, S.VYAW, S.AX, S.AY, S.AZ)
                 for i in range(STATE_SIZE))
@@ -123,7 +123,7 @@ def test_compiled_filter_caps_variances_as_the_reference() -> None:
     p0 = [1e-9] * STATE_SIZE
     p0[S.VX] = p0[S.VY] = 1e11
     params = EkfParams(initial_estimate_covariance=tuple(p0), initial_state=(0.0,) * 5 + (0.4,) + (0.0,) * 9)
-    fast, ref = Ekf(params, compiled=True), Ekf(params)
+    fast, ref = Ekf(params, kernels=ekf_jit), Ekf(params)
     for f in (fast, ref):
         f.predict(0.0)
         f.predict(30.0)  # var(x) ~ 1e11 * 30^2 uncapped
@@ -136,3 +136,5 @@ def test_compiled_filter_caps_variances_as_the_reference() -> None:
 
 def test_two_d_mode_takes_the_numpy_path() -> None:
     assert not Ekf(EkfParams(two_d_mode=True), compiled=True).compiled
+    with pytest.raises(ValueError, match="two_d_mode"):  # the kernels do not force its seven variables
+        Ekf(EkfParams(two_d_mode=True), kernels=ekf_jit)

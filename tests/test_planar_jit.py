@@ -194,7 +194,7 @@ def test_every_filter_path_caps_variances_alike() -> None:
     params3 = EkfParams(initial_estimate_covariance=tuple(p0), initial_state=tuple(x0))
     filters["ekf"] = Ekf(params3)
     if ekf_jit.AVAILABLE:
-        filters["ekf compiled"] = Ekf(params3, compiled=True)
+        filters["ekf compiled"] = Ekf(params3, kernels=ekf_jit)
     published = {}
     for name, f in filters.items():
         f.predict(0.0)

@@ -388,16 +388,27 @@ def _gate_table(gate: Gate, threshold: float) -> FloatArray:
 class Ekf(Rewindable):
     """The 15-state filter: predict(t) to an absolute time, correct(measurement) -> accepted."""
 
-    def __init__(self, params: EkfParams, compiled: bool = False) -> None:
-        """compiled=True runs the numba kernels (core/ekf_jit.py) where numba is installed and two_d_mode is
-        off; else the numpy path (the reference, and the live daemon's)."""
-        # ekf_jit is imported only when asked for: numba and its kernels hold ~110 MB, which a replay earns
-        # back in speed and a live daemon (100 measurements a second) does not.
-        self._jit: ModuleType | None = None
-        if compiled and not params.two_d_mode:
-            from roverd.core import ekf_jit
+    def __init__(self, params: EkfParams, compiled: bool = False, kernels: ModuleType | None = None) -> None:
+        """compiled=True runs compiled kernels where two_d_mode is off: the ahead-of-time module
+        (core/kernels_aot.py) when it is built, else numba's (core/ekf_jit.py) where numba is installed; else
+        the numpy path (the reference, and the live daemon's).
 
-            self._jit = ekf_jit if ekf_jit.AVAILABLE else None
+        kernels: the module of kernels to run (predict, correct and process as ekf_jit's), chosen by the
+        caller: the tests hold each equal to the reference.
+        """
+        if kernels is not None and params.two_d_mode:
+            raise ValueError("the compiled 15-state kernels do not cover two_d_mode (Ekf2d's do)")
+        self._jit: ModuleType | None = kernels
+        if compiled and kernels is None and not params.two_d_mode:
+            from roverd.core import kernels_aot
+
+            self._jit = kernels_aot.load("ekf")
+            if self._jit is None:
+                # ekf_jit is imported only when asked for and not built ahead of time: numba and its kernels hold
+                # ~110 MB, which a replay earns back in speed and a live daemon (100 measurements a second) does not.
+                from roverd.core import ekf_jit
+
+                self._jit = ekf_jit if ekf_jit.AVAILABLE else None
         self.compiled = self._jit is not None
         self._params = params
         self._q = params.process_noise_matrix()

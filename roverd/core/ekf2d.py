@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from roverd.core import planar_aot
+from roverd.core import kernels_aot
 from roverd.core.ekf import (
     MAX_VARIANCE,
     STATE_SIZE,
@@ -198,7 +198,7 @@ class Ekf2d(Rewindable):
 
     def __init__(self, params: EkfParams, compiled: bool = False, native: bool = False,
                  kernels: ModuleType | None = None) -> None:
-        """compiled=True runs compiled kernels: the ahead-of-time module (core/planar_aot.py) when it is built,
+        """compiled=True runs compiled kernels: the ahead-of-time module (core/kernels_aot.py) when it is built,
         else numba's (planar_jit) where numba is installed. native=True runs the ahead-of-time module when it
         is built and never imports numba. Else (and as the fallback) the numpy path, the reference.
 
@@ -207,7 +207,7 @@ class Ekf2d(Rewindable):
         """
         if not params.two_d_mode:
             raise ValueError("Ekf2d needs params.two_d_mode = True")
-        self._jit: Any = kernels if kernels is not None else planar_aot.load() if compiled or native else None
+        self._jit: Any = kernels if kernels is not None else kernels_aot.load("planar") if compiled or native else None
         if self._jit is None and compiled:
             # planar_jit is imported only when asked for: numba and its kernels hold ~110 MB, which a replay
             # earns back in speed and a live daemon (100 measurements a second) does not.

@@ -5,8 +5,9 @@ robot_localization-style 3D replay spent most of its time in call overhead. numb
 (cached beside the module) and a predict + correct then costs a few microseconds. The arithmetic is the numpy
 reference's in core/ekf.py (the same named Jacobian entries, the same Joseph update and variance cap;
 summation order may differ in the last bits); tests/test_ekf_jit.py holds the two equal. Without numba
-(`AVAILABLE` False) Ekf runs its numpy path. Only `Ekf(params, compiled=True)` imports this module: the live
-daemon never loads numba.
+(`AVAILABLE` False) Ekf runs its numpy path. core/kernels_aot.py compiles the same functions ahead of time
+(SIGNATURES, PYTHON) into a module that needs no numba; `Ekf(params, compiled=True)` takes it where it is built
+and imports this module only where it is not, so neither the live daemon nor a replay loads numba then.
 
 Not covered: two_d_mode (its forcing of seven variables; FusionEngine runs Ekf2d for it, and Ekf(compiled=True)
 in two_d_mode takes the numpy path).
@@ -196,6 +197,14 @@ def _process(x: Any, p: Any, q: Any, dt: float, dynamic: bool, cap: float, mask_
     return _correct(x, p, mask_idx, vec, cov, floor, gate_by_dim)
 
 
+# The kernels' signatures: numba compiles them at import (JIT) and core/kernels_aot.py ahead of time.
+SIGNATURES = {
+    "predict": "void(float64[::1], float64[:, ::1], float64[:, ::1], float64, boolean, float64)",
+    "correct": "int64(float64[::1], float64[:, ::1], int64[::1], float64[::1], float64[:, ::1], float64, float64[::1])",
+    "process": "int64(float64[::1], float64[:, ::1], float64[:, ::1], float64, boolean, float64, int64[::1],"
+               " float64[::1], float64[:, ::1], float64, float64[::1])",
+}
+PYTHON = {"predict": _predict, "correct": _correct, "process": _process}  # the functions as written
 predict: Any = None
 correct: Any = None
 process: Any = None
@@ -204,12 +213,7 @@ if numba is not None:
     _opts = OPTS
     transfer = numba.njit("void(float64[::1], float64, float64[:, ::1], float64[:, ::1])", **_opts)(_transfer)
     _transfer = transfer
-    predict = numba.njit(
-        "void(float64[::1], float64[:, ::1], float64[:, ::1], float64, boolean, float64)", **_opts)(_predict)
-    correct = numba.njit(
-        "int64(float64[::1], float64[:, ::1], int64[::1], float64[::1], float64[:, ::1], float64, float64[::1])",
-        **_opts)(_correct)
+    predict = numba.njit(SIGNATURES["predict"], **_opts)(_predict)
+    correct = numba.njit(SIGNATURES["correct"], **_opts)(_correct)
     _predict, _correct = predict, correct
-    process = numba.njit(
-        "int64(float64[::1], float64[:, ::1], float64[:, ::1], float64, boolean, float64, int64[::1],"
-        " float64[::1], float64[:, ::1], float64, float64[::1])", **_opts)(_process)
+    process = numba.njit(SIGNATURES["process"], **_opts)(_process)

@@ -4,8 +4,8 @@ contents that names their cache directory, the directories themselves, the kerne
 numba keys a cached kernel by its own file's time stamp only: a kernel in planar_jit.py that calls `ab` from
 jit_kernels.py would keep its compiled copy of the old `ab` after that file changed. So the cache lives in a
 directory named after the contents of every kernel file, and any edit to one of them compiles them all afresh;
-the planar kernels compiled ahead of time (core/planar_aot.py) are kept in the same directory, so an edit
-leaves a stale module unread.
+the kernels compiled ahead of time (core/kernels_aot.py) are kept in the same directory, so an edit leaves a
+stale module unread.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ import shutil
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 
-# The files whose contents the compiled code is made of (planar_aot.py compiles planar_jit's functions and
-# signatures, so its own edits change no compiled code).
+# The files whose contents the compiled code is made of (kernels_aot.py compiles planar_jit's and ekf_jit's
+# functions and signatures, so its own edits change no compiled code).
 KERNEL_FILES = ("jit_kernels.py", "planar_jit.py", "ekf_jit.py")
 # What a compiled correct (or process) returns: accepted; gated out (or nothing finite was measured); accepted
 # but P failed the Cholesky check (the caller runs the eigenvalue repair); S not positive definite (nothing

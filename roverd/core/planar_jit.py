@@ -11,7 +11,7 @@ Ekf2d uses its numpy path.
 (when dt > 0) then correct in one call, as Ekf2d.process. `correct` returns core/kernel_cache.py's codes:
 ACCEPTED, GATED, REPAIR (accepted; P failed the Cholesky check and the caller must run the eigenvalue
 repair), SINGULAR (S not positive definite: nothing changed, the caller takes the numpy path, which falls
-back to LU as Ekf does). core/planar_aot.py compiles the same functions ahead of time (SIGNATURES, PYTHON).
+back to LU as Ekf does). core/kernels_aot.py compiles the same functions ahead of time (SIGNATURES, PYTHON).
 """
 
 from __future__ import annotations
@@ -134,7 +134,7 @@ def _process(x: Any, p: Any, q: Any, dt: float, dynamic: bool, cap: float, keep:
     return _correct(x, p, keep, full, vec, cov, floor, gate_by_dim)
 
 
-# The kernels' signatures: numba compiles them at import (JIT) and core/planar_aot.py ahead of time.
+# The kernels' signatures: numba compiles them at import (JIT) and core/kernels_aot.py ahead of time.
 SIGNATURES = {
     "predict": "void(float64[::1], float64[:, ::1], float64[:, ::1], float64, boolean, float64)",
     "correct": "int64(float64[::1], float64[:, ::1], int64[::1], int64[::1], float64[::1], float64[:, ::1], float64,"
