@@ -690,7 +690,21 @@ def figure(result: ReplayResult, config: Config) -> Any:
 
 
 def main(args: Any, config: Config, out: TextIO = sys.stdout) -> int:
-    """The replay subcommand's body."""
+    """The replay subcommand's body.
+
+    The collector stays off to the end (as in `replay`): the table, the JSON and the tracks' files allocate
+    little, but the first allocation with it back on would scan every estimate the replay kept (~0.1 s).
+    """
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        return _main(args, config, out)
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _main(args: Any, config: Config, out: TextIO) -> int:
     import json
 
     if not Path(args.log).exists():

@@ -239,6 +239,27 @@ def twist_measurement(
     return Measurement(t, vector, cov, tuple(mask), threshold, gate, source)
 
 
+_WHEEL_DIAG = np.arange(6, 12) * (STATE_SIZE + 1)  # flat indices of the twist variances in a 15x15
+
+
+def wheel_twist_measurement(t: float, vx_mps: float, vyaw_rps: float, var_vx: float, var_vyaw: float,
+                            config: Sequence[bool], *, threshold: float = math.inf, gate: Gate = Gate.CHI2,
+                            source: str = "") -> Measurement:
+    """A skid steer's wheel twist in base_link (no mounting): vx and vyaw, vy = 0 with the variance of vx (it
+    does not slide sideways on purpose), vz, vroll and vpitch 0 with variance 1e-6.
+
+    Equal to twist_measurement of that twist and its diagonal 6x6 covariance (tests/test_fusion_fast_paths.py),
+    written out because it runs for every wheel sample of every engine, where the 6x6 and the slices cost
+    more than the entries themselves.
+    """
+    vector = np.zeros(STATE_SIZE)
+    vector[6] = vx_mps
+    vector[11] = vyaw_rps
+    cov = np.zeros((STATE_SIZE, STATE_SIZE))
+    cov.put(_WHEEL_DIAG, (var_vx, var_vx, 1e-6, 1e-6, 1e-6, var_vyaw))
+    return Measurement(t, vector, cov, _twist_mask(config_mask(config)), threshold, gate, source)
+
+
 # A rover whose motors are off, some time after they went off: every velocity and acceleration is zero.
 # Sigmas: 0.1 m/s and 0.3 rad/s (a wheel still spinning down, e.g. 0.3 m/s one 0.1 s motor time constant
 # after neutral is 0.11 m/s), 1 m/s^2 (that spin-down decelerates at about v / tau). Fused repeatedly while the
@@ -471,6 +492,9 @@ class ImuSensor:
         self._direct = self._joint and params.mounting.is_identity and not params.differential \
             and not params.relative
         self._pose_mask = self._orientation.mask
+        # their bit sets, for merged() (a lookup keyed by the 15-tuple hashes it at every sample)
+        self._pose_bits = _mask_info(self._pose_mask)[0]
+        self._twist_bits = _mask_info(self._twist_cfg)[0]
         # what every acceleration sample needs of the (frozen) parameters, computed once
         self._mount_rot = params.mounting.rotation()
         self._accel_mask = (False,) * 12 + tuple(_rotate_mask(self._mount_rot, params.config[12:15]))
@@ -505,13 +529,12 @@ class ImuSensor:
         linear_acceleration_covariance: ArrayLike | None = None,
     ) -> list[Measurement]:
         """merge_measurements(measurements(...)): one joint measurement per sample when nothing is gated."""
-        kwargs = {"orientation_xyzw": orientation_xyzw, "orientation_covariance": orientation_covariance,
-                  "angular_velocity_rps": angular_velocity_rps,
-                  "angular_velocity_covariance": angular_velocity_covariance,
-                  "linear_acceleration_mps2": linear_acceleration_mps2,
-                  "linear_acceleration_covariance": linear_acceleration_covariance}
         if not self._direct:
-            return merge_measurements(self.measurements(t, state, **kwargs))
+            return merge_measurements(self.measurements(
+                t, state, orientation_xyzw=orientation_xyzw, orientation_covariance=orientation_covariance,
+                angular_velocity_rps=angular_velocity_rps, angular_velocity_covariance=angular_velocity_covariance,
+                linear_acceleration_mps2=linear_acceleration_mps2,
+                linear_acceleration_covariance=linear_acceleration_covariance))
         vector = np.zeros(STATE_SIZE)
         cov = np.zeros((STATE_SIZE, STATE_SIZE))
         bits = 0
@@ -522,12 +545,12 @@ class ImuSensor:
             if self._use_pose and orientation_covariance is not None:
                 vector[3:6] = _quat_rpy(orientation_xyzw)
                 _put_block(cov, _BLOCK_RPY, orientation_covariance)
-                bits |= _mask_info(self._pose_mask)[0]
+                bits |= self._pose_bits
         if self._use_twist and angular_velocity_rps is not None and not _absent(angular_velocity_covariance):
             assert angular_velocity_covariance is not None
             vector[9:12] = angular_velocity_rps
             _put_block(cov, _BLOCK_ANGULAR, angular_velocity_covariance)
-            bits |= _mask_info(self._twist_cfg)[0]
+            bits |= self._twist_bits
         if self._use_accel and linear_acceleration_mps2 is not None and not _absent(
             linear_acceleration_covariance
         ):

@@ -21,12 +21,10 @@ import math
 import time
 from collections import deque
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from roverd.bus import Bus
-from roverd.clock import MONOTONIC, Clock, VirtualClock
 from roverd.config import Config, FusionFilterConfig, FusionSensorConfig, MountingConfig
 from roverd.core.ekf import (
     RL_DEFAULT_INITIAL_COVARIANCE,
@@ -49,6 +47,7 @@ from roverd.core.measurement import (
     position_measurement,
     standstill_measurement,
     twist_measurement,
+    wheel_twist_measurement,
 )
 from roverd.core.navsat import NavSat, NavSatParams
 from roverd.core.rejections import Rejections, reseed_offset
@@ -56,6 +55,10 @@ from roverd.core.rotations import yaw_from_quat
 from roverd.core.yaw_align import YawAligner, YawAlignParams
 from roverd.messages import BagOdometry, FusedState, FusionStatus, GpsFix, ImuSample, WheelOdom
 from roverd.topics import FUSION_GLOBAL, FUSION_LOCAL, FUSION_STATUS, ODOM_WHEEL, PHONE_GPS, PHONE_IMU
+
+if TYPE_CHECKING:  # the bus and the clocks import asyncio (~50 ms), which a replay of the engines never needs
+    from roverd.bus import Bus
+    from roverd.clock import Clock
 
 COUNTS_LOG_PERIOD_S = 30.0  # the fusion's work (measurements, rewinds, CPU) logged this often
 STATUS_PERIOD_S = 1.0  # fusion/status at most this often (and whenever its warnings change): counts for a person
@@ -66,6 +69,7 @@ log = logging.getLogger(__name__)
 S = StateMember
 Message = WheelOdom | BagOdometry | ImuSample | GpsFix
 _ZERO3 = (0.0, 0.0, 0.0)
+_YAW = int(S.YAW)  # a plain int indexes the per-sample tuples and arrays faster than the IntEnum member
 _NO_STATE = np.zeros(STATE_SIZE)  # for conversions that do not read the filter state
 _NO_STATE.flags.writeable = False
 UNKNOWN_POSITION_VAR_M2 = 1e6  # map-frame position prior before the first fix: (1 km)^2, i.e. unknown
@@ -99,24 +103,31 @@ class SharedConversions:
     The live node runs the local and the global filter, replay all three, on the same messages; a wheel twist
     or a merged IMU sample that depends on the message and the sensor's parameters alone (not on the filter
     state) is then built once (`IdentityCache`; all engines step at the same ticks, so a hit comes within a few
-    messages).
+    messages). A setup only one engine has (a replay worker with one configuration) is not cached: nothing
+    would read the entry again, and keeping 2 x `size` of them alive costs more than the lookups.
     """
 
     def __init__(self, size: int = 1024) -> None:
         self._cache: IdentityCache[list[Measurement]] = IdentityCache(size)
         self._setups: dict[Any, int] = {}
+        self._users: list[int] = []  # per setup key: how many engines asked for it
 
     def key_of(self, setup: Any) -> int:
         """A small int standing for a (hashable) conversion setup: cheap to hash per message."""
-        return self._setups.setdefault(setup, len(self._setups))
+        key = self._setups.setdefault(setup, len(self._setups))
+        if key == len(self._users):
+            self._users.append(0)
+        self._users[key] += 1
+        return key
 
     def get(self, msg: Message, key: int) -> list[Measurement] | None:
         """The measurements cached for this message object and setup key, or None."""
-        return self._cache.get(msg, key)
+        return self._cache.get(msg, key) if self._users[key] > 1 else None
 
     def put(self, msg: Message, key: int, measurements: list[Measurement]) -> None:
-        """Cache what this message made for this setup key."""
-        self._cache.put(msg, key, measurements)
+        """Cache what this message made for this setup key (when another engine shares the setup)."""
+        if self._users[key] > 1:
+            self._cache.put(msg, key, measurements)
 
 
 class FusionEngine:
@@ -232,7 +243,8 @@ class FusionEngine:
                 self.navsat.set_datum(lat, lon, yaw)
         self._queue: list[tuple[float, int, str, Message]] = []
         self._seq = itertools.count()
-        self._last_imu_yaw: float | None = None
+        # the latest IMU orientation (x, y, z, w); its yaw is taken only when the datum is set, not per sample
+        self._last_imu_quat: tuple[float, float, float, float] | None = None
         self._last_measurement_t: float | None = None
         self.accepted = 0
         self.rejected = 0
@@ -280,17 +292,21 @@ class FusionEngine:
         if s.kind == "odometry" and isinstance(msg, WheelOdom):
             # Without a lever arm the twist depends on the message alone: one conversion for all engines.
             key = self._conversion_keys[name] if self._mountings[name].is_identity else None
-            made = self._shared.get(msg, key) if key is not None else None
-            if made is None:
-                # A skid steer does not slide sideways on purpose: vy = 0 with the same variance as vx.
+            if key is not None:
+                made = self._shared.get(msg, key)
+                if made is None:
+                    # A skid steer does not slide sideways on purpose: vy = 0 with the same variance as vx.
+                    made = [wheel_twist_measurement(msg.t, msg.vx_mps, msg.vyaw_rps, msg.var_vx, msg.var_vyaw,
+                                                    config, threshold=_threshold(s.twist_rejection_threshold),
+                                                    gate=self.gate, source=name)]
+                    self._shared.put(msg, key, made)
+            else:
                 cov = np.zeros((6, 6))
                 cov.flat[::7] = (msg.var_vx, msg.var_vx, 1e-6, 1e-6, 1e-6, msg.var_vyaw)
                 made = [twist_measurement(msg.t, (msg.vx_mps, 0.0, 0.0), (0.0, 0.0, msg.vyaw_rps), cov, config,
                                           mounting=self._mountings[name], state_angular_rps=self._omega(name),
                                           threshold=_threshold(s.twist_rejection_threshold), gate=self.gate,
                                           source=name)]
-                if key is not None:
-                    self._shared.put(msg, key, made)
             if self.aligner is not None and self._raw_yaw is not None:
                 self.aligner.add_motion(msg.t, msg.vx_mps, self._raw_yaw)
             if self.gps_model is not None:
@@ -308,7 +324,7 @@ class FusionEngine:
                                       source=name)]
         if s.kind == "imu" and isinstance(msg, ImuSample):
             if msg.orientation_xyzw is not None:
-                self._last_imu_yaw = yaw_from_quat(msg.orientation_xyzw)
+                self._last_imu_quat = msg.orientation_xyzw
             sensor = self.imu[name]
             imu_key = self._conversion_keys[name] if sensor.stateless else None
             made = self._shared.get(msg, imu_key) if imu_key is not None else None
@@ -409,12 +425,12 @@ class FusionEngine:
         out = []
         offset = self.heading_offset_rad or 0.0
         for m in made:
-            if m.update_mask[S.YAW]:
-                self._raw_yaw = float(m.vector[S.YAW])
+            if m.update_mask[_YAW]:
+                self._raw_yaw = float(m.vector[_YAW])
                 if offset:
                     # a copy: the measurement may be shared with engines that fuse the IMU's own yaw
                     v = m.vector.copy()
-                    v[S.YAW] += offset
+                    v[_YAW] += offset
                     m = Measurement(m.t, v, m.covariance, m.update_mask, m.mahalanobis_threshold, m.gate, m.source)
             out.append(m)
         return out
@@ -453,7 +469,8 @@ class FusionEngine:
                 return []  # the datum needs the robot's pose in the map frame: wait for the first odometry
             # navsat_transform: the first good fix, the robot's map pose then, and the IMU heading fix the map.
             # With alignment the filter's yaw is already ENU (the offset is in its IMU yaw): no rotation.
-            imu_yaw = self._last_imu_yaw if self._last_imu_yaw is not None else float(state[S.YAW])
+            quat = self._last_imu_quat
+            imu_yaw = yaw_from_quat(quat) if quat is not None else float(state[S.YAW])
             if self.aligner is not None:
                 imu_yaw = float(state[S.YAW])
                 self._datum_xy = (float(state[S.X]), float(state[S.Y]))
@@ -629,7 +646,10 @@ class FusionEngine:
                 last_seen[name] = t_msg
             tally = tallies[name]
             for m in self._measurements(name, self.sensors[name], msg):
-                ok = self._fuse(m)
+                # _fuse written out (it runs per measurement); _measurements may have replaced the history
+                history = self.history
+                ok = history.process(m) if history is not None else self.filter.process(m)
+                self._last_measurement_t = m.t
                 if ok:
                     self.accepted += 1
                 else:
@@ -783,13 +803,18 @@ class FusionNode:
     arrive at their stamps and nothing is held back, so the run equals a replay of its recording.
     """
 
-    def __init__(self, bus: Bus, config: Config, compiled: bool = False, clock: Clock = MONOTONIC,
+    def __init__(self, bus: Bus, config: Config, compiled: bool = False, clock: Clock | None = None,
                  lagged: bool | None = None, native: bool = True) -> None:
         """compiled and native as FusionEngine's: the daemon runs the planar filter's ahead-of-time kernels when
         they are built (else numpy), a headless scenario asks for compiled ones (numba's when those are not).
 
-        lagged: fuse with the arrival lag; None: when the clock is not a VirtualClock.
+        clock: the monotonic clock by default. lagged: fuse with the arrival lag; None: when the clock is not a
+        VirtualClock.
         """
+        from roverd.clock import MONOTONIC, VirtualClock  # here: see TYPE_CHECKING above
+
+        if clock is None:
+            clock = MONOTONIC
         self.clock = clock
         f = config.fusion
         self._live = not isinstance(clock, VirtualClock)

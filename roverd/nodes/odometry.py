@@ -6,10 +6,14 @@ reset or reconnect event); the node, `roverd replay` and `roverd calibrate` all 
 
 from __future__ import annotations
 
-from roverd.bus import Bus
+from typing import TYPE_CHECKING
+
 from roverd.core.odometry import OdometryParams, OdometryResult, WheelOdometry, starts_new_baseline
 from roverd.messages import ArduinoStatus, EncoderTicks, WheelOdom
 from roverd.topics import ARDUINO_ENCODERS, ARDUINO_STATUS, ODOM_WHEEL
+
+if TYPE_CHECKING:  # the bus imports asyncio (~50 ms), which a replay (RawOdometry alone) never needs
+    from roverd.bus import Bus
 
 
 def to_message(r: OdometryResult) -> WheelOdom:
