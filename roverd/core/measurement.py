@@ -109,7 +109,8 @@ def _quat_parts(q_xyzw: ArrayLike) -> tuple[float, float, float, float, float] |
     """(x, y, z, w, s = 2 / |q|^2) of a quaternion, s = 0 for all zeros (the formulas then give the identity,
     as ros_filter takes it); None when non-finite."""
     if isinstance(q_xyzw, tuple) and len(q_xyzw) == 4:
-        x, y, z, w = (float(v) for v in q_xyzw)  # the bus messages' form: no array round trip
+        # the bus messages' form: no array round trip (nor a generator: this runs per IMU sample)
+        x, y, z, w = float(q_xyzw[0]), float(q_xyzw[1]), float(q_xyzw[2]), float(q_xyzw[3])
     else:
         x, y, z, w = np.asarray(q_xyzw, dtype=np.float64).reshape(4).tolist()
     if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z) and math.isfinite(w)):
