@@ -103,11 +103,13 @@ class SharedConversions:
     The live node runs the local and the global filter, replay all three, on the same messages; a wheel twist
     or a merged IMU sample that depends on the message and the sensor's parameters alone (not on the filter
     state) is then built once (`IdentityCache`; all engines step at the same ticks, so a hit comes within a few
-    messages). A setup only one engine has (a replay worker with one configuration) is not cached: nothing
-    would read the entry again, and keeping 2 x `size` of them alive costs more than the lookups.
+    messages, so `size` is small: each entry keeps a 15x15 covariance alive, and a few thousand of them crowd
+    the CPU caches and keep the allocator from reusing the memory it just freed, which cost more than the
+    conversions saved). A setup only one engine has (a replay worker with one configuration) is not cached:
+    nothing would read the entry again.
     """
 
-    def __init__(self, size: int = 1024) -> None:
+    def __init__(self, size: int = 128) -> None:
         self._cache: IdentityCache[list[Measurement]] = IdentityCache(size)
         self._setups: dict[Any, int] = {}
         self._users: list[int] = []  # per setup key: how many engines asked for it
