@@ -109,7 +109,8 @@ def _quat_parts(q_xyzw: ArrayLike) -> tuple[float, float, float, float, float] |
     """(x, y, z, w, s = 2 / |q|^2) of a quaternion, s = 0 for all zeros (the formulas then give the identity,
     as ros_filter takes it); None when non-finite."""
     if isinstance(q_xyzw, tuple) and len(q_xyzw) == 4:
-        x, y, z, w = (float(v) for v in q_xyzw)  # the bus messages' form: no array round trip
+        # the bus messages' form: no array round trip (nor a generator: this runs per IMU sample)
+        x, y, z, w = float(q_xyzw[0]), float(q_xyzw[1]), float(q_xyzw[2]), float(q_xyzw[3])
     else:
         x, y, z, w = np.asarray(q_xyzw, dtype=np.float64).reshape(4).tolist()
     if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z) and math.isfinite(w)):
@@ -237,6 +238,27 @@ def twist_measurement(
     cov = np.zeros((STATE_SIZE, STATE_SIZE))
     cov[6:12, 6:12] = b @ _cov(covariance, 6) @ b.T
     return Measurement(t, vector, cov, tuple(mask), threshold, gate, source)
+
+
+_WHEEL_DIAG = np.arange(6, 12) * (STATE_SIZE + 1)  # flat indices of the twist variances in a 15x15
+
+
+def wheel_twist_measurement(t: float, vx_mps: float, vyaw_rps: float, var_vx: float, var_vyaw: float,
+                            config: Sequence[bool], *, threshold: float = math.inf, gate: Gate = Gate.CHI2,
+                            source: str = "") -> Measurement:
+    """A skid steer's wheel twist in base_link (no mounting): vx and vyaw, vy = 0 with the variance of vx (it
+    does not slide sideways on purpose), vz, vroll and vpitch 0 with variance 1e-6.
+
+    Equal to twist_measurement of that twist and its diagonal 6x6 covariance (tests/test_fusion_fast_paths.py),
+    written out because it runs for every wheel sample of every engine, where the 6x6 and the slices cost
+    more than the entries themselves.
+    """
+    vector = np.zeros(STATE_SIZE)
+    vector[6] = vx_mps
+    vector[11] = vyaw_rps
+    cov = np.zeros((STATE_SIZE, STATE_SIZE))
+    cov.put(_WHEEL_DIAG, (var_vx, var_vx, 1e-6, 1e-6, 1e-6, var_vyaw))
+    return Measurement(t, vector, cov, _twist_mask(config_mask(config)), threshold, gate, source)
 
 
 # A rover whose motors are off, some time after they went off: every velocity and acceleration is zero.
@@ -471,6 +493,9 @@ class ImuSensor:
         self._direct = self._joint and params.mounting.is_identity and not params.differential \
             and not params.relative
         self._pose_mask = self._orientation.mask
+        # their bit sets, for merged() (a lookup keyed by the 15-tuple hashes it at every sample)
+        self._pose_bits = _mask_info(self._pose_mask)[0]
+        self._twist_bits = _mask_info(self._twist_cfg)[0]
         # what every acceleration sample needs of the (frozen) parameters, computed once
         self._mount_rot = params.mounting.rotation()
         self._accel_mask = (False,) * 12 + tuple(_rotate_mask(self._mount_rot, params.config[12:15]))
@@ -505,13 +530,12 @@ class ImuSensor:
         linear_acceleration_covariance: ArrayLike | None = None,
     ) -> list[Measurement]:
         """merge_measurements(measurements(...)): one joint measurement per sample when nothing is gated."""
-        kwargs = {"orientation_xyzw": orientation_xyzw, "orientation_covariance": orientation_covariance,
-                  "angular_velocity_rps": angular_velocity_rps,
-                  "angular_velocity_covariance": angular_velocity_covariance,
-                  "linear_acceleration_mps2": linear_acceleration_mps2,
-                  "linear_acceleration_covariance": linear_acceleration_covariance}
         if not self._direct:
-            return merge_measurements(self.measurements(t, state, **kwargs))
+            return merge_measurements(self.measurements(
+                t, state, orientation_xyzw=orientation_xyzw, orientation_covariance=orientation_covariance,
+                angular_velocity_rps=angular_velocity_rps, angular_velocity_covariance=angular_velocity_covariance,
+                linear_acceleration_mps2=linear_acceleration_mps2,
+                linear_acceleration_covariance=linear_acceleration_covariance))
         vector = np.zeros(STATE_SIZE)
         cov = np.zeros((STATE_SIZE, STATE_SIZE))
         bits = 0
@@ -522,12 +546,12 @@ class ImuSensor:
             if self._use_pose and orientation_covariance is not None:
                 vector[3:6] = _quat_rpy(orientation_xyzw)
                 _put_block(cov, _BLOCK_RPY, orientation_covariance)
-                bits |= _mask_info(self._pose_mask)[0]
+                bits |= self._pose_bits
         if self._use_twist and angular_velocity_rps is not None and not _absent(angular_velocity_covariance):
             assert angular_velocity_covariance is not None
             vector[9:12] = angular_velocity_rps
             _put_block(cov, _BLOCK_ANGULAR, angular_velocity_covariance)
-            bits |= _mask_info(self._twist_cfg)[0]
+            bits |= self._twist_bits
         if self._use_accel and linear_acceleration_mps2 is not None and not _absent(
             linear_acceleration_covariance
         ):
