@@ -1,18 +1,34 @@
-"""Simulator speed: the 5.5-minute thesis loop headless (goal: <= 20 s wall, a real-time factor >= 16.5)."""
+"""Simulator speed: the 5.5-minute thesis loop headless (goal: <= 20 s wall, a real-time factor >= 16.5), and
+the same loop through the daemon's nodes as `roverd sim --record` runs it, in CPU seconds, with and without the
+recording (the fixture of the slowest simulator tests)."""
 
 from __future__ import annotations
 
 import math
 import statistics
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
+from roverd import config
+from roverd.sim.headless import run_headless
 from roverd.sim.physics import SkidSteerPhysics
 from roverd.sim.rover import RoverParams
-from roverd.sim.scenarios import field_loop, run_scenario
+from roverd.sim.scenarios import field_loop, run_scenario, straight_line
 from roverd.sim.sensors import SensorReading
 from roverd.sim.world import load_world
+
+
+def headless_cpu_s(record: bool, quick: bool = False) -> float:
+    """CPU seconds of one headless run (the field loop; quick: a 20 m straight line), recorded or not."""
+    scenario = straight_line() if quick else field_loop()
+    cfg = config.load(None)
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.process_time()
+        run_headless(cfg, scenario, record=Path(tmp) / "run.mcap" if record else None)
+        return time.process_time() - t0
 
 
 def run(quick: bool = False) -> dict[str, float | int | str]:
@@ -48,7 +64,19 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         physics.step(0.3, 0.3)
     step_us = (time.perf_counter() - t0) / steps * 1e6
 
+    # The daemon's nodes on the same loop (odometry, drive, sonar, both fusion chains, the phone and Arduino
+    # conversions, the codecs), alternated so that a busy machine slows both alike; the first run compiles or
+    # loads the kernels, so it is not counted.
+    headless_cpu_s(record=False, quick=True)
+    recorded, unrecorded = [], []
+    for _ in range(repeats):
+        recorded.append(headless_cpu_s(record=True, quick=quick))
+        unrecorded.append(headless_cpu_s(record=False, quick=quick))
+
     return {
+        "headless_recorded_cpu_s": round(statistics.median(recorded), 2),
+        "headless_unrecorded_cpu_s": round(statistics.median(unrecorded), 2),
+        "headless_scenario": "straight_line" if quick else "field_loop",
         "loop_sim_s": scenario.duration_s,
         "loop_wall_s": round(wall, 3),
         "loop_real_time_factor": round(scenario.duration_s / wall, 1),

@@ -539,3 +539,16 @@ def test_a_new_game_reference_is_aligned_afresh_after_a_reset() -> None:
         assert len(headed) == 1 and headed[0].orientation_xyzw is not None
         assert math.degrees(abs(math.remainder(yaw_of(headed[0].orientation_xyzw) - math.radians(30.0),
                                                math.tau))) < 1e-6
+
+
+@settings(max_examples=200, deadline=None)
+@given(rpy=st.tuples(*[st.floats(-math.pi, math.pi)] * 3), xyz=st.tuples(*[st.floats(-100.0, 100.0)] * 3))
+def test_vector_to_base_is_the_mount_matrix_product_to_the_bit(
+    rpy: tuple[float, float, float], xyz: tuple[float, float, float]
+) -> None:
+    # vector_to_base multiplies Python floats; the reference is the same sum over the numpy matrix's entries
+    conv = ImuConverter(ImuConfig(mount=PhoneMount(rpy)))
+    m = matrix_from_quat(mount_rotation(PhoneMount(rpy)))
+    x, y, z = xyz
+    expected = tuple(float(m[i, 0] * x + m[i, 1] * y + m[i, 2] * z) for i in range(3))
+    assert repr(conv.vector_to_base(xyz)) == repr(expected)

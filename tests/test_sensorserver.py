@@ -505,3 +505,28 @@ def test_the_apps_game_rotation_vector_turned_north_by_its_magnetometer_gives_th
     assert (len(rv), len(game)) == (5, 4)
     diffs = [math.degrees(math.remainder(a - b, math.tau)) for a, b in zip(rv[1:], game, strict=True)]
     assert max(abs(d - 0.069) for d in diffs) < 0.005, diffs
+
+
+def _parsed(parse: Any, text: str) -> object:
+    """What a JSON parse gives: the value, or the exception's type and message."""
+    try:
+        return ("value", parse(text))
+    except Exception as exc:  # noqa: BLE001 - the exception itself is what is compared
+        return ("error", type(exc), str(exc))
+
+
+_json_texts = st.recursive(
+    st.none() | st.booleans() | st.floats(allow_nan=False) | st.integers() | st.text(max_size=5),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=4), inner, max_size=4),
+    max_leaves=12,
+).map(lambda v: json.dumps(v, separators=(",", ":")))
+
+
+@settings(max_examples=400, deadline=None)
+@given(body=_json_texts | st.text(max_size=40), before=st.sampled_from(["", " ", "\n", "x", "{"]),
+       after=st.sampled_from(["", " ", "}", "\t}", "]", "{}", " x"]))
+def test_the_json_fast_path_parses_as_the_decoder_does(body: str, before: str, after: str) -> None:
+    from roverd.protocol import sensorserver
+
+    text = before + body + after
+    assert _parsed(sensorserver._json_value, text) == _parsed(sensorserver._JSON.decode, text)

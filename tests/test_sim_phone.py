@@ -13,6 +13,8 @@ from typing import Any, TypeVar
 import aiohttp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from roverd.bus import Bus
@@ -22,7 +24,7 @@ from roverd.links.phone import PhoneLink
 from roverd.messages import ImuSample
 from roverd.protocol import sensorserver
 from roverd.protocol.sensorserver import LocationReading, SensorReading
-from roverd.sim.phone import PhoneTiming, SensorTimeline, SimPhone, SimPhoneParams
+from roverd.sim.phone import OrderedNormals, PhoneTiming, SensorTimeline, SimPhone, SimPhoneParams, _interpolate
 from roverd.sim.realtime import RealTimeRunner
 from roverd.sim.rover import RoverParams, SimRover, heading_from_rotation
 from roverd.sim.sensors import ImuReading
@@ -481,3 +483,51 @@ def test_a_phone_without_an_accelerometer_streams_the_rest_and_says_so(rover: Si
     assert (link["orientation_source"], link["problem"]) == (
         "rotation_vector", "phone has no accelerometer: using gyroscope and rotation vector "
                            "(no acceleration from the phone)")
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), block=st.integers(1, 300), jitter_s=st.floats(1e-6, 0.05))
+def test_blocked_jitter_draws_are_the_generators_draws_one_by_one(seed: int, block: int, jitter_s: float) -> None:
+    # SensorTimeline fetches its jitter in blocks; each value and its order must be what rng.normal(0, s)
+    # gives call by call, so seeded runs keep their events (the recorded field loop compares them all)
+    blocked = OrderedNormals(np.random.default_rng(seed), block=block)
+    one_by_one = np.random.default_rng(seed)
+    for _ in range(700):
+        assert 0.0 + jitter_s * blocked.next() == float(one_by_one.normal(0.0, jitter_s))
+
+
+def _interpolate_reference(a: ImuReading, b: ImuReading, t_s: float) -> ImuReading:
+    """The interpolation as generic vector code (sums and lerps by component): what _interpolate's written-out
+    arithmetic must equal to the bit."""
+    if abs(b.t_s - t_s) < 1e-6 or b.t_s <= a.t_s:
+        return b
+    if abs(a.t_s - t_s) < 1e-6:
+        return a
+    f = (t_s - a.t_s) / (b.t_s - a.t_s)
+
+    def lerp(u: tuple[float, ...], v: tuple[float, ...]) -> tuple[float, ...]:
+        return tuple(x + f * (y - x) for x, y in zip(u, v, strict=True))
+
+    qa, qb = a.rotation_xyzw, b.rotation_xyzw
+    sign = -1.0 if sum(x * y for x, y in zip(qa, qb, strict=True)) < 0 else 1.0
+    q = [x + f * (sign * y - x) for x, y in zip(qa, qb, strict=True)]
+    n = math.sqrt(sum(c * c for c in q))
+    return ImuReading(t_s, round(a.boot_ns + f * (b.boot_ns - a.boot_ns)), lerp(a.accel_mps2, b.accel_mps2),  # type: ignore[arg-type]
+                      lerp(a.gyro_rps, b.gyro_rps), (q[0] / n, q[1] / n, q[2] / n, q[3] / n),  # type: ignore[arg-type]
+                      a.heading_accuracy_rad + f * (b.heading_accuracy_rad - a.heading_accuracy_rad))
+
+
+_component = st.floats(-50.0, 50.0)
+_readings = st.builds(
+    ImuReading, t_s=st.floats(0.0, 100.0), boot_ns=st.integers(0, 10**12),
+    accel_mps2=st.tuples(_component, _component, _component), gyro_rps=st.tuples(_component, _component, _component),
+    rotation_xyzw=st.tuples(*[st.floats(-1.0, 1.0)] * 4).filter(lambda q: sum(c * c for c in q) > 1e-6),
+    heading_accuracy_rad=st.floats(0.0, 3.0))
+
+
+@settings(max_examples=300, deadline=None)
+@given(a=_readings, dt=st.floats(0.0, 0.1), f=st.floats(0.0, 1.0), b=_readings)
+def test_interpolation_equals_the_generic_form_to_the_bit(a: ImuReading, dt: float, f: float, b: ImuReading) -> None:
+    b = dataclasses.replace(b, t_s=a.t_s + dt)
+    t = a.t_s + f * dt
+    assert repr(_interpolate(a, b, t)) == repr(_interpolate_reference(a, b, t))  # repr: -0.0 is not 0.0

@@ -215,6 +215,9 @@ class ImuConverter:
         self._cfg = config
         q_bp = mount_rotation(config.mount)
         self._r_bp_m = matrix_from_quat(q_bp)
+        # The same matrix as Python floats, row by row, for vector_to_base (three readings out of four): the
+        # products and sums are the same IEEE double operations as on numpy scalars, without their overhead.
+        self._r_rows = tuple(tuple(float(v) for v in row) for row in self._r_bp_m)
         self._q_em = declination_rotation(config.declination_rad)
         self._q_pb = quat_conjugate(q_bp)
         v = config.angular_velocity_var_rps2
@@ -238,13 +241,9 @@ class ImuConverter:
 
     def vector_to_base(self, xyz: Sequence[float]) -> Vec3:
         """Phone-frame vector (any unit) -> the same vector in base_link."""
-        m = self._r_bp_m
+        (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = self._r_rows
         x, y, z = float(xyz[0]), float(xyz[1]), float(xyz[2])
-        return (
-            float(m[0, 0] * x + m[0, 1] * y + m[0, 2] * z),
-            float(m[1, 0] * x + m[1, 1] * y + m[1, 2] * z),
-            float(m[2, 0] * x + m[2, 1] * y + m[2, 2] * z),
-        )
+        return (m00 * x + m01 * y + m02 * z, m10 * x + m11 * y + m12 * z, m20 * x + m21 * y + m22 * z)
 
     def orientation_enu(self, rv_values: Sequence[float]) -> tuple[float, float, float, float]:
         """Android rotation vector -> base_link orientation in true-north ENU, quaternion (x, y, z, w)."""

@@ -235,6 +235,17 @@ def _reject_constant(name: str) -> float:
 _JSON = json.JSONDecoder(parse_constant=_reject_constant)
 
 
+def _json_value(text: str) -> object:
+    """_JSON.decode(text): the same value, or the same exception. The apps write no whitespace around the
+    object, and for such a text decode's two whitespace scans find nothing: raw_decode from 0 is what decode
+    calls, and a text it does not consume to the end is handed to decode itself (which then says why)."""
+    if text[:1] == "{" and text[-1:] == "}":
+        obj, end = _JSON.raw_decode(text)
+        if end == len(text):
+            return obj
+    return _JSON.decode(text)
+
+
 def _number(obj: dict[str, object], key: str) -> float:
     v = obj[key]
     if isinstance(v, bool):
@@ -297,7 +308,7 @@ def _parse(data: bytes | str) -> dict[str, object]:
         if len(text) * 4 > MAX_MESSAGE_BYTES and len(text.encode("utf-8", "surrogatepass")) > MAX_MESSAGE_BYTES:
             raise _Bad(RejectReason.TOO_LARGE, f"over {MAX_MESSAGE_BYTES} bytes")
     try:
-        obj = _JSON.decode(text)
+        obj = _json_value(text)
     except _Bad:
         raise
     except (ValueError, RecursionError) as exc:

@@ -66,6 +66,28 @@ _SHARED_JITTER = frozenset({"accelerometer", "gyroscope", "rotation_vector", "ma
                             "geomagnetic_rotation_vector"})
 
 
+class OrderedNormals:
+    """Standard normal draws from a numpy Generator in the order it makes them, fetched in blocks: one numpy
+    call per event costs more than the event's whole schedule. `standard_normal(n)` fills its array with the
+    same draws, in the same order, as n calls of `standard_normal()`, so a stream drawn only through this is
+    the one the calls would give (physics.NormalBuffer, which hands a block out from its end, is not)."""
+
+    def __init__(self, rng: np.random.Generator, block: int = 256) -> None:
+        self._rng = rng
+        self._block = block
+        self._buf: list[float] = []
+        self._i = 0
+
+    def next(self) -> float:
+        """The generator's next N(0, 1) draw."""
+        if self._i == len(self._buf):
+            self._buf = self._rng.standard_normal(self._block).tolist()
+            self._i = 0
+        z = self._buf[self._i]
+        self._i += 1
+        return z
+
+
 class SensorTimeline:
     """Turns the simulator's IMU readings into each sensor's own events: at its rate and phase, the values
     interpolated to its own time between the two readings around it, stamped with that time."""
@@ -78,6 +100,9 @@ class SensorTimeline:
         # one stream; every other sensor from a stream of its own, spawned from it, so that a sensor added to
         # the timing leaves the others' jitter (and every seeded run's IMU) as it was.
         self._rngs = {kind: rng.spawn(1)[0] for kind, _ in timing.offsets_s if kind not in _SHARED_JITTER}
+        # Every jitter draw of each stream goes through its buffer, so each stream's order is as drawn one by one.
+        self._shared_normals = OrderedNormals(rng)
+        self._normals = {kind: OrderedNormals(r) for kind, r in self._rngs.items()}
         self._period = 1.0 / timing.rate_hz
         self._due: dict[SensorKind, float] = {}
         self._n: dict[SensorKind, int] = {}
@@ -87,8 +112,9 @@ class SensorTimeline:
     def _schedule(self, kind: SensorKind, offset_s: float) -> None:
         n = self._n[kind]
         j = self.timing.jitter_s
-        rng = self._rngs.get(kind, self._rng)
-        e = min(max(float(rng.normal(0.0, j)), -self._period / 4), self._period / 4) if j > 0 else 0.0
+        normals = self._normals.get(kind, self._shared_normals)
+        # rng.normal(0.0, j) is computed as 0.0 + j * standard_normal(): the same number, drawn in blocks
+        e = min(max(0.0 + j * normals.next(), -self._period / 4), self._period / 4) if j > 0 else 0.0
         self._due[kind] = self._base + offset_s + n * self._period + e
 
     def events(self, r: ImuReading) -> list[tuple[SensorKind, ImuReading]]:
@@ -120,20 +146,22 @@ def _interpolate(a: ImuReading, b: ImuReading, t_s: float) -> ImuReading:
     if abs(a.t_s - t_s) < 1e-6:
         return a
     f = (t_s - a.t_s) / (b.t_s - a.t_s)
-
-    def lerp3(u: tuple[float, float, float], v: tuple[float, float, float]) -> tuple[float, float, float]:
-        return (u[0] + f * (v[0] - u[0]), u[1] + f * (v[1] - u[1]), u[2] + f * (v[2] - u[2]))
-
-    qa, qb = a.rotation_xyzw, b.rotation_xyzw
-    sign = -1.0 if sum(x * y for x, y in zip(qa, qb, strict=True)) < 0 else 1.0
-    q = [x + f * (sign * y - x) for x, y in zip(qa, qb, strict=True)]
-    n = math.sqrt(sum(c * c for c in q))
+    # Written out term by term (~150 events a second): the same operations, in the same order, as a generic
+    # lerp of each vector and sums over the quaternion's components would do.
+    ua, va = a.accel_mps2, b.accel_mps2
+    ug, vg = a.gyro_rps, b.gyro_rps
+    ax, ay, az, aw = a.rotation_xyzw
+    bx, by, bz, bw = b.rotation_xyzw
+    sign = -1.0 if ax * bx + ay * by + az * bz + aw * bw < 0 else 1.0
+    qx, qy, qz, qw = ax + f * (sign * bx - ax), ay + f * (sign * by - ay), az + f * (sign * bz - az), aw + f * (
+        sign * bw - aw)
+    n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
     return ImuReading(
         t_s=t_s,
         boot_ns=round(a.boot_ns + f * (b.boot_ns - a.boot_ns)),
-        accel_mps2=lerp3(a.accel_mps2, b.accel_mps2),
-        gyro_rps=lerp3(a.gyro_rps, b.gyro_rps),
-        rotation_xyzw=(q[0] / n, q[1] / n, q[2] / n, q[3] / n),
+        accel_mps2=(ua[0] + f * (va[0] - ua[0]), ua[1] + f * (va[1] - ua[1]), ua[2] + f * (va[2] - ua[2])),
+        gyro_rps=(ug[0] + f * (vg[0] - ug[0]), ug[1] + f * (vg[1] - ug[1]), ug[2] + f * (vg[2] - ug[2])),
+        rotation_xyzw=(qx / n, qy / n, qz / n, qw / n),
         heading_accuracy_rad=a.heading_accuracy_rad + f * (b.heading_accuracy_rad - a.heading_accuracy_rad),
     )
 
