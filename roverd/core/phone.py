@@ -426,11 +426,18 @@ class ImuConverter:
     def _window(self, part: str, g: _Group) -> float:
         # Pair within the shortest period among the readings involved: a reading joins the moment of a
         # faster sensor only if it is that sensor's nearest reading.
-        periods = [self._period.get(p) for p in (part, *g.parts)]
-        known = [p for p in periods if p is not None]
-        if len(known) < len(periods):
+        # (Runs for every open sample at every reading: a loop, not lists.)
+        period = self._period
+        shortest = period.get(part)
+        if shortest is None:
             return self._cfg.group_window_s
-        return min(self._cfg.max_pair_s, max(self._cfg.group_window_s, 0.999 * min(known)))
+        for p in g.parts:
+            v = period.get(p)
+            if v is None:
+                return self._cfg.group_window_s
+            if v < shortest:
+                shortest = v
+        return min(self._cfg.max_pair_s, max(self._cfg.group_window_s, 0.999 * shortest))
 
     def _group(self, t: float, device_t_s: float, part: str) -> _Group:
         key = device_t_s if math.isfinite(device_t_s) else t
