@@ -280,6 +280,37 @@ def test_written_file_is_read_by_mcap_library_and_validates(tmp_path: Path) -> N
     assert report.duration_s == pytest.approx(999 / 200.0)
 
 
+def test_a_batch_written_with_its_publication_readings_is_the_same_file(tmp_path: Path) -> None:
+    # The headless recorder keeps messages with the clock's reading at publication and writes them in batches:
+    # the writer must then close its chunks where it would have writing each one as it came.
+    from roverd.clock import VirtualClock
+
+    stream = _stream(1500)
+    settings = WriterSettings(chunk_size_bytes=1 << 20, flush_interval_s=0.5)  # chunks close on the clock
+
+    def record(path: Path, batched: bool) -> bytes:
+        clock = VirtualClock(start_s=stream[0][1].t)
+        w = McapLogWriter(path, settings, topics=topics.ALL, clock=clock, wall_clock=lambda: 1.8e9)
+        kept = []
+        for topic, msg in stream:
+            clock.advance_to(msg.t)
+            if batched:
+                kept.append((topic, msg, clock.now()))
+            else:
+                w.write(topic, msg)
+        clock.advance_to(clock.now() + 10.0)  # the batch is written long after
+        for topic, msg, now in kept:
+            w.write(topic, msg, now)
+        w.close()
+        return path.read_bytes()
+
+    live, batched = record(tmp_path / "live.mcap", False), record(tmp_path / "batched.mcap", True)
+    with open(tmp_path / "live.mcap", "rb") as fp:
+        summary = make_reader(fp).get_summary()
+    assert summary is not None and len(summary.chunk_indexes) >= 10  # 7.5 s of messages, a chunk per 0.5 s
+    assert batched == live
+
+
 def test_metadata_holds_wall_clock_anchor_and_config(tmp_path: Path) -> None:
     before_wall, before_mono = time.time(), time.monotonic()
     _write(tmp_path / "a.mcap", _stream(10))

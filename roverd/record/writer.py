@@ -228,8 +228,9 @@ class McapLogWriter:
 
     # --- writing ---
 
-    def write(self, topic: str, msg: Any) -> None:
-        """Append one message published on topic (log time = msg.t); rotates and flushes when due."""
+    def write(self, topic: str, msg: Any, now: float | None = None) -> None:
+        """Append one message published on topic (log time = msg.t); rotates and flushes when due. `now`: the
+        clock's reading when it was published, for a caller that writes a batch later (default: the clock's)."""
         if self._closed:
             raise RuntimeError("writer is closed")
         data = codec(type(msg)).encode(msg)
@@ -248,7 +249,7 @@ class McapLogWriter:
         self._mcap.add_message(channel_id=ch.channel_id, log_time=ns, publish_time=ns, data=data, sequence=ch.sequence)
         ch.sequence = (ch.sequence + 1) & 0xFFFFFFFF
         self.messages += 1
-        self.maybe_flush()
+        self.maybe_flush(now)
 
     def _due_for_rotation(self, t: float) -> bool:
         s = self.settings
@@ -259,11 +260,14 @@ class McapLogWriter:
             return self._fp.tell() >= s.rotate_mb * 1e6
         return False
 
-    def maybe_flush(self) -> bool:
-        """Close the open chunk and hand it to the OS if flush_interval_s has passed; True if it flushed."""
-        if self._mcap is None or self._clock.now() - self._last_flush_s < self.settings.flush_interval_s:
+    def maybe_flush(self, now: float | None = None) -> bool:
+        """Close the open chunk and hand it to the OS if flush_interval_s has passed by `now` (default: the
+        clock's reading); True if it flushed."""
+        if now is None:
+            now = self._clock.now()
+        if self._mcap is None or now - self._last_flush_s < self.settings.flush_interval_s:
             return False
-        self._flush_now()
+        self._flush_now(now)
         return True
 
     def flush(self) -> None:
@@ -271,12 +275,12 @@ class McapLogWriter:
         if self._mcap is not None:
             self._flush_now()
 
-    def _flush_now(self) -> None:
+    def _flush_now(self, now: float | None = None) -> None:
         assert self._mcap is not None and self._fp is not None
         self._mcap.flush()  # type: ignore[no-untyped-call]  # finishes the chunk in progress and flushes the stream
         if self.settings.fsync:
             os.fsync(self._fp.fileno())
-        self._last_flush_s = self._clock.now()
+        self._last_flush_s = self._clock.now() if now is None else now
 
     @property
     def bytes_written(self) -> int:
