@@ -138,46 +138,6 @@ def test_round_trip_with_nan_and_inf_is_valid_json(msg_type: type, data: st.Data
     assert same(schema.decode_as(msg_type, encoded), msg)
 
 
-def _loosely(tp: Any, finite: bool) -> st.SearchStrategy[Any]:
-    """A field's value as callers may pass it: of its annotation, or an int, bool, numpy scalar or None where
-    a float or int is declared (which the encoder converts, or refuses)."""
-    import numpy as np
-
-    plain = _strategy(tp, finite)
-    if tp is float:
-        return st.one_of(plain, st.integers(-5, 5), st.booleans(), plain.map(np.float64), st.none())
-    if tp is int:
-        return st.one_of(plain, st.booleans(), st.integers(-5, 5).map(np.int64), st.none())
-    origin, args = typing.get_origin(tp), typing.get_args(tp)
-    if origin is tuple and not (len(args) == 2 and args[1] is Ellipsis):
-        return st.one_of(plain, st.tuples(*[_loosely(a, finite) for a in args]))
-    return plain
-
-
-@pytest.mark.parametrize("msg_type", MESSAGE_TYPES, ids=lambda tp: tp.__name__)
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(data=st.data())
-def test_encode_fast_path_equals_the_general_path(msg_type: type, data: st.DataObject) -> None:
-    """`encode` takes a fast path for messages of exact types; its bytes (or its error) are the general path's.
-    Flat types keep their own json.dumps path, which may write a bool or a numpy scalar as json does."""
-    finite = data.draw(st.booleans())
-    hints = typing.get_type_hints(msg_type)
-    fields = {f.name: _loosely(hints[f.name], finite) for f in dataclasses.fields(msg_type)}
-    msg = data.draw(st.builds(msg_type, **fields))
-    codec = schema.codec(msg_type)
-    try:
-        expected: Any = codec.encode_general(msg)
-    except (TypeError, ValueError) as exc:
-        expected = type(exc)
-    try:
-        got: Any = codec.encode(msg)
-    except (TypeError, ValueError) as exc:
-        got = type(exc)
-    if codec._flat and expected != got:
-        return  # the flat path writes what json.dumps writes of the values as they are (checked elsewhere)
-    assert got == expected
-
-
 def test_nonfinite_values_are_listed_by_pointer_and_left_out() -> None:
     scan = SonarScan(t=1.0, points=((0.1, math.inf, 2.0), (0.2, 1.5, 2.1)))
     obj = strict_json(schema.encode(scan))

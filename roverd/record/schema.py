@@ -55,15 +55,10 @@ class _Missing:
 _GONE = _Missing()
 _JSON = json.JSONDecoder()
 # What json.dumps(obj, allow_nan=False, separators=(",", ":")) builds on every call, built once: the encoder
-# keeps no state between calls, so its output is the same and ~130k messages a run skip the construction.
+# keeps no state between calls, so its output is the same, without the construction per message.
 _ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
 Side = dict[str, Any]
 Encoder = Callable[[Any, str, Side], Any]
-Fast = Callable[[Any], Any]  # value -> JSON value in the common case; raises _NotCommon otherwise
-
-
-class _NotCommon(Exception):
-    """A value the fast encoder leaves to the general one (a type other than the exact one declared)."""
 Decoder = Callable[[Any, Mapping[str, Any], str], Any]
 
 
@@ -111,11 +106,6 @@ class _Node:
     scalar: str | None = None  # "float" | "int" | "str" | "bool" for scalar nodes
     flat: bool = False  # an array of scalars (encodable with json.dumps as is, when finite)
     optional: bool = False  # left out when None
-    # The common case of `encode`, without the pointer and side-table bookkeeping: the value of the exact
-    # declared types (float, int, str, bool, tuples of them) as the JSON value `encode` gives, None left out
-    # by the caller. A non-finite float is passed through for the JSON encoder to refuse (allow_nan=False), so
-    # that only finite messages take this path; anything else raises _NotCommon.
-    fast: Fast | None = None
 
 
 def _float_node() -> _Node:
@@ -133,12 +123,7 @@ def _float_node() -> _Node:
             return _from_token(_side_get(side, ptr), ptr)
         return _number(v, ptr)
 
-    def fast(v: Any) -> Any:
-        if type(v) is not float:
-            raise _NotCommon
-        return v
-
-    return _Node({"type": "number"}, enc, dec, can_be_gone=True, scalar="float", fast=fast)
+    return _Node({"type": "number"}, enc, dec, can_be_gone=True, scalar="float")
 
 
 def _plain_node(py: type, json_type: str, name: str, enum: tuple[Any, ...] | None = None) -> _Node:
@@ -156,15 +141,10 @@ def _plain_node(py: type, json_type: str, name: str, enum: tuple[Any, ...] | Non
             raise ValueError(f"{ptr}: {v!r} is not one of {sorted(allowed)}")
         return v
 
-    def fast(v: Any) -> Any:
-        if type(v) is not py:  # a bool in an int field, an enum, a numpy scalar: py(v) in `enc`
-            raise _NotCommon
-        return v
-
     schema: dict[str, Any] = {"type": json_type}
     if enum is not None:
         schema["enum"] = list(enum)
-    return _Node(schema, enc, dec, can_be_gone=False, scalar=name, fast=fast)
+    return _Node(schema, enc, dec, can_be_gone=False, scalar=name)
 
 
 def _scalar_node(tp: Any) -> _Node | None:
@@ -218,18 +198,13 @@ def _array_node(item: _Node, length: int | None, description: str | None = None)
             return tuple(v)  # the common case, several times faster than converting item by item
         return tuple(conv(x, ptr) for x in v)
 
-    item_fast = _fast_of(item)
-
-    def fast(v: Any) -> Any:
-        return [item_fast(x) for x in v]
-
     schema: dict[str, Any] = {"type": "array", "items": item.schema}
     if length is not None:
         schema["minItems"] = length
         schema["maxItems"] = length
     if description:
         schema["description"] = description
-    return _Node(schema, enc, dec, can_be_gone=is_float, flat=True, fast=fast)
+    return _Node(schema, enc, dec, can_be_gone=is_float, flat=True)
 
 
 def _matrix_node(item: _Node, rows: int, cols: int) -> _Node:
@@ -243,12 +218,7 @@ def _matrix_node(item: _Node, rows: int, cols: int) -> _Node:
         values = flat.decode(v, side, ptr)
         return tuple(values[r * cols : (r + 1) * cols] for r in range(rows))
 
-    flat_fast = _fast_of(flat)
-
-    def fast(v: Any) -> Any:
-        return flat_fast([x for row in v for x in row])
-
-    return _Node(flat.schema, enc, dec, can_be_gone=flat.can_be_gone, fast=fast)
+    return _Node(flat.schema, enc, dec, can_be_gone=flat.can_be_gone)
 
 
 def _object_node(items: list[_Node]) -> _Node:
@@ -271,27 +241,13 @@ def _object_node(items: list[_Node]) -> _Node:
         pairs = zip(keys, items, strict=True)
         return tuple(node.decode(v.get(key, _GONE), side, f"{ptr}/{key}") for key, node in pairs)
 
-    fast_items = [(key, _fast_of(node), node.optional) for key, node in zip(keys, items, strict=True)]
-
-    def fast(v: Any) -> Any:
-        if len(v) != len(fast_items):
-            raise _NotCommon  # `enc` raises the ValueError
-        out = {}
-        for (key, f, optional), x in zip(fast_items, v, strict=True):
-            if x is None:
-                if not optional:
-                    raise _NotCommon  # `enc` raises
-                continue  # left out, as `enc` does
-            out[key] = f(x)
-        return out
-
     schema = {
         "type": "object",
         "properties": {key: node.schema for key, node in zip(keys, items, strict=True)},
         "required": [key for key, node in zip(keys, items, strict=True) if not node.can_be_gone],
         "additionalProperties": False,
     }
-    return _Node(schema, enc, dec, can_be_gone=False, fast=fast)
+    return _Node(schema, enc, dec, can_be_gone=False)
 
 
 def _object_array_node(item: _Node) -> _Node:
@@ -305,12 +261,7 @@ def _object_array_node(item: _Node) -> _Node:
             raise ValueError(f"{ptr}: expected an array, got {v!r}")
         return tuple(item.decode(x, side, f"{ptr}/{i}") for i, x in enumerate(v))
 
-    item_fast = _fast_of(item)
-
-    def fast(v: Any) -> Any:
-        return [item_fast(x) for x in v]
-
-    return _Node({"type": "array", "items": item.schema}, enc, dec, can_be_gone=False, fast=fast)
+    return _Node({"type": "array", "items": item.schema}, enc, dec, can_be_gone=False)
 
 
 def _optional_node(inner: _Node) -> _Node:
@@ -322,13 +273,7 @@ def _optional_node(inner: _Node) -> _Node:
             return None
         return inner.decode(v, side, ptr)
 
-    # None is left out by the caller (the message or the enclosing object), so `fast` is the inner one's.
-    return _Node(inner.schema, enc, dec, can_be_gone=True, optional=True, fast=inner.fast)
-
-
-def _fast_of(node: _Node) -> Fast:
-    assert node.fast is not None  # every node kind defines one
-    return node.fast
+    return _Node(inner.schema, enc, dec, can_be_gone=True, optional=True)
 
 
 def _homogeneous_scalar(args: tuple[Any, ...]) -> bool:
@@ -389,7 +334,6 @@ class MessageCodec:
         self._names = [name for name, *_ in self._fields]
         # Flat types (scalars and arrays of scalars only) take json.dumps directly unless a value is non-finite.
         self._flat = all(node.scalar is not None or node.flat for _, node, _, _ in self._fields)
-        self._fast_fields = [(name, _fast_of(node), node.optional) for name, node, _, _ in self._fields]
         self.schema = self._make_schema()
         self.schema_bytes = json.dumps(self.schema, separators=(",", ":")).encode()
         fast = _fast_decoder(msg_type, hints, fields, self.decode_general)
@@ -444,28 +388,6 @@ class MessageCodec:
                 return _ENCODER.encode({name: getattr(msg, name) for name in self._names}).encode()
             except (ValueError, TypeError):
                 pass  # a non-finite float or a numpy scalar: take the general path
-        else:
-            try:
-                return _ENCODER.encode(self._common(msg)).encode()
-            except (_NotCommon, ValueError):
-                pass  # a non-finite float, a value of another type: the general path decides
-        return self.encode_general(msg)
-
-    def _common(self, msg: Any) -> dict[str, Any]:
-        """The object `encode_general` builds, for a message whose values are all of their declared types
-        (finite floats are checked by the JSON encoder after): several times faster for the nested types."""
-        out: dict[str, Any] = {}
-        for name, f, optional in self._fast_fields:
-            v = getattr(msg, name)
-            if v is None:
-                if not optional:
-                    raise _NotCommon
-                continue
-            out[name] = f(v)
-        return out
-
-    def encode_general(self, msg: Any) -> bytes:
-        """`encode` without the fast paths (the reference they must equal)."""
         side: Side = {}
         out: dict[str, Any] = {}
         for name, node, ptr, _ in self._fields:
