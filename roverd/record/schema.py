@@ -54,6 +54,9 @@ class _Missing:
 
 _GONE = _Missing()
 _JSON = json.JSONDecoder()
+# What json.dumps(obj, allow_nan=False, separators=(",", ":")) builds on every call, built once: the encoder
+# keeps no state between calls, so its output is the same, without the construction per message.
+_ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
 Side = dict[str, Any]
 Encoder = Callable[[Any, str, Side], Any]
 Decoder = Callable[[Any, Mapping[str, Any], str], Any]
@@ -382,9 +385,7 @@ class MessageCodec:
             raise TypeError(f"expected {self.msg_type.__name__}, got {type(msg).__name__}")
         if self._flat:
             try:
-                return json.dumps(
-                    {name: getattr(msg, name) for name in self._names}, allow_nan=False, separators=(",", ":")
-                ).encode()
+                return _ENCODER.encode({name: getattr(msg, name) for name in self._names}).encode()
             except (ValueError, TypeError):
                 pass  # a non-finite float or a numpy scalar: take the general path
         side: Side = {}
@@ -395,7 +396,7 @@ class MessageCodec:
                 out[name] = v
         if side:
             out[NONFINITE_KEY] = side
-        return json.dumps(out, allow_nan=False, separators=(",", ":")).encode()
+        return _ENCODER.encode(out).encode()
 
     def decode_obj(self, obj: Any) -> Any:
         """A message from parsed JSON; ValueError when it does not fit the type."""
