@@ -15,12 +15,14 @@ import pytest
 
 from roverd import config as config_mod
 from roverd import params
+from roverd.bus import Bus
 from roverd.messages import FusedState
 from roverd.nodes.fusion import build_engines
 from roverd.nodes.odometry import RawOdometry, to_message
 from roverd.record.reader import ReadReport, log_span_s, read_log, read_metadata
 from roverd.replay import RAW_TOPICS, ReplayResult, replay
-from roverd.sim.headless import HeadlessRun
+from roverd.sim.headless import HeadlessRun, run_headless
+from roverd.sim.scenarios import straight_line
 from roverd.topics import FUSION_LOCAL
 from tests.helpers.mcap_check import check_with_mcap_library
 from tests.helpers.shared_runs import short_drive_recording
@@ -44,6 +46,27 @@ def test_every_topic_of_a_headless_recording_is_on_the_one_virtual_clock(recorde
     # what the file claims: a 63 s log (its summary), its clock anchor taken on the same clock at the start
     assert log_span_s(path) == pytest.approx(run.duration_s, abs=0.1)
     assert float(read_metadata(path)["monotonic_s"]) == pytest.approx(0.0, abs=0.01)
+
+
+def test_an_interrupted_headless_recording_keeps_everything_published_and_is_closed(tmp_path: Path) -> None:
+    # Ctrl-C 20 s into `roverd sim --record`: the recorder writes in batches, and what it kept is written and
+    # the file closed (its summary written) on the way out, so nothing published before the interruption is lost.
+    published: list[float] = []
+
+    def interrupt(t: float) -> None:
+        if t >= 20.0:
+            raise KeyboardInterrupt
+
+    def watch(bus: Bus) -> None:
+        bus.get(FUSION_LOCAL).listen("test", lambda m: published.append(m.t))
+
+    path = tmp_path / "cut.mcap"
+    with pytest.raises(KeyboardInterrupt):
+        run_headless(config_mod.load(None, env={}), straight_line(30.0), record=path, progress=interrupt, watch=watch)
+    report = ReadReport()
+    read = [msg.t for topic, msg in read_log(path, report=report) if topic == FUSION_LOCAL.name]
+    assert not report.recovered and not report.truncated  # closed: read through its summary, undamaged
+    assert len(published) > 500 and read == published  # every estimate of the 20 s, none more
 
 
 def test_two_replays_are_identical(recorded: tuple[HeadlessRun, Path]) -> None:

@@ -237,80 +237,83 @@ def run_headless(cfg: Config, scenario: Scenario, record: str | Path | None = No
     yaw_ref = tr0.yaw_rad
     t_prev = rover.t_s
     end = scenario.duration_s + END_HOLD_S
-    while rover.t_s < end:
-        readings = rover.step()
-        clock.advance_to(rover.t_s)
-        if progress is not None:
-            progress(rover.t_s)
-        t = clock.now()
-        yaw_ref += scenario.request(t_prev)[1] * (t - t_prev) if t_prev < scenario.duration_s else 0.0
-        t_prev = t
-        if not booted:
-            booted = True
-            connect(t, wire.RESET_POWER_ON)
-        if silence is not None:
-            if rover.motors != (0.0, 0.0) and t - last_motor_s >= motor_timeout_s - 1e-9:
-                rover.set_motors(0.0, 0.0)  # the firmware's watchdog: no MOTOR frame for motor_timeout_ms
-            quiet = silence.silent("arduino", t)
-            if quiet and not link_down and t - silence.start_s >= cfg.arduino.stale_timeout_s:
-                link_down = arduino.link_lost(t)  # the link's silence timeout ends the session
-            elif link_down and not quiet:
-                link_down = False
-                if silence.reset:  # the rebooted board's HELLO; else the one answering the link's HELLO_REQUEST
-                    count_offset = rover.encoder_counts()
-                connect(t, wire.RESET_POWER_ON if silence.reset else 0)
-            readings = [r for r in readings if not (
-                silence.silent("arduino", t) and isinstance(r, EncoderReading | SonarReading)
-                or silence.silent("phone", t) and isinstance(r, GpsReading))]
-        phone_quiet = silence is not None and silence.silent("phone", t)
-        for r in readings:
-            if isinstance(r, EncoderReading):
-                left, right = wrap_int32(r.left_ticks - count_offset[0]), wrap_int32(r.right_ticks - count_offset[1])
-                receive(wire.Encoders(int(t * 1000) & 0xFFFFFFFF, left, right, 0), t)
-                odometry.pump()
-            elif isinstance(r, SonarReading):
-                left, right = wrap_int32(r.left_ticks - count_offset[0]), wrap_int32(r.right_ticks - count_offset[1])
-                receive(wire.Sonar(int(t * 1000) & 0xFFFFFFFF, r.angle_deg, r.echo_us, left, right), t)
-                sonar.pump()
-            elif isinstance(r, ImuReading):
-                events = timeline.events(r)  # the phone's sensors sample on through a silence, and what the
-                if phone_quiet:  # phone does not send is lost, not sent when it speaks again
-                    continue
-                for kind, ev in events:
-                    if kind not in phone.imu_kinds:  # what the link asks the phone for
+    try:
+        while rover.t_s < end:
+            readings = rover.step()
+            clock.advance_to(rover.t_s)
+            if progress is not None:
+                progress(rover.t_s)
+            t = clock.now()
+            yaw_ref += scenario.request(t_prev)[1] * (t - t_prev) if t_prev < scenario.duration_s else 0.0
+            t_prev = t
+            if not booted:
+                booted = True
+                connect(t, wire.RESET_POWER_ON)
+            if silence is not None:
+                if rover.motors != (0.0, 0.0) and t - last_motor_s >= motor_timeout_s - 1e-9:
+                    rover.set_motors(0.0, 0.0)  # the firmware's watchdog: no MOTOR frame for motor_timeout_ms
+                quiet = silence.silent("arduino", t)
+                if quiet and not link_down and t - silence.start_s >= cfg.arduino.stale_timeout_s:
+                    link_down = arduino.link_lost(t)  # the link's silence timeout ends the session
+                elif link_down and not quiet:
+                    link_down = False
+                    if silence.reset:  # the rebooted board's HELLO; else the one answering the link's HELLO_REQUEST
+                        count_offset = rover.encoder_counts()
+                    connect(t, wire.RESET_POWER_ON if silence.reset else 0)
+                readings = [r for r in readings if not (
+                    silence.silent("arduino", t) and isinstance(r, EncoderReading | SonarReading)
+                    or silence.silent("phone", t) and isinstance(r, GpsReading))]
+            phone_quiet = silence is not None and silence.silent("phone", t)
+            for r in readings:
+                if isinstance(r, EncoderReading):
+                    left = wrap_int32(r.left_ticks - count_offset[0])
+                    right = wrap_int32(r.right_ticks - count_offset[1])
+                    receive(wire.Encoders(int(t * 1000) & 0xFFFFFFFF, left, right, 0), t)
+                    odometry.pump()
+                elif isinstance(r, SonarReading):
+                    left = wrap_int32(r.left_ticks - count_offset[0])
+                    right = wrap_int32(r.right_ticks - count_offset[1])
+                    receive(wire.Sonar(int(t * 1000) & 0xFFFFFFFF, r.angle_deg, r.echo_us, left, right), t)
+                    sonar.pump()
+                elif isinstance(r, ImuReading):
+                    events = timeline.events(r)  # the phone's sensors sample on through a silence, and what the
+                    if phone_quiet:  # phone does not send is lost, not sent when it speaks again
                         continue
-                    text = sensorserver.encode_sensor_event(imu_event(kind, ev), multi=True)
-                    reading = imu_decoder.feed(text)
+                    for kind, ev in events:
+                        if kind not in phone.imu_kinds:  # what the link asks the phone for
+                            continue
+                        text = sensorserver.encode_sensor_event(imu_event(kind, ev), multi=True)
+                        reading = imu_decoder.feed(text)
+                        if reading is not None:
+                            phone.on_reading(reading, t)
+                elif isinstance(r, GpsReading):
+                    reading = gps_decoder.feed(sensorserver.encode_location(location_of(r)))
                     if reading is not None:
                         phone.on_reading(reading, t)
-            elif isinstance(r, GpsReading):
-                reading = gps_decoder.feed(sensorserver.encode_location(location_of(r)))
-                if reading is not None:
-                    phone.on_reading(reading, t)
-        if flush_s.due(t):
-            phone.flush_if_idle(t)
-        if cmd_s.due(t):
-            v, w = scenario.request(t) if t < scenario.duration_s else (0.0, 0.0)
-            truth = rover.truth()
-            if t < scenario.duration_s:
-                w += HEADING_GAIN * math.remainder(yaw_ref - truth.yaw_rad, 2 * math.pi)
-            cmd_topic.publish(CmdVel(t=t, linear_mps=v, angular_rps=w, source="sim"))
-        if drive_s.due(t):
-            drive.step(t)
-        if fusion_s.due(t):
-            fusion.step(t)
-        if truth_s.due(t):
-            truth_topic.publish(rover.truth().to_message(t))
-        if speed is not None:
-            ahead = t / speed - (time.perf_counter() - started)
-            if ahead > 0.01:
-                time.sleep(ahead)  # paced on purpose: this runs outside any event loop
+            if flush_s.due(t):
+                phone.flush_if_idle(t)
+            if cmd_s.due(t):
+                v, w = scenario.request(t) if t < scenario.duration_s else (0.0, 0.0)
+                truth = rover.truth()
+                if t < scenario.duration_s:
+                    w += HEADING_GAIN * math.remainder(yaw_ref - truth.yaw_rad, 2 * math.pi)
+                cmd_topic.publish(CmdVel(t=t, linear_mps=v, angular_rps=w, source="sim"))
+            if drive_s.due(t):
+                drive.step(t)
+            if fusion_s.due(t):
+                fusion.step(t)
+            if truth_s.due(t):
+                truth_topic.publish(rover.truth().to_message(t))
+            if speed is not None:
+                ahead = t / speed - (time.perf_counter() - started)
+                if ahead > 0.01:
+                    time.sleep(ahead)  # paced on purpose: this runs outside any event loop
+    finally:
+        if recording is not None:  # a failed or interrupted run too: what was published is written, the file closed
+            recording.write_kept()
+            recording.writer.close()
     trN = rover.truth()
-    files: list[Path] = []
-    if recording is not None:
-        recording.write_kept()
-        recording.writer.close()
-        files = list(recording.writer.paths)
+    files = list(recording.writer.paths) if recording is not None else []
     return HeadlessRun(
         scenario=scenario.name, duration_s=rover.t_s, wall_s=time.perf_counter() - started,
         truth_start=(tr0.x_m, tr0.y_m, tr0.yaw_rad), truth_end=(trN.x_m, trN.y_m, trN.yaw_rad),
