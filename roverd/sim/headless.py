@@ -119,25 +119,29 @@ class _Schedule:
 
 class _BatchedRecording:
     """The recorder of a headless run: each message, with the clock's reading when it was published, is kept
-    and written in batches. Encoding and chunking thousands of messages in a row costs less than one at a
-    time between the nodes' work (the field loop's 126k messages: ~5.7 s of CPU instead of ~8.2 s), and the
-    writer, given the same messages in the same order with the same readings, writes the same file: chunks
-    close where they would have. Messages are frozen dataclasses, so a kept one is what was published."""
+    and written in batches. Encoding and chunking a run of messages in a row costs less than one at a time
+    between the nodes' work, and the writer, given the same messages in the same order with the same readings,
+    writes the same file: chunks close where they would have. Messages are frozen dataclasses, so a kept one
+    is what was published. A batch spans at most half the writer's flush interval of the run's time, so a
+    `kill -9` loses at most 1.5 flush intervals (the kept batch and the writer's open chunk), as the writer
+    promises for a live recording within one."""
 
-    BATCH = 4096
+    BATCH = 4096  # at most this many messages kept, whatever their span
 
     def __init__(self, writer: McapLogWriter, clock: VirtualClock) -> None:
         self.writer = writer
         self._clock = clock
         self._kept: list[tuple[str, Any, float]] = []
+        self._span_s = writer.settings.flush_interval_s / 2.0
 
     def listener(self, topic: str) -> Callable[[Any], None]:
         """The bus listener that keeps what `topic` publishes."""
         kept, clock = self._kept, self._clock
 
         def keep(msg: Any) -> None:
-            kept.append((topic, msg, clock.now()))
-            if len(kept) >= self.BATCH:
+            now = clock.now()
+            kept.append((topic, msg, now))
+            if len(kept) >= self.BATCH or now - kept[0][2] >= self._span_s:
                 self.write_kept()
 
         return keep
