@@ -4,12 +4,12 @@ robot_localization's Jackal bag (61 s) through etc/jackal-bag.toml (its own 3D t
 2D and odometry-only variants), and each configuration alone in-process.
 
 For both logs `roverd replay` runs from the shell as a user runs it: the wall time of the whole process
-(interpreter start, imports, numba's kernels from its cache, reading, fusion, output) and its CPU time (user +
+(interpreter start, imports, the compiled kernels, reading, fusion, output) and its CPU time (user +
 system, the forked workers' included), which load on a shared machine inflates less; the 1-minute load
-average is reported beside them. Where a fresh process spends it: `import roverd.replay`, numba and the
-compiled kernels (loaded from numba's cache in roverd/core/__pycache__: a fresh checkout compiles them on its
-first replay, ~10 s, so the bench replays once before it measures), reading and decoding the log, and the
-fusion (one process: the rest).
+average is reported beside them. Where a fresh process spends it: `import roverd.replay`, the compiled
+kernels (the modules `make kernels` builds ahead of time; a kernel not built comes from numba's cache in
+roverd/core/__pycache__, which a fresh checkout fills on its first replay, ~10 s, so the bench replays once
+before it measures), reading and decoding the log, and the fusion (one process: the rest).
 """
 
 from __future__ import annotations
@@ -55,7 +55,8 @@ def _shell_replay(argv: list[str], repeats: int) -> tuple[float, float]:
     return _shell(["-m", "roverd", "replay", *argv], repeats)
 
 
-# A fresh process up to the replay: the imports, then numba and the kernels the configurations need.
+# A fresh process up to the replay: the imports, then the kernels the configurations need (the modules built
+# ahead of time, or numba and its cached JIT for a kernel not built).
 _KERNELS = """
 import sys, time
 from roverd import config
@@ -67,14 +68,14 @@ print(time.process_time() - t)
 
 
 def start_up(config_path: Path | None, repeats: int) -> dict[str, float]:
-    """CPU s of a fresh process's `import roverd.replay` and of loading numba and the kernels, medians."""
+    """CPU s of a fresh process's `import roverd.replay` and of loading the kernels, medians."""
     _, imports = _shell(["-c", "import roverd.cli, roverd.replay"], repeats)
     kernels = []
     for _ in range(repeats):
         proc = subprocess.run([sys.executable, "-c", _KERNELS, *([str(config_path)] if config_path else [])],
                               cwd=ROOT, check=True, capture_output=True, text=True, timeout=300)
         kernels.append(float(proc.stdout.split()[-1]))
-    return {"imports_cpu_s": round(imports, 3), "numba_and_kernels_cpu_s": round(statistics.median(kernels), 3)}
+    return {"imports_cpu_s": round(imports, 3), "kernels_cpu_s": round(statistics.median(kernels), 3)}
 
 
 def jackal(quick: bool = False) -> dict[str, float | int | str]:
