@@ -1,4 +1,5 @@
-"""The fusion's written-out fast paths equal the general code they stand for, bit for bit."""
+"""The fusion's written-out fast path (the wheel twist) equals the general code it stands for, bit for bit, and the
+history in time order equals the bare filter."""
 
 from __future__ import annotations
 
@@ -59,9 +60,9 @@ def _measurement(t: float, values: dict[int, float], var: float) -> Measurement:
     return Measurement(t, z, r, tuple(mask))
 
 
-def test_history_in_order_path_keeps_what_the_general_steps_keep() -> None:
-    """FusionHistory.process's in-order path (written out) against _run, the general steps, on equal filters:
-    the same estimates, the same saved states and measurements (times, sequence numbers, contents)."""
+def test_history_in_time_order_fuses_as_the_bare_filter_and_keeps_its_window() -> None:
+    """In time order the history changes nothing of the estimate (bit for bit against the same filter without
+    a history) and keeps one state per timestamp over its 0.5 s window; a late measurement then rewinds."""
     rng = np.random.default_rng(3)
     ms = []
     for k in range(400):
@@ -70,18 +71,18 @@ def test_history_in_order_path_keeps_what_the_general_steps_keep() -> None:
         ms.append(_measurement(t, {S.YAW: 0.002 * k + rng.normal(0, 0.01)}, 1e-3))  # same time: one state
         ms.append(_measurement(t + 0.007, {S.AX: rng.normal(0, 0.1)}, 1e-2))
     params = EkfParams(two_d_mode=True)
-    fast, general = FusionHistory(Ekf2d(params), 0.5), FusionHistory(Ekf2d(params), 0.5)
-    for seq, m in enumerate(ms, start=1):
-        assert fast.process(m) == general._run(m, seq)
-        general._seq = seq
-    assert fast.filter.snapshot().state.tobytes() == general.filter.snapshot().state.tobytes()
-    assert fast.filter.snapshot().covariance.tobytes() == general.filter.snapshot().covariance.tobytes()
-    assert [(t, s.state.tobytes(), s.covariance.tobytes()) for t, s in fast._states] == \
-        [(t, s.state.tobytes(), s.covariance.tobytes()) for t, s in general._states]
-    assert [(t, q, id(m)) for t, q, m in fast._measurements] == [(t, q, id(m)) for t, q, m in general._measurements]
+    fast, bare = FusionHistory(Ekf2d(params), 0.5), Ekf2d(params)
+    for m in ms:
+        assert fast.process(m) == bare.process(m)
+    assert fast.filter.snapshot().state.tobytes() == bare.snapshot().state.tobytes()
+    assert fast.filter.snapshot().covariance.tobytes() == bare.snapshot().covariance.tobytes()
+    assert fast.rewinds == 0 and fast._measurements[0][0] > fast._states[0][0]  # older ones are inside a state
     assert 45 < len(fast._states) < 56  # the 0.5 s window: one state per timestamp, two timestamps per 20 ms
-    # and a late one rewinds both alike
+    # and a late one rewinds: the estimate is then the in-order one of every measurement (late one included)
     late = _measurement(ms[-1].t - 0.1, {S.YAW: 0.8}, 1e-3)
-    assert fast.process(late) == general.process(late)
-    assert fast.filter.snapshot().state.tobytes() == general.filter.snapshot().state.tobytes()
-    assert fast.rewinds == general.rewinds == 1
+    in_order = Ekf2d(params)
+    for m in sorted([*ms, late], key=lambda m: m.t):
+        in_order.process(m)
+    fast.process(late)
+    assert fast.rewinds == 1
+    np.testing.assert_allclose(fast.filter.snapshot().state, in_order.snapshot().state, rtol=1e-9, atol=1e-12)

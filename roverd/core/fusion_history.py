@@ -64,32 +64,10 @@ class FusionHistory:
     def process(self, m: Measurement) -> bool:
         """Fuse m at its own time, rewinding if it is late; True if the filter accepted m."""
         self._seq += 1
-        ekf = self._ekf
-        last = ekf.last_time
-        late = last is not None and m.t < last and ekf.initialized
+        last = self._ekf.last_time
+        late = self._ekf.initialized and last is not None and m.t < last
         if not late or self._history_s <= 0.0:
-            if self._history_s <= 0.0:
-                return ekf.process(m)
-            # In time order (nearly every measurement): _run, _save and _expire written out in one, as they
-            # run per measurement.
-            accepted = ekf.process(m)
-            t = ekf.last_time
-            key = -math.inf if t is None else t
-            states = self._states
-            measurements = self._measurements
-            measurements.append((m.t, self._seq, m))
-            if states and states[-1][0] == key:
-                states.pop()
-            states.append((key, ekf.snapshot()))
-            if t is not None:
-                cutoff = t - self._history_s
-                if len(states) > 1 and states[1][0] <= cutoff:
-                    while len(states) > 1 and states[1][0] <= cutoff:
-                        states.popleft()
-                    oldest = states[0][0]
-                    while measurements and measurements[0][0] <= oldest:
-                        measurements.popleft()
-            return accepted
+            return self._run(m, self._seq)
         # Drop states at or after m.t: they are recomputed by the replay.
         while self._states and self._states[-1][0] >= m.t:
             self._states.pop()

@@ -18,7 +18,7 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from roverd.core.filter_common import STATE_SIZE, FloatArray, Gate
+from roverd.core.filter_common import STATE_SIZE, FloatArray, Gate, StateMember
 
 _MASK_EPS = 1e-6  # a rotated mask row longer than this marks the variable as measured (ros_filter.cpp)
 _VEC_SHAPE = (STATE_SIZE,)
@@ -240,7 +240,8 @@ def twist_measurement(
     return Measurement(t, vector, cov, tuple(mask), threshold, gate, source)
 
 
-_WHEEL_DIAG = np.arange(6, 12) * (STATE_SIZE + 1)  # flat indices of the twist variances in a 15x15
+# flat indices of the twist variances (vx ... vyaw) in a 15x15
+_WHEEL_DIAG = np.arange(StateMember.VX, StateMember.VYAW + 1) * (STATE_SIZE + 1)
 
 
 def wheel_twist_measurement(t: float, vx_mps: float, vyaw_rps: float, var_vx: float, var_vyaw: float,
@@ -254,8 +255,8 @@ def wheel_twist_measurement(t: float, vx_mps: float, vyaw_rps: float, var_vx: fl
     more than the entries themselves.
     """
     vector = np.zeros(STATE_SIZE)
-    vector[6] = vx_mps
-    vector[11] = vyaw_rps
+    vector[StateMember.VX] = vx_mps
+    vector[StateMember.VYAW] = vyaw_rps
     cov = np.zeros((STATE_SIZE, STATE_SIZE))
     cov.put(_WHEEL_DIAG, (var_vx, var_vx, 1e-6, 1e-6, 1e-6, var_vyaw))
     return Measurement(t, vector, cov, _twist_mask(config_mask(config)), threshold, gate, source)

@@ -648,10 +648,7 @@ class FusionEngine:
                 last_seen[name] = t_msg
             tally = tallies[name]
             for m in self._measurements(name, self.sensors[name], msg):
-                # _fuse written out (it runs per measurement); _measurements may have replaced the history
-                history = self.history
-                ok = history.process(m) if history is not None else self.filter.process(m)
-                self._last_measurement_t = m.t
+                ok = self._fuse(m)
                 if ok:
                     self.accepted += 1
                 else:
